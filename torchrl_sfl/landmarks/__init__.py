@@ -1,1 +1,20 @@
-"""landmarks"""
+"""Landmark graph, SFS and planning: the algorithmic core of SFL."""
+
+from torchrl_sfl.landmarks.graph import LandmarkGraph, edge_threshold, edge_weights, filter_edges
+from torchrl_sfl.landmarks.planning import extract_path, sample_frontier, shortest_path_tables
+from torchrl_sfl.landmarks.sfs import masked_sfs, normalize, sfs, state_sf, window_median
+
+__all__ = [
+    "LandmarkGraph",
+    "edge_threshold",
+    "edge_weights",
+    "filter_edges",
+    "extract_path",
+    "sample_frontier",
+    "shortest_path_tables",
+    "masked_sfs",
+    "normalize",
+    "sfs",
+    "state_sf",
+    "window_median",
+]

@@ -1,0 +1,399 @@
+"""The landmark graph of SFL (Algorithm 2 of Hoang et al., 2021).
+
+Everything lives in fixed-capacity tensors registered as module buffers, so the graph
+checkpoints with ``state_dict`` and ships to collector workers with
+``update_policy_weights_``. The learner is the single writer (``record``, ``add``,
+``refresh_sf``, ``rebuild``); actors only read ``sf``, ``valid``, ``visits``, ``next_hop``
+and ``hops``.
+
+The algorithmic steps are small pure functions (``edge_threshold``, ``filter_edges``,
+``edge_weights``) so that they can be tested exactly on hand-made counts.
+"""
+
+from __future__ import annotations
+
+from typing import Callable, Sequence
+
+import networkx as nx
+import torch
+from torch import nn
+
+from torchrl_sfl.landmarks.planning import shortest_path_tables
+from torchrl_sfl.landmarks.sfs import masked_sfs
+
+__all__ = [
+    "LandmarkGraph",
+    "edge_threshold",
+    "filter_edges",
+    "edge_weights",
+]
+
+
+def edge_threshold(counts: torch.Tensor, delta_edge: float | str) -> float:
+    """The transition-count threshold for an edge.
+
+    Args:
+        counts: ``(L, L)`` landmark transition counts.
+        delta_edge: a number, or ``"median"`` for the median of the non-zero counts
+            (supplement D.2, used in ViZDoom).
+    """
+    if delta_edge == "median":
+        nz = counts[counts > 0]
+        return float(nz.median()) if nz.numel() else 0.0
+    if isinstance(delta_edge, str):
+        raise ValueError(f"delta_edge={delta_edge!r}: use a number or 'median'")
+    return float(delta_edge)
+
+
+def filter_edges(
+    counts: torch.Tensor,
+    valid: torch.Tensor,
+    *,
+    threshold: float,
+    top_k: int | None = None,
+    order: torch.Tensor | None = None,
+    temporal_window: int | None = None,
+    failures: torch.Tensor | None = None,
+    max_failures: float = 1.0,
+) -> torch.Tensor:
+    """Boolean adjacency ``i -> j`` from transition counts and the paper's filters.
+
+    An edge exists when ``counts[i, j] > threshold``, both landmarks are valid and
+    ``i != j``; then
+
+    * ``top_k``: each vertex keeps only its ``k`` outgoing edges with the most transitions
+      (SGM's k-nearest filter, random spawn);
+    * ``temporal_window``: keep only edges with ``|order[i] - order[j]| < temporal_window``
+      where ``order`` is the landmarks' insertion order (fixed spawn, supplement D.3);
+    * ``failures``: drop edges whose (decayed) failure count is ``>= max_failures``.
+    """
+    L = counts.shape[0]
+    eye = torch.eye(L, dtype=torch.bool, device=counts.device)
+    adj = (counts > threshold) & valid.unsqueeze(0) & valid.unsqueeze(1) & ~eye
+    if temporal_window is not None:
+        if order is None:
+            raise ValueError("temporal_window needs the landmarks' insertion order")
+        gap = (order.unsqueeze(0) - order.unsqueeze(1)).abs()
+        adj &= gap < temporal_window
+    if failures is not None:
+        adj &= failures < max_failures
+    if top_k is not None and top_k < L:
+        masked = torch.where(adj, counts.float(), torch.full_like(counts.float(), -1.0))
+        kth = masked.topk(top_k, dim=1).indices
+        keep = torch.zeros_like(adj)
+        keep.scatter_(1, kth, True)
+        adj &= keep
+    return adj
+
+
+def edge_weights(
+    counts: torch.Tensor,
+    adj: torch.Tensor,
+    *,
+    failures: torch.Tensor | None = None,
+    failure_penalty: float = 0.0,
+) -> torch.Tensor:
+    """Edge weights ``-log(N_ij / sum_j N_ij)`` (the authors' MiniGrid choice), ``inf`` off-edge.
+
+    The paper's ``exp(-N)`` underflows for large counts; the negative log of the empirical
+    transition probability stays finite and is still smaller for frequent transitions.
+    ``failure_penalty * failures[i, j]`` is added to penalise edges that failed recently.
+    """
+    c = counts.float() * adj
+    row = c.sum(dim=1, keepdim=True).clamp_min(1e-12)
+    w = -torch.log((c / row).clamp_min(1e-12))
+    if failures is not None and failure_penalty:
+        w = w + failure_penalty * failures
+    return torch.where(adj, w.clamp_min(0.0), torch.full_like(w, float("inf")))
+
+
+class LandmarkGraph(nn.Module):
+    """Fixed-capacity landmark graph with candidate buffer, edges and planning tables.
+
+    Args:
+        capacity: maximum number of landmarks (10 FourRoom, 30 MultiRoom, 2500/5000 ViZDoom).
+        obs_shape: shape of a stored landmark observation.
+        sf_dim: width of the successor features.
+        obs_dtype: dtype of stored observations.
+        delta_add: a state is a candidate when its best SFS to the landmarks is below this.
+        delta_edge: transition-count threshold, or ``"median"``.
+        n_cand: at most this many candidates are added per ``add_candidates`` call.
+        candidate_capacity: size of the candidate reservoir kept between additions.
+        top_k: keep each vertex's top-k edges (``None`` disables).
+        temporal_filter: keep edges between landmarks added at similar times, with window
+            ``max(int(temporal_fraction * |L|), temporal_min)`` (``None`` disables).
+        symmetric: symmetrise transition counts before thresholding (ViZDoom).
+        max_failures: an edge is removed while its decayed failure count is at least this.
+        failure_penalty: weight added per failure to an edge that is kept.
+        failure_decay: failure counts are multiplied by this at every rebuild (the authors'
+            code: 0.25 per rebuild every 20K steps, i.e. failures fade after ~80K steps).
+
+    Example:
+        >>> import torch
+        >>> g = LandmarkGraph(capacity=4, obs_shape=(2,), sf_dim=2)
+        >>> g.add(torch.tensor([[0, 0]], dtype=torch.uint8), torch.tensor([[1.0, 0.0]]))
+        tensor([0])
+        >>> int(g.num_landmarks)
+        1
+    """
+
+    def __init__(
+        self,
+        *,
+        capacity: int,
+        obs_shape: Sequence[int],
+        sf_dim: int,
+        obs_dtype: torch.dtype = torch.uint8,
+        delta_add: float = 0.99,
+        delta_edge: float | str = 1.0,
+        n_cand: int = 1,
+        candidate_capacity: int = 256,
+        top_k: int | None = None,
+        temporal_filter: bool = False,
+        temporal_fraction: float = 0.1,
+        temporal_min: int = 10,
+        symmetric: bool = False,
+        max_failures: float = 1.0,
+        failure_penalty: float = 0.0,
+        failure_decay: float = 0.25,
+    ) -> None:
+        super().__init__()
+        if capacity < 1:
+            raise ValueError(f"capacity={capacity} must be >= 1")
+        if not -1.0 <= delta_add <= 1.0:
+            raise ValueError(f"delta_add={delta_add} must be a cosine similarity in [-1, 1]")
+        if not isinstance(delta_edge, str) and delta_edge < 0:
+            raise ValueError(f"delta_edge={delta_edge} must be >= 0 or 'median'")
+        edge_threshold(torch.zeros(1, 1), delta_edge)  # validates strings
+        if n_cand < 1:
+            raise ValueError(f"n_cand={n_cand} must be >= 1")
+        self.capacity = capacity
+        self.obs_shape = tuple(obs_shape)
+        self.sf_dim = sf_dim
+        self.delta_add = delta_add
+        self.delta_edge = delta_edge
+        self.n_cand = n_cand
+        self.top_k = top_k
+        self.temporal_filter = temporal_filter
+        self.temporal_fraction = temporal_fraction
+        self.temporal_min = temporal_min
+        self.symmetric = symmetric
+        self.max_failures = max_failures
+        self.failure_penalty = failure_penalty
+        self.failure_decay = failure_decay
+        C = capacity
+        self.register_buffer("obs", torch.zeros(C, *self.obs_shape, dtype=obs_dtype))
+        self.register_buffer("sf", torch.zeros(C, sf_dim))
+        self.register_buffer("valid", torch.zeros(C, dtype=torch.bool))
+        self.register_buffer("visits", torch.zeros(C))
+        self.register_buffer("counts", torch.zeros(C, C))
+        self.register_buffer("failures", torch.zeros(C, C))
+        self.register_buffer("order", torch.zeros(C, dtype=torch.long))
+        self.register_buffer("adjacency", torch.zeros(C, C, dtype=torch.bool))
+        self.register_buffer("next_hop", torch.full((C, C), -1, dtype=torch.long))
+        self.register_buffer("hops", torch.full((C, C), -1, dtype=torch.long))
+        self.register_buffer("next_order", torch.zeros((), dtype=torch.long))
+        # Candidate reservoir (learner side, checkpointed with the graph).
+        K = candidate_capacity
+        self.register_buffer("cand_obs", torch.zeros(K, *self.obs_shape, dtype=obs_dtype))
+        self.register_buffer("cand_seen", torch.zeros((), dtype=torch.long))
+        self._reset_tables()
+
+    # ------------------------------------------------------------------ read side
+    @property
+    def num_landmarks(self) -> torch.Tensor:
+        return self.valid.sum()
+
+    def localize(self, state_sf: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """SFS of B normalised state SFs to every landmark slot, ``(B, C)`` (-inf unused)."""
+        s = masked_sfs(state_sf, self.sf, self.valid)
+        best, idx = s.max(dim=1)
+        return s, idx
+
+    def reachable(self, source: torch.Tensor) -> torch.Tensor:
+        """``(B, C)`` mask of landmarks reachable from each source landmark (-1: none)."""
+        ok = source >= 0
+        rows = self.hops[source.clamp_min(0)] >= 0
+        return rows & ok.unsqueeze(1) & self.valid.unsqueeze(0)
+
+    # ----------------------------------------------------------------- write side
+    def _reset_tables(self) -> None:
+        C = self.capacity
+        self.next_hop.fill_(-1)
+        self.hops.fill_(-1)
+        idx = torch.arange(C)
+        self.next_hop[idx, idx] = torch.where(self.valid, idx, torch.full_like(idx, -1))
+        self.hops[idx, idx] = torch.where(self.valid, torch.zeros_like(idx), -torch.ones_like(idx))
+
+    def add(self, obs: torch.Tensor, sf: torch.Tensor) -> torch.Tensor:
+        """Insert landmarks (no threshold check); a full graph replaces its least-visited one.
+
+        Returns the slot indices used.
+        """
+        if obs.shape[1:] != self.obs.shape[1:]:
+            raise ValueError(
+                f"landmark observations must have shape (N, {', '.join(map(str, self.obs_shape))}); "
+                f"got {tuple(obs.shape)}"
+            )
+        slots = []
+        for o, f in zip(obs, sf):
+            free = (~self.valid).nonzero()
+            if free.numel():
+                i = int(free[0])
+            else:
+                i = int(self.visits.argmin())
+            self.obs[i] = o
+            self.sf[i] = f
+            self.valid[i] = True
+            self.visits[i] = 0.0
+            self.counts[i].zero_()
+            self.counts[:, i].zero_()
+            self.failures[i].zero_()
+            self.failures[:, i].zero_()
+            self.adjacency[i].zero_()
+            self.adjacency[:, i].zero_()
+            self.next_hop[i].fill_(-1)
+            self.next_hop[:, i].fill_(-1)
+            self.hops[i].fill_(-1)
+            self.hops[:, i].fill_(-1)
+            self.next_hop[i, i] = i
+            self.hops[i, i] = 0
+            self.order[i] = self.next_order
+            self.next_order += 1
+            slots.append(i)
+        return torch.tensor(slots, dtype=torch.long)
+
+    def offer_candidates(self, obs: torch.Tensor, *, generator: torch.Generator | None = None) -> None:
+        """Reservoir-sample candidate observations (states with best SFS < ``delta_add``)."""
+        K = self.cand_obs.shape[0]
+        for o in obs:
+            n = int(self.cand_seen)
+            if n < K:
+                self.cand_obs[n] = o
+            else:
+                j = int(torch.randint(0, n + 1, (1,), generator=generator))
+                if j < K:
+                    self.cand_obs[j] = o
+            self.cand_seen += 1
+
+    def add_candidates(
+        self,
+        sf_fn: Callable[[torch.Tensor], torch.Tensor],
+        *,
+        generator: torch.Generator | None = None,
+    ) -> int:
+        """Re-check up to ``n_cand`` buffered candidates against the current landmarks
+        (including ones added in this call) and add those still below ``delta_add``.
+
+        ``sf_fn`` maps observations to normalised state SFs with the current network.
+        Returns the number of landmarks added; the candidate buffer is emptied.
+        """
+        n = min(int(self.cand_seen), self.cand_obs.shape[0])
+        if n == 0:
+            return 0
+        perm = torch.randperm(n, generator=generator)
+        cands = self.cand_obs[perm]
+        with torch.no_grad():
+            cand_sf = sf_fn(cands)
+        added = 0
+        for o, f in zip(cands, cand_sf):
+            if added >= self.n_cand:
+                break
+            if self.valid.any():
+                best = masked_sfs(f.unsqueeze(0), self.sf, self.valid).max()
+                if best >= self.delta_add:
+                    continue
+            self.add(o.unsqueeze(0), f.unsqueeze(0))
+            added += 1
+        self.cand_seen.zero_()
+        return added
+
+    def refresh_sf(self, sf_fn: Callable[[torch.Tensor], torch.Tensor], batch_size: int = 512) -> None:
+        """Recompute the landmarks' normalised SFs from their stored observations."""
+        idx = self.valid.nonzero().squeeze(1)
+        with torch.no_grad():
+            for start in range(0, idx.numel(), batch_size):
+                sl = idx[start : start + batch_size]
+                self.sf[sl] = sf_fn(self.obs[sl])
+
+    def record(
+        self,
+        *,
+        landmark: torch.Tensor,
+        localized: torch.Tensor,
+        transition_from: torch.Tensor | None = None,
+        transition_mask: torch.Tensor | None = None,
+        failed_edges: torch.Tensor | None = None,
+    ) -> None:
+        """Count visits, landmark transitions and traversal failures from collected steps.
+
+        Args:
+            landmark: ``(N,)`` localised landmark of each step.
+            localized: ``(N,)`` bool, whether the step was localised.
+            transition_from: ``(N,)`` previous localised landmark (-1 if none); a transition
+                ``from -> landmark`` is counted when both are valid and differ.
+            transition_mask: ``(N,)`` bool, restricts which steps may form transitions
+                (e.g. random-policy steps only).
+            failed_edges: ``(N, 2)`` edges the navigation policy failed to traverse
+                (rows with -1 are ignored).
+        """
+        landmark = landmark.reshape(-1)
+        localized = localized.reshape(-1)
+        ok = localized & (landmark >= 0)
+        self.visits.index_add_(0, landmark[ok], torch.ones(int(ok.sum())))
+        if transition_from is not None:
+            src = transition_from.reshape(-1)
+            m = ok & (src >= 0) & (src != landmark)
+            if transition_mask is not None:
+                m &= transition_mask.reshape(-1)
+            C = self.capacity
+            flat = src[m] * C + landmark[m]
+            self.counts.view(-1).index_add_(0, flat, torch.ones(flat.numel()))
+        if failed_edges is not None:
+            fe = failed_edges.reshape(-1, 2)
+            fe = fe[(fe >= 0).all(dim=1)]
+            if fe.numel():
+                C = self.capacity
+                self.failures.view(-1).index_add_(0, fe[:, 0] * C + fe[:, 1], torch.ones(fe.shape[0]))
+
+    def rebuild(self) -> None:
+        """Form edges from counts and filters, then recompute the planning tables."""
+        counts = self.counts
+        if self.symmetric:
+            counts = counts + counts.T
+        valid = self.valid
+        n = int(valid.sum())
+        thr = edge_threshold(counts[valid][:, valid], self.delta_edge)
+        window = None
+        if self.temporal_filter:
+            window = max(int(self.temporal_fraction * n), self.temporal_min)
+        adj = filter_edges(
+            counts,
+            valid,
+            threshold=thr,
+            top_k=self.top_k,
+            order=self.order,
+            temporal_window=window,
+            failures=self.failures,
+            max_failures=self.max_failures,
+        )
+        self.adjacency.copy_(adj)
+        w = edge_weights(counts, adj, failures=self.failures, failure_penalty=self.failure_penalty)
+        nh, hops, _ = shortest_path_tables(w)
+        nh[~valid] = -1
+        hops[~valid] = -1
+        self.next_hop.copy_(nh)
+        self.hops.copy_(hops)
+        self.failures.mul_(self.failure_decay)
+
+    # -------------------------------------------------------------------- export
+    def to_networkx(self) -> nx.DiGraph:
+        """The current graph as a ``networkx.DiGraph`` (nodes: slot ids with visits/order,
+        edges: adjacency with transition counts and failure counts)."""
+        g = nx.DiGraph()
+        for i in self.valid.nonzero().squeeze(1).tolist():
+            g.add_node(i, visits=float(self.visits[i]), order=int(self.order[i]))
+        src, dst = self.adjacency.nonzero(as_tuple=True)
+        for i, j in zip(src.tolist(), dst.tolist()):
+            g.add_edge(i, j, count=float(self.counts[i, j]), failures=float(self.failures[i, j]))
+        return g

@@ -1,0 +1,120 @@
+"""Successor-feature network ``psi_theta(phi(s), a)``."""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import torch
+from torch import nn
+
+__all__ = ["SuccessorFeatureNetwork"]
+
+
+class SuccessorFeatureNetwork(nn.Module):
+    """MLP from features ``phi(s)`` to state-action successor features ``(A, d)``.
+
+    Supplement C.3: a fully connected network on the features; every hidden layer is
+    followed by (optional) BatchNorm and ReLU. MiniGrid uses one hidden layer of 512,
+    ViZDoom two of 2048 and 1024 with BatchNorm.
+
+    Args:
+        feature_dim: width ``d`` of ``phi(s)``; the output SFs have the same width.
+        num_actions: number of discrete actions ``|A|``.
+        hidden: hidden layer widths.
+        batch_norm: insert ``BatchNorm1d`` after each hidden linear layer.
+
+    Example:
+        >>> import torch
+        >>> net = SuccessorFeatureNetwork(feature_dim=64, num_actions=4, hidden=(512,))
+        >>> net(torch.randn(8, 64)).shape
+        torch.Size([8, 4, 64])
+    """
+
+    def __init__(
+        self,
+        *,
+        feature_dim: int,
+        num_actions: int,
+        hidden: Sequence[int] = (512,),
+        batch_norm: bool = False,
+    ) -> None:
+        super().__init__()
+        if feature_dim < 1 or num_actions < 1:
+            raise ValueError(
+                f"feature_dim={feature_dim} and num_actions={num_actions} must be >= 1"
+            )
+        layers: list[nn.Module] = []
+        width = feature_dim
+        for h in hidden:
+            layers.append(nn.Linear(width, h))
+            if batch_norm:
+                layers.append(nn.BatchNorm1d(h))
+            layers.append(nn.ReLU())
+            width = h
+        layers.append(nn.Linear(width, num_actions * feature_dim))
+        self.net = nn.Sequential(*layers)
+        self.feature_dim = feature_dim
+        self.num_actions = num_actions
+
+    def forward(self, features: torch.Tensor) -> torch.Tensor:
+        if features.shape[-1] != self.feature_dim:
+            raise ValueError(
+                f"SuccessorFeatureNetwork expects features of width {self.feature_dim}; "
+                f"got shape {tuple(features.shape)}"
+            )
+        batch = features.shape[:-1]
+        out = self.net(features.reshape(-1, self.feature_dim))
+        return out.reshape(*batch, self.num_actions, self.feature_dim)
+
+
+class SuccessorFeatureModel(nn.Module):
+    """Encoder ``phi`` followed by the SF network: observations -> ``psi(s, .)``.
+
+    Args:
+        encoder: maps observations to features ``phi(s)`` of width ``sf_net.feature_dim``.
+        sf_net: :class:`SuccessorFeatureNetwork`.
+        detach_features: stop SF gradients from reaching the encoder (the encoder is
+            trained by its own loss, e.g. time-contrastive).
+
+    Example:
+        >>> import torch
+        >>> from torchrl_sfl.modules import MiniGridEncoder
+        >>> m = SuccessorFeatureModel(MiniGridEncoder(grid_size=9),
+        ...                           SuccessorFeatureNetwork(feature_dim=64, num_actions=4))
+        >>> m(torch.zeros(3, 9, 9, 3, dtype=torch.uint8)).shape
+        torch.Size([3, 4, 64])
+    """
+
+    def __init__(self, encoder: nn.Module, sf_net: SuccessorFeatureNetwork, *, detach_features: bool = True) -> None:
+        super().__init__()
+        self.encoder = encoder
+        self.sf_net = sf_net
+        self.detach_features = detach_features
+
+    @property
+    def num_actions(self) -> int:
+        return self.sf_net.num_actions
+
+    def features(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.encoder(obs)
+
+    def sf_from_features(self, features: torch.Tensor) -> torch.Tensor:
+        if self.detach_features:
+            features = features.detach()
+        return self.sf_net(features)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.sf_from_features(self.features(obs))
+
+    @torch.no_grad()
+    def state_sf(self, obs: torch.Tensor, batch_size: int = 1024) -> torch.Tensor:
+        """Normalised state SFs of observations, in eval mode and in chunks."""
+        from torchrl_sfl.landmarks.sfs import state_sf
+
+        was = self.training
+        self.eval()
+        try:
+            outs = [state_sf(self(obs[i : i + batch_size])) for i in range(0, obs.shape[0], batch_size)]
+        finally:
+            self.train(was)
+        return torch.cat(outs) if outs else torch.zeros(0, self.sf_net.feature_dim)
