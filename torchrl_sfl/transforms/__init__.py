@@ -1,1 +1,7 @@
 """transforms"""
+from torchrl_sfl.transforms.her import (  # noqa: F401  (issue 4, MSS/HER)
+    ExactGoalReward,
+    FeatureCosineGoalReward,
+    GoalReward,
+    HERTransform,
+)
