@@ -487,10 +487,7 @@ class MiniGridGoalEnv(EnvBase):
         arr[x, y, 0] = _AGENT
         arr[x, y, 1] = _AGENT_COLOR
         arr[x, y, 2] = self._dir
-        out = torch.from_numpy(arr)
-        if self.device is not None and self.device.type != "cpu":
-            out = out.to(self.device)
-        return out
+        return torch.from_numpy(arr)
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         start = kwargs.pop(self.start_key, None)
@@ -530,22 +527,34 @@ class MiniGridGoalEnv(EnvBase):
         if self._doors:
             self._enc = self._base_enc.copy()
             self._door_open = dict(self._door_init)
-        return self._output(False, False)
+        return self._output(False, False, False)
 
-    def _output(self, success: bool, truncated: bool) -> TensorDict:
-        dev = self.device
-        done = success or truncated
+    def _output(self, success: bool, truncated: bool, reward: bool) -> TensorDict:
+        # numpy scalars -> torch.from_numpy is ~3x cheaper than torch.tensor for tiny values
         source = {
             "pixels": self._obs(),
             "goal_pixels": self._goal_pixels,
-            "agent_pos": torch.tensor([self._x, self._y], device=dev),
-            "agent_dir": torch.tensor(self._dir, device=dev),
-            "success": torch.tensor([success], device=dev),
-            "done": torch.tensor([done], device=dev),
-            "terminated": torch.tensor([success], device=dev),
-            "truncated": torch.tensor([truncated], device=dev),
+            "agent_pos": torch.from_numpy(np.array((self._x, self._y), dtype=np.int64)),
+            "agent_dir": torch.from_numpy(np.array(self._dir, dtype=np.int64)),
+            "success": torch.from_numpy(np.array((success,))),
+            "done": torch.from_numpy(np.array((success or truncated,))),
+            "terminated": torch.from_numpy(np.array((success,))),
+            "truncated": torch.from_numpy(np.array((truncated,))),
         }
+        if reward:
+            source["reward"] = torch.from_numpy(np.array((1.0 if success else 0.0,), dtype=np.float32))
+        dev = self.device
+        if dev is not None and dev.type != "cpu":
+            source = {k: v.to(dev) for k, v in source.items()}
         return TensorDict._new_unsafe(source, batch_size=self.batch_size, device=dev)
+
+    def _step_proc_data(self, next_tensordict_out: TensorDictBase) -> TensorDictBase:
+        # ``_step`` already returns every done key and the reward with its spec shape and
+        # dtype, so EnvBase's generic completion (about a third of a step's cost) is skipped
+        # unless type checks were requested.
+        if self.run_type_checks:
+            return super()._step_proc_data(next_tensordict_out)
+        return next_tensordict_out
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         a = int(tensordict.get("action"))
@@ -569,6 +578,4 @@ class MiniGridGoalEnv(EnvBase):
         self._t += 1
         success = (self._x, self._y) == self._goal
         truncated = (not success) and self._t >= self.max_steps
-        out = self._output(success, truncated)
-        out.set("reward", torch.tensor([1.0 if success else 0.0], device=self.device))
-        return out
+        return self._output(success, truncated, True)
