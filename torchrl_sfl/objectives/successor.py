@@ -1,0 +1,154 @@
+"""TD learning of successor features of the uniform random policy (supplement C.3)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictParams
+from tensordict.utils import NestedKey
+from torch import nn
+from torchrl.objectives import LossModule
+
+from torchrl_sfl.modules.successor import SuccessorFeatureModel
+
+__all__ = ["SuccessorFeatureLoss"]
+
+
+class SuccessorFeatureLoss(LossModule):
+    """n-step TD loss for ``psi(phi(s), a)`` of the fixed uniform random policy.
+
+    Works on time-contiguous trajectory slices of shape ``[B, T]`` (as returned by
+    ``torchrl.data.SliceSampler``, reshaped), and forms a target for every start
+    ``t <= T - n``:
+
+    ``y_t = sum_{k<n} gamma^k phi(s_{t+k}) + gamma^n (1 - term) mean_a psi_target(phi(s_{t+n}), a)``
+
+    (supplement eq. 10; the bootstrap uses the *uniform* policy, hence the mean over
+    actions). The loss is the Huber loss with ``delta_clip`` between ``y_t`` and
+    ``psi(phi(s_t), a_t)``, averaged over feature dimensions and over the transitions
+    whose ``n`` actions ``a_t..a_{t+n-1}`` were all taken by the random policy
+    (``exploring`` mask): landmark-following steps never train the SF.
+
+    The target network is a copy of the SF network's parameters (``convert_to_functional``),
+    updated with ``torchrl.objectives.HardUpdate``. Features are computed by the model's
+    encoder without gradient (the encoder has its own loss).
+
+    Args:
+        sf_model: a :class:`SuccessorFeatureModel`.
+        gamma: discount.
+        n_steps: n of the n-step return.
+        delta_clip: Huber threshold.
+
+    Keys (``set_keys``): ``observation`` ("pixels"), ``action``, ``exploring``,
+    ``terminated`` (read under ``"next"``), ``next_observation`` (("next", "pixels")).
+
+    Returns a TensorDict with ``loss_sf`` and the diagnostics ``sf_td_error`` (mean absolute
+    TD error) and ``sf_valid_fraction``.
+
+    Example:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_sfl.modules import MiniGridEncoder, SuccessorFeatureModel, SuccessorFeatureNetwork
+        >>> model = SuccessorFeatureModel(MiniGridEncoder(grid_size=9), SuccessorFeatureNetwork(feature_dim=64, num_actions=4))
+        >>> loss = SuccessorFeatureLoss(model, gamma=0.99)
+        >>> B, T = 4, 3
+        >>> obs = torch.randint(0, 11, (B, T, 9, 9, 3), dtype=torch.uint8)
+        >>> td = TensorDict({"pixels": obs, "action": torch.randint(0, 4, (B, T)),
+        ...     "exploring": torch.ones(B, T, dtype=torch.bool),
+        ...     "next": {"pixels": obs, "terminated": torch.zeros(B, T, 1, dtype=torch.bool)}}, [B, T])
+        >>> out = loss(td)
+        >>> out["loss_sf"].shape
+        torch.Size([])
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Keys read by the loss."""
+
+        observation: NestedKey = "pixels"
+        next_observation: NestedKey = ("next", "pixels")
+        action: NestedKey = "action"
+        exploring: NestedKey = "exploring"
+        terminated: NestedKey = ("next", "terminated")
+
+    tensor_keys: _AcceptedKeys
+    default_keys = _AcceptedKeys
+    sf_net: nn.Module
+    sf_net_params: TensorDictParams
+    target_sf_net_params: TensorDictParams
+
+    def __init__(
+        self,
+        sf_model: SuccessorFeatureModel,
+        *,
+        gamma: float = 0.99,
+        n_steps: int = 1,
+        delta_clip: float = 1.0,
+    ) -> None:
+        if not 0.0 <= gamma < 1.0:
+            raise ValueError(f"gamma={gamma} must be in [0, 1)")
+        if n_steps < 1:
+            raise ValueError(f"n_steps={n_steps} must be >= 1")
+        super().__init__()
+        self.encoder = sf_model.encoder
+        self.convert_to_functional(sf_model.sf_net, "sf_net", create_target_params=True)
+        self.gamma = gamma
+        self.n_steps = n_steps
+        self.delta_clip = delta_clip
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:  # no value estimator
+        pass
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDict:
+        keys = self.tensor_keys
+        if tensordict.batch_dims != 2:
+            raise ValueError(
+                "SuccessorFeatureLoss expects trajectory slices of shape [B, T]; got batch size "
+                f"{tuple(tensordict.batch_size)} (reshape SliceSampler output to [num_slices, slice_len])"
+            )
+        B, T = tensordict.shape
+        n = self.n_steps
+        if T < n:
+            raise ValueError(f"slices of length T={T} are too short for n_steps={n}")
+        obs = tensordict.get(keys.observation)
+        next_last = tensordict.get(keys.next_observation)[:, -1:]
+        frames = torch.cat([obs, next_last], dim=1)  # s_0 .. s_T
+        with torch.no_grad():
+            phi = self.encoder(frames.flatten(0, 1)).reshape(B, T + 1, -1)
+        # Successor states: s_{t+1} is obs[t+1] inside the slice, next_obs[T-1] at the end.
+        action = tensordict.get(keys.action).reshape(B, T).long()
+        exploring = tensordict.get(keys.exploring).reshape(B, T).bool()
+        term = tensordict.get(keys.terminated).reshape(B, T).float()
+        S = T - n + 1  # starts t = 0 .. T-n
+        disc = self.gamma ** torch.arange(n, dtype=phi.dtype)
+        cumulant = torch.stack([phi[:, k : k + S] for k in range(n)], dim=2)  # (B, S, n, d)
+        cumulant = (cumulant * disc.view(1, 1, n, 1)).sum(dim=2)
+        boot_phi = phi[:, n : n + S]  # s_{t+n}
+        d = phi.shape[-1]
+        with torch.no_grad(), self.target_sf_net_params.to_module(self.sf_net, preserve_module_state=False):
+            was = self.sf_net.training
+            self.sf_net.eval()
+            boot = self.sf_net(boot_phi.reshape(-1, d)).mean(dim=-2).reshape(B, S, d)
+            self.sf_net.train(was)
+        not_term = 1.0 - term[:, n - 1 : n - 1 + S]
+        target = cumulant + (self.gamma**n) * not_term.unsqueeze(-1) * boot
+        with self.sf_net_params.to_module(self.sf_net, preserve_module_state=False):
+            psi = self.sf_net(phi[:, :S].reshape(-1, d)).reshape(B, S, -1, d)
+        a = action[:, :S]
+        pred = psi.gather(2, a.view(B, S, 1, 1).expand(B, S, 1, d)).squeeze(2)
+        mask = torch.stack([exploring[:, k : k + S] for k in range(n)], dim=2).all(dim=2).float()
+        per = F.huber_loss(pred, target, delta=self.delta_clip, reduction="none").mean(dim=-1)
+        denom = mask.sum().clamp_min(1.0)
+        loss = (per * mask).sum() / denom
+        err = ((pred - target).abs().mean(dim=-1) * mask).sum() / denom
+        return TensorDict(
+            {
+                "loss_sf": loss,
+                "sf_td_error": err.detach(),
+                "sf_valid_fraction": mask.mean().detach(),
+            },
+            [],
+        )

@@ -1,0 +1,236 @@
+"""SFL's collector policy: frontier-based exploration over the landmark graph.
+
+Algorithms 1 and 3 of Hoang et al. (2021) as a vectorised, per-environment mode machine
+whose state lives in the tensordict.
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.envs import TensorDictPrimer
+
+from torchrl_sfl.landmarks.planning import sample_frontier
+from torchrl_sfl.landmarks.sfs import normalize
+from torchrl_sfl.transforms.landmark import LandmarkGraphTransform
+
+__all__ = ["FrontierExplorationPolicy", "LANDMARK", "EXPLORE", "GOAL"]
+
+LANDMARK, EXPLORE, GOAL = 0, 1, 2
+
+_STATE_KEYS = ("sfl_mode", "sfl_target", "sfl_waypoint", "sfl_hop_steps", "sfl_budget", "sfl_explore_left")
+
+
+class FrontierExplorationPolicy(TensorDictModuleBase):
+    """Plan to a frontier landmark, follow the path, then explore at random.
+
+    Every environment runs its own mode machine, in one batched pass:
+
+    * **landmark mode**: at an episode start (``"is_init"``) or after exploring, sample a
+      frontier landmark with probability proportional to ``1 / visits`` among the
+      landmarks reachable from the current one, with a step budget of
+      ``min(n_land * path_length, n_front)``. Each step heads for the next landmark of the
+      shortest path (one gather in the graph's next-hop table) with the SF navigation
+      policy ``argmax_a <psi(s,a)/|psi(s,a)|, psi_hat(waypoint)>``, epsilon-greedy.
+      If the next landmark is not reached within ``n_land`` steps the edge is reported as
+      failed (``"failed_edge"``, for the learner) and, in training, the agent starts
+      exploring where it is.
+    * **explore mode**: ``n_explore`` uniform random actions; these steps are flagged
+      ``"exploring"`` and are the only ones that train the successor features.
+    * **goal mode** (evaluation, ``mode="eval"``): the goal observation ``goal_key`` is
+      localised to its nearest landmark, the agent plans there through the graph and then
+      heads for the goal's own SF. Evaluation never explores.
+
+    The state (``sfl_*`` keys) must be carried between steps by the env: append
+    :meth:`make_primer` (and ``InitTracker``) to it.
+
+    Args:
+        localizer: a :class:`LandmarkGraphTransform` holding the graph and the SF model.
+        num_actions: size of the discrete action space.
+        mode: ``"train"`` or ``"eval"``.
+        n_land: steps allowed per landmark on a path.
+        n_front: step limit for reaching the frontier.
+        n_explore: random steps at the frontier.
+        epsilon: epsilon of the navigation policy.
+        goal_key: key of the goal observation (evaluation).
+        generator: optional torch generator (actions and frontier sampling).
+
+    Example:
+        >>> import torch
+        >>> from torchrl_sfl.landmarks import LandmarkGraph
+        >>> from torchrl_sfl.modules import MiniGridEncoder, SuccessorFeatureModel, SuccessorFeatureNetwork
+        >>> from torchrl_sfl.transforms.landmark import LandmarkGraphTransform
+        >>> from tensordict import TensorDict
+        >>> model = SuccessorFeatureModel(MiniGridEncoder(grid_size=9), SuccessorFeatureNetwork(feature_dim=64, num_actions=4))
+        >>> graph = LandmarkGraph(capacity=10, obs_shape=(9, 9, 3), sf_dim=64)
+        >>> policy = FrontierExplorationPolicy(LandmarkGraphTransform(graph, model), num_actions=4)
+        >>> td = TensorDict({"pixels": torch.zeros(2, 9, 9, 3, dtype=torch.uint8),
+        ...                  "is_init": torch.ones(2, 1, dtype=torch.bool)}, [2])
+        >>> policy(td)["exploring"]  # an empty graph: explore
+        tensor([True, True])
+    """
+
+    def __init__(
+        self,
+        localizer: LandmarkGraphTransform,
+        *,
+        num_actions: int,
+        mode: str = "train",
+        n_land: int = 8,
+        n_front: int = 40,
+        n_explore: int = 40,
+        epsilon: float = 0.1,
+        goal_key: str = "goal_pixels",
+        generator: torch.Generator | None = None,
+    ) -> None:
+        super().__init__()
+        if mode not in ("train", "eval"):
+            raise ValueError(f"mode={mode!r}: use 'train' or 'eval'")
+        for name, v in (("n_land", n_land), ("n_front", n_front), ("n_explore", n_explore), ("num_actions", num_actions)):
+            if v < 1:
+                raise ValueError(f"{name}={v} must be >= 1")
+        if not 0.0 <= epsilon <= 1.0:
+            raise ValueError(f"epsilon={epsilon} must be in [0, 1]")
+        self.localizer = localizer
+        self.graph = localizer.graph
+        self.num_actions = num_actions
+        self.mode = mode
+        self.n_land = n_land
+        self.n_front = n_front
+        self.n_explore = n_explore
+        self.epsilon = epsilon
+        self.goal_key = goal_key
+        self.generator = generator
+        in_keys = [localizer.in_key, "is_init", *_STATE_KEYS, *localizer.state_spec().keys()]
+        if mode == "eval":
+            in_keys += [goal_key, "sfl_goal_sf", "sfl_goal_landmark"]
+        self.in_keys = in_keys
+        self.out_keys = ["action", "exploring", "failed_edge", *_STATE_KEYS, "landmark", "localized"]
+
+    # ------------------------------------------------------------------ specs
+    def state_spec(self, batch_shape: torch.Size = torch.Size([])) -> Composite:
+        C = self.graph.capacity
+        big = 2**31 - 1
+        spec = self.localizer.state_spec(batch_shape)
+        spec["sfl_mode"] = Bounded(0, 2, shape=batch_shape, dtype=torch.long)
+        spec["sfl_target"] = Bounded(-1, C - 1, shape=batch_shape, dtype=torch.long)
+        spec["sfl_waypoint"] = Bounded(-1, C - 1, shape=batch_shape, dtype=torch.long)
+        for k in ("sfl_hop_steps", "sfl_budget", "sfl_explore_left"):
+            spec[k] = Bounded(0, big, shape=batch_shape, dtype=torch.long)
+        if self.mode == "eval":
+            spec["sfl_goal_sf"] = Unbounded(shape=(*batch_shape, self.graph.sf_dim))
+            spec["sfl_goal_landmark"] = Bounded(-1, C - 1, shape=batch_shape, dtype=torch.long)
+        return spec
+
+    def make_primer(self) -> TensorDictPrimer:
+        """A ``TensorDictPrimer`` that carries this policy's per-env state in the env."""
+        return TensorDictPrimer(self.state_spec(), default_value=0)
+
+    # --------------------------------------------------------------- forward
+    def _get(self, td: TensorDictBase, key: str, B: int, fill: int) -> torch.Tensor:
+        v = td.get(key, None)
+        if v is None:
+            return torch.full((B,), fill, dtype=torch.long)
+        return v.reshape(B).clone()
+
+    @torch.no_grad()
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        unbatched = tensordict.batch_dims == 0
+        td = tensordict.unsqueeze(0) if unbatched else tensordict
+        if td.batch_dims != 1:
+            raise ValueError(
+                f"FrontierExplorationPolicy expects a tensordict with one batch dimension (envs); got {td.batch_size}"
+            )
+        B = td.shape[0]
+        g = self.graph
+        self.localizer(td)
+        cur = td.get("landmark_last")
+        localized = td.get("localized")
+        is_init = td.get("is_init", None)
+        init = torch.ones(B, dtype=torch.bool) if is_init is None else is_init.reshape(B)
+        mode = self._get(td, "sfl_mode", B, LANDMARK)
+        target = self._get(td, "sfl_target", B, -1)
+        waypoint = self._get(td, "sfl_waypoint", B, -1)
+        hop = self._get(td, "sfl_hop_steps", B, 0)
+        budget = self._get(td, "sfl_budget", B, 0)
+        expl = self._get(td, "sfl_explore_left", B, 0)
+        has_graph = bool(g.valid.any())
+        ev = self.mode == "eval"
+
+        if ev:
+            goal_sf = td.get("sfl_goal_sf", None)
+            goal_lm = self._get(td, "sfl_goal_landmark", B, -1)
+            goal_sf = torch.zeros(B, g.sf_dim) if goal_sf is None else goal_sf.reshape(B, -1).clone()
+            if init.any():
+                model = self.localizer.sf_model
+                gsf = model.state_sf(td.get(self.goal_key)[init])
+                goal_sf[init] = gsf
+                if has_graph:
+                    goal_lm[init] = g.localize(gsf)[1]
+            td.set("sfl_goal_sf", goal_sf)
+            td.set("sfl_goal_landmark", goal_lm)
+
+        # (1) plan where needed: episode start, or end of an exploration phase.
+        plan = init | ((mode == EXPLORE) & (expl <= 0))
+        if plan.any():
+            if not has_graph:
+                tgt = torch.full((B,), -1, dtype=torch.long)
+            elif ev:
+                tgt = goal_lm
+            else:
+                tgt = sample_frontier(g.visits, g.reachable(cur), generator=self.generator)
+            hops = torch.where(
+                (cur >= 0) & (tgt >= 0), g.hops[cur.clamp_min(0), tgt.clamp_min(0)], torch.full_like(cur, -1)
+            )
+            new_budget = (self.n_land * hops.clamp_min(1)).clamp_max(self.n_front)
+            target = torch.where(plan, tgt, target)
+            budget = torch.where(plan, new_budget, budget)
+            mode = torch.where(plan, torch.full_like(mode, LANDMARK), mode)
+            hop = torch.where(plan, torch.zeros_like(hop), hop)
+            waypoint = torch.where(plan, torch.full_like(waypoint, -1), waypoint)
+
+        # (2) landmark mode bookkeeping.
+        lm = mode == LANDMARK
+        valid_pair = (cur >= 0) & (target >= 0)
+        nh = torch.where(valid_pair, g.next_hop[cur.clamp_min(0), target.clamp_min(0)], torch.full_like(cur, -1))
+        arrived = lm & valid_pair & (cur == target) & localized
+        stuck = lm & (nh < 0)
+        progress = nh != waypoint
+        hop = torch.where(lm & ~progress, hop + 1, torch.zeros_like(hop))
+        failed = lm & ~arrived & ~stuck & (hop > self.n_land)
+        failed_edge = torch.full((B, 2), -1, dtype=torch.long)
+        failed_edge[failed, 0] = cur[failed]
+        failed_edge[failed, 1] = nh[failed]
+        hop = torch.where(failed, torch.zeros_like(hop), hop)
+        budget = torch.where(lm, budget - 1, budget)
+        if ev:
+            to_goal = arrived | stuck
+            mode = torch.where(lm & to_goal, torch.full_like(mode, GOAL), mode)
+        else:
+            done_lm = arrived | stuck | failed | (lm & (budget < 0))
+            mode = torch.where(lm & done_lm, torch.full_like(mode, EXPLORE), mode)
+            expl = torch.where(lm & done_lm, torch.full_like(expl, self.n_explore), expl)
+        waypoint = torch.where(mode == LANDMARK, nh, torch.full_like(nh, -1))
+
+        # (3) actions.
+        explore = mode == EXPLORE
+        target_vec = g.sf[waypoint.clamp_min(0)]
+        if ev:
+            target_vec = torch.where((mode == GOAL).unsqueeze(1), goal_sf, target_vec)
+        sf = td.get(self.localizer.sf_key)
+        q = torch.einsum("bad,bd->ba", normalize(sf), target_vec)
+        greedy = q.argmax(dim=1)
+        rand = torch.randint(0, self.num_actions, (B,), generator=self.generator)
+        coin = torch.rand(B, generator=self.generator) < self.epsilon
+        action = torch.where(explore | coin, rand, greedy)
+        expl = torch.where(explore, expl - 1, expl)
+
+        td.set("action", action)
+        td.set("exploring", explore)
+        td.set("failed_edge", failed_edge)
+        for k, v in zip(_STATE_KEYS, (mode, target, waypoint, hop, budget.clamp_min(0), expl.clamp_min(0))):
+            td.set(k, v)
+        return td.squeeze(0) if unbatched else td
+
