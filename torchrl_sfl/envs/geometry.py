@@ -1,0 +1,820 @@
+"""Map geometry for ViZDoom mazes: free space, wall-aware distances, rasterisation.
+
+A :class:`MapGeometry` is a set of blocking wall segments in map units. It answers the
+questions the SFL evaluation protocols ask of a map (Hoang et al. 2021, section 6 and
+supplement D): where can the player stand (free space shrunk by the player's collision box),
+how far apart are two positions along a wall-aware path (the SGM random-spawn protocol bins
+goals by path length < 200, 200-400, 400-600 units), and what does the map look like from
+above (plots).
+
+Geometry is read directly from the WAD file's map lumps, without any external tool:
+
+* Doom and Hexen binary maps (``VERTEXES``, ``LINEDEFS``, ``SIDEDEFS``, ``SECTORS``,
+  ``THINGS``); a map with a ``BEHAVIOR`` lump is Hexen format.
+* UDMF maps (``TEXTMAP``), as written by :mod:`torchrl_sfl.envs.mazes`.
+
+A line blocks the player when it is one-sided, flagged blocking, or two-sided with a floor step
+over 24 units or an opening under 56 units (the Doom player's step height and height).
+The player collides as an axis-aligned square of half-side ``player_radius`` (16 for the Doom
+player), so free space is computed with exactly that box, not a disc.
+
+Example:
+    >>> import numpy as np
+    >>> square = np.array([[[0, 0], [0, 256]], [[0, 256], [256, 256]],
+    ...                    [[256, 256], [256, 0]], [[256, 0], [0, 0]]], float)
+    >>> geo = MapGeometry(square, one_sided=np.ones(4, bool))
+    >>> geo.is_free(128, 128), geo.is_free(8, 128)
+    (True, False)
+    >>> round(geo.geodesic_distance((32, 32), (224, 32)), 1)
+    192.0
+"""
+
+from __future__ import annotations
+
+import heapq
+import math
+import re
+import struct
+from collections import deque
+from dataclasses import dataclass, field
+from functools import lru_cache
+from pathlib import Path
+from typing import Iterable, Sequence
+
+import numpy as np
+
+__all__ = [
+    "MapGeometry",
+    "OccupancyGrid",
+    "MapData",
+    "read_wad",
+    "write_wad",
+    "wad_map_names",
+    "read_map",
+    "freedoom2_textures",
+    "freedoom2_flats",
+    "parse_udmf",
+]
+
+# Doom constants (p_local.h / info.c): step height 24, player height 56, radius 16.
+_STEP_HEIGHT = 24.0
+_PLAYER_HEIGHT = 56.0
+_MAP_LUMPS = {
+    "THINGS", "LINEDEFS", "SIDEDEFS", "VERTEXES", "SEGS", "SSECTORS", "NODES", "SECTORS",
+    "REJECT", "BLOCKMAP", "BEHAVIOR", "SCRIPTS", "TEXTMAP", "ZNODES", "DIALOGUE", "ENDMAP",
+}
+
+
+# ----------------------------------------------------------------------------------------
+# WAD files
+# ----------------------------------------------------------------------------------------
+def read_wad(path: str | Path) -> list[tuple[str, bytes]]:
+    """Read a WAD file into its ordered list of ``(lump name, data)``.
+
+    Raises:
+        FileNotFoundError: if ``path`` does not exist.
+        ValueError: if the file is not an IWAD/PWAD.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"WAD file not found: {str(path)!r}")
+    data = path.read_bytes()
+    if len(data) < 12 or data[:4] not in (b"IWAD", b"PWAD"):
+        raise ValueError(f"{str(path)!r} is not a WAD file (expected an IWAD/PWAD header)")
+    n, off = struct.unpack_from("<ii", data, 4)
+    lumps = []
+    for i in range(n):
+        lo, size, name = struct.unpack_from("<ii8s", data, off + 16 * i)
+        lumps.append((name.rstrip(b"\0").decode("latin1").upper(), data[lo : lo + size]))
+    return lumps
+
+
+def write_wad(path: str | Path, lumps: Iterable[tuple[str, bytes]], *, ident: bytes = b"PWAD") -> Path:
+    """Write ``(name, data)`` lumps to a WAD file (directory at the end) and return its path."""
+    path = Path(path)
+    body = bytearray()
+    directory = bytearray()
+    for name, data in lumps:
+        enc = name.upper().encode("latin1")
+        if len(enc) > 8:
+            raise ValueError(f"lump name {name!r} is longer than 8 characters")
+        directory += struct.pack("<ii8s", 12 + len(body), len(data), enc)
+        body += data
+    n = len(directory) // 16
+    header = ident + struct.pack("<ii", n, 12 + len(body))
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_bytes(bytes(header) + bytes(body) + bytes(directory))
+    tmp.replace(path)
+    return path
+
+
+def _map_index(lumps: Sequence[tuple[str, bytes]]) -> dict[str, dict[str, bytes]]:
+    """Group map lumps by map marker: ``{"MAP01": {"LINEDEFS": ..., ...}}``."""
+    maps: dict[str, dict[str, bytes]] = {}
+    i = 0
+    while i < len(lumps):
+        name = lumps[i][0]
+        nxt = lumps[i + 1][0] if i + 1 < len(lumps) else ""
+        if nxt in ("THINGS", "TEXTMAP") and name not in _MAP_LUMPS:
+            group: dict[str, bytes] = {}
+            j = i + 1
+            udmf = nxt == "TEXTMAP"
+            while j < len(lumps) and lumps[j][0] in _MAP_LUMPS:
+                if lumps[j][0] in group and not udmf:
+                    break
+                group[lumps[j][0]] = lumps[j][1]
+                j += 1
+                if udmf and lumps[j - 1][0] == "ENDMAP":
+                    break
+            maps[name] = group
+            i = j
+        else:
+            i += 1
+    return maps
+
+
+def wad_map_names(path: str | Path) -> list[str]:
+    """Names of the maps (``MAP01``, ``E1M1``, ...) in a WAD, in file order."""
+    return list(_map_index(read_wad(path)))
+
+
+def _lump_names(data: bytes, offsets: Iterable[int]) -> list[str]:
+    return [data[o : o + 8].split(b"\0")[0].decode("latin1").upper() for o in offsets]
+
+
+@lru_cache(maxsize=1)
+def _freedoom2_lumps() -> tuple[tuple[str, bytes], ...]:
+    import vizdoom  # noqa: PLC0415  (optional dependency)
+
+    return tuple(read_wad(Path(vizdoom.__file__).parent / "freedoom2.wad"))
+
+
+@lru_cache(maxsize=1)
+def freedoom2_textures() -> frozenset[str]:
+    """Wall texture names defined in the freedoom2 IWAD bundled with ``vizdoom``."""
+    names: set[str] = set()
+    for name, data in _freedoom2_lumps():
+        if name in ("TEXTURE1", "TEXTURE2"):
+            (k,) = struct.unpack_from("<i", data, 0)
+            offs = struct.unpack_from(f"<{k}i", data, 4)
+            names.update(_lump_names(data, offs))
+    return frozenset(names)
+
+
+@lru_cache(maxsize=1)
+def freedoom2_flats() -> frozenset[str]:
+    """Floor/ceiling flat names in the freedoom2 IWAD bundled with ``vizdoom``."""
+    names = [n for n, _ in _freedoom2_lumps()]
+    start = next(i for i, n in enumerate(names) if n in ("F_START", "FF_START"))
+    end = next(i for i, n in enumerate(names) if n in ("F_END", "FF_END"))
+    return frozenset(n for n in names[start + 1 : end] if not n.endswith(("_START", "_END")))
+
+
+# ----------------------------------------------------------------------------------------
+# Map parsing (binary Doom/Hexen and UDMF)
+# ----------------------------------------------------------------------------------------
+_UDMF_TOKEN = re.compile(
+    r'\s*(?:(?P<comment>//[^\n]*|/\*.*?\*/)|(?P<str>"(?:[^"\\]|\\.)*")|(?P<word>[A-Za-z_][A-Za-z0-9_]*)'
+    r"|(?P<num>[+-]?(?:0x[0-9A-Fa-f]+|\d+\.?\d*(?:[eE][+-]?\d+)?|\.\d+(?:[eE][+-]?\d+)?))|(?P<sym>[{}=;]))",
+    re.S,
+)
+
+
+def parse_udmf(text: str) -> tuple[dict[str, object], list[tuple[str, dict[str, object]]]]:
+    """Parse UDMF ``TEXTMAP`` text into ``(global assignments, [(block type, fields)])``."""
+    tokens: list[object] = []
+    pos = 0
+    text = text.rstrip()
+    while pos < len(text):
+        m = _UDMF_TOKEN.match(text, pos)
+        if m is None or m.end() == pos:
+            raise ValueError(f"UDMF parse error near {text[pos:pos + 40]!r}")
+        pos = m.end()
+        if m.group("comment"):
+            continue
+        if m.group("str") is not None:
+            tokens.append(("s", bytes(m.group("str")[1:-1], "latin1").decode("unicode_escape")))
+        elif m.group("word") is not None:
+            w = m.group("word")
+            tokens.append(("v", w.lower() == "true") if w.lower() in ("true", "false") else ("w", w))
+        elif m.group("num") is not None:
+            s = m.group("num")
+            val: float | int = int(s, 16) if s.lower().startswith(("0x", "+0x", "-0x")) else (
+                float(s) if any(c in s for c in ".eE") else int(s))
+            tokens.append(("v", val))
+        else:
+            tokens.append(("y", m.group("sym")))
+    glob: dict[str, object] = {}
+    blocks: list[tuple[str, dict[str, object]]] = []
+    i = 0
+    while i < len(tokens):
+        kind, val = tokens[i]
+        if kind != "w":
+            raise ValueError(f"UDMF parse error: unexpected token {val!r}")
+        if tokens[i + 1] == ("y", "="):
+            glob[str(val).lower()] = tokens[i + 2][1]
+            i += 4
+            continue
+        if tokens[i + 1] != ("y", "{"):
+            raise ValueError(f"UDMF parse error after {val!r}")
+        fields: dict[str, object] = {}
+        i += 2
+        while tokens[i] != ("y", "}"):
+            key = str(tokens[i][1]).lower()
+            fields[key] = tokens[i + 2][1]
+            i += 4
+        blocks.append((str(val).lower(), fields))
+        i += 1
+    return glob, blocks
+
+
+@dataclass
+class MapData:
+    """Raw map content (one map of a WAD), enough for geometry and re-texturing.
+
+    Attributes:
+        fmt: ``"doom"``, ``"hexen"`` or ``"udmf"``.
+        vertices: ``(V, 2)`` float map coordinates.
+        lines: ``(L, 4)`` int ``v1, v2, sidefront, sideback`` (-1 for none).
+        line_flags: ``(L,)`` int; bit 0 = blocking (also set for UDMF ``blocking``/``blockplayers``).
+        sides: ``(S, 4)`` object array of ``upper, lower, middle`` texture names and sector index.
+        sectors: ``(K, 2)`` float floor and ceiling heights.
+        things: ``(T, 4)`` float ``x, y, angle, type``.
+    """
+
+    fmt: str
+    vertices: np.ndarray
+    lines: np.ndarray
+    line_flags: np.ndarray
+    side_textures: list[tuple[str, str, str]]
+    side_sectors: np.ndarray
+    sectors: np.ndarray
+    things: np.ndarray
+
+    def blocking_walls(self) -> tuple[np.ndarray, np.ndarray]:
+        """Blocking segments ``(N, 2, 2)`` and a mask of the one-sided ones (open side right)."""
+        v = self.vertices
+        front, back = self.lines[:, 2], self.lines[:, 3]
+        one_sided = (back < 0) | (front < 0)
+        block = one_sided | ((self.line_flags & 1) != 0)
+        two = ~one_sided
+        if two.any() and len(self.sectors):
+            fs = self.side_sectors[np.clip(front, 0, None)]
+            bs = self.side_sectors[np.clip(back, 0, None)]
+            ff, fc = self.sectors[fs, 0], self.sectors[fs, 1]
+            bf, bc = self.sectors[bs, 0], self.sectors[bs, 1]
+            step = np.abs(ff - bf) > _STEP_HEIGHT
+            low = (np.minimum(fc, bc) - np.maximum(ff, bf)) < _PLAYER_HEIGHT
+            block |= two & (step | low)
+        seg = np.stack([v[self.lines[:, 0]], v[self.lines[:, 1]]], axis=1)
+        # a line with only a back side has its open side on the left: flip it
+        flip = (front < 0) & (back >= 0)
+        seg[flip] = seg[flip][:, ::-1]
+        return seg[block].astype(float), one_sided[block]
+
+
+def _read_binary_map(group: dict[str, bytes]) -> MapData:
+    hexen = "BEHAVIOR" in group
+    vx = np.frombuffer(group["VERTEXES"], dtype="<i2").reshape(-1, 2).astype(float)
+    if hexen:
+        dt = np.dtype([("v1", "<u2"), ("v2", "<u2"), ("flags", "<u2"), ("special", "u1"),
+                       ("args", "u1", 5), ("front", "<u2"), ("back", "<u2")])
+    else:
+        dt = np.dtype([("v1", "<u2"), ("v2", "<u2"), ("flags", "<u2"), ("special", "<u2"),
+                       ("tag", "<u2"), ("front", "<u2"), ("back", "<u2")])
+    ld = np.frombuffer(group["LINEDEFS"], dtype=dt)
+    none = lambda a: np.where(a == 0xFFFF, -1, a.astype(np.int64))  # noqa: E731
+    lines = np.stack([ld["v1"].astype(np.int64), ld["v2"].astype(np.int64),
+                      none(ld["front"]), none(ld["back"])], axis=1)
+    sd = group["SIDEDEFS"]
+    n_sides = len(sd) // 30
+    textures, sectors_of = [], np.zeros(n_sides, np.int64)
+    for i in range(n_sides):
+        o = 30 * i
+        up, lo, mid = _lump_names(sd, (o + 4, o + 12, o + 20))
+        textures.append((up, lo, mid))
+        (sectors_of[i],) = struct.unpack_from("<H", sd, o + 28)
+    sec = np.frombuffer(group["SECTORS"], dtype=np.dtype([("floor", "<i2"), ("ceil", "<i2"),
+                                                          ("rest", "V22")]))
+    sectors = np.stack([sec["floor"], sec["ceil"]], axis=1).astype(float)
+    th = group.get("THINGS", b"")
+    if hexen:
+        tdt = np.dtype([("tid", "<i2"), ("x", "<i2"), ("y", "<i2"), ("z", "<i2"), ("angle", "<i2"),
+                        ("type", "<i2"), ("flags", "<i2"), ("special", "u1"), ("args", "u1", 5)])
+    else:
+        tdt = np.dtype([("x", "<i2"), ("y", "<i2"), ("angle", "<i2"), ("type", "<i2"),
+                        ("flags", "<i2")])
+    t = np.frombuffer(th[: len(th) // tdt.itemsize * tdt.itemsize], dtype=tdt)
+    things = np.stack([t["x"], t["y"], t["angle"], t["type"]], axis=1).astype(float).reshape(-1, 4)
+    return MapData("hexen" if hexen else "doom", vx, lines, ld["flags"].astype(np.int64),
+                   textures, sectors_of, sectors, things)
+
+
+def _read_udmf_map(text: str) -> MapData:
+    _, blocks = parse_udmf(text)
+    verts, lines, flags, tex, secs_of, sectors, things = [], [], [], [], [], [], []
+    for kind, f in blocks:
+        if kind == "vertex":
+            verts.append((float(f["x"]), float(f["y"])))
+        elif kind == "linedef":
+            lines.append((int(f["v1"]), int(f["v2"]), int(f.get("sidefront", -1)),
+                          int(f.get("sideback", -1))))
+            flags.append(1 if (f.get("blocking") or f.get("blockplayers") or f.get("blockeverything")) else 0)
+        elif kind == "sidedef":
+            tex.append(tuple(str(f.get(k, "-")).upper() for k in ("texturetop", "texturebottom",
+                                                                   "texturemiddle")))
+            secs_of.append(int(f["sector"]))
+        elif kind == "sector":
+            sectors.append((float(f.get("heightfloor", 0)), float(f.get("heightceiling", 0))))
+        elif kind == "thing":
+            things.append((float(f["x"]), float(f["y"]), float(f.get("angle", 0)), float(f["type"])))
+    return MapData("udmf", np.asarray(verts, float).reshape(-1, 2), np.asarray(lines, np.int64).reshape(-1, 4),
+                   np.asarray(flags, np.int64), tex, np.asarray(secs_of, np.int64),
+                   np.asarray(sectors, float).reshape(-1, 2), np.asarray(things, float).reshape(-1, 4))
+
+
+def read_map(path: str | Path, map_name: str = "MAP01") -> MapData:
+    """Read one map of a WAD (binary Doom/Hexen or UDMF).
+
+    Raises:
+        FileNotFoundError: if the WAD does not exist.
+        ValueError: if ``map_name`` is not in the WAD (the message lists the maps it has).
+    """
+    maps = _map_index(read_wad(path))
+    key = map_name.upper()
+    if key not in maps:
+        raise ValueError(f"map_name={map_name!r} is not in {str(path)!r}; available maps: {list(maps)}")
+    group = maps[key]
+    if "TEXTMAP" in group:
+        return _read_udmf_map(group["TEXTMAP"].decode("latin1"))
+    missing = {"VERTEXES", "LINEDEFS", "SIDEDEFS", "SECTORS"} - set(group)
+    if missing:
+        raise ValueError(f"map {map_name!r} in {str(path)!r} lacks lumps {sorted(missing)}")
+    return _read_binary_map(group)
+
+
+# ----------------------------------------------------------------------------------------
+# Occupancy grid
+# ----------------------------------------------------------------------------------------
+# 16-neighbourhood: axis, diagonal and knight moves. The metric it induces overestimates a
+# Euclidean straight line by at most 1/cos(13.3 deg) - 1 = 2.7% (worst direction).
+_MOVES = [(0, 1), (1, 0), (0, -1), (-1, 0), (1, 1), (1, -1), (-1, 1), (-1, -1),
+          (1, 2), (2, 1), (-1, 2), (-2, 1), (1, -2), (2, -1), (-1, -2), (-2, -1)]
+
+
+@dataclass
+class OccupancyGrid:
+    """Free space of a map on a regular grid.
+
+    ``free[iy, ix]`` is True when a player of collision half-size ``player_radius`` centred on
+    the cell centre ``(x0 + (ix + 0.5) * resolution, y0 + (iy + 0.5) * resolution)`` is inside
+    the map and touches no blocking wall. Row 0 is the lowest ``y`` (plot with
+    ``origin="lower"`` and :attr:`extent`).
+    """
+
+    free: np.ndarray
+    inside: np.ndarray
+    origin: tuple[float, float]
+    resolution: float
+    player_radius: float
+    _labels: np.ndarray | None = field(default=None, repr=False)
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.free.shape
+
+    @property
+    def extent(self) -> tuple[float, float, float, float]:
+        """``(xmin, xmax, ymin, ymax)`` for ``imshow(..., origin="lower", extent=...)``."""
+        ny, nx = self.free.shape
+        x0, y0 = self.origin
+        return (x0, x0 + nx * self.resolution, y0, y0 + ny * self.resolution)
+
+    def world_to_cell(self, xy: np.ndarray | Sequence[float]) -> np.ndarray:
+        """Map positions ``(..., 2)`` (x, y) to integer cells ``(..., 2)`` (row iy, column ix)."""
+        xy = np.asarray(xy, float)
+        ix = np.floor((xy[..., 0] - self.origin[0]) / self.resolution).astype(np.int64)
+        iy = np.floor((xy[..., 1] - self.origin[1]) / self.resolution).astype(np.int64)
+        return np.stack([iy, ix], axis=-1)
+
+    def cell_to_world(self, cells: np.ndarray | Sequence[int]) -> np.ndarray:
+        """Cell indices ``(..., 2)`` (iy, ix) to the positions ``(..., 2)`` of the cell centres."""
+        c = np.asarray(cells, float)
+        x = self.origin[0] + (c[..., 1] + 0.5) * self.resolution
+        y = self.origin[1] + (c[..., 0] + 0.5) * self.resolution
+        return np.stack([x, y], axis=-1)
+
+    def in_bounds(self, cells: np.ndarray) -> np.ndarray:
+        ny, nx = self.free.shape
+        return (cells[..., 0] >= 0) & (cells[..., 0] < ny) & (cells[..., 1] >= 0) & (cells[..., 1] < nx)
+
+    def labels(self) -> np.ndarray:
+        """Connected components of free cells (8-connected, no corner cutting); -1 = not free."""
+        if self._labels is None:
+            self._labels = _label_components(self.free)
+        return self._labels
+
+    def largest_component(self) -> np.ndarray:
+        """Boolean mask of the largest connected free component."""
+        lab = self.labels()
+        if (lab >= 0).sum() == 0:
+            return np.zeros_like(self.free)
+        counts = np.bincount(lab[lab >= 0])
+        return lab == int(np.argmax(counts))
+
+
+def _label_components(free: np.ndarray) -> np.ndarray:
+    ny, nx = free.shape
+    lab = np.full(free.shape, -1, np.int64)
+    flat_free = free.ravel().tolist()
+    flat = lab.ravel()
+    cur = 0
+    for start in np.flatnonzero(free.ravel()).tolist():
+        if flat[start] >= 0:
+            continue
+        flat[start] = cur
+        q = deque([start])
+        while q:
+            i = q.popleft()
+            y, x = divmod(i, nx)
+            for dy, dx in _MOVES[:8]:
+                yy, xx = y + dy, x + dx
+                if 0 <= yy < ny and 0 <= xx < nx:
+                    j = yy * nx + xx
+                    if flat_free[j] and flat[j] < 0 and (
+                            dy == 0 or dx == 0 or (flat_free[y * nx + xx] and flat_free[yy * nx + x])):
+                        flat[j] = cur
+                        q.append(j)
+        cur += 1
+    return lab
+
+
+# ----------------------------------------------------------------------------------------
+# Geometry
+# ----------------------------------------------------------------------------------------
+class MapGeometry:
+    """Blocking walls of a map, with free-space and geodesic-distance queries.
+
+    Args:
+        walls: ``(N, 2, 2)`` wall segments ``[[x1, y1], [x2, y2]]`` in map units.
+        bbox: ``(xmin, ymin, xmax, ymax)``; defaults to the walls' bounding box.
+        one_sided: ``(N,)`` bool; True for walls with the map on their right side only
+            (Doom's one-sided linedefs, open side on the right of v1 -> v2). Used to tell the
+            inside of the map from the void (outside the map and inside solid pillars). With
+            ``None`` every wall is two-sided and only the space connected to the map border is
+            outside.
+        obstacles: ``(M, 3)`` solid things ``x, y, radius`` (square, like Doom's collision).
+        things: ``(T, 4)`` ``x, y, angle, type`` of the map's things (informational).
+
+    Example:
+        >>> import numpy as np
+        >>> walls = np.array([[[0, 0], [0, 128]], [[0, 128], [512, 128]],
+        ...                   [[512, 128], [512, 0]], [[512, 0], [0, 0]]], float)
+        >>> geo = MapGeometry(walls, one_sided=np.ones(4, bool))
+        >>> grid = geo.occupancy(resolution=8.0)
+        >>> grid.free.shape, int(grid.free.sum())
+        ((16, 64), 720)
+    """
+
+    def __init__(
+        self,
+        walls: np.ndarray,
+        *,
+        bbox: Sequence[float] | None = None,
+        one_sided: np.ndarray | None = None,
+        obstacles: np.ndarray | None = None,
+        things: np.ndarray | None = None,
+    ) -> None:
+        walls = np.asarray(walls, float)
+        if walls.ndim != 3 or walls.shape[1:] != (2, 2):
+            raise ValueError(f"walls must have shape (N, 2, 2), got {walls.shape}")
+        if len(walls) == 0:
+            raise ValueError("walls is empty: a map needs at least one blocking wall")
+        self.walls = walls
+        self.one_sided = (np.zeros(len(walls), bool) if one_sided is None
+                          else np.asarray(one_sided, bool).reshape(len(walls)))
+        self.obstacles = (np.zeros((0, 3)) if obstacles is None
+                          else np.asarray(obstacles, float).reshape(-1, 3))
+        self.things = np.zeros((0, 4)) if things is None else np.asarray(things, float).reshape(-1, 4)
+        if bbox is None:
+            pts = walls.reshape(-1, 2)
+            bbox = (pts[:, 0].min(), pts[:, 1].min(), pts[:, 0].max(), pts[:, 1].max())
+        bbox = tuple(float(b) for b in bbox)
+        if len(bbox) != 4 or bbox[2] <= bbox[0] or bbox[3] <= bbox[1]:
+            raise ValueError(f"bbox={bbox} must be (xmin, ymin, xmax, ymax) with xmax > xmin, ymax > ymin")
+        self.bbox: tuple[float, float, float, float] = bbox  # type: ignore[assignment]
+        self._grids: dict[tuple[float, float], OccupancyGrid] = {}
+        self._fields: dict[tuple, np.ndarray] = {}
+
+    # -- construction ----------------------------------------------------------------------
+    @classmethod
+    def from_wad(cls, path: str | Path, map_name: str = "MAP01") -> "MapGeometry":
+        """Read the blocking lines of ``map_name`` from a WAD (Doom, Hexen or UDMF map).
+
+        The bounding box is that of the map's vertices (as a map editor reports it).
+
+        Raises:
+            FileNotFoundError: missing WAD. ValueError: unknown map name.
+        """
+        data = read_map(path, map_name)
+        walls, one_sided = data.blocking_walls()
+        v = data.vertices
+        bbox = (v[:, 0].min(), v[:, 1].min(), v[:, 0].max(), v[:, 1].max())
+        geo = cls(walls, bbox=bbox, one_sided=one_sided, things=data.things)
+        geo.source = (str(path), map_name.upper())
+        return geo
+
+    # -- point queries ---------------------------------------------------------------------
+    def _inside(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Inside-the-map test by casting a ray to +x and looking at the first wall hit."""
+        x = np.asarray(x, float)
+        y = np.asarray(y, float)
+        w = self.walls
+        x1, y1, x2, y2 = w[:, 0, 0], w[:, 0, 1], w[:, 1, 0], w[:, 1, 1]
+        out = np.zeros(np.broadcast(x, y).shape, bool)
+        xf, yf, of = np.broadcast_to(x, out.shape).ravel(), np.broadcast_to(y, out.shape).ravel(), out.ravel()
+        # group by y value (a grid has few distinct rows)
+        uy, inv = np.unique(yf, return_inverse=True)
+        for k, yy in enumerate(uy):
+            cross = ((y1 <= yy) & (yy < y2)) | ((y2 <= yy) & (yy < y1))
+            idx = np.flatnonzero(cross)
+            sel = np.flatnonzero(inv == k)
+            if len(idx) == 0:
+                continue
+            t = (yy - y1[idx]) / (y2[idx] - y1[idx])
+            xi = x1[idx] + t * (x2[idx] - x1[idx])
+            order = np.argsort(xi)
+            xi, idx = xi[order], idx[order]
+            pos = np.searchsorted(xi, xf[sel], side="right")
+            hit = pos < len(xi)
+            j = idx[np.minimum(pos, len(xi) - 1)]
+            # a one-sided wall going up (dy > 0) has its open (right) side towards +x
+            going_up = y2[j] > y1[j]
+            inside_here = ~self.one_sided[j] | ~going_up
+            of[sel] = hit & inside_here
+        return out.reshape(np.broadcast(x, y).shape) if out.ndim else of[0]
+
+    def _touches_wall(self, x: np.ndarray, y: np.ndarray, r: float) -> np.ndarray:
+        """True where the square of half-side ``r`` centred on (x, y) meets a wall or obstacle."""
+        x = np.asarray(x, float)[..., None]
+        y = np.asarray(y, float)[..., None]
+        w = self.walls
+        x1, y1, x2, y2 = w[:, 0, 0], w[:, 0, 1], w[:, 1, 0], w[:, 1, 1]
+        nx_, ny_ = y1 - y2, x2 - x1
+        hit = ((np.minimum(x1, x2) <= x + r) & (np.maximum(x1, x2) >= x - r)
+               & (np.minimum(y1, y2) <= y + r) & (np.maximum(y1, y2) >= y - r)
+               & (np.abs(nx_ * (x - x1) + ny_ * (y - y1)) <= r * (np.abs(nx_) + np.abs(ny_))))
+        res = hit.any(-1)
+        if len(self.obstacles):
+            o = self.obstacles
+            res |= ((np.abs(x - o[:, 0]) <= r + o[:, 2]) & (np.abs(y - o[:, 1]) <= r + o[:, 2])).any(-1)
+        return res
+
+    def is_free(self, x: float, y: float, player_radius: float = 16.0) -> bool:
+        """Whether a player (square of half-side ``player_radius``) fits at ``(x, y)`` (exact)."""
+        return bool(self._inside(np.float64(x), np.float64(y))) and not bool(
+            self._touches_wall(np.float64(x), np.float64(y), float(player_radius)))
+
+    # -- occupancy ---------------------------------------------------------------------------
+    def occupancy(self, resolution: float = 8.0, player_radius: float = 16.0) -> OccupancyGrid:
+        """Rasterise free space on a grid of ``resolution`` map units (cached per arguments)."""
+        if not resolution > 0:
+            raise ValueError(f"resolution={resolution} must be > 0 map units")
+        if not player_radius >= 0:
+            raise ValueError(f"player_radius={player_radius} must be >= 0")
+        key = (float(resolution), float(player_radius))
+        if key in self._grids:
+            return self._grids[key]
+        xmin, ymin, xmax, ymax = self.bbox
+        nx = int(math.ceil((xmax - xmin) / resolution))
+        ny = int(math.ceil((ymax - ymin) / resolution))
+        xs = xmin + (np.arange(nx) + 0.5) * resolution
+        ys = ymin + (np.arange(ny) + 0.5) * resolution
+        X, Y = np.meshgrid(xs, ys)
+        inside = self._inside(X, Y)
+        if not self.one_sided.any():
+            inside = self._border_outside(inside, X, Y, player_radius)
+        blocked = np.zeros((ny, nx), bool)
+        r = float(player_radius)
+        for (x1, y1), (x2, y2) in self.walls:
+            ix0 = max(int(math.floor((min(x1, x2) - r - xmin) / resolution - 0.5)), 0)
+            ix1 = min(int(math.ceil((max(x1, x2) + r - xmin) / resolution - 0.5)) + 1, nx)
+            iy0 = max(int(math.floor((min(y1, y2) - r - ymin) / resolution - 0.5)), 0)
+            iy1 = min(int(math.ceil((max(y1, y2) + r - ymin) / resolution - 0.5)) + 1, ny)
+            if ix0 >= ix1 or iy0 >= iy1:
+                continue
+            cx = xs[ix0:ix1][None, :]
+            cy = ys[iy0:iy1][:, None]
+            nxv, nyv = y1 - y2, x2 - x1
+            hit = ((min(x1, x2) <= cx + r) & (max(x1, x2) >= cx - r)
+                   & (min(y1, y2) <= cy + r) & (max(y1, y2) >= cy - r)
+                   & (np.abs(nxv * (cx - x1) + nyv * (cy - y1)) <= r * (abs(nxv) + abs(nyv))))
+            blocked[iy0:iy1, ix0:ix1] |= hit
+        for ox, oy, orad in self.obstacles:
+            blocked |= (np.abs(X - ox) <= r + orad) & (np.abs(Y - oy) <= r + orad)
+        grid = OccupancyGrid(free=inside & ~blocked, inside=inside, origin=(xmin, ymin),
+                             resolution=float(resolution), player_radius=r)
+        self._grids[key] = grid
+        return grid
+
+    def _border_outside(self, inside: np.ndarray, X: np.ndarray, Y: np.ndarray, r: float) -> np.ndarray:
+        # Without orientation, treat everything as inside except space connected to the border.
+        touch = self._touches_wall(X, Y, 1e-6)
+        open_ = ~touch
+        lab = _label_components(open_)
+        border = set(np.unique(np.concatenate([lab[0], lab[-1], lab[:, 0], lab[:, -1]])).tolist()) - {-1}
+        outside = np.isin(lab, list(border)) if border else np.zeros_like(open_)
+        return ~outside
+
+    # -- distances ---------------------------------------------------------------------------
+    def _snap(self, grid: OccupancyGrid, p: Sequence[float]) -> tuple[int, int]:
+        """Nearest free cell to position ``p`` (the cell under it when free)."""
+        c = grid.world_to_cell(np.asarray(p, float))
+        if grid.in_bounds(c) and grid.free[c[0], c[1]]:
+            return int(c[0]), int(c[1])
+        fy, fx = np.nonzero(grid.free)
+        if len(fy) == 0:
+            raise ValueError("the map has no free space at this resolution/player_radius")
+        centres = grid.cell_to_world(np.stack([fy, fx], -1))
+        k = int(np.argmin(((centres - np.asarray(p, float)) ** 2).sum(-1)))
+        return int(fy[k]), int(fx[k])
+
+    def _dijkstra(self, grid: OccupancyGrid, src: tuple[int, int], dst: tuple[int, int] | None = None):
+        ny, nx = grid.shape
+        free = grid.free.ravel().tolist()
+        dist = [math.inf] * (ny * nx)
+        parent = [-1] * (ny * nx)
+        s = src[0] * nx + src[1]
+        t = -1 if dst is None else dst[0] * nx + dst[1]
+        dist[s] = 0.0
+        h = grid.resolution
+        moves = [(dy, dx, h * math.hypot(dy, dx)) for dy, dx in _MOVES]
+        heap = [(0.0, s)]
+        while heap:
+            d, i = heapq.heappop(heap)
+            if d > dist[i]:
+                continue
+            if i == t:
+                break
+            y, x = divmod(i, nx)
+            for dy, dx, w in moves:
+                yy, xx = y + dy, x + dx
+                if not (0 <= yy < ny and 0 <= xx < nx):
+                    continue
+                j = yy * nx + xx
+                if not free[j]:
+                    continue
+                if dy and dx:  # no corner cutting: the cells the move sweeps must be free
+                    if abs(dy) == 2:
+                        sy = y + dy // 2
+                        if not (free[sy * nx + x] and free[sy * nx + xx]):
+                            continue
+                    elif abs(dx) == 2:
+                        sx = x + dx // 2
+                        if not (free[y * nx + sx] and free[yy * nx + sx]):
+                            continue
+                    elif not (free[y * nx + xx] and free[yy * nx + x]):
+                        continue
+                nd = d + w
+                if nd < dist[j]:
+                    dist[j] = nd
+                    parent[j] = i
+                    heapq.heappush(heap, (nd, j))
+        return dist, parent
+
+    def distance_field(self, p: Sequence[float], *, resolution: float = 8.0,
+                       player_radius: float = 16.0) -> np.ndarray:
+        """Geodesic distance from ``p`` to every cell of :meth:`occupancy` (``inf`` if unreachable).
+
+        Dijkstra on the free cells with a 16-neighbourhood (axis, diagonal and knight moves,
+        no corner cutting). Relative to the true wall-aware shortest path of a player centred
+        on the cell centres it overestimates by at most 2.7% (the metric's worst direction),
+        plus up to about one cell for snapping ``p`` to its cell. Results are cached per start cell.
+
+        Example:
+            >>> import numpy as np
+            >>> w = np.array([[[0, 0], [0, 64]], [[0, 64], [640, 64]], [[640, 64], [640, 0]],
+            ...               [[640, 0], [0, 0]]], float)
+            >>> geo = MapGeometry(w, one_sided=np.ones(4, bool))
+            >>> f = geo.distance_field((20, 36))
+            >>> grid = geo.occupancy()
+            >>> iy, ix = grid.world_to_cell((620, 36))
+            >>> float(f[iy, ix])
+            600.0
+        """
+        grid = self.occupancy(resolution, player_radius)
+        src = self._snap(grid, p)
+        key = (float(resolution), float(player_radius), src)
+        if key not in self._fields:
+            dist, _ = self._dijkstra(grid, src)
+            f = np.asarray(dist, float).reshape(grid.shape)
+            if len(self._fields) > 64:
+                self._fields.pop(next(iter(self._fields)))
+            self._fields[key] = f
+        return self._fields[key]
+
+    def lookup(self, field_: np.ndarray, xy: np.ndarray, *, resolution: float = 8.0,
+               player_radius: float = 16.0) -> np.ndarray:
+        """Values of a :meth:`distance_field` at positions ``xy`` (``inf`` outside the grid)."""
+        grid = self.occupancy(resolution, player_radius)
+        cells = grid.world_to_cell(np.asarray(xy, float))
+        ok = grid.in_bounds(cells)
+        out = np.full(cells.shape[:-1], np.inf)
+        out[ok] = field_[cells[ok][..., 0], cells[ok][..., 1]]
+        return out
+
+    def _line_of_sight(self, grid: OccupancyGrid, a: np.ndarray, b: np.ndarray) -> bool:
+        n = max(int(math.ceil(np.abs(b - a).max() / (grid.resolution * 0.25))), 1)
+        t = np.linspace(0.0, 1.0, n + 1)[:, None]
+        cells = grid.world_to_cell(a[None] + t * (b - a)[None])
+        if not grid.in_bounds(cells).all():
+            return False
+        if not grid.free[cells[:, 0], cells[:, 1]].all():
+            return False
+        # consecutive samples that change row and column must not cut a blocked corner
+        d = np.abs(np.diff(cells, axis=0)).sum(-1) == 2
+        if d.any():
+            c0, c1 = cells[:-1][d], cells[1:][d]
+            if not (grid.free[c0[:, 0], c1[:, 1]] & grid.free[c1[:, 0], c0[:, 1]]).all():
+                return False
+        return True
+
+    def geodesic_path(self, p: Sequence[float], q: Sequence[float], *, resolution: float = 8.0,
+                      player_radius: float = 16.0) -> np.ndarray:
+        """Wall-aware shortest path ``(K, 2)`` from ``p`` to ``q`` (empty if unreachable).
+
+        Dijkstra on the occupancy grid (16-neighbourhood), then string-pulled: a waypoint is
+        dropped whenever the straight segment that skips it stays in free cells. This removes
+        the grid metric's bias (straight runs become straight lines); the remaining error is
+        the free-space quantisation, about half a cell at each corner the path bends around.
+        """
+        grid = self.occupancy(resolution, player_radius)
+        src, dst = self._snap(grid, p), self._snap(grid, q)
+        _, parent = self._dijkstra(grid, src, dst)
+        nx = grid.shape[1]
+        i, s = dst[0] * nx + dst[1], src[0] * nx + src[1]
+        if i != s and parent[i] < 0:
+            return np.zeros((0, 2))
+        chain = [i]
+        while chain[-1] != s:
+            chain.append(parent[chain[-1]])
+        cells = np.array([divmod(c, nx) for c in reversed(chain)])
+        pts = grid.cell_to_world(cells)
+        pts = np.concatenate([np.asarray(p, float)[None], pts, np.asarray(q, float)[None]])
+        out = [pts[0]]
+        k = 0
+        while k < len(pts) - 1:
+            # farthest waypoint visible from pts[k] (binary search would miss dents; scan back)
+            j = len(pts) - 1
+            while j > k + 1 and not self._line_of_sight(grid, pts[k], pts[j]):
+                j -= 1
+            out.append(pts[j])
+            k = j
+        return np.asarray(out)
+
+    def geodesic_distance(self, p: Sequence[float], q: Sequence[float], *, resolution: float = 8.0,
+                          player_radius: float = 16.0) -> float:
+        """Length of :meth:`geodesic_path` from ``p`` to ``q`` (``inf`` if unreachable)."""
+        path = self.geodesic_path(p, q, resolution=resolution, player_radius=player_radius)
+        if len(path) == 0:
+            return math.inf
+        return float(np.linalg.norm(np.diff(path, axis=0), axis=-1).sum())
+
+    # -- sampling and plots ---------------------------------------------------------------------
+    def sample_free(self, rng: np.random.Generator | int | None, n: int, player_radius: float = 16.0,
+                    *, resolution: float = 8.0) -> np.ndarray:
+        """``n`` uniform positions ``(n, 2)`` in the largest connected free component.
+
+        Each sample is a uniform point of a uniformly chosen free cell, re-drawn until
+        :meth:`is_free` confirms it exactly.
+        """
+        if n < 0:
+            raise ValueError(f"n={n} must be >= 0")
+        rng = np.random.default_rng(rng)
+        grid = self.occupancy(resolution, player_radius)
+        comp = np.argwhere(grid.largest_component())
+        if len(comp) == 0:
+            raise ValueError("the map has no free space at this resolution/player_radius")
+        out = np.zeros((n, 2))
+        k = 0
+        tries = 0
+        while k < n:
+            tries += 1
+            c = comp[rng.integers(len(comp))]
+            xy = grid.cell_to_world(c) + (rng.random(2) - 0.5) * grid.resolution
+            if self.is_free(xy[0], xy[1], player_radius) or tries > 100 * (n + 10):
+                out[k] = xy if self.is_free(xy[0], xy[1], player_radius) else grid.cell_to_world(c)
+                k += 1
+        return out
+
+    def rasterize(self, resolution: float = 4.0, *, player_radius: float = 0.0) -> tuple[np.ndarray, tuple]:
+        """Top-down picture: ``(image [ny, nx] uint8, extent)``; 0 void, 1 free, 2 near a wall.
+
+        ``extent`` is ``(xmin, xmax, ymin, ymax)`` for ``imshow(img, origin="lower", extent=...)``.
+        With ``player_radius > 0`` the cells the player cannot reach next to walls are marked 2.
+        """
+        grid = self.occupancy(resolution, player_radius)
+        img = np.zeros(grid.shape, np.uint8)
+        img[grid.inside] = 2
+        img[grid.free] = 1
+        return img, grid.extent
