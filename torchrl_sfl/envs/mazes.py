@@ -72,7 +72,7 @@ class Maze:
             Block row index grows with y.
         cell_size, wall_thickness, wall_height: sizes in map units.
         textures: per map variant, ``{(block row, block col): texture}`` for every solid block.
-        objects: ``(M, 3)`` landmark things ``x, y, type`` (centred on pillars).
+        objects: ``(M, 3)`` landmark things ``x, y, type`` (each against a wall face of a cell).
         start: player start ``(x, y, angle in degrees)``.
         seed: the generator seed.
     """
@@ -343,12 +343,13 @@ def generate_maze(
         seed: random seed for layout, textures and objects.
         texture_variants: number of maps ``MAP01..`` with the same geometry and independent
             random wall textures (1..99).
-        objects: place landmark decorations (things 32/35/44/31) on wall junctions.
+        objects: place landmark decorations (things 32/35/44/31) against cell walls, at most
+            one per cell; needs ``cell_size - wall_thickness >= 72``.
         wall_height: floor-to-ceiling height.
         wall_thickness: thickness of the solid walls and pillars.
         textures: wall texture pool (freedoom2 names); default :data:`DEFAULT_TEXTURES`.
-        n_objects: number of landmark things; default ``max(1, rows * cols // 6)``, capped by
-            the number of interior wall junctions.
+        n_objects: number of landmark things; default ``max(1, rows * cols // 6)``, at most
+            one per cell.
         floor_texture, ceiling_texture: freedoom2 flats.
 
     Raises:
@@ -407,20 +408,32 @@ def generate_maze(
                 tex[(i, j)] = adj[0] if adj else pool[int(trng.integers(len(pool)))]
         variants.append(tex)
 
-    # landmark things on interior wall junctions (pillars): they stick out of the pillar into
-    # the four corner regions without closing any passage (cell centres stay free).
+    # landmark things stand against a wall face, at most one per cell, 2 units in front of the
+    # face so the sprite is not clipped by the wall. Their collision box reaches to
+    # (cell_size - wall_thickness) / 2 - 34 from the cell centre: the centre and the straight
+    # centre-to-centre paths through the cell stay free, the corridor is only narrowed.
     orng = np.random.default_rng(np.random.SeedSequence([int(seed), 2]))
     objs = np.zeros((0, 3))
     if objects:
-        junctions = [(i, j) for i in range(2, 2 * rows - 1, 2) for j in range(2, 2 * cols - 1, 2)]
+        if cell_size - wall_thickness < 72:
+            raise ValueError(f"objects=True needs cell_size - wall_thickness >= 72 (got cell_size={cell_size}, "
+                             f"wall_thickness={wall_thickness}); pass objects=False for smaller cells")
         n = max(1, rows * cols // 6) if n_objects is None else int(n_objects)
         if n < 0:
             raise ValueError(f"n_objects={n_objects} must be >= 0")
-        n = min(n, len(junctions))
-        pick = orng.permutation(len(junctions))[:n]
-        objs = np.array([[(junctions[p][1] // 2) * cell_size, (junctions[p][0] // 2) * cell_size,
-                          LANDMARK_THINGS[int(orng.integers(len(LANDMARK_THINGS)))]] for p in pick],
-                        float).reshape(-1, 3)
+        n = min(n, rows * cols)
+        off = (cell_size - wall_thickness) / 2 - 2.0
+        rows_out = []
+        for k in orng.permutation(rows * cols)[:n]:
+            r, c = divmod(int(k), cols)
+            sides = [(dr, dc) for dr, dc in ((1, 0), (-1, 0), (0, 1), (0, -1))
+                     if not open_[2 * r + 1 + dr, 2 * c + 1 + dc]]
+            if not sides:
+                continue
+            dr, dc = sides[int(orng.integers(len(sides)))]
+            typ = LANDMARK_THINGS[int(orng.integers(len(LANDMARK_THINGS)))]
+            rows_out.append(((c + 0.5) * cell_size + dc * off, (r + 0.5) * cell_size + dr * off, typ))
+        objs = np.asarray(rows_out, float).reshape(-1, 3)
     start = ((0 + 0.5) * cell_size, (0 + 0.5) * cell_size, 0.0)
     return Maze(rows=rows, cols=cols, cells=open_, cell_size=float(cell_size),
                 wall_thickness=float(wall_thickness), wall_height=float(wall_height),
