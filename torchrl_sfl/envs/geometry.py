@@ -555,19 +555,22 @@ class MapGeometry:
         return out.reshape(np.broadcast(x, y).shape) if out.ndim else of[0]
 
     def _touches_wall(self, x: np.ndarray, y: np.ndarray, r: float) -> np.ndarray:
-        """True where the square of half-side ``r`` centred on (x, y) meets a wall or obstacle."""
+        """True where the open square of half-side ``r`` at (x, y) meets a wall or obstacle.
+
+        Touching is not a collision (as in Doom's ``P_CheckPosition``).
+        """
         x = np.asarray(x, float)[..., None]
         y = np.asarray(y, float)[..., None]
         w = self.walls
         x1, y1, x2, y2 = w[:, 0, 0], w[:, 0, 1], w[:, 1, 0], w[:, 1, 1]
         nx_, ny_ = y1 - y2, x2 - x1
-        hit = ((np.minimum(x1, x2) <= x + r) & (np.maximum(x1, x2) >= x - r)
-               & (np.minimum(y1, y2) <= y + r) & (np.maximum(y1, y2) >= y - r)
-               & (np.abs(nx_ * (x - x1) + ny_ * (y - y1)) <= r * (np.abs(nx_) + np.abs(ny_))))
+        hit = ((np.minimum(x1, x2) < x + r) & (np.maximum(x1, x2) > x - r)
+               & (np.minimum(y1, y2) < y + r) & (np.maximum(y1, y2) > y - r)
+               & (np.abs(nx_ * (x - x1) + ny_ * (y - y1)) < r * (np.abs(nx_) + np.abs(ny_))))
         res = hit.any(-1)
         if len(self.obstacles):
             o = self.obstacles
-            res |= ((np.abs(x - o[:, 0]) <= r + o[:, 2]) & (np.abs(y - o[:, 1]) <= r + o[:, 2])).any(-1)
+            res |= ((np.abs(x - o[:, 0]) < r + o[:, 2]) & (np.abs(y - o[:, 1]) < r + o[:, 2])).any(-1)
         return res
 
     def is_free(self, x: float, y: float, player_radius: float = 16.0) -> bool:
@@ -606,12 +609,12 @@ class MapGeometry:
             cx = xs[ix0:ix1][None, :]
             cy = ys[iy0:iy1][:, None]
             nxv, nyv = y1 - y2, x2 - x1
-            hit = ((min(x1, x2) <= cx + r) & (max(x1, x2) >= cx - r)
-                   & (min(y1, y2) <= cy + r) & (max(y1, y2) >= cy - r)
-                   & (np.abs(nxv * (cx - x1) + nyv * (cy - y1)) <= r * (abs(nxv) + abs(nyv))))
+            hit = ((min(x1, x2) < cx + r) & (max(x1, x2) > cx - r)
+                   & (min(y1, y2) < cy + r) & (max(y1, y2) > cy - r)
+                   & (np.abs(nxv * (cx - x1) + nyv * (cy - y1)) < r * (abs(nxv) + abs(nyv))))
             blocked[iy0:iy1, ix0:ix1] |= hit
         for ox, oy, orad in self.obstacles:
-            blocked |= (np.abs(X - ox) <= r + orad) & (np.abs(Y - oy) <= r + orad)
+            blocked |= (np.abs(X - ox) < r + orad) & (np.abs(Y - oy) < r + orad)
         grid = OccupancyGrid(free=inside & ~blocked, inside=inside, origin=(xmin, ymin),
                              resolution=float(resolution), player_radius=r)
         self._grids[key] = grid
@@ -704,13 +707,17 @@ class MapGeometry:
         """
         grid = self.occupancy(resolution, player_radius)
         src = self._snap(grid, p)
-        key = (float(resolution), float(player_radius), src)
+        return self._field_and_parent(grid, src)[0]
+
+    def _field_and_parent(self, grid: OccupancyGrid, src: tuple[int, int]):
+        key = (grid.resolution, grid.player_radius, src)
         if key not in self._fields:
-            dist, _ = self._dijkstra(grid, src)
+            dist, parent = self._dijkstra(grid, src)
             f = np.asarray(dist, float).reshape(grid.shape)
-            if len(self._fields) > 64:
+            f.flags.writeable = False
+            if len(self._fields) >= 64:
                 self._fields.pop(next(iter(self._fields)))
-            self._fields[key] = f
+            self._fields[key] = (f, parent)
         return self._fields[key]
 
     def lookup(self, field_: np.ndarray, xy: np.ndarray, *, resolution: float = 8.0,
@@ -743,14 +750,15 @@ class MapGeometry:
                       player_radius: float = 16.0) -> np.ndarray:
         """Wall-aware shortest path ``(K, 2)`` from ``p`` to ``q`` (empty if unreachable).
 
-        Dijkstra on the occupancy grid (16-neighbourhood), then string-pulled: a waypoint is
-        dropped whenever the straight segment that skips it stays in free cells. This removes
+        Dijkstra on the occupancy grid (16-neighbourhood, cached per start cell), then
+        string-pulled: from each kept waypoint the path jumps to the farthest following grid
+        waypoint reachable along a straight segment through free cells. This removes
         the grid metric's bias (straight runs become straight lines); the remaining error is
         the free-space quantisation, about half a cell at each corner the path bends around.
         """
         grid = self.occupancy(resolution, player_radius)
         src, dst = self._snap(grid, p), self._snap(grid, q)
-        _, parent = self._dijkstra(grid, src, dst)
+        _, parent = self._field_and_parent(grid, src)
         nx = grid.shape[1]
         i, s = dst[0] * nx + dst[1], src[0] * nx + src[1]
         if i != s and parent[i] < 0:
@@ -764,10 +772,10 @@ class MapGeometry:
         out = [pts[0]]
         k = 0
         while k < len(pts) - 1:
-            # farthest waypoint visible from pts[k] (binary search would miss dents; scan back)
-            j = len(pts) - 1
-            while j > k + 1 and not self._line_of_sight(grid, pts[k], pts[j]):
-                j -= 1
+            # advance along the grid path while the shortcut from pts[k] stays in free cells
+            j = k + 1
+            while j + 1 < len(pts) and self._line_of_sight(grid, pts[k], pts[j + 1]):
+                j += 1
             out.append(pts[j])
             k = j
         return np.asarray(out)

@@ -1,0 +1,246 @@
+"""Tests of torchrl_sfl.envs.geometry: WAD map reading, free space, geodesic distances."""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from torchrl_sfl.envs.geometry import MapGeometry, read_map, read_wad, wad_map_names, write_wad
+from torchrl_sfl.envs.mazes import generate_maze
+
+SPTM = Path(__file__).resolve().parents[1].parent / "shared" / "maps" / "sptm"
+needs_sptm = pytest.mark.skipif(not SPTM.is_dir(), reason=f"SPTM reference maps not found at {SPTM}")
+
+# bounding boxes from shared/maps/README.md
+SPTM_BBOX = {
+    ("deepmind_small.wad_manymaps_test.wad", "MAP05"): (-512, -384, 768, 256),
+    ("open_space_five.wad_manymaps_test.wad", "MAP05"): (0, 0, 1856, 1856),
+    ("office1.wad_manymaps_test.wad", "MAP05"): (-384, -640, 1280, 256),
+    ("office2.wad_manymaps_test.wad", "MAP05"): (-576, -640, 832, 320),
+    ("D3_battle_navigation_split.wad", "MAP01"): (0, 0, 1856, 1856),
+}
+# object goals from the README (things standing in free space)
+SPTM_GOALS = {
+    "deepmind_small.wad_manymaps_test.wad": [(-64, -192), (64, 64), (320, -64), (192, 64)],
+    "open_space_five.wad_manymaps_test.wad": [(1728, 896), (832, 1728), (832, 128), (1728, 1152)],
+    "office1.wad_manymaps_test.wad": [(320, 192), (192, 192), (960, -64), (832, -576)],
+    "office2.wad_manymaps_test.wad": [(-384, -256), (0, 0), (352, -480), (768, 32)],
+}
+
+
+def _box(w: float, h: float) -> np.ndarray:
+    """A closed rectangular room, one-sided walls with the inside on their right."""
+    return np.array([[[0, 0], [0, h]], [[0, h], [w, h]], [[w, h], [w, 0]], [[w, 0], [0, 0]]], float)
+
+
+def test_rectangle_free_space_counts():
+    geo = MapGeometry(_box(512, 128), one_sided=np.ones(4, bool))
+    grid = geo.occupancy(resolution=8.0, player_radius=16.0)
+    # cell centres 4, 12, ...; a centre is free when it is >= 16 from every wall:
+    # x in {20..492} -> 60 columns, y in {20..108} -> 12 rows
+    assert grid.free.shape == (16, 64)
+    assert int(grid.free.sum()) == 60 * 12
+    assert geo.is_free(16, 64) and not geo.is_free(15.9, 64)
+    assert not geo.is_free(-100, 64) and not geo.is_free(600, 64)
+
+
+def test_inside_test_uses_one_sided_orientation():
+    # a room with a solid pillar: the pillar's walls face outwards (open side right = outside)
+    outer = _box(512, 512)
+    p0, p1 = 192.0, 320.0
+    pillar = np.array([[[p0, p0], [p1, p0]], [[p1, p0], [p1, p1]], [[p1, p1], [p0, p1]], [[p0, p1], [p0, p0]]])
+    geo = MapGeometry(np.concatenate([outer, pillar]), one_sided=np.ones(8, bool))
+    grid = geo.occupancy(resolution=8.0, player_radius=0.0)
+    iy, ix = grid.world_to_cell((256, 256))
+    assert not grid.inside[iy, ix], "the inside of a solid pillar is void"
+    iy, ix = grid.world_to_cell((100, 100))
+    assert grid.inside[iy, ix]
+    # free area = room minus pillar, all in one component
+    assert grid.largest_component().sum() == grid.free.sum() == 64 * 64 - 16 * 16
+
+
+def test_distance_field_straight_corridor_exact():
+    geo = MapGeometry(_box(640, 64), one_sided=np.ones(4, bool))
+    f = geo.distance_field((20, 36))
+    grid = geo.occupancy()
+    for x in (28, 100, 300, 620):
+        iy, ix = grid.world_to_cell((x, 36))
+        assert f[iy, ix] == pytest.approx(x - 20)
+    assert np.isinf(f[~grid.free]).all()
+
+
+def test_geodesic_goes_around_a_wall():
+    # a 512x512 room split by a wall from x=256, y=0 to y=384: the path bends around (256, 384)
+    walls = np.concatenate([_box(512, 512), np.array([[[256, 0], [256, 384]], [[256, 384], [256, 0]]])])
+    geo = MapGeometry(walls, one_sided=np.r_[np.ones(4, bool), False, False])
+    p, q = (128.0, 64.0), (384.0, 64.0)
+    # exact shortest path of a 16-box player: around the corner of the inflated wall,
+    # through (240, 400) and (272, 400)
+    exact = 2 * math.hypot(112, 336) + 32
+    d = geo.geodesic_distance(p, q)
+    assert exact - 1e-6 <= d <= exact + 2 * 8.0
+    f = geo.distance_field(p)
+    fd = float(geo.lookup(f, np.array(q)))
+    assert exact <= fd <= 1.03 * exact + 16
+    assert geo.geodesic_distance(p, (384.0, 64.0)) > 2.0 * math.dist(p, q)
+
+
+def _cell_path(maze, a, b):
+    prev = {a: None}
+    q = deque([a])
+    while q:
+        u = q.popleft()
+        for v in maze.neighbours(*u):
+            if v not in prev:
+                prev[v] = u
+                q.append(v)
+    path = [b]
+    while path[-1] != a:
+        path.append(prev[path[-1]])
+    return path[::-1]
+
+
+def test_geodesic_equals_bfs_cell_path_on_a_maze():
+    """Cell-centre to cell-centre geodesic vs the maze's BFS path.
+
+    Straight runs: the continuous shortest path is the centre line, exactly
+    ``cell_size * steps``; the string-pulled grid path is exact there (tolerance 1e-6).
+    One bend: the exact shortest path of a 16-box player bends around the inflated inner corner
+    at ``c = (cell_size - wall_thickness) / 2 - 16`` from the corner cell's centre, length
+    ``hypot(a*S - c, c) + hypot(c, b*S - c)``. The occupancy grid (8 units) shrinks free space by
+    up to half a cell on each axis, so the grid path bends up to ~4*sqrt(2) further in: we allow
+    0 <= error <= 1.25 * resolution per bend. Any path: Euclidean <= geodesic <= S * steps + res.
+    """
+    maze = generate_maze(6, 6, seed=4, objects=False)
+    geo = maze.geometry
+    s = maze.cell_size
+    c = (s - maze.wall_thickness) / 2 - 16
+    cells = [(r, k) for r in range(6) for k in range(6)]
+    rng = np.random.default_rng(0)
+    n_straight = n_bend = 0
+    for i in rng.permutation(len(cells))[:12]:
+        a = cells[i]
+        for b in cells:
+            if b <= a:
+                continue
+            path = _cell_path(maze, a, b)
+            steps = len(path) - 1
+            assert steps == maze.bfs_steps(a, b)
+            d = np.diff(np.array(path), axis=0)
+            bends = [j for j in range(1, len(d)) if (d[j] != d[j - 1]).any()]
+            pa, pb = maze.cell_center(*a), maze.cell_center(*b)
+            geod = geo.geodesic_distance(pa, pb)
+            assert math.dist(pa, pb) - 1e-6 <= geod <= s * steps + 8.0
+            if not bends:
+                assert geod == pytest.approx(s * steps, abs=1e-6)
+                n_straight += 1
+            elif len(bends) == 1:
+                k = bends[0]
+                exact = math.hypot(k * s - c, c) + math.hypot(c, (steps - k) * s - c)
+                assert 0.0 <= geod - exact <= 1.25 * 8.0
+                n_bend += 1
+    assert n_straight >= 10 and n_bend >= 10
+
+
+def test_distance_field_matches_geodesic_within_metric_error():
+    maze = generate_maze(5, 5, seed=2, loops=0.2, objects=False)
+    geo = maze.geometry
+    p = maze.cell_center(0, 0)
+    f = geo.distance_field(p)
+    for r in range(5):
+        for k in range(5):
+            q = maze.cell_center(r, k)
+            g = geo.geodesic_distance(p, q)
+            fq = float(geo.lookup(f, np.array(q)))
+            # 16-neighbour metric: <= 2.7% longer than the straightened path; both within ~1 cell
+            assert g - 8.0 <= fq <= 1.03 * g + 8.0
+
+
+def test_sample_free_deterministic_and_free():
+    maze = generate_maze(4, 4, seed=1, loops=0.3)
+    geo = maze.geometry
+    a = geo.sample_free(np.random.default_rng(3), 50)
+    b = geo.sample_free(np.random.default_rng(3), 50)
+    np.testing.assert_array_equal(a, b)
+    assert a.shape == (50, 2)
+    assert all(geo.is_free(x, y) for x, y in a)
+    grid = geo.occupancy()
+    comp = grid.largest_component()
+    cells = grid.world_to_cell(a)
+    assert comp[cells[:, 0], cells[:, 1]].all()
+    assert not np.allclose(a, geo.sample_free(np.random.default_rng(4), 50))
+
+
+def test_udmf_roundtrip_same_walls(tmp_path):
+    maze = generate_maze(4, 5, seed=9)
+    path = maze.write_wad(tmp_path / "m.wad")
+    assert wad_map_names(path) == ["MAP01"]
+    geo = MapGeometry.from_wad(path, "map01")
+    ref = maze.geometry.walls
+    key = lambda w: sorted(map(tuple, w.reshape(-1, 4).round(6).tolist()))  # noqa: E731
+    assert key(geo.walls) == key(ref)
+    assert geo.one_sided.all()
+    data = read_map(path, "MAP01")
+    assert data.things[0, 3] == 1 and tuple(data.things[0, :2]) == maze.start[:2]
+
+
+@needs_sptm
+@pytest.mark.parametrize("name,map_name", sorted(SPTM_BBOX))
+def test_sptm_maps_bbox_and_free_space(name, map_name):
+    geo = MapGeometry.from_wad(SPTM / name, map_name)
+    assert geo.bbox == tuple(float(v) for v in SPTM_BBOX[(name, map_name)])
+    grid = geo.occupancy()
+    comp = grid.largest_component()
+    assert comp.sum() > 0.5 * grid.free.sum()
+    for gx, gy in SPTM_GOALS.get(name, []):
+        # goal objects stand in free space that the player can reach
+        iy, ix = grid.world_to_cell((gx, gy))
+        assert grid.inside[iy, ix]
+        assert comp[max(iy - 3, 0):iy + 4, max(ix - 3, 0):ix + 4].any()
+    # player start of the manymaps files is free and in the main component
+    starts = geo.things[geo.things[:, 3] == 1]
+    for x, y, *_ in starts:
+        assert geo.is_free(x, y)
+        iy, ix = grid.world_to_cell((x, y))
+        assert comp[iy, ix]
+
+
+@needs_sptm
+def test_sptm_hexen_format_detected():
+    data = read_map(SPTM / "deepmind_small.wad_manymaps_test.wad", "MAP05")
+    assert data.fmt == "hexen"
+    assert len(data.lines) == 63 and len(data.vertices) == 64
+
+
+def test_missing_wad_and_unknown_map(tmp_path):
+    with pytest.raises(FileNotFoundError, match="nope.wad"):
+        MapGeometry.from_wad(tmp_path / "nope.wad")
+    path = generate_maze(2, 3, seed=0, objects=False).write_wad(tmp_path / "m.wad")
+    with pytest.raises(ValueError, match=r"MAP07.*MAP01"):
+        MapGeometry.from_wad(path, "MAP07")
+    bad = tmp_path / "bad.wad"
+    bad.write_bytes(b"hello world, not a wad")
+    with pytest.raises(ValueError, match="not a WAD"):
+        read_wad(bad)
+
+
+def test_bad_arguments():
+    with pytest.raises(ValueError, match=r"shape \(N, 2, 2\)"):
+        MapGeometry(np.zeros((3, 4)))
+    geo = MapGeometry(_box(64, 64), one_sided=np.ones(4, bool))
+    with pytest.raises(ValueError, match="resolution=0"):
+        geo.occupancy(resolution=0)
+    with pytest.raises(ValueError, match="bbox"):
+        MapGeometry(_box(64, 64), bbox=(0, 0, -1, 5))
+
+
+def test_write_wad_roundtrip(tmp_path):
+    lumps = [("MAP01", b""), ("TEXTMAP", b'namespace = "zdoom";\n'), ("ENDMAP", b""), ("DATA", b"\x01\x02")]
+    p = write_wad(tmp_path / "x.wad", lumps)
+    assert read_wad(p) == lumps
+    with pytest.raises(ValueError, match="longer than 8"):
+        write_wad(tmp_path / "y.wad", [("TOOLONGNAME", b"")])
