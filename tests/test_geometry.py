@@ -244,3 +244,31 @@ def test_write_wad_roundtrip(tmp_path):
     assert read_wad(p) == lumps
     with pytest.raises(ValueError, match="longer than 8"):
         write_wad(tmp_path / "y.wad", [("TOOLONGNAME", b"")])
+
+
+def test_rasterize_and_map_plots():
+    matplotlib = pytest.importorskip("matplotlib")
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from torchrl_sfl.plotting.maps import plot_landmark_graph, plot_map, plot_trajectories
+
+    maze = generate_maze(3, 3, seed=0, n_objects=2)
+    img, extent = maze.geometry.rasterize(4.0, player_radius=16.0)
+    assert extent == (-8.0, 296.0, -8.0, 296.0)
+    assert set(np.unique(img).tolist()) == {0, 1, 2}
+    # cell centres are free (1), pillar centres are void (0)
+    col = lambda x: int((x + 8) // 4)  # noqa: E731
+    assert img[col(48), col(48)] == 1 and img[col(96), col(96)] == 0
+    ax = plot_map(maze.geometry, start=maze.cell_center(0, 0), start_angle=0, goal=maze.cell_center(2, 2),
+                  goal_radius=63)
+    pos = np.array([maze.cell_center(0, 0), maze.cell_center(1, 1), maze.cell_center(2, 2)])
+    n_coll = len(ax.collections)
+    plot_landmark_graph(ax, pos, edges=[(0, 1), (1, 2)], weights=np.array([1.0, 3.0]), path=[0, 1, 2])
+    plot_trajectories(ax, [pos])
+    assert len(ax.collections) == n_coll + 2  # edges + nodes
+    with pytest.raises(ValueError, match=r"outside \[0, 3\)"):
+        plot_landmark_graph(ax, pos, edges=[(0, 3)])
+    with pytest.raises(ValueError, match="weights has 1 entries for 2 edges"):
+        plot_landmark_graph(ax, pos, edges=[(0, 1), (1, 2)], weights=np.array([1.0]))
+    plt.close("all")
