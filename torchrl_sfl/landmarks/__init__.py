@@ -18,3 +18,6 @@ __all__ = [
     "state_sf",
     "window_median",
 ]
+from torchrl_sfl.landmarks.fps import farthest_point_sampling  # noqa: E402 (issue 4, MSS)
+
+__all__ += ["farthest_point_sampling"]

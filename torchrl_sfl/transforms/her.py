@@ -182,7 +182,7 @@ class HERTransform(Transform):
             a random subset.
         observation_key: observation whose next value is the achieved goal ("pixels").
         goal_key: goal entry replaced by relabelling ("goal_pixels"); ``("next", goal_key)``
-            is replaced too when present.
+            is written with the same goal (value targets read it).
         traj_key: per-row trajectory id, unique per episode (collector ``traj_ids``).
         step_key: per-row step within the episode (e.g. ``"step_count"`` of ``StepCounter``);
             ``None`` uses the write-sequence number stamped by this transform on extend.
@@ -357,8 +357,8 @@ class HERTransform(Transform):
             goal[rows] = achieved_all[src].to(goal.device, goal.dtype)
             relabeled[rows] = True
         batch.set(self.goal_key, goal)
-        if batch.get(("next",) + self.goal_key, None) is not None:
-            batch.set(("next",) + self.goal_key, goal.clone())
+        # the goal is constant along a transition: the TD target reads ("next", goal_key)
+        batch.set(("next",) + self.goal_key, goal.clone())
         achieved = batch.get(self.achieved_key)
         hit = self._reached(achieved, goal)
         self._write_reward(batch, hit)

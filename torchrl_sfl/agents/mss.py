@@ -1,0 +1,361 @@
+"""The MSS baseline assembled: presets (supplement table 8) and a trainer.
+
+MSS (Mapping State Space, Huang et al. 2019) as the SFL paper ran it on MiniGrid
+(supplement C.6): a UVFA ``Q(s, g)`` trained with DQN + HER on the reward 0 (next state is
+the goal, exactly) / -1, landmarks by farthest point sampling over a random subset of replay
+states in the UVFA encoder's feature space, a landmark graph of clipped UVFA distances,
+and a planner-driven epsilon-greedy policy (:class:`~torchrl_sfl.policies.mss.MSSPolicy`).
+
+Pieces: :class:`~torchrl_sfl.modules.uvfa.UVFANetwork` wrapped as a ``QValueActor``,
+:class:`torchrl.objectives.DQNLoss` with a hard target update, a
+:class:`~torchrl.data.TensorDictReplayBuffer` with
+:class:`~torchrl_sfl.transforms.her.HERTransform`, a torchrl ``Collector`` over the env with
+``InitTracker`` + ``TensorDictPrimer`` carrying each episode's training goals.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass
+from typing import Callable
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.collectors import Collector
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.envs import Compose, EnvBase, InitTracker, TensorDictPrimer, TransformedEnv
+from torchrl.objectives import DQNLoss, HardUpdate
+
+from torchrl_sfl.landmarks.fps import farthest_point_sampling
+from torchrl_sfl.modules.uvfa import UVFANetwork, make_uvfa_actor
+from torchrl_sfl.policies.mss import MSSPlanner, MSSPolicy
+from torchrl_sfl.transforms.her import ExactGoalReward, HERTransform
+
+__all__ = ["MSSConfig", "MSS_PRESETS", "MSSTrainer", "make_mss_env", "evaluate_mss"]
+
+
+@dataclass(frozen=True)
+class MSSConfig:
+    """MSS hyperparameters. The first block is supplement table 8; the rest are ours.
+
+    Use the presets :meth:`fourroom` / :meth:`multiroom` (or ``MSS_PRESETS[name]``) and
+    ``dataclasses.replace(cfg, ...)`` to change a field.
+    """
+
+    # --- supplement table 8 (MiniGrid columns)
+    lr: float = 1e-4
+    batch_size: int = 256
+    buffer_size: int = 100_000
+    gamma: float = 0.99
+    target_update_interval: int = 50
+    clip_threshold: float = -3.0
+    max_landmarks: int = 10
+    her_future_limit: int = 10
+    eps_plan: float = 0.75
+    eps_explore: float = 0.1
+    eps_eval: float = 0.1
+    # --- not given by the paper: our choices
+    her_relabel_ratio: float = 0.8  # MSS/HER code: replay_k = 4 -> 1 - 1/(1+4)
+    landmark_pool_size: int = 1000  # random replay subset for FPS and exploration goals
+    landmark_interval: int = 1000  # env steps between landmark/graph refreshes
+    warmup_steps: int = 1000  # uniform random actions before the first refresh
+    frames_per_batch: int = 16  # collector batch; one extend per batch
+    updates_per_step: float = 0.25  # gradient updates per env step after warm-up
+    loss_function: str = "l2"
+    grad_clip: float = 10.0
+    feature_dim: int = 64
+    hidden: int = 512
+    reach_distance: float = 1.0
+
+    def __post_init__(self) -> None:
+        checks = {
+            "lr": self.lr > 0,
+            "batch_size": self.batch_size >= 1,
+            "buffer_size": self.buffer_size >= self.batch_size,
+            "gamma": 0 < self.gamma < 1,
+            "target_update_interval": self.target_update_interval >= 1,
+            "clip_threshold": self.clip_threshold < 0,
+            "max_landmarks": self.max_landmarks >= 1,
+            "her_future_limit": self.her_future_limit >= 1,
+            "her_relabel_ratio": 0 <= self.her_relabel_ratio <= 1,
+            "landmark_pool_size": self.landmark_pool_size >= self.max_landmarks,
+            "landmark_interval": self.landmark_interval >= 1,
+            "warmup_steps": self.warmup_steps >= 0,
+            "frames_per_batch": self.frames_per_batch >= 1,
+            "updates_per_step": self.updates_per_step >= 0,
+        }
+        for name in ("eps_plan", "eps_explore", "eps_eval"):
+            checks[name] = 0 <= getattr(self, name) <= 1
+        bad = [k for k, ok in checks.items() if not ok]
+        if bad:
+            k = bad[0]
+            raise ValueError(
+                f"MSSConfig.{k}={getattr(self, k)!r} is out of range (lr>0, 0<gamma<1, "
+                "clip_threshold<0, probabilities in [0,1], buffer_size>=batch_size, "
+                "landmark_pool_size>=max_landmarks, counts>=1)"
+            )
+
+    @classmethod
+    def fourroom(cls, **overrides) -> "MSSConfig":
+        """Table 8, FourRoom column: batch 256, clip -3, 10 landmarks, HER limit 10, eps_eval 0.1."""
+        return cls(**overrides)
+
+    @classmethod
+    def multiroom(cls, **overrides) -> "MSSConfig":
+        """Table 8, MultiRoom column: batch 128, clip -5, 30 landmarks, HER limit 20, eps_eval 0.05."""
+        base = dict(
+            batch_size=128, clip_threshold=-5.0, max_landmarks=30, her_future_limit=20,
+            eps_eval=0.05,
+        )
+        base.update(overrides)
+        return cls(**base)
+
+
+MSS_PRESETS: dict[str, MSSConfig] = {
+    "fourroom": MSSConfig.fourroom(),
+    "multiroom": MSSConfig.multiroom(),
+}
+
+
+def make_mss_env(env: EnvBase) -> TransformedEnv:
+    """Add what the training policy needs: ``InitTracker`` and primers for the per-episode goals."""
+    pix = env.observation_spec["pixels"]
+    return TransformedEnv(
+        env,
+        Compose(
+            InitTracker(),
+            TensorDictPrimer(mss_plan_goal=pix.clone(), mss_explore_goal=pix.clone()),
+        ),
+    )
+
+
+class MSSTrainer:
+    """Train and evaluate MSS on a goal-conditioned env with ``"pixels"`` observations.
+
+    Args:
+        env_fn: callable returning a fresh env (e.g. ``lambda: MiniGridGoalEnv(layout="fourroom")``).
+        config: an :class:`MSSConfig` (see :data:`MSS_PRESETS`).
+
+    Keyword Args:
+        seed: seeds torch and the env.
+
+    Example:
+        >>> from torchrl_sfl.envs import MiniGridGoalEnv
+        >>> import dataclasses
+        >>> cfg = dataclasses.replace(MSSConfig.fourroom(), warmup_steps=32, batch_size=16,
+        ...                           landmark_interval=32, landmark_pool_size=32)
+        >>> tr = MSSTrainer(lambda: MiniGridGoalEnv(layout="fourroom"), cfg, seed=0)
+        >>> log = tr.train(64, progress=False)
+        >>> log["env_steps"], tr.planner.n > 0
+        (64, True)
+    """
+
+    def __init__(self, env_fn: Callable[[], EnvBase], config: MSSConfig, *, seed: int = 0) -> None:
+        if not isinstance(config, MSSConfig):
+            raise ValueError(f"config must be an MSSConfig (see MSS_PRESETS); got {type(config)}")
+        self.cfg = config
+        self.seed = int(seed)
+        torch.manual_seed(self.seed)
+        self.env_fn = env_fn
+        probe = env_fn()
+        pix_shape = tuple(probe.observation_spec["pixels"].shape)
+        self.num_actions = int(probe.action_spec.space.n)
+        if pix_shape[0] != pix_shape[1]:
+            raise ValueError(f"expected square (W, H, C) pixels, got {pix_shape}")
+        self.obs_shape = pix_shape
+        self.uvfa = UVFANetwork(
+            pix_shape[0], num_actions=self.num_actions, feature_dim=config.feature_dim,
+            hidden=config.hidden,
+        )
+        self.actor = make_uvfa_actor(self.uvfa, goal_key="mss_goal")
+        self.loss = DQNLoss(
+            self.actor, loss_function=config.loss_function, delay_value=True,
+            action_space="categorical",
+        )
+        self.loss.make_value_estimator(gamma=config.gamma)
+        self.target_updater = HardUpdate(
+            self.loss, value_network_update_interval=config.target_update_interval
+        )
+        self.optim = torch.optim.Adam(self.loss.parameters(), lr=config.lr)
+        self.planner = MSSPlanner(
+            config.max_landmarks, pix_shape, clip=config.clip_threshold,
+            reach_distance=config.reach_distance,
+        )
+        self.policy = MSSPolicy(
+            self.uvfa, self.planner, eps_plan=config.eps_plan, eps_explore=config.eps_explore,
+            eps_eval=config.eps_eval,
+        )
+        self.rb = TensorDictReplayBuffer(
+            storage=LazyTensorStorage(config.buffer_size), batch_size=config.batch_size
+        )
+        self.her = HERTransform(
+            ExactGoalReward(obs_ndim=len(pix_shape)), storage=self.rb.storage,
+            strategy="future", future_limit=config.her_future_limit,
+            relabel_ratio=config.her_relabel_ratio, observation_key="pixels",
+            goal_key="mss_goal",
+        )
+        self.rb.append_transform(self.her)
+        self.env_steps = 0
+        self.updates = 0
+        self._next_refresh = config.warmup_steps
+
+    # ------------------------------------------------------------- pieces
+    @torch.no_grad()
+    def refresh_landmarks(self) -> None:
+        """FPS over a random replay subset (UVFA features), rebuild the graph and goal pool."""
+        n = len(self.rb)
+        if n == 0:
+            return
+        k = min(self.cfg.landmark_pool_size, n)
+        idx = torch.randperm(n)[:k]
+        pool = self.rb.storage[:].get(("next", "pixels"))[idx]
+        feats = self.uvfa.encode(pool)
+        start = int(torch.randint(k, ()))
+        chosen = farthest_point_sampling(feats, self.cfg.max_landmarks, start_index=start)
+        self.planner.build(pool[chosen], self.uvfa)
+        self.policy.set_goal_pool(pool)
+
+    def update(self) -> dict[str, float]:
+        """One DQN + HER gradient step on a sampled batch."""
+        batch = self.rb.sample()
+        loss = self.loss(batch)["loss"]
+        self.optim.zero_grad()
+        loss.backward()
+        gn = torch.nn.utils.clip_grad_norm_(self.loss.parameters(), self.cfg.grad_clip)
+        self.optim.step()
+        self.target_updater.step()
+        self.updates += 1
+        return {
+            "loss": float(loss.detach()),
+            "grad_norm": float(gn),
+            "her_success_frac": float((batch["next", "reward"] == 0).float().mean()),
+        }
+
+    # ------------------------------------------------------------- loops
+    def train(
+        self,
+        total_steps: int,
+        *,
+        progress: bool = True,
+        logger=None,
+        log_interval: int = 1000,
+        time_budget_s: float | None = None,
+    ) -> dict:
+        """Collect ``total_steps`` env steps with the training policy and learn.
+
+        Args:
+            total_steps: env steps to collect (rounded up to ``frames_per_batch``).
+
+        Keyword Args:
+            progress: show a tqdm progress bar.
+            logger: optional torchrl logger (``log_scalar(name, value, step)``).
+            log_interval: env steps between logged scalars.
+            time_budget_s: stop early once this much wall time is spent.
+
+        Returns:
+            dict with ``env_steps``, ``updates``, ``wall_s``, last logged scalars.
+        """
+        if total_steps < 1:
+            raise ValueError(f"total_steps={total_steps} must be >= 1")
+        cfg = self.cfg
+        env = make_mss_env(self.env_fn())
+        env.set_seed(self.seed)
+        self.policy.train()
+        fpb = cfg.frames_per_batch
+        total = -(-int(total_steps) // fpb) * fpb
+        collector = Collector(env, self.policy, frames_per_batch=fpb, total_frames=total)
+        bar = None
+        if progress:
+            from tqdm.auto import tqdm
+
+            bar = tqdm(total=total, desc="MSS train", unit="step")
+        t0 = time.perf_counter()
+        debt, stats, next_log = 0.0, {}, log_interval
+        episodes, successes = 0, 0
+        for batch in collector:
+            flat = batch.reshape(-1)
+            self.rb.extend(flat)
+            n = flat.shape[0]
+            self.env_steps += n
+            done = flat["next", "done"].reshape(-1)
+            episodes += int(done.sum())
+            successes += int((flat["next", "success"].reshape(-1) & done).sum())
+            if self.env_steps >= self._next_refresh:
+                self.refresh_landmarks()
+                self._next_refresh = self.env_steps + cfg.landmark_interval
+            if self.env_steps > cfg.warmup_steps and len(self.rb) >= cfg.batch_size:
+                debt += n * cfg.updates_per_step
+                while debt >= 1:
+                    stats = self.update()
+                    debt -= 1
+            if bar is not None:
+                bar.update(n)
+                if stats:
+                    bar.set_postfix(loss=f"{stats['loss']:.3f}", lm=self.planner.n)
+            if logger is not None and self.env_steps >= next_log:
+                for k, v in stats.items():
+                    logger.log_scalar(f"train/{k}", v, step=self.env_steps)
+                logger.log_scalar("train/episodes", episodes, step=self.env_steps)
+                logger.log_scalar("train/env_goal_successes", successes, step=self.env_steps)
+                logger.log_scalar("train/landmarks", self.planner.n, step=self.env_steps)
+                next_log += log_interval
+            if time_budget_s is not None and time.perf_counter() - t0 > time_budget_s:
+                break
+        collector.shutdown()
+        if bar is not None:
+            bar.close()
+        self.refresh_landmarks()
+        return {
+            "env_steps": self.env_steps,
+            "updates": self.updates,
+            "wall_s": time.perf_counter() - t0,
+            "train_episodes": episodes,
+            **stats,
+        }
+
+    def evaluate(self, env: EnvBase, **kwargs) -> torch.Tensor:
+        """:func:`evaluate_mss` with this trainer's policy."""
+        return evaluate_mss(self.policy, env, **kwargs)
+
+
+@torch.no_grad()
+def evaluate_mss(
+    policy: MSSPolicy,
+    env: EnvBase,
+    *,
+    episodes: int = 100,
+    start_pose=None,
+    goal_pos=None,
+    max_steps: int | None = None,
+    seed: int = 0,
+) -> torch.Tensor:
+    """Run ``episodes`` evaluation episodes (planner + ``eps_eval``-greedy) from a fixed task.
+
+    Args:
+        policy: the MSS policy (switched to eval mode for the call).
+        env: a :class:`~torchrl_sfl.envs.MiniGridGoalEnv` (uses ``reset_tensordict``).
+
+    Keyword Args:
+        episodes: number of episodes (100 in the paper).
+        start_pose: ``[x, y, dir]``; ``None`` takes the env default.
+        goal_pos: ``[x, y]``; ``None`` takes the env default.
+        max_steps: step budget (the env's episode limit by default).
+        seed: torch seed of the epsilon draws.
+
+    Returns:
+        ``(episodes,)`` bool tensor of successes.
+    """
+    if episodes < 1:
+        raise ValueError(f"episodes={episodes} must be >= 1")
+    was_training = policy.training
+    policy.eval()
+    budget = int(max_steps or getattr(env, "max_steps", 100))
+    torch.manual_seed(seed)
+    out = torch.zeros(episodes, dtype=torch.bool)
+    for e in range(episodes):
+        td0 = env.reset(env.reset_tensordict(start=start_pose, goal=goal_pos))
+        roll = env.rollout(budget, policy, tensordict=td0, auto_reset=False, break_when_any_done=True)
+        out[e] = bool(roll["next", "success"].any())
+    policy.train(was_training)
+    return out

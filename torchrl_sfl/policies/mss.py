@@ -1,0 +1,323 @@
+"""MSS planner and policy (Mapping State Space, Huang et al. 2019; SFL supplement C.6).
+
+The planner keeps a small set of landmark observations. Edge ``i -> j`` of the landmark
+graph has weight ``d(l_i, l_j) = -max_a Q(l_i, l_j, a)`` (the UVFA distance) and exists only
+when that distance is within the clip threshold (``Q >= clip``, e.g. ``clip = -3`` keeps
+edges of at most ~3 steps). All-pairs shortest paths are computed once per landmark
+refresh (scipy Dijkstra, :func:`torchrl_sfl.landmarks.planning.shortest_path_tables`).
+
+At each step, the current state ``s`` and the goal ``g`` are joined to the graph with the
+same clipped UVFA distances, and the agent heads for the first landmark of the shortest
+path ``s -> l_i -> ... -> l_j -> g``, or for ``g`` itself when the direct distance is no
+longer than that path (or no path exists). When ``s`` is already at its first landmark
+(distance below ``reach_distance``) the next landmark of the path is used instead.
+
+:class:`MSSPolicy` acts on it:
+
+* evaluation: every step, plan towards the episode goal (``"goal_pixels"``) and act
+  ``eps_eval``-greedily on ``Q(s, subgoal)``;
+* training (supplement C.6, MiniGrid): at each episode start draw a *planner goal* (a random
+  landmark) and an *exploration goal* (a random stored state); at every step, with
+  probability ``eps_plan`` act greedily on ``Q(s, subgoal)`` of the plan to the planner
+  goal, otherwise ``eps_explore``-greedily on ``Q(s, exploration goal)``. Before any
+  landmark exists it acts uniformly at random.
+
+The goal the action was conditioned on is written to ``"mss_goal"``: HER relabels that key.
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey
+from torch import nn
+
+from torchrl_sfl.landmarks.planning import extract_path, shortest_path_tables
+from torchrl_sfl.modules.uvfa import UVFANetwork
+
+__all__ = ["mss_edge_weights", "MSSPlanner", "MSSPolicy"]
+
+
+def mss_edge_weights(distance: torch.Tensor, clip: float) -> torch.Tensor:
+    """Clip UVFA distances into graph edge weights.
+
+    Args:
+        distance: ``(L, L)`` distances ``d[i, j] = -max_a Q(l_i, l_j, a)``.
+        clip: the clip threshold on Q (negative, table 8: -3 FourRoom, -5 MultiRoom); edges
+            with ``d > -clip`` are removed.
+
+    Returns:
+        ``(L, L)`` non-negative weights, ``inf`` for missing edges and on the diagonal.
+
+    Example:
+        >>> import torch
+        >>> mss_edge_weights(torch.tensor([[0.0, 2.0], [4.0, 0.0]]), clip=-3).tolist()
+        [[inf, 2.0], [inf, inf]]
+    """
+    if clip >= 0:
+        raise ValueError(f"clip={clip} must be negative (a Q-value threshold, e.g. -3)")
+    w = distance.detach().float().clamp_min(0.0).clone()
+    w[distance > -clip] = float("inf")
+    w.fill_diagonal_(float("inf"))
+    return w
+
+
+class MSSPlanner(nn.Module):
+    """Landmark graph over UVFA distances with all-pairs shortest paths.
+
+    Args:
+        max_landmarks: capacity (table 8: 10 FourRoom, 30 MultiRoom).
+        obs_shape: shape of one observation (``(H, W, 3)``).
+
+    Keyword Args:
+        clip: clip threshold on Q (negative).
+        reach_distance: a state whose UVFA distance to a landmark is below this counts as
+            being at that landmark (the plan then continues from it).
+
+    State (module buffers, so ``state_dict`` carries the graph): ``landmarks`` (L, *obs_shape),
+    ``num_landmarks``, ``edge_weight``, ``path_dist``, ``next_hop``.
+
+    Example:
+        >>> import torch
+        >>> p = MSSPlanner(3, (2,), clip=-3)
+        >>> d = torch.tensor([[0.0, 1.0, 9.0], [1.0, 0.0, 2.0], [9.0, 2.0, 0.0]])
+        >>> p.set_graph(torch.zeros(3, 2), d)
+        >>> p.plan_path(0, 2)
+        [0, 1, 2]
+    """
+
+    def __init__(
+        self,
+        max_landmarks: int,
+        obs_shape: tuple[int, ...],
+        *,
+        clip: float,
+        reach_distance: float = 1.0,
+        obs_dtype: torch.dtype = torch.uint8,
+    ) -> None:
+        super().__init__()
+        if max_landmarks < 1:
+            raise ValueError(f"max_landmarks={max_landmarks} must be >= 1")
+        if clip >= 0:
+            raise ValueError(f"clip={clip} must be negative (a Q-value threshold, e.g. -3)")
+        if reach_distance < 0:
+            raise ValueError(f"reach_distance={reach_distance} must be >= 0")
+        self.max_landmarks = int(max_landmarks)
+        self.clip = float(clip)
+        self.reach_distance = float(reach_distance)
+        L = self.max_landmarks
+        self.register_buffer("landmarks", torch.zeros(L, *obs_shape, dtype=obs_dtype))
+        self.register_buffer("num_landmarks", torch.zeros((), dtype=torch.long))
+        self.register_buffer("edge_weight", torch.full((L, L), float("inf")))
+        self.register_buffer("path_dist", torch.full((L, L), float("inf")))
+        self.register_buffer("next_hop", torch.full((L, L), -1, dtype=torch.long))
+
+    @property
+    def n(self) -> int:
+        return int(self.num_landmarks)
+
+    def set_graph(self, landmarks: torch.Tensor, distance: torch.Tensor) -> None:
+        """Install ``landmarks`` (n, *obs_shape) and their pairwise UVFA ``distance`` (n, n)."""
+        n = landmarks.shape[0]
+        if not 1 <= n <= self.max_landmarks:
+            raise ValueError(f"got {n} landmarks; allowed 1..{self.max_landmarks}")
+        if distance.shape != (n, n):
+            raise ValueError(f"distance must be ({n}, {n}); got {tuple(distance.shape)}")
+        w = mss_edge_weights(distance, self.clip)
+        nh, _, dist = shortest_path_tables(w)
+        self.landmarks.zero_()
+        self.landmarks[:n] = landmarks.to(self.landmarks.dtype)
+        self.num_landmarks.fill_(n)
+        self.edge_weight.fill_(float("inf"))
+        self.edge_weight[:n, :n] = w
+        self.path_dist.fill_(float("inf"))
+        self.path_dist[:n, :n] = dist
+        self.next_hop.fill_(-1)
+        self.next_hop[:n, :n] = nh
+
+    @torch.no_grad()
+    def build(self, landmarks: torch.Tensor, uvfa: UVFANetwork, *, chunk: int = 1024) -> None:
+        """Compute pairwise UVFA distances between ``landmarks`` and install the graph."""
+        n = landmarks.shape[0]
+        f = uvfa.encode(landmarks)
+        fi = f.unsqueeze(1).expand(n, n, -1).reshape(n * n, -1)
+        fj = f.unsqueeze(0).expand(n, n, -1).reshape(n * n, -1)
+        q = torch.cat(
+            [uvfa.q_from_features(fi[k : k + chunk], fj[k : k + chunk]) for k in range(0, n * n, chunk)]
+        )
+        self.set_graph(landmarks, -q.max(-1).values.reshape(n, n))
+
+    def plan_path(self, source: int, target: int) -> list[int]:
+        """Landmark indices of the shortest path ``source -> target`` ([] if unreachable)."""
+        n = self.n
+        if not (0 <= source < n and 0 <= target < n):
+            raise ValueError(f"source={source}, target={target} must lie in [0, {n - 1}]")
+        return extract_path(self.next_hop[:n, :n], source, target)
+
+    @torch.no_grad()
+    def subgoal(
+        self, obs: torch.Tensor, goal: torch.Tensor, uvfa: UVFANetwork
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Next waypoint towards ``goal`` for a batch of states.
+
+        Args:
+            obs: ``(B, *obs_shape)`` current observations.
+            goal: ``(B, *obs_shape)`` goal observations.
+            uvfa: the distance function.
+
+        Returns:
+            ``(subgoal_obs (B, *obs_shape), landmark_index (B,))``; index ``-1`` means the
+            goal itself.
+        """
+        B, n = obs.shape[0], self.n
+        idx = torch.full((B,), -1, dtype=torch.long)
+        if n == 0:
+            return goal, idx
+        thr = -self.clip
+        fs, fg, fl = uvfa.encode(obs), uvfa.encode(goal), uvfa.encode(self.landmarks[:n])
+        d_sg = -uvfa.q_from_features(fs, fg).max(-1).values  # (B,)
+        d_sl = -uvfa.q_from_features(fs.unsqueeze(1), fl.unsqueeze(0)).max(-1).values  # (B, n)
+        d_lg = -uvfa.q_from_features(fl.unsqueeze(0), fg.unsqueeze(1)).max(-1).values  # (B, n)
+        idx = self.choose(d_sg, d_sl, d_lg, thr)
+        sub = goal.clone()
+        m = idx >= 0
+        if m.any():
+            sub[m] = self.landmarks[idx[m]].to(sub.dtype)
+        return sub, idx
+
+    def choose(
+        self, d_sg: torch.Tensor, d_sl: torch.Tensor, d_lg: torch.Tensor, thr: float | None = None
+    ) -> torch.Tensor:
+        """Pick the waypoint index from distances (``-1``: the goal). See the module docs."""
+        thr = -self.clip if thr is None else thr
+        n = self.n
+        inf = torch.tensor(float("inf"))
+        e_sl = torch.where(d_sl <= thr, d_sl.clamp_min(0.0), inf)
+        e_lg = torch.where(d_lg <= thr, d_lg.clamp_min(0.0), inf)
+        # via[b, i] = min_j path_dist[i, j] + e_lg[b, j] (path_dist has 0 on the diagonal)
+        pd = self.path_dist[:n, :n].clone()
+        pd.fill_diagonal_(0.0)
+        c = pd.unsqueeze(0) + e_lg.unsqueeze(1)  # (B, n, n)
+        via, jstar = c.min(-1)
+        total = e_sl + via
+        best, istar = total.min(-1)
+        direct = torch.where(d_sg <= thr, d_sg.clamp_min(0.0), inf)
+        use_goal = ~torch.isfinite(best) | (direct <= best)
+        out = torch.where(use_goal, torch.full_like(istar, -1), istar)
+        # already at the first landmark: continue with the next hop of its path
+        at = (~use_goal) & (d_sl.gather(1, istar[:, None]).squeeze(1) < self.reach_distance)
+        if at.any():
+            j = jstar.gather(1, istar[:, None]).squeeze(1)
+            nxt = self.next_hop[:n, :n][istar, j]
+            out = torch.where(at, torch.where(nxt == istar, torch.full_like(nxt, -1), nxt), out)
+        return out
+
+
+class MSSPolicy(TensorDictModuleBase):
+    """Epsilon-greedy UVFA policy steered by an :class:`MSSPlanner` (training and evaluation).
+
+    Args:
+        uvfa: the Q network.
+        planner: the landmark planner.
+
+    Keyword Args:
+        eps_plan: probability of a planner step during training (0.75).
+        eps_explore: epsilon of the exploration-goal steps during training (0.1).
+        eps_eval: epsilon during evaluation (0.1 FourRoom, 0.05 MultiRoom).
+        observation_key, goal_key: current observation and episode goal.
+        plan_goal_key, explore_goal_key: per-episode training goals (carried by a
+            ``TensorDictPrimer``), redrawn where ``is_init_key`` is set.
+        out_goal_key: goal the action was conditioned on (relabelled by HER).
+        goal_pool: optional ``(N, *obs_shape)`` stored states to draw exploration goals
+            from (set with :meth:`set_goal_pool`).
+
+    Training or evaluation behaviour follows ``policy.train()`` / ``policy.eval()``.
+    """
+
+    def __init__(
+        self,
+        uvfa: UVFANetwork,
+        planner: MSSPlanner,
+        *,
+        eps_plan: float = 0.75,
+        eps_explore: float = 0.1,
+        eps_eval: float = 0.05,
+        observation_key: NestedKey = "pixels",
+        goal_key: NestedKey = "goal_pixels",
+        plan_goal_key: NestedKey = "mss_plan_goal",
+        explore_goal_key: NestedKey = "mss_explore_goal",
+        out_goal_key: NestedKey = "mss_goal",
+        is_init_key: NestedKey = "is_init",
+        action_key: NestedKey = "action",
+    ) -> None:
+        super().__init__()
+        for name, v in (("eps_plan", eps_plan), ("eps_explore", eps_explore), ("eps_eval", eps_eval)):
+            if not 0.0 <= v <= 1.0:
+                raise ValueError(f"{name}={v} must lie in [0, 1]")
+        self.uvfa = uvfa
+        self.planner = planner
+        self.eps_plan, self.eps_explore, self.eps_eval = eps_plan, eps_explore, eps_eval
+        self.observation_key, self.goal_key = observation_key, goal_key
+        self.plan_goal_key, self.explore_goal_key = plan_goal_key, explore_goal_key
+        self.out_goal_key, self.is_init_key, self.action_key = out_goal_key, is_init_key, action_key
+        self.in_keys = [observation_key, goal_key, plan_goal_key, explore_goal_key, is_init_key]
+        self.out_keys = [action_key, out_goal_key, "mss_planned", plan_goal_key, explore_goal_key]
+        self.register_buffer("goal_pool", torch.zeros(0, *planner.landmarks.shape[1:], dtype=planner.landmarks.dtype))
+
+    def set_goal_pool(self, states: torch.Tensor) -> None:
+        """States to draw exploration goals from (a random replay subset)."""
+        self.goal_pool = states.to(self.planner.landmarks.dtype).clone()
+
+    def _eps_greedy(self, q: torch.Tensor, eps: float) -> torch.Tensor:
+        a = q.argmax(-1)
+        rnd = torch.rand(a.shape) < eps
+        return torch.where(rnd, torch.randint(q.shape[-1], a.shape), a)
+
+    @torch.no_grad()
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        td = tensordict.reshape(-1) if tensordict.ndim != 1 else tensordict
+        obs = td.get(self.observation_key)
+        B = obs.shape[0]
+        planned = torch.zeros(B, dtype=torch.bool)
+        if not self.training:
+            sub, _ = self.planner.subgoal(obs, td.get(self.goal_key), self.uvfa)
+            action = self._eps_greedy(self.uvfa(obs, sub), self.eps_eval)
+            planned[:] = True
+        else:
+            zero = torch.zeros_like(obs)
+            pg = td.get(self.plan_goal_key, None)
+            eg = td.get(self.explore_goal_key, None)
+            pg = zero.clone() if pg is None else pg.clone()
+            eg = zero.clone() if eg is None else eg.clone()
+            init = td.get(self.is_init_key, None)
+            init = torch.ones(B, dtype=torch.bool) if init is None else init.reshape(B).bool()
+            n, pool = self.planner.n, self.goal_pool
+            if init.any() and n > 0:
+                k = int(init.sum())
+                pg[init] = self.planner.landmarks[torch.randint(n, (k,))].to(pg.dtype)
+            if init.any() and pool.shape[0] > 0:
+                k = int(init.sum())
+                eg[init] = pool[torch.randint(pool.shape[0], (k,))].to(eg.dtype)
+            if n == 0 or pool.shape[0] == 0:  # warm-up: uniform random actions
+                action = torch.randint(self.uvfa.num_actions, (B,))
+                sub = zero
+            else:
+                planned = torch.rand(B) < self.eps_plan
+                sub = eg.clone()
+                action = torch.empty(B, dtype=torch.long)
+                if planned.any():
+                    s_p, _ = self.planner.subgoal(obs[planned], pg[planned], self.uvfa)
+                    sub[planned] = s_p
+                    action[planned] = self.uvfa(obs[planned], s_p).argmax(-1)
+                ex = ~planned
+                if ex.any():
+                    action[ex] = self._eps_greedy(self.uvfa(obs[ex], eg[ex]), self.eps_explore)
+            td.set(self.plan_goal_key, pg)
+            td.set(self.explore_goal_key, eg)
+        td.set(self.action_key, action)
+        td.set(self.out_goal_key, sub.to(obs.dtype))
+        td.set("mss_planned", planned.unsqueeze(-1))
+        if td is not tensordict:
+            tensordict.update(td.reshape(tensordict.shape))
+        return tensordict
