@@ -1,0 +1,527 @@
+"""Goal-conditioned ViZDoom navigation env driving :class:`vizdoom.DoomGame` directly.
+
+This is the ViZDoom setting of SFL (Hoang et al. 2021, section 5 and supplement C.1), which
+follows SPTM/SGM: 160x120 RGB first-person frames, action repeat 4, the seven navigation
+actions, start and goal poses set with the ``warp`` cheat, a goal given as the first-person
+frame at the goal pose, and success when the player is within 63 map units of the goal.
+
+The env is a plain :class:`~torchrl.envs.EnvBase`; frame stacking (4 frames in the paper)
+and the 4-fold goal stack are transforms added by :func:`make_vizdoom_env`, so they can be
+changed or removed.
+
+Example:
+    >>> from torchrl_sfl.envs.vizdoom import ViZDoomGoalEnv
+    >>> env = ViZDoomGoalEnv()                  # a small generated maze
+    >>> td = env.reset()
+    >>> td["pixels"].shape, td["pixels"].dtype
+    (torch.Size([3, 120, 160]), torch.uint8)
+    >>> td = env.rand_step(td)
+    >>> td["next", "pose"].shape
+    torch.Size([3])
+    >>> env.close()
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import shutil
+import tempfile
+import threading
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+__all__ = ["ViZDoomGoalEnv", "make_vizdoom_env", "ACTION_NAMES"]
+
+#: The paper's action set, in the order of the categorical action index.
+ACTION_NAMES: tuple[str, ...] = (
+    "noop", "forward", "backward", "strafe_left", "strafe_right", "turn_left", "turn_right",
+)
+
+# The engine process inherits the working directory at ``init()`` time (it writes
+# ``_vizdoom.ini`` and a ``_vizdoom/`` folder there). ``os.chdir`` is process-wide, so
+# concurrent inits in one process are serialised.
+_CWD_LOCK = threading.Lock()
+
+
+def _check_pose(name: str, value) -> tuple[float, float, float]:
+    t = torch.as_tensor(value, dtype=torch.float64).reshape(-1)
+    if t.numel() != 3 or not bool(torch.isfinite(t).all()):
+        raise ValueError(f"{name}={value!r} must be three finite floats [x, y, angle_degrees]")
+    return float(t[0]), float(t[1]), float(t[2]) % 360.0
+
+
+class ViZDoomGoalEnv(EnvBase):
+    """First-person goal-conditioned navigation in a ViZDoom map.
+
+    Observations (per step): ``"pixels"`` uint8 ``(C, H, W)`` (``C`` = 3 RGB or 1 grayscale,
+    ``(H, W)`` = (120, 160) or (60, 80) with ``downsample=2``), ``"goal_pixels"`` the frame
+    rendered at the goal pose at reset (zeros when there is no goal), ``"pose"`` float32
+    ``[x, y, angle]`` (ground truth, for metrics and plots, not for the agent), ``"success"``
+    bool ``(1,)``. Action: ``"action"`` categorical over :data:`ACTION_NAMES`, each repeated
+    for ``frame_skip`` tics. Reward: 1.0 on the success step, else 0.0 (the paper's methods
+    do not use it).
+
+    Reset keys (state spec, class attributes ``start_key`` / ``goal_key``):
+    ``"start_pose"`` and ``"goal_pose"``, float ``[x, y, angle_degrees]``. Missing keys or
+    NaN entries mean "default": the map's own spawn (or a random free pose with
+    ``random_start=True``) and no goal (or a random free goal with ``random_goal=True``).
+    Without a goal no step succeeds and ``"goal_pose"`` is NaN. The reset output holds the
+    poses actually used. ``warp`` truncates positions to integers: the env does too (poses
+    are reported as set). A pose whose position is not free for the player (walls, void,
+    map edge; :meth:`MapGeometry.is_free`) raises ``ValueError``.
+
+    Episodes end with ``terminated`` (and ``success``) when the player is within
+    ``success_radius`` (63) map units of the goal position after a step, and are
+    ``truncated`` after ``max_steps`` (2,500) agent steps.
+
+    Engine settings follow the SFL/SPTM code: ``+sv_cheats 1 +cl_run 1 +vid_aspect 3``, no
+    HUD, weapon or crosshair, ``episode_start_time = 10`` (input is ignored for the first
+    tics after ``new_episode``), no engine episode timeout. With ``remove_objects=True`` every
+    non-player thing present after ``new_episode`` is deleted with the ``remove <class>``
+    console cheat (this covers the Train map, whose ACS script spawns four goal objects at
+    random; the script's random player spawn is then overridden by the start pose).
+
+    Args:
+        wad: path of a WAD file. ``None`` generates a small maze with
+            :func:`torchrl_sfl.envs.mazes.generate_maze` into a private temp dir.
+        map: map name in the WAD (case-insensitive, e.g. ``"map05"``); default its first map.
+        maze_kwargs: arguments for ``generate_maze`` when ``wad`` is None (default
+            ``rows=5, cols=5, seed=0``).
+        frame_skip: action repeat in tics (>= 1; paper 4).
+        grayscale: 1-channel frames instead of RGB.
+        downsample: 1 (160x120) or 2 (80x60, by taking every second pixel).
+        max_steps: agent steps before ``truncated`` (>= 1; paper 2,500 for training).
+        success_radius: map units (> 0; paper 63).
+        remove_objects: delete every non-player thing at reset (paper: yes).
+        random_start, random_goal: default poses are uniform free positions (largest
+            connected free component) with a uniform angle.
+        player_radius: half-width of the player used for the free-space check (16 in Doom).
+        seed: seed of the engine and of random default poses.
+        device: torch device of the outputs.
+
+    Raises:
+        FileNotFoundError: ``wad`` does not exist.
+        ValueError: unknown map name or bad argument values.
+
+    Example:
+        >>> env = ViZDoomGoalEnv(maze_kwargs=dict(rows=3, cols=3, seed=1))
+        >>> from tensordict import TensorDict
+        >>> import torch
+        >>> td = env.reset(TensorDict({"start_pose": torch.tensor([48., 48., 90.]),
+        ...                            "goal_pose": torch.tensor([144., 48., 0.])}))
+        >>> td["pose"].tolist()
+        [48.0, 48.0, 90.0]
+        >>> env.close()
+    """
+
+    start_key = "start_pose"
+    goal_key = "goal_pose"
+    # the action repeat is done in ``_step`` (one engine call); without this flag torchrl's
+    # EnvBase metaclass sees ``self.frame_skip > 1`` and silently wraps the env in a
+    # FrameSkipTransform, repeating every step ``frame_skip`` more times (16 tics per step).
+    _has_frame_skip = True
+
+    def __init__(
+        self,
+        wad: str | os.PathLike | None = None,
+        map: str | None = None,
+        *,
+        maze_kwargs: dict | None = None,
+        frame_skip: int = 4,
+        grayscale: bool = False,
+        downsample: int = 1,
+        max_steps: int = 2500,
+        success_radius: float = 63.0,
+        remove_objects: bool = True,
+        random_start: bool = False,
+        random_goal: bool = False,
+        player_radius: float = 16.0,
+        seed: int | None = None,
+        device: str | torch.device = "cpu",
+    ) -> None:
+        # attributes used by close() first, so a failing __init__ can clean up
+        self._game = None
+        self._tmpdir: str | None = None
+        if isinstance(frame_skip, bool) or not isinstance(frame_skip, int) or frame_skip < 1:
+            raise ValueError(f"frame_skip={frame_skip!r} must be an int >= 1")
+        if downsample not in (1, 2):
+            raise ValueError(f"downsample={downsample!r} must be 1 (160x120) or 2 (80x60)")
+        if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1:
+            raise ValueError(f"max_steps={max_steps!r} must be an int >= 1")
+        if not success_radius > 0:
+            raise ValueError(f"success_radius={success_radius!r} must be > 0 map units")
+        if not player_radius >= 0:
+            raise ValueError(f"player_radius={player_radius!r} must be >= 0 map units")
+        if wad is not None and maze_kwargs is not None:
+            raise ValueError("pass either wad=... or maze_kwargs=... (maze_kwargs generates a WAD)")
+        super().__init__(device=device, batch_size=torch.Size([]))
+        self.frame_skip = frame_skip
+        self.grayscale = bool(grayscale)
+        self.downsample = downsample
+        self.max_steps = max_steps
+        self.success_radius = float(success_radius)
+        self.remove_objects = bool(remove_objects)
+        self.random_start = bool(random_start)
+        self.random_goal = bool(random_goal)
+        self.player_radius = float(player_radius)
+        self._np_rng = np.random.default_rng(seed)
+        self._geometry = None
+        self.maze = None
+        try:
+            self._tmpdir = tempfile.mkdtemp(prefix="torchrl_sfl_vizdoom_")
+            self.wad, self.map_name = self._resolve_map(wad, map, maze_kwargs)
+            self._make_specs()
+            self._init_game(seed)
+        except BaseException:
+            self.close()
+            raise
+
+    # -- construction --------------------------------------------------------------------------
+    def _resolve_map(self, wad, map_name, maze_kwargs) -> tuple[Path, str]:
+        from torchrl_sfl.envs.geometry import wad_map_names
+
+        if wad is None:
+            from torchrl_sfl.envs.mazes import generate_maze
+
+            kw = dict(rows=5, cols=5, seed=0)
+            if maze_kwargs:
+                kw.update(maze_kwargs)
+            kw.setdefault("objects", not self.remove_objects)
+            self.maze = generate_maze(**kw)
+            wad = self.maze.write_wad(Path(self._tmpdir) / "maze.wad")
+            self._geometry = self.maze.geometry
+        wad = Path(wad).expanduser().resolve()
+        if not wad.is_file():
+            raise FileNotFoundError(f"WAD file {str(wad)!r} does not exist")
+        names = wad_map_names(wad)
+        if not names:
+            raise ValueError(f"WAD {str(wad)!r} holds no map")
+        if map_name is None:
+            map_name = names[0]
+        if not isinstance(map_name, str) or map_name.upper() not in names:
+            raise ValueError(f"map={map_name!r} is not in {str(wad)!r}; available maps: {names}")
+        return wad, map_name.upper()
+
+    @property
+    def geometry(self):
+        """:class:`~torchrl_sfl.envs.geometry.MapGeometry` of the map (read lazily)."""
+        if self._geometry is None:
+            from torchrl_sfl.envs.geometry import MapGeometry
+
+            self._geometry = MapGeometry.from_wad(self.wad, self.map_name)
+        return self._geometry
+
+    def _make_specs(self) -> None:
+        c = 1 if self.grayscale else 3
+        h, w = 120 // self.downsample, 160 // self.downsample
+        self._frame_shape = (c, h, w)
+        frame = Bounded(low=0, high=255, shape=(c, h, w), dtype=torch.uint8, device=self.device)
+        self.observation_spec = Composite(
+            pixels=frame,
+            goal_pixels=frame.clone(),
+            pose=Unbounded(shape=(3,), dtype=torch.float32, device=self.device),
+            success=Categorical(2, shape=(1,), dtype=torch.bool, device=self.device),
+            shape=(),
+        )
+        self.state_spec = Composite(
+            {
+                self.start_key: Unbounded(shape=(3,), dtype=torch.float32, device=self.device),
+                self.goal_key: Unbounded(shape=(3,), dtype=torch.float32, device=self.device),
+            },
+            shape=(),
+        )
+        self.action_spec = Categorical(len(ACTION_NAMES), shape=(), dtype=torch.int64, device=self.device)
+        self.reward_spec = Unbounded(shape=(1,), dtype=torch.float32, device=self.device)
+        self.done_spec = Composite(
+            done=Categorical(2, shape=(1,), dtype=torch.bool, device=self.device),
+            terminated=Categorical(2, shape=(1,), dtype=torch.bool, device=self.device),
+            truncated=Categorical(2, shape=(1,), dtype=torch.bool, device=self.device),
+            shape=(),
+        )
+
+    def _init_game(self, seed: int | None) -> None:
+        import vizdoom as vzd
+
+        self._vzd = vzd
+        g = vzd.DoomGame()
+        g.set_doom_scenario_path(str(self.wad))
+        g.set_doom_map(self.map_name.lower())
+        g.set_doom_config_path(os.path.join(self._tmpdir, "_vizdoom.ini"))
+        g.set_screen_resolution(vzd.ScreenResolution.RES_160X120)
+        # CRCGCB is channels-first already: no transpose on the hot path
+        g.set_screen_format(vzd.ScreenFormat.GRAY8 if self.grayscale else vzd.ScreenFormat.CRCGCB)
+        g.set_window_visible(False)
+        g.set_render_hud(False)
+        g.set_render_weapon(False)
+        g.set_render_crosshair(False)
+        g.set_render_decals(False)
+        g.set_render_particles(False)
+        g.set_episode_start_time(10)
+        g.set_episode_timeout(0)
+        g.add_game_args("+sv_cheats 1 +cl_run 1 +vid_aspect 3")
+        buttons = [vzd.Button.MOVE_FORWARD, vzd.Button.MOVE_BACKWARD, vzd.Button.MOVE_LEFT,
+                   vzd.Button.MOVE_RIGHT, vzd.Button.TURN_LEFT, vzd.Button.TURN_RIGHT,
+                   vzd.Button.TURN_LEFT_RIGHT_DELTA]
+        for b in buttons:
+            g.add_available_button(b)
+        for v in (vzd.GameVariable.POSITION_X, vzd.GameVariable.POSITION_Y, vzd.GameVariable.ANGLE):
+            g.add_available_game_variable(v)
+        g.set_objects_info_enabled(self.remove_objects)
+        g.set_mode(vzd.Mode.PLAYER)
+        if seed is not None:
+            g.set_seed(int(seed) % (2**31))
+        self._game = g
+        with _CWD_LOCK:
+            old = os.getcwd()
+            os.chdir(self._tmpdir)
+            try:
+                g.init()
+            finally:
+                os.chdir(old)
+        n = len(buttons)
+        # one action list per categorical index (index 0 = no-op), built once
+        self._action_table = [[0.0] * n]
+        for i in range(6):
+            a = [0.0] * n
+            a[i] = 1.0
+            self._action_table.append(a)
+        self._noop = self._action_table[0]
+        self._t = 0
+        self._goal_xy: tuple[float, float] | None = None
+        self._r2 = self.success_radius**2
+        self._last_pixels = torch.zeros(self._frame_shape, dtype=torch.uint8)
+        self._last_pose = torch.zeros(3)
+        self._goal_pixels = torch.zeros(self._frame_shape, dtype=torch.uint8)
+
+    # -- engine helpers ------------------------------------------------------------------------
+    def _frame(self, buf: np.ndarray) -> torch.Tensor:
+        if self.grayscale:
+            buf = buf[None]
+        if self.downsample == 2:
+            buf = np.ascontiguousarray(buf[:, ::2, ::2])
+        return torch.from_numpy(buf)
+
+    def _validate_pose(self, name: str, pose: tuple[float, float, float]) -> tuple[float, float, float]:
+        x, y, a = float(math.trunc(pose[0])), float(math.trunc(pose[1])), pose[2]
+        if not self.geometry.is_free(x, y, self.player_radius):
+            raise ValueError(
+                f"{name}={list(pose)} is not in free space of {self.map_name} in {self.wad.name} "
+                f"(after truncation to integers: ({x}, {y}); bbox {self.geometry.bbox}, "
+                f"player_radius {self.player_radius}); pick a position inside the map away from walls"
+            )
+        return x, y, a
+
+    def _random_pose(self) -> tuple[float, float, float]:
+        xy = self.geometry.sample_free(self._np_rng, 1, self.player_radius)[0]
+        x, y = float(math.trunc(xy[0])), float(math.trunc(xy[1]))
+        tries = 0
+        while not self.geometry.is_free(x, y, self.player_radius) and tries < 100:
+            xy = self.geometry.sample_free(self._np_rng, 1, self.player_radius)[0]
+            x, y = float(math.trunc(xy[0])), float(math.trunc(xy[1]))
+            tries += 1
+        return x, y, float(self._np_rng.uniform(0.0, 360.0))
+
+    def _warp(self, x: float, y: float, angle: float):
+        """Teleport to ``(x, y)`` and turn to ``angle`` in one tic; returns the new state."""
+        g = self._game
+        g.send_game_command(f"warp {int(x)} {int(y)}")
+        cur = g.get_game_variable(self._vzd.GameVariable.ANGLE)
+        a = list(self._noop)
+        a[-1] = (cur - angle + 180.0) % 360.0 - 180.0
+        g.set_action(a)
+        g.advance_action(1, True)
+        return g.get_state()
+
+    def _read_pose(self, state) -> torch.Tensor:
+        return torch.from_numpy(state.game_variables.astype(np.float32))
+
+    def _poses_from(self, tensordict: TensorDictBase | None, key: str):
+        if tensordict is None:
+            return None
+        value = tensordict.get(key, None)
+        if value is None:
+            return None
+        t = torch.as_tensor(value)
+        if t.numel() == 3 and bool(torch.isnan(t.float()).all()):
+            return None
+        return _check_pose(key, t)
+
+    # -- EnvBase API ---------------------------------------------------------------------------
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        start = self._poses_from(tensordict, self.start_key)
+        goal = self._poses_from(tensordict, self.goal_key)
+        if start is not None:
+            start = self._validate_pose(self.start_key, start)
+        elif self.random_start:
+            start = self._random_pose()
+        if goal is not None:
+            goal = self._validate_pose(self.goal_key, goal)
+        elif self.random_goal:
+            goal = self._random_pose()
+        g = self._game
+        g.new_episode()
+        state = g.get_state()
+        if self.remove_objects:
+            names = {o.name for o in state.objects if o.name != "DoomPlayer"}
+            for name in sorted(names):
+                g.send_game_command(f"remove {name}")
+        if start is None and goal is not None:
+            # rendering the goal moves the player: come back to the map's spawn afterwards
+            gv = state.game_variables
+            start = (float(gv[0]), float(gv[1]), float(gv[2]))
+        goal_pixels = self._goal_pixels
+        if goal is not None:
+            state = self._warp(*goal)
+            goal_pixels = self._frame(state.screen_buffer)
+            self._goal_xy = (goal[0], goal[1])
+        else:
+            goal_pixels = torch.zeros(self._frame_shape, dtype=torch.uint8)
+            self._goal_xy = None
+        if start is not None:
+            state = self._warp(*start)
+        else:
+            # map spawn: one no-op tic runs the queued console commands
+            g.set_action(self._noop)
+            g.advance_action(1, True)
+            state = g.get_state()
+        self._goal_pixels = goal_pixels
+        pixels = self._frame(state.screen_buffer)
+        pose = self._read_pose(state)
+        self._last_pixels, self._last_pose = pixels, pose
+        self._t = 0
+        nan3 = torch.full((3,), float("nan"))
+        start_t = pose.clone() if start is None else torch.tensor(start, dtype=torch.float32)
+        goal_t = nan3 if goal is None else torch.tensor(goal, dtype=torch.float32)
+        f = torch.zeros(1, dtype=torch.bool)
+        return TensorDict(
+            {
+                "pixels": pixels,
+                "goal_pixels": goal_pixels,
+                "pose": pose,
+                "success": f,
+                self.start_key: start_t,
+                self.goal_key: goal_t,
+                "done": f.clone(),
+                "terminated": f.clone(),
+                "truncated": f.clone(),
+            },
+            batch_size=(),
+            device=self.device,
+        )
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        g = self._game
+        g.set_action(self._action_table[int(tensordict.get("action"))])
+        g.advance_action(self.frame_skip, True)
+        self._t += 1
+        if g.is_episode_finished():
+            # the map ended the episode (exit line, death): keep the last frame, stop here
+            pixels, pose, ended = self._last_pixels, self._last_pose, True
+        else:
+            state = g.get_state()
+            pixels = self._frame(state.screen_buffer)
+            gv = state.game_variables
+            pose = torch.from_numpy(gv.astype(np.float32))
+            self._last_pixels, self._last_pose, ended = pixels, pose, False
+        success = False
+        if self._goal_xy is not None and not ended:
+            dx = float(gv[0]) - self._goal_xy[0]
+            dy = float(gv[1]) - self._goal_xy[1]
+            success = dx * dx + dy * dy <= self._r2
+        truncated = ended or self._t >= self.max_steps
+        return TensorDict(
+            {
+                "pixels": pixels,
+                "goal_pixels": self._goal_pixels,
+                "pose": pose,
+                "success": torch.tensor([success]),
+                "reward": torch.tensor([1.0 if success else 0.0]),
+                "done": torch.tensor([success or truncated]),
+                "terminated": torch.tensor([success]),
+                "truncated": torch.tensor([truncated and not success]),
+            },
+            batch_size=(),
+            device=self.device,
+        )
+
+    def _set_seed(self, seed: int | None) -> None:
+        self._np_rng = np.random.default_rng(seed)
+        if seed is not None and self._game is not None:
+            self._game.set_seed(int(seed) % (2**31))
+
+    def close(self, *, raise_if_closed: bool = True) -> None:
+        """Stop the engine process and delete the private temp dir (idempotent)."""
+        game, self._game = getattr(self, "_game", None), None
+        if game is not None:
+            try:
+                game.close()
+            except Exception:
+                pass
+        tmp, self._tmpdir = getattr(self, "_tmpdir", None), None
+        if tmp is not None:
+            shutil.rmtree(tmp, ignore_errors=True)
+        try:
+            super().close(raise_if_closed=False)
+        except Exception:
+            self.is_closed = True
+
+    def __del__(self) -> None:
+        try:
+            self.close()
+        except Exception:
+            pass
+
+
+def make_vizdoom_env(
+    *,
+    frame_stack: int = 4,
+    goal_stack: int | None = None,
+    init_tracker: bool = True,
+    **env_kwargs,
+):
+    """The paper's ViZDoom observation pipeline around :class:`ViZDoomGoalEnv`.
+
+    Returns ``TransformedEnv(ViZDoomGoalEnv(**env_kwargs), Compose(...))`` with
+    ``CatFrames(frame_stack, dim=-3)`` on ``"pixels"`` (the last ``frame_stack`` frames along
+    channels, padded with copies of the first frame at reset), the goal frame repeated
+    ``goal_stack`` (default ``frame_stack``) times along channels (:class:`GoalFrameStack`),
+    and :class:`~torchrl.envs.InitTracker` (``"is_init"``) for stateful policies.
+
+    Args:
+        frame_stack: frames per observation (>= 1; paper 4).
+        goal_stack: copies of the goal frame (>= 1; default ``frame_stack``).
+        init_tracker: add ``InitTracker``.
+        **env_kwargs: forwarded to :class:`ViZDoomGoalEnv`.
+
+    Example:
+        >>> env = make_vizdoom_env(maze_kwargs=dict(rows=3, cols=3))
+        >>> td = env.reset()
+        >>> td["pixels"].shape, td["goal_pixels"].shape
+        (torch.Size([12, 120, 160]), torch.Size([12, 120, 160]))
+        >>> env.close()
+    """
+    from torchrl.envs import CatFrames, Compose, InitTracker, TransformedEnv
+
+    from torchrl_sfl.transforms.frames import GoalFrameStack
+
+    if isinstance(frame_stack, bool) or not isinstance(frame_stack, int) or frame_stack < 1:
+        raise ValueError(f"frame_stack={frame_stack!r} must be an int >= 1")
+    goal_stack = frame_stack if goal_stack is None else goal_stack
+    if isinstance(goal_stack, bool) or not isinstance(goal_stack, int) or goal_stack < 1:
+        raise ValueError(f"goal_stack={goal_stack!r} must be an int >= 1")
+    env = ViZDoomGoalEnv(**env_kwargs)
+    ts = []
+    if frame_stack > 1:
+        ts.append(CatFrames(N=frame_stack, dim=-3, in_keys=["pixels"], out_keys=["pixels"]))
+    if goal_stack > 1:
+        ts.append(GoalFrameStack(goal_stack, in_keys=["goal_pixels"], out_keys=["goal_pixels"]))
+    if init_tracker:
+        ts.append(InitTracker())
+    return TransformedEnv(env, Compose(*ts))
