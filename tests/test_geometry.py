@@ -82,7 +82,8 @@ def test_geodesic_goes_around_a_wall():
     # through (240, 400) and (272, 400)
     exact = 2 * math.hypot(112, 336) + 32
     d = geo.geodesic_distance(p, q)
-    assert exact - 1e-6 <= d <= exact + 2 * 8.0
+    assert exact - 1e-6 <= d <= exact + 0.01
+    assert exact - 1e-6 <= geo.geodesic_distance(p, q, exact=False) <= exact + 2 * 8.0
     f = geo.distance_field(p)
     fd = float(geo.lookup(f, np.array(q)))
     assert exact <= fd <= 1.03 * exact + 16
@@ -108,12 +109,14 @@ def test_geodesic_equals_bfs_cell_path_on_a_maze():
     """Cell-centre to cell-centre geodesic vs the maze's BFS path.
 
     Straight runs: the continuous shortest path is the centre line, exactly
-    ``cell_size * steps``; the string-pulled grid path is exact there (tolerance 1e-6).
+    ``cell_size * steps``; the string-pulled path is exact there (tolerance 1e-6).
     One bend: the exact shortest path of a 16-box player bends around the inflated inner corner
     at ``c = (cell_size - wall_thickness) / 2 - 16`` from the corner cell's centre, length
-    ``hypot(a*S - c, c) + hypot(c, b*S - c)``. The occupancy grid (8 units) shrinks free space by
-    up to half a cell on each axis, so the grid path bends up to ~4*sqrt(2) further in: we allow
-    0 <= error <= 1.25 * resolution per bend. Any path: Euclidean <= geodesic <= S * steps + res.
+    ``hypot(a*S - c, c) + hypot(c, b*S - c)``. The exact refinement puts the bend on that corner,
+    offset outwards by 1e-3 units so it is strictly free: error in [0, 0.01]. Without refinement
+    (``exact=False``) the occupancy grid (8 units) shrinks free space by up to half a cell per
+    axis, so the bend is up to ~4*sqrt(2) further in: 0 <= error <= 1.25 * resolution.
+    Any path: Euclidean <= geodesic <= S * steps, and every segment is collision-free.
     """
     maze = generate_maze(6, 6, seed=4, objects=False)
     geo = maze.geometry
@@ -133,15 +136,21 @@ def test_geodesic_equals_bfs_cell_path_on_a_maze():
             d = np.diff(np.array(path), axis=0)
             bends = [j for j in range(1, len(d)) if (d[j] != d[j - 1]).any()]
             pa, pb = maze.cell_center(*a), maze.cell_center(*b)
-            geod = geo.geodesic_distance(pa, pb)
-            assert math.dist(pa, pb) - 1e-6 <= geod <= s * steps + 8.0
+            gpath = geo.geodesic_path(pa, pb)
+            assert all(geo.segment_free(u, v) for u, v in zip(gpath[:-1], gpath[1:]))
+            geod = float(np.linalg.norm(np.diff(gpath, axis=0), axis=-1).sum())
+            grid_only = geo.geodesic_distance(pa, pb, exact=False)
+            assert math.dist(pa, pb) - 1e-6 <= geod <= grid_only + 1e-9
+            assert geod <= s * steps + 1e-6
             if not bends:
                 assert geod == pytest.approx(s * steps, abs=1e-6)
+                assert grid_only == pytest.approx(s * steps, abs=1e-6)
                 n_straight += 1
             elif len(bends) == 1:
                 k = bends[0]
                 exact = math.hypot(k * s - c, c) + math.hypot(c, (steps - k) * s - c)
-                assert 0.0 <= geod - exact <= 1.25 * 8.0
+                assert 0.0 <= geod - exact <= 0.01
+                assert 0.0 <= grid_only - exact <= 1.25 * 8.0
                 n_bend += 1
     assert n_straight >= 10 and n_bend >= 10
 
@@ -154,10 +163,17 @@ def test_distance_field_matches_geodesic_within_metric_error():
     for r in range(5):
         for k in range(5):
             q = maze.cell_center(r, k)
-            g = geo.geodesic_distance(p, q)
+            path = geo.geodesic_path(p, q)
+            g = float(np.linalg.norm(np.diff(path, axis=0), axis=-1).sum())
+            bends = len(path) - 2
             fq = float(geo.lookup(f, np.array(q)))
-            # 16-neighbour metric: <= 2.7% longer than the straightened path; both within ~1 cell
-            assert g - 8.0 <= fq <= 1.03 * g + 8.0
+            # the grid field is never much shorter than the exact path (snapping: < 1 cell) and
+            # longer by at most the 16-neighbour metric's 2.7%, plus ~1 cell of free-space
+            # quantisation per bend and for snapping the end points
+            assert g - 8.0 <= fq <= 1.03 * g + 8.0 * (1 + 1.25 * bends)
+            # grid-only geodesic (no exact refinement) lies between the two
+            gg = geo.geodesic_distance(p, q, exact=False)
+            assert g - 1e-6 <= gg <= fq + 8.0
 
 
 def test_sample_free_deterministic_and_free():
@@ -236,6 +252,18 @@ def test_bad_arguments():
         geo.occupancy(resolution=0)
     with pytest.raises(ValueError, match="bbox"):
         MapGeometry(_box(64, 64), bbox=(0, 0, -1, 5))
+
+
+def test_segment_free_exact():
+    walls = np.concatenate([_box(512, 512), np.array([[[256, 0], [256, 384]], [[256, 384], [256, 0]]])])
+    geo = MapGeometry(walls, one_sided=np.r_[np.ones(4, bool), False, False])
+    assert not geo.segment_free((128, 64), (384, 64))  # through the wall
+    assert geo.segment_free((128, 450), (384, 450))  # above its end (box clears 384 + 16)
+    assert geo.segment_free((128, 400), (384, 400))  # box exactly touching the end: allowed
+    assert not geo.segment_free((128, 399), (384, 399))
+    assert geo.segment_free((239.5, 20), (239.5, 300)) and not geo.segment_free((240.5, 20), (240.5, 300))
+    assert not geo.segment_free((100, 15), (200, 15))  # box crosses the outer wall y = 0
+    assert geo.segment_free((100, 100), (100, 100))
 
 
 def test_write_wad_roundtrip(tmp_path):

@@ -378,6 +378,7 @@ class OccupancyGrid:
     resolution: float
     player_radius: float
     _labels: np.ndarray | None = field(default=None, repr=False)
+    _adj: list | None = field(default=None, repr=False)
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -642,47 +643,78 @@ class MapGeometry:
         k = int(np.argmin(((centres - np.asarray(p, float)) ** 2).sum(-1)))
         return int(fy[k]), int(fx[k])
 
+    @staticmethod
+    def _adjacency(grid: OccupancyGrid) -> list[list[tuple[int, float]]]:
+        """Per flat cell index, the ``(neighbour, step length)`` moves allowed (cached on the grid).
+
+        16-neighbourhood; a diagonal or knight move needs the cells it sweeps to be free too.
+        """
+        if getattr(grid, "_adj", None) is not None:
+            return grid._adj
+        free = grid.free
+        ny, nx = free.shape
+        pad = np.zeros((ny + 4, nx + 4), bool)
+        pad[2:-2, 2:-2] = free
+
+        def shifted(dy: int, dx: int) -> np.ndarray:
+            return pad[2 + dy : 2 + dy + ny, 2 + dx : 2 + dx + nx]
+
+        adj: list[list[tuple[int, float]]] = [[] for _ in range(ny * nx)]
+        for dy, dx in _MOVES:
+            ok = free & shifted(dy, dx)
+            if dy and dx:
+                if abs(dy) == 2:
+                    ok &= shifted(dy // 2, 0) & shifted(dy // 2, dx)
+                elif abs(dx) == 2:
+                    ok &= shifted(0, dx // 2) & shifted(dy, dx // 2)
+                else:
+                    ok &= shifted(0, dx) & shifted(dy, 0)
+            w = grid.resolution * math.hypot(dy, dx)
+            off = dy * nx + dx
+            for a in np.flatnonzero(ok).tolist():
+                adj[a].append((a + off, w))
+        grid._adj = adj
+        return adj
+
     def _dijkstra(self, grid: OccupancyGrid, src: tuple[int, int], dst: tuple[int, int] | None = None):
+        """Grid shortest paths from ``src``: full Dijkstra, or A* (Euclidean heuristic) to ``dst``."""
         ny, nx = grid.shape
-        free = grid.free.ravel().tolist()
+        adj = self._adjacency(grid)
         dist = [math.inf] * (ny * nx)
         parent = [-1] * (ny * nx)
         s = src[0] * nx + src[1]
-        t = -1 if dst is None else dst[0] * nx + dst[1]
         dist[s] = 0.0
+        if dst is None:
+            heap = [(0.0, s)]
+            while heap:
+                d, i = heapq.heappop(heap)
+                if d > dist[i]:
+                    continue
+                for j, w in adj[i]:
+                    nd = d + w
+                    if nd < dist[j]:
+                        dist[j] = nd
+                        parent[j] = i
+                        heapq.heappush(heap, (nd, j))
+            return dist, parent
+        # A*: the 16-neighbour metric is >= the Euclidean distance, so the heuristic is consistent
+        ty, tx = dst
+        t = ty * nx + tx
         h = grid.resolution
-        moves = [(dy, dx, h * math.hypot(dy, dx)) for dy, dx in _MOVES]
-        heap = [(0.0, s)]
-        while heap:
-            d, i = heapq.heappop(heap)
+        heap3 = [(h * math.hypot(src[0] - ty, src[1] - tx), 0.0, s)]
+        while heap3:
+            _, d, i = heapq.heappop(heap3)
             if d > dist[i]:
                 continue
             if i == t:
                 break
-            y, x = divmod(i, nx)
-            for dy, dx, w in moves:
-                yy, xx = y + dy, x + dx
-                if not (0 <= yy < ny and 0 <= xx < nx):
-                    continue
-                j = yy * nx + xx
-                if not free[j]:
-                    continue
-                if dy and dx:  # no corner cutting: the cells the move sweeps must be free
-                    if abs(dy) == 2:
-                        sy = y + dy // 2
-                        if not (free[sy * nx + x] and free[sy * nx + xx]):
-                            continue
-                    elif abs(dx) == 2:
-                        sx = x + dx // 2
-                        if not (free[y * nx + sx] and free[yy * nx + sx]):
-                            continue
-                    elif not (free[y * nx + xx] and free[yy * nx + x]):
-                        continue
+            for j, w in adj[i]:
                 nd = d + w
                 if nd < dist[j]:
                     dist[j] = nd
                     parent[j] = i
-                    heapq.heappush(heap, (nd, j))
+                    jy, jx = divmod(j, nx)
+                    heapq.heappush(heap3, (nd + h * math.hypot(jy - ty, jx - tx), nd, j))
         return dist, parent
 
     def distance_field(self, p: Sequence[float], *, resolution: float = 8.0,
@@ -690,9 +722,11 @@ class MapGeometry:
         """Geodesic distance from ``p`` to every cell of :meth:`occupancy` (``inf`` if unreachable).
 
         Dijkstra on the free cells with a 16-neighbourhood (axis, diagonal and knight moves,
-        no corner cutting). Relative to the true wall-aware shortest path of a player centred
-        on the cell centres it overestimates by at most 2.7% (the metric's worst direction),
-        plus up to about one cell for snapping ``p`` to its cell. Results are cached per start cell.
+        no corner cutting). Relative to the exact shortest path of the player's box
+        (:meth:`geodesic_distance`) it is longer by at most 2.7% (the metric's worst direction)
+        plus about one cell per bend (free space is quantised to cell centres) and up to a cell
+        for snapping ``p`` to its cell; straight axis-aligned runs are exact. Use it to bin many
+        goals by distance from one start; results are cached per start cell (64 fields).
 
         Example:
             >>> import numpy as np
@@ -746,19 +780,88 @@ class MapGeometry:
                 return False
         return True
 
+    def segment_free(self, a: Sequence[float], b: Sequence[float], player_radius: float = 16.0) -> bool:
+        """Whether the player's box, moved in a straight line from ``a`` to ``b``, touches no wall.
+
+        Exact (separating-axis test of the segment against each wall or obstacle grown by the
+        box); touching is allowed. Both end points are assumed to be inside the map.
+        """
+        r = float(player_radius)
+        ax, ay = float(a[0]), float(a[1])
+        bx, by = float(b[0]), float(b[1])
+        w = self.walls
+        x1, y1, x2, y2 = w[:, 0, 0], w[:, 0, 1], w[:, 1, 0], w[:, 1, 1]
+        eps = 1e-6
+        sep = (np.maximum(x1, x2) + r <= min(ax, bx) + eps) | (np.minimum(x1, x2) - r >= max(ax, bx) - eps)
+        sep |= (np.maximum(y1, y2) + r <= min(ay, by) + eps) | (np.minimum(y1, y2) - r >= max(ay, by) - eps)
+        nx_, ny_ = y1 - y2, x2 - x1
+        scale = np.hypot(nx_, ny_)
+        ext = r * (np.abs(nx_) + np.abs(ny_))
+        wa = nx_ * x1 + ny_ * y1
+        pa, pb = nx_ * ax + ny_ * ay, nx_ * bx + ny_ * by
+        sep |= (np.minimum(pa, pb) >= wa + ext - eps * scale) | (np.maximum(pa, pb) <= wa - ext + eps * scale)
+        mx, my = ay - by, bx - ax
+        if mx or my:
+            s2 = math.hypot(mx, my)
+            ext2 = r * (abs(mx) + abs(my))
+            pp = mx * ax + my * ay
+            p1, p2 = mx * x1 + my * y1, mx * x2 + my * y2
+            sep |= (np.minimum(p1, p2) - ext2 >= pp - eps * s2) | (np.maximum(p1, p2) + ext2 <= pp + eps * s2)
+        if not sep.all():
+            return False
+        if len(self.obstacles):
+            o = self.obstacles
+            h = o[:, 2] + r
+            sep = (o[:, 0] + h <= min(ax, bx) + eps) | (o[:, 0] - h >= max(ax, bx) - eps)
+            sep |= (o[:, 1] + h <= min(ay, by) + eps) | (o[:, 1] - h >= max(ay, by) - eps)
+            if mx or my:
+                pc = mx * o[:, 0] + my * o[:, 1]
+                ext3 = h * (abs(mx) + abs(my))
+                sep |= (pc - ext3 >= pp - eps * s2) | (pc + ext3 <= pp + eps * s2)
+            if not sep.all():
+                return False
+        return True
+
+    def _corner_points(self, r: float) -> np.ndarray:
+        """Vertices of the walls grown by the player's box (where taut paths bend), free only."""
+        key = ("corners", float(r))
+        if key not in self._fields:
+            d = r + 1e-3
+            ends = self.walls.reshape(-1, 2)
+            pts = [ends + np.array(o) * d for o in ((1, 1), (1, -1), (-1, 1), (-1, -1))]
+            if len(self.obstacles):
+                o = self.obstacles
+                for sx, sy in ((1, 1), (1, -1), (-1, 1), (-1, -1)):
+                    pts.append(o[:, :2] + np.stack([sx * (o[:, 2] + d), sy * (o[:, 2] + d)], 1))
+            pts = np.unique(np.concatenate(pts).round(6), axis=0)
+            keep = np.concatenate([~self._touches_wall(c[:, 0], c[:, 1], r)
+                                   for c in np.array_split(pts, max(1, len(pts) // 256))])
+            self._fields[key] = pts[keep]
+        return self._fields[key]
+
     def geodesic_path(self, p: Sequence[float], q: Sequence[float], *, resolution: float = 8.0,
-                      player_radius: float = 16.0) -> np.ndarray:
+                      player_radius: float = 16.0, exact: bool = True) -> np.ndarray:
         """Wall-aware shortest path ``(K, 2)`` from ``p`` to ``q`` (empty if unreachable).
 
-        Dijkstra on the occupancy grid (16-neighbourhood, cached per start cell), then
-        string-pulled: from each kept waypoint the path jumps to the farthest following grid
-        waypoint reachable along a straight segment through free cells. This removes
-        the grid metric's bias (straight runs become straight lines); the remaining error is
-        the free-space quantisation, about half a cell at each corner the path bends around.
+        1. Shortest grid path on the occupancy grid (16-neighbourhood): read from a cached
+           :meth:`distance_field` of ``p`` when there is one, else by A* search.
+        2. String pulling on the grid: from each kept waypoint the path jumps to the farthest
+           following grid waypoint reachable along a straight segment through free cells.
+           This removes the grid metric's bias; what remains is the free-space quantisation
+           (the path bends up to about half a cell too far from each corner).
+        3. With ``exact=True``, each bend is moved onto the nearest vertex of the walls grown by
+           the player's box (within 3 cells) when that shortens the path, and the path is
+           string-pulled again with the exact :meth:`segment_free` test. Every segment of the
+           result is then collision-free for the player's box, and a path bending around
+           isolated corners is the exact shortest path (see ``docs/geometry.md``).
         """
         grid = self.occupancy(resolution, player_radius)
         src, dst = self._snap(grid, p), self._snap(grid, q)
-        _, parent = self._field_and_parent(grid, src)
+        key = (grid.resolution, grid.player_radius, src)
+        if key in self._fields:
+            _, parent = self._fields[key]
+        else:
+            _, parent = self._dijkstra(grid, src, dst)
         nx = grid.shape[1]
         i, s = dst[0] * nx + dst[1], src[0] * nx + src[1]
         if i != s and parent[i] < 0:
@@ -778,12 +881,42 @@ class MapGeometry:
                 j += 1
             out.append(pts[j])
             k = j
+        if not exact or len(out) <= 2:
+            return np.asarray(out)
+        return self._refine(out, float(player_radius), 3.0 * grid.resolution)
+
+    def _refine(self, pts: list[np.ndarray], r: float, radius: float) -> np.ndarray:
+        corners = self._corner_points(r)
+        bent = [pts[0]]
+        for i in range(1, len(pts) - 1):
+            prev, cur, nxt = bent[-1], pts[i], pts[i + 1]
+            near = corners[np.abs(corners - cur).max(1) <= radius]
+            cost_cur = math.dist(prev, cur) + math.dist(cur, nxt)
+            best = cur
+            if len(near):
+                cost = np.linalg.norm(near - prev, axis=1) + np.linalg.norm(near - nxt, axis=1)
+                for k in np.argsort(cost):
+                    if cost[k] >= cost_cur - 1e-9:
+                        break
+                    if self.segment_free(prev, near[k], r) and self.segment_free(near[k], nxt, r):
+                        best = near[k]
+                        break
+            bent.append(best)
+        bent.append(pts[-1])
+        out = [bent[0]]
+        k = 0
+        while k < len(bent) - 1:
+            j = k + 1
+            while j + 1 < len(bent) and self.segment_free(bent[k], bent[j + 1], r):
+                j += 1
+            out.append(bent[j])
+            k = j
         return np.asarray(out)
 
     def geodesic_distance(self, p: Sequence[float], q: Sequence[float], *, resolution: float = 8.0,
-                          player_radius: float = 16.0) -> float:
+                          player_radius: float = 16.0, exact: bool = True) -> float:
         """Length of :meth:`geodesic_path` from ``p`` to ``q`` (``inf`` if unreachable)."""
-        path = self.geodesic_path(p, q, resolution=resolution, player_radius=player_radius)
+        path = self.geodesic_path(p, q, resolution=resolution, player_radius=player_radius, exact=exact)
         if len(path) == 0:
             return math.inf
         return float(np.linalg.norm(np.diff(path, axis=0), axis=-1).sum())
