@@ -199,6 +199,7 @@ class MSSTrainer:
         self.env_steps = 0
         self.updates = 0
         self._next_refresh = config.warmup_steps
+        self._traj_offset = 0
 
     # ------------------------------------------------------------- pieces
     @torch.no_grad()
@@ -273,8 +274,14 @@ class MSSTrainer:
         t0 = time.perf_counter()
         debt, stats, next_log = 0.0, {}, log_interval
         episodes, successes = 0, 0
+        max_traj = -1
         for batch in collector:
             flat = batch.reshape(-1)
+            # traj ids restart with every collector: offset them so that episodes of
+            # successive train() calls never share an id (HER groups rows by it)
+            traj = flat.get(("collector", "traj_ids"))
+            max_traj = max(max_traj, int(traj.max()))
+            flat.set(("collector", "traj_ids"), traj + self._traj_offset)
             self.rb.extend(flat)
             n = flat.shape[0]
             self.env_steps += n
@@ -303,6 +310,7 @@ class MSSTrainer:
             if time_budget_s is not None and time.perf_counter() - t0 > time_budget_s:
                 break
         collector.shutdown()
+        self._traj_offset += max_traj + 1
         if bar is not None:
             bar.close()
         self.refresh_landmarks()

@@ -1,0 +1,179 @@
+"""Tests of the MSS baseline: FPS, planner, UVFA, policy, presets and a tiny training run."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from torchrl_sfl.agents.mss import MSS_PRESETS, MSSConfig, MSSTrainer, evaluate_mss
+from torchrl_sfl.envs import MiniGridGoalEnv
+from torchrl_sfl.landmarks.fps import farthest_point_sampling
+from torchrl_sfl.modules.uvfa import UVFANetwork
+from torchrl_sfl.policies.mss import MSSPlanner, MSSPolicy, mss_edge_weights
+
+INF = float("inf")
+
+
+# ----------------------------------------------------------------------------- FPS
+def test_fps_picks_known_farthest_points():
+    # corners of a square plus points near the centre: from the centre, FPS takes the
+    # four corners (farthest first, ties to the lowest index), then the nearest-centre points
+    pts = torch.tensor(
+        [[0.0, 0.0], [0.1, 0.0], [-5.0, -5.0], [5.0, 5.0], [5.0, -5.0], [-5.0, 5.0], [0.0, 0.2]]
+    )
+    idx = farthest_point_sampling(pts, 5, start_index=0)
+    assert idx[0] == 0
+    assert set(idx[1:5].tolist()) == {2, 3, 4, 5}
+    # after (0, then corner 2), the farthest from {0, 2} is the opposite corner 3
+    assert idx[:3].tolist() == [0, 2, 3]
+    # on a line the order is fully determined
+    line = torch.tensor([[0.0], [1.0], [10.0], [5.0], [7.0]])
+    assert farthest_point_sampling(line, 4).tolist() == [0, 2, 3, 4]
+
+
+def test_fps_with_distance_matrix_and_bounds():
+    d = torch.tensor([[0.0, 1.0, 4.0], [1.0, 0.0, 2.0], [4.0, 2.0, 0.0]])
+    assert farthest_point_sampling(None, 2, distances=d, start_index=1).tolist() == [1, 2]
+    assert farthest_point_sampling(None, 10, distances=d).tolist() == [0, 2, 1]  # capped at N
+    with pytest.raises(ValueError, match="num_samples"):
+        farthest_point_sampling(torch.zeros(3, 2), 0)
+    with pytest.raises(ValueError, match="start_index"):
+        farthest_point_sampling(torch.zeros(3, 2), 2, start_index=3)
+
+
+# ------------------------------------------------------------------------ planner
+def _chain_distances():
+    # 5 landmarks on a corridor 0-1-2-3-4, 2 steps apart, plus a tempting long shortcut 0->4
+    # whose distance (6) is beyond the clip threshold (clip -3 keeps distances <= 3)
+    d = torch.full((5, 5), 50.0)
+    for i in range(5):
+        d[i, i] = 0.0
+    for i in range(4):
+        d[i, i + 1] = d[i + 1, i] = 2.0
+    d[0, 4] = 6.0
+    d[1, 3] = 2.5  # a valid shortcut: 0 -> 1 -> 3 -> 4 beats 0 -> 1 -> 2 -> 3 -> 4
+    return d
+
+
+def test_edge_weights_clip():
+    w = mss_edge_weights(_chain_distances(), clip=-3)
+    assert w[0, 1] == 2.0 and w[1, 3] == 2.5
+    assert torch.isinf(w[0, 4]) and torch.isinf(w[0, 0]) and torch.isinf(w[3, 1])
+    with pytest.raises(ValueError, match="clip"):
+        mss_edge_weights(_chain_distances(), clip=3)
+
+
+def test_planner_finds_known_path():
+    p = MSSPlanner(8, (1,), clip=-3)
+    p.set_graph(torch.arange(5.0).unsqueeze(-1), _chain_distances())
+    assert p.n == 5
+    assert p.plan_path(0, 4) == [0, 1, 3, 4]
+    assert p.plan_path(4, 0) == [4, 3, 2, 1, 0]  # 3 -> 1 has no clipped edge backwards
+    assert p.plan_path(2, 2) == [2]
+    assert torch.isclose(p.path_dist[0, 4], torch.tensor(6.5))
+
+
+def test_planner_waypoint_choice():
+    p = MSSPlanner(8, (1,), clip=-3)
+    p.set_graph(torch.arange(5.0).unsqueeze(-1), _chain_distances())
+    big = 50.0
+    # state next to landmark 0 (1 step), goal next to landmark 4; goal far from the state
+    d_sl = torch.tensor([[1.5, 4.0, big, big, big]])  # landmark 1 beyond the clip
+    d_lg = torch.tensor([[big, big, big, 3.0, 1.0]])
+    assert p.choose(torch.tensor([big]), d_sl, d_lg).tolist() == [0]
+    # at landmark 0 already (distance < reach_distance): continue with the next hop (1)
+    d_sl_at = torch.tensor([[0.2, 4.0, big, big, big]])
+    assert p.choose(torch.tensor([big]), d_sl_at, d_lg).tolist() == [1]
+    # goal within the clip threshold and no longer than any path: head for the goal (-1)
+    assert p.choose(torch.tensor([2.0]), d_sl, d_lg).tolist() == [-1]
+    # no path at all: fall back to the goal
+    assert p.choose(torch.tensor([big]), torch.full((1, 5), big), d_lg).tolist() == [-1]
+
+
+# --------------------------------------------------------------------------- UVFA
+def test_uvfa_shapes_and_distance():
+    torch.manual_seed(0)
+    q = UVFANetwork(9)
+    s = torch.randint(0, 11, (4, 9, 9, 3), dtype=torch.uint8)
+    g = torch.randint(0, 11, (4, 9, 9, 3), dtype=torch.uint8)
+    assert q(s, g).shape == (4, 4)
+    assert torch.allclose(q.distance(s, g), -q(s, g).max(-1).values)
+    # state and goal enter asymmetrically (concatenation, not a symmetric function)
+    assert not torch.allclose(q(s, g), q(g, s))
+    assert sum(p.numel() for p in q.head.parameters()) == (128 * 512 + 512) + (512 * 4 + 4)
+
+
+# -------------------------------------------------------------------------- presets
+def test_presets_match_table8():
+    fr, mr = MSS_PRESETS["fourroom"], MSS_PRESETS["multiroom"]
+    assert (fr.lr, fr.batch_size, fr.gamma, fr.target_update_interval) == (1e-4, 256, 0.99, 50)
+    assert (fr.clip_threshold, fr.max_landmarks, fr.her_future_limit) == (-3, 10, 10)
+    assert (fr.eps_plan, fr.eps_explore, fr.eps_eval) == (0.75, 0.1, 0.1)
+    assert (mr.lr, mr.batch_size, mr.gamma, mr.target_update_interval) == (1e-4, 128, 0.99, 50)
+    assert (mr.clip_threshold, mr.max_landmarks, mr.her_future_limit) == (-5, 30, 20)
+    assert (mr.eps_plan, mr.eps_explore, mr.eps_eval) == (0.75, 0.1, 0.05)
+    assert fr.buffer_size == mr.buffer_size == 100_000
+    with pytest.raises(ValueError, match="clip_threshold"):
+        MSSConfig.fourroom(clip_threshold=3.0)
+    with pytest.raises(ValueError, match="eps_plan"):
+        MSSConfig.multiroom(eps_plan=1.5)
+
+
+# --------------------------------------------------------------------------- policy
+def test_policy_training_goals_persist_within_episode_and_eval_mode():
+    torch.manual_seed(0)
+    from torchrl_sfl.agents.mss import make_mss_env
+
+    base = MiniGridGoalEnv(layout="fourroom")
+    env = make_mss_env(base)
+    net = UVFANetwork(9)
+    planner = MSSPlanner(10, (9, 9, 3), clip=-3)
+    pol = MSSPolicy(net, planner)
+    r = env.rollout(6, pol)  # no landmarks yet: random warm-up actions, zero goals
+    assert not r["mss_planned"].any() and (r["mss_goal"] == 0).all()
+    planner.build(r["next", "pixels"][:5], net)
+    pol.set_goal_pool(r["next", "pixels"])
+    r = env.rollout(20, pol)
+    # the per-episode planner goal is a landmark and stays fixed along the episode
+    pg = r["mss_plan_goal"]
+    assert (pg == pg[0]).all()
+    assert (planner.landmarks[:5] == pg[0]).flatten(1).all(1).any()
+    # roughly eps_plan of the steps are planner steps
+    assert 0.3 < r["mss_planned"].float().mean() < 1.0
+    pol.eval()
+    r = base.rollout(5, pol)
+    assert r["mss_planned"].all() and r["action"].shape == (5,)
+
+
+# --------------------------------------------------------------------------- training
+def test_tiny_mss_training_step_runs_and_learns_something():
+    cfg = dataclasses.replace(
+        MSSConfig.fourroom(), warmup_steps=64, batch_size=32, landmark_interval=64,
+        landmark_pool_size=64, updates_per_step=0.5, frames_per_batch=16,
+    )
+    tr = MSSTrainer(lambda: MiniGridGoalEnv(layout="fourroom"), cfg, seed=0)
+    before = [p.detach().clone() for p in tr.uvfa.parameters()]
+    log = tr.train(192, progress=False)
+    assert log["env_steps"] == 192 and log["updates"] == 64
+    assert tr.planner.n == cfg.max_landmarks
+    assert torch.isfinite(torch.tensor(log["loss"]))
+    assert any(not torch.equal(a, b) for a, b in zip(before, tr.uvfa.parameters()))
+    # HER rows in the buffer sample: goals from the same trajectory, 0/-1 rewards
+    b = tr.rb.sample()
+    assert set(b["next", "reward"].unique().tolist()) <= {0.0, -1.0}
+    assert (b["next", "reward"] == 0).any()
+    # a second train() call keeps trajectory ids unique (offset) and continues counting
+    log2 = tr.train(32, progress=False)
+    assert log2["env_steps"] == 224
+    ids = tr.rb.storage[:].get(("collector", "traj_ids"))
+    assert ids.max() > 0
+    succ = evaluate_mss(tr.policy, MiniGridGoalEnv(layout="fourroom"), episodes=2, max_steps=10)
+    assert succ.shape == (2,) and succ.dtype == torch.bool
+
+
+def test_trainer_rejects_bad_config():
+    with pytest.raises(ValueError, match="MSSConfig"):
+        MSSTrainer(lambda: MiniGridGoalEnv(layout="fourroom"), {"lr": 1e-4})
