@@ -107,6 +107,18 @@ def _multiroom_layout(num_rooms: int, layout_seed: int):
     return grid, start, goal
 
 
+def _is_unset(value) -> bool:
+    """``None`` or an all ``-1`` request (what the env writes back after a reset)."""
+    if value is None:
+        return True
+    if isinstance(value, torch.Tensor):
+        return bool((value == -1).all())
+    try:
+        return all(int(v) == -1 for v in np.asarray(value).reshape(-1))
+    except (TypeError, ValueError):
+        return False
+
+
 class LayoutMiniGridEnv(MiniGridEnv):
     """A plain minigrid env that replays a fixed grid and start pose at each reset.
 
@@ -175,12 +187,14 @@ class MiniGridGoalEnv(EnvBase):
     features and landmarks learned on them are shared across goals.
 
     Start and goal per episode: put ``"start_pose"`` (int64 ``[x, y, dir]``) and/or
-    ``"goal_pos"`` (int64 ``[x, y]``) in the tensordict passed to :meth:`reset`, or pass
-    them as keyword arguments (``env.reset(goal_pos=[6, 7])``; under ``ParallelEnv`` use
-    ``reset(list_of_kwargs=[...])``, which forwards keyword arguments per worker). When
-    absent the constructor defaults are used (``random_start=True`` samples a free cell and
-    heading from the env's seeded generator instead of the default start). The key names are
-    the class attributes :attr:`start_key` and :attr:`goal_key`.
+    ``"goal_pos"`` (int64 ``[x, y]``) in the tensordict passed to :meth:`reset` (works through
+    ``TransformedEnv``, ``SerialEnv`` and ``ParallelEnv``: both are declared in the state
+    spec), or pass them as keyword arguments (``env.reset(goal_pos=[6, 7])``). They are
+    one-shot requests: the reset output carries ``-1`` in both keys ("no request"), so a later
+    reset that does not name them (e.g. a collector's auto-reset) uses the constructor
+    defaults again; ``random_start=True`` then samples a free cell and heading from the env's
+    seeded generator instead of the default start. The key names are the class attributes
+    :attr:`start_key` and :attr:`goal_key`; the current goal is :attr:`goal_pos`.
 
     Args:
         layout: ``"fourroom"``, ``"fourroom13"`` or ``"multiroom"``.
@@ -337,6 +351,32 @@ class MiniGridGoalEnv(EnvBase):
         )
         self.action_spec = Categorical(self.num_actions, shape=(), dtype=torch.int64, device=dev)
         self.reward_spec = Unbounded(shape=(1,), dtype=torch.float32, device=dev)
+        # The reset keys are declared as state so that TransformedEnv and ParallelEnv forward
+        # them to ``_reset``. They are requests: after a reset the env writes -1 in them (no
+        # pending request), so auto-resets without a new request use the defaults.
+        self.state_spec = Composite(
+            {
+                self.start_key: Bounded(
+                    low=-1,
+                    high=torch.tensor([w - 1, h - 1, 3], dtype=torch.int64),
+                    shape=(3,),
+                    dtype=torch.int64,
+                    device=dev,
+                ),
+                self.goal_key: Bounded(
+                    low=-1,
+                    high=torch.tensor([w - 1, h - 1], dtype=torch.int64),
+                    shape=(2,),
+                    dtype=torch.int64,
+                    device=dev,
+                ),
+            },
+            shape=(),
+            device=dev,
+        )
+        obs = self.observation_spec
+        for key in (self.start_key, self.goal_key):
+            obs[key] = self.state_spec[key].clone()
         self.done_spec = Composite(
             done=Categorical(2, shape=(1,), dtype=torch.bool, device=dev),
             terminated=Categorical(2, shape=(1,), dtype=torch.bool, device=dev),
@@ -501,6 +541,8 @@ class MiniGridGoalEnv(EnvBase):
                 start = tensordict.get(self.start_key, None)
             if goal is None:
                 goal = tensordict.get(self.goal_key, None)
+        start = None if _is_unset(start) else start
+        goal = None if _is_unset(goal) else goal
         if start is not None:
             start = self._check_start(start, self.start_key)
         elif self.random_start:
@@ -540,6 +582,10 @@ class MiniGridGoalEnv(EnvBase):
             "done": torch.from_numpy(np.array((success or truncated,))),
             "terminated": torch.from_numpy(np.array((success,))),
             "truncated": torch.from_numpy(np.array((truncated,))),
+            # "no pending request" (see the class docs): also an output so that batched
+            # envs return it from reset and step_mdp carries it.
+            self.start_key: torch.from_numpy(np.full(3, -1, dtype=np.int64)),
+            self.goal_key: torch.from_numpy(np.full(2, -1, dtype=np.int64)),
         }
         if reward:
             source["reward"] = torch.from_numpy(np.array((1.0 if success else 0.0,), dtype=np.float32))
