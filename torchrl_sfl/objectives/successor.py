@@ -41,6 +41,9 @@ class SuccessorFeatureLoss(LossModule):
         gamma: discount.
         n_steps: n of the n-step return.
         delta_clip: Huber threshold.
+        ignore_terminal: bootstrap through ``terminated`` too. The SF describes the maze's
+            dynamics under the random policy; a training env that ends episodes at a goal
+            cell (MiniGrid) would otherwise make that cell absorbing in the SF.
 
     Keys (``set_keys``): ``observation`` ("pixels"), ``action``, ``exploring``,
     ``terminated`` (read under ``"next"``), ``next_observation`` (("next", "pixels")).
@@ -87,6 +90,7 @@ class SuccessorFeatureLoss(LossModule):
         gamma: float = 0.99,
         n_steps: int = 1,
         delta_clip: float = 1.0,
+        ignore_terminal: bool = False,
     ) -> None:
         if not 0.0 <= gamma < 1.0:
             raise ValueError(f"gamma={gamma} must be in [0, 1)")
@@ -98,6 +102,7 @@ class SuccessorFeatureLoss(LossModule):
         self.gamma = gamma
         self.n_steps = n_steps
         self.delta_clip = delta_clip
+        self.ignore_terminal = ignore_terminal
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:  # no value estimator
         pass
@@ -134,6 +139,8 @@ class SuccessorFeatureLoss(LossModule):
             boot = self.sf_net(boot_phi.reshape(-1, d)).mean(dim=-2).reshape(B, S, d)
             self.sf_net.train(was)
         not_term = 1.0 - term[:, n - 1 : n - 1 + S]
+        if self.ignore_terminal:
+            not_term = torch.ones_like(not_term)
         target = cumulant + (self.gamma**n) * not_term.unsqueeze(-1) * boot
         with self.sf_net_params.to_module(self.sf_net, preserve_module_state=False):
             psi = self.sf_net(phi[:, :S].reshape(-1, d)).reshape(B, S, -1, d)

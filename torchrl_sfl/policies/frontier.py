@@ -126,7 +126,7 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
 
     def make_primer(self) -> TensorDictPrimer:
         """A ``TensorDictPrimer`` that carries this policy's per-env state in the env."""
-        return TensorDictPrimer(self.state_spec(), default_value=0)
+        return TensorDictPrimer(self.state_spec(), default_value=0, expand_specs=True)
 
     # --------------------------------------------------------------- forward
     def _get(self, td: TensorDictBase, key: str, B: int, fill: int) -> torch.Tensor:

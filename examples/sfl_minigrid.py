@@ -1,0 +1,124 @@
+"""Train and evaluate SFL on MiniGrid (FourRoom 9x9 or MultiRoom-n).
+
+Reads top to bottom: the environment, the networks, the landmark graph and the frontier
+policy, the losses and the training loop, then the paper's evaluation protocol (fixed
+start, the goal given as an observation, 100 episodes).
+
+    python examples/sfl_minigrid.py                          # FourRoom, small default
+    python examples/sfl_minigrid.py --layout multiroom --num-rooms 3 --frames 100000
+
+Outputs land in ``--out`` (default ``runs/sfl_minigrid``): ``log/`` (CSV scalars),
+``checkpoint.pt`` (atomic; rerunning the same command resumes a killed run) and
+``result.json`` (success rate, env steps, wall time).
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import json
+import time
+from pathlib import Path
+
+import torch
+from torchrl.envs import Compose, InitTracker, SerialEnv, TransformedEnv
+from torchrl.record.loggers import CSVLogger
+
+from torchrl_sfl.agents.sfl import SFLConfig, SFLTrainer, build_sfl_modules
+from torchrl_sfl.envs import MiniGridGoalEnv
+from torchrl_sfl.evaluation import Evaluator, Task, aggregate
+from torchrl_sfl.modules import MiniGridEncoder
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--layout", default="fourroom", choices=["fourroom", "fourroom13", "multiroom"])
+    p.add_argument("--num-rooms", type=int, default=3, help="MultiRoom rooms (2..8)")
+    p.add_argument("--frames", type=int, default=None, help="training env steps (default: preset's)")
+    p.add_argument("--seed", type=int, default=0, help="training seed; MultiRoom layout seed too")
+    p.add_argument("--eval-episodes", type=int, default=100)
+    p.add_argument("--eval-interval", type=int, default=0, help="frames between evaluations (0: end only)")
+    p.add_argument("--num-envs", type=int, default=8)
+    p.add_argument("--out", default="runs/sfl_minigrid")
+    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--fresh", action="store_true", help="ignore an existing checkpoint")
+    return p.parse_args(argv)
+
+
+def main(argv=None) -> dict:
+    args = parse_args(argv)
+    torch.manual_seed(args.seed)
+    torch.set_num_threads(1)  # small nets: one thread beats two fighting the env for 2 cores
+
+    # --- environment: the paper's layouts; MultiRoom's layout is fixed by the seed
+    if args.layout == "multiroom":
+        env_fn = functools.partial(MiniGridGoalEnv, layout="multiroom", num_rooms=args.num_rooms, layout_seed=args.seed)
+        preset = "minigrid-multiroom"
+    else:
+        env_fn = functools.partial(MiniGridGoalEnv, layout=args.layout)
+        preset = "minigrid-fourroom"
+    probe = env_fn()
+    obs_shape = tuple(probe.observation_spec["pixels"].shape)
+    budget = probe.max_steps
+    task = Task(start=list(probe.default_start_pose), goal=list(probe.default_goal_pos), budget=budget, difficulty=args.layout)
+    probe.close()
+
+    overrides = dict(seed=args.seed, num_envs=args.num_envs, frames_per_batch=16 * args.num_envs,
+                     eval_interval=args.eval_interval, eval_episodes=args.eval_episodes)
+    if args.frames is not None:
+        overrides["total_frames"] = args.frames
+    config = SFLConfig.preset(preset, **overrides)
+
+    # --- networks, landmark graph, frontier-exploration policy (train) and its eval twin
+    encoder = MiniGridEncoder(grid_size=obs_shape[0], feature_dim=config.feature_dim)
+    sf_model, graph, train_policy, eval_policy = build_sfl_modules(
+        config, encoder=encoder, obs_shape=obs_shape, num_actions=MiniGridGoalEnv.num_actions
+    )
+
+    # --- evaluation: fixed start, goal observation, `eval_episodes` episodes in one batch
+    n_eval = min(config.eval_episodes, 20)
+    eval_env = TransformedEnv(SerialEnv(n_eval, env_fn), Compose(InitTracker(), eval_policy.make_primer()))
+    evaluator = Evaluator(eval_env, [task], episodes_per_task=config.eval_episodes)
+
+    def evaluate(trainer: SFLTrainer) -> dict:
+        res = evaluator.run(eval_policy, seed=args.seed)
+        return {"eval_success": res.success_rate}
+
+    # --- training: collector + replay + SF/feature losses + graph maintenance
+    out = Path(args.out)
+    ckpt = out / "checkpoint.pt"
+    if args.fresh and ckpt.exists():
+        ckpt.unlink()
+    logger = CSVLogger(exp_name="log", log_dir=str(out))
+    trainer = SFLTrainer(
+        config, env_fn=env_fn, sf_model=sf_model, graph=graph, policy=train_policy,
+        eval_fn=evaluate, logger=logger, checkpoint_path=ckpt, progress=not args.no_progress,
+    )
+    t0 = time.perf_counter()
+    history = trainer.train()
+    train_time = time.perf_counter() - t0
+
+    # --- final evaluation (the paper's protocol) and a success table
+    res = evaluator.run(eval_policy, seed=args.seed)
+    table = aggregate([res])
+    print(table.to_markdown())
+    fps = [h["fps"] for h in history[-5:]] if history else [float("nan")]
+    result = {
+        "layout": args.layout if args.layout != "multiroom" else f"multiroom-{args.num_rooms}",
+        "seed": args.seed,
+        "success": res.success_rate,
+        "env_steps": trainer.frames,
+        "train_wall_s": train_time,
+        "train_fps": sum(fps) / len(fps),
+        "landmarks": int(graph.num_landmarks),
+        "edges": int(graph.adjacency.sum()),
+    }
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "result.json").write_text(json.dumps(result, indent=2))
+    print(json.dumps(result))
+    eval_env.close()
+    return result
+
+
+if __name__ == "__main__":
+    main()

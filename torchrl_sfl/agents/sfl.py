@@ -1,0 +1,451 @@
+"""SFL agent assembly: hyperparameter presets and a trainer wiring the TorchRL pieces.
+
+The presets restate supplement tables 5 and 6 and section C.5 of Hoang et al. (2021);
+where a value is our reading rather than a published number the field's comment says so.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Sequence
+
+import torch
+from tensordict import TensorDictBase
+from torch import nn
+from torchrl.collectors import Collector
+from torchrl.data import LazyTensorStorage, SliceSampler, TensorDictReplayBuffer
+from torchrl.envs import Compose, EnvBase, InitTracker, SerialEnv, TransformedEnv
+from torchrl.objectives import HardUpdate
+
+from torchrl_sfl.landmarks.graph import LandmarkGraph
+from torchrl_sfl.modules.successor import SuccessorFeatureModel, SuccessorFeatureNetwork
+from torchrl_sfl.objectives.contrastive import TimeContrastiveLoss
+from torchrl_sfl.objectives.successor import SuccessorFeatureLoss
+from torchrl_sfl.policies.frontier import FrontierExplorationPolicy
+from torchrl_sfl.transforms.landmark import LandmarkGraphTransform
+
+__all__ = ["SFLConfig", "PRESETS", "SFLTrainer", "build_sfl_modules", "atomic_save"]
+
+
+@dataclass(kw_only=True)
+class SFLConfig:
+    """All SFL hyperparameters. Use :meth:`preset` for the paper's settings.
+
+    Example:
+        >>> cfg = SFLConfig.preset("minigrid-fourroom", total_frames=5_000)
+        >>> cfg.max_landmarks, cfg.delta_add, cfg.total_frames
+        (10, 0.99, 5000)
+    """
+
+    # --- successor features (table 5)
+    sf_hidden: tuple[int, ...] = (512,)
+    sf_batch_norm: bool = False
+    lr: float = 5e-4
+    batch_size: int = 128
+    n_steps: int = 1
+    gamma: float = 0.99
+    replay_size: int = 20_000
+    target_update: int = 250
+    grad_clip: float = 1.0
+    delta_clip: float = 1.0
+    sf_ignore_terminal: bool = True  # ours: goal termination is a task artefact, not dynamics
+    # --- features (supplement C.2)
+    feature_dim: int = 64
+    feature_lr: float = 5e-4
+    tcl_margin: float = 2.0
+    train_features: bool = True
+    feature_train_frames: int | None = None  # freeze the encoder after this many frames
+    # --- landmark graph, planner, navigation (table 6, C.5, D)
+    max_landmarks: int = 10
+    delta_add: float = 0.99
+    delta_local: float | None = None  # MiniGrid's delta_local = 1: always localise (argmax)
+    delta_edge: float | str = 1.0
+    n_front: int = 40
+    n_explore: int = 40
+    eps_train: float = 0.1
+    eps_eval: float = 0.05
+    n_cand: int = 1
+    n_add: int = 3_000
+    n_update: int = 1_000
+    n_form_edges: int = 1_000
+    n_land: int = 8
+    window: int = 1
+    top_k: int | None = None
+    temporal_filter: bool = False
+    symmetric_counts: bool = False
+    max_failures: float = 1.0
+    failure_decay: float = 0.25
+    edges_from_random_steps: bool = True  # the authors' code
+    # --- loop
+    num_envs: int = 8
+    frames_per_batch: int = 128
+    total_frames: int = 60_000
+    frames_per_update: int = 32
+    init_random_frames: int = 1_000
+    slice_len: int = 16
+    eval_interval: int = 0  # frames between evaluations (0: only at the end)
+    eval_episodes: int = 100
+    checkpoint_interval: int = 0
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        checks = {
+            "num_envs": self.num_envs >= 1,
+            "frames_per_batch": self.frames_per_batch >= self.num_envs and self.frames_per_batch % self.num_envs == 0,
+            "total_frames": self.total_frames >= self.frames_per_batch,
+            "batch_size": self.batch_size >= self.slice_len and self.batch_size % self.slice_len == 0,
+            "slice_len": self.slice_len > max(self.n_steps, 10),
+            "max_landmarks": self.max_landmarks >= 1,
+            "lr": self.lr > 0,
+            "window": self.window >= 1,
+        }
+        hints = {
+            "frames_per_batch": f"a positive multiple of num_envs={self.num_envs}",
+            "total_frames": f">= frames_per_batch={self.frames_per_batch}",
+            "batch_size": f"a multiple of slice_len={self.slice_len}",
+            "slice_len": f"> max(n_steps={self.n_steps}, 10) so that time-contrastive negatives exist",
+        }
+        for name, ok in checks.items():
+            if not ok:
+                raise ValueError(
+                    f"SFLConfig.{name}={getattr(self, name)!r} is invalid; expected {hints.get(name, 'a positive value')}"
+                )
+        if self.delta_edge != "median" and (isinstance(self.delta_edge, str) or self.delta_edge < 0):
+            raise ValueError(f"SFLConfig.delta_edge={self.delta_edge!r}: use a number >= 0 or 'median'")
+
+    @classmethod
+    def preset(cls, name: str, **overrides) -> "SFLConfig":
+        """A named preset (see :data:`PRESETS`) with optional field overrides."""
+        if name not in PRESETS:
+            raise ValueError(f"unknown SFL preset {name!r}; choose one of {sorted(PRESETS)}")
+        fields = {f.name for f in dataclasses.fields(cls)}
+        bad = sorted(set(overrides) - fields)
+        if bad:
+            raise ValueError(f"unknown SFLConfig fields {bad}")
+        return cls(**{**PRESETS[name], **overrides})
+
+
+#: Paper settings. MiniGrid: tables 5/6 right column; ViZDoom: left column plus D.1-D.3.
+PRESETS: dict[str, dict] = {
+    "minigrid-fourroom": dict(max_landmarks=10),
+    "minigrid-multiroom": dict(max_landmarks=30),
+    "vizdoom-fixed": dict(
+        sf_hidden=(2048, 1024), sf_batch_norm=True, lr=1e-4, n_steps=5, gamma=0.95,
+        replay_size=100_000, target_update=1000, grad_clip=5.0, delta_add=0.8, delta_local=0.9,
+        delta_edge="median", n_front=1000, n_explore=500, eps_train=0.05, eps_eval=0.05,
+        n_cand=50, n_add=20_000, n_update=10_000, n_form_edges=20_000, n_land=30,
+        max_landmarks=2500, window=8, temporal_filter=True, symmetric_counts=True,
+        sf_ignore_terminal=False, total_frames=2_000_000,
+    ),
+    "vizdoom-random": dict(
+        sf_hidden=(2048, 1024), sf_batch_norm=True, lr=1e-4, n_steps=5, gamma=0.95,
+        replay_size=100_000, target_update=1000, grad_clip=5.0, delta_add=0.8, delta_local=0.9,
+        delta_edge="median", n_front=1000, n_explore=500, eps_train=0.05, eps_eval=0.05,
+        n_cand=50, n_add=20_000, n_update=10_000, n_form_edges=20_000, n_land=30,
+        max_landmarks=5000, window=8, top_k=5, symmetric_counts=True,
+        sf_ignore_terminal=False, total_frames=2_000_000,
+    ),
+}
+
+
+def atomic_save(obj, path: str | os.PathLike) -> None:
+    """``torch.save`` to a temporary file, then ``os.replace``: a killed run never leaves a
+    truncated checkpoint behind."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def build_sfl_modules(
+    config: SFLConfig,
+    *,
+    encoder: nn.Module,
+    obs_shape: Sequence[int],
+    num_actions: int,
+    obs_key: str = "pixels",
+    obs_dtype: torch.dtype = torch.uint8,
+):
+    """Build the SF model, landmark graph, localiser and train/eval policies from a config.
+
+    Returns ``(sf_model, graph, train_policy, eval_policy)``; the two policies share the
+    graph and the model.
+    """
+    sf_net = SuccessorFeatureNetwork(
+        feature_dim=config.feature_dim, num_actions=num_actions, hidden=config.sf_hidden, batch_norm=config.sf_batch_norm
+    )
+    sf_model = SuccessorFeatureModel(encoder, sf_net)
+    graph = LandmarkGraph(
+        capacity=config.max_landmarks,
+        obs_shape=obs_shape,
+        obs_dtype=obs_dtype,
+        sf_dim=config.feature_dim,
+        delta_add=config.delta_add,
+        delta_edge=config.delta_edge,
+        n_cand=config.n_cand,
+        top_k=config.top_k,
+        temporal_filter=config.temporal_filter,
+        symmetric=config.symmetric_counts,
+        max_failures=config.max_failures,
+        failure_decay=config.failure_decay,
+    )
+
+    def policy(mode: str, eps: float) -> FrontierExplorationPolicy:
+        loc = LandmarkGraphTransform(
+            graph, sf_model, in_key=obs_key, window=config.window, delta_local=config.delta_local
+        )
+        return FrontierExplorationPolicy(
+            loc,
+            num_actions=num_actions,
+            mode=mode,
+            n_land=config.n_land,
+            n_front=config.n_front,
+            n_explore=config.n_explore,
+            epsilon=eps,
+        )
+
+    return sf_model, graph, policy("train", config.eps_train), policy("eval", config.eps_eval)
+
+
+class SFLTrainer:
+    """Train SFL: collect with the frontier policy, learn SF and features, grow the graph.
+
+    Every piece is built by the caller and passed in, so any of them can be replaced:
+
+    Args:
+        config: hyperparameters.
+        env_fn: importable factory of one training env (no transforms needed).
+        sf_model, graph, policy: from :func:`build_sfl_modules`.
+        eval_fn: optional ``callable(trainer) -> dict`` run every ``config.eval_interval``
+            frames and at the end; its result is logged.
+        logger: optional ``torchrl.record.loggers.Logger``.
+        checkpoint_path: where to write an atomic checkpoint every
+            ``config.checkpoint_interval`` frames; an existing one is resumed.
+        progress: show a tqdm progress bar.
+    """
+
+    def __init__(
+        self,
+        config: SFLConfig,
+        *,
+        env_fn: Callable[[], EnvBase],
+        sf_model: SuccessorFeatureModel,
+        graph: LandmarkGraph,
+        policy: FrontierExplorationPolicy,
+        obs_key: str = "pixels",
+        eval_fn: Callable[["SFLTrainer"], dict] | None = None,
+        logger=None,
+        checkpoint_path: str | os.PathLike | None = None,
+        progress: bool = True,
+    ) -> None:
+        self.config = c = config
+        self.env_fn = env_fn
+        self.sf_model = sf_model
+        self.graph = graph
+        self.policy = policy
+        self.obs_key = obs_key
+        self.eval_fn = eval_fn
+        self.logger = logger
+        self.checkpoint_path = Path(checkpoint_path) if checkpoint_path else None
+        self.progress = progress
+        self.generator = torch.Generator().manual_seed(c.seed)
+        self.sf_loss = SuccessorFeatureLoss(
+            sf_model, gamma=c.gamma, n_steps=c.n_steps, delta_clip=c.delta_clip, ignore_terminal=c.sf_ignore_terminal
+        )
+        self.sf_loss.set_keys(observation=obs_key, next_observation=("next", obs_key))
+        self.target_updater = HardUpdate(self.sf_loss, value_network_update_interval=c.target_update)
+        self.sf_optim = torch.optim.Adam(sf_model.sf_net.parameters(), lr=c.lr)
+        self.tcl_loss = None
+        if c.train_features:
+            self.tcl_loss = TimeContrastiveLoss(sf_model.encoder, margin=c.tcl_margin, triplets_per_slice=c.slice_len)
+            self.tcl_loss.set_keys(observation=obs_key)
+            self.feature_optim = torch.optim.Adam(sf_model.encoder.parameters(), lr=c.feature_lr)
+        self.replay = TensorDictReplayBuffer(
+            storage=LazyTensorStorage(c.replay_size),
+            sampler=SliceSampler(slice_len=c.slice_len, traj_key=("collector", "traj_ids"), strict_length=True),
+            batch_size=c.batch_size,
+        )
+        self.frames = 0
+        self.updates = 0
+        self._last = {"add": 0, "update": 0, "edges": 0, "eval": 0, "ckpt": 0}
+        self.history: list[dict] = []
+        if self.checkpoint_path is not None and self.checkpoint_path.exists():
+            self.load(self.checkpoint_path)
+
+    # ------------------------------------------------------------ building
+    def make_env(self) -> EnvBase:
+        """The batched training env: ``num_envs`` copies with InitTracker and the policy primer."""
+        c = self.config
+        base = SerialEnv(c.num_envs, self.env_fn) if c.num_envs > 1 else self.env_fn()
+        env = TransformedEnv(base, Compose(InitTracker(), self.policy.make_primer()))
+        env.set_seed(c.seed)
+        return env
+
+    def _state_sf(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.sf_model.state_sf(obs)
+
+    # ------------------------------------------------------------ learning
+    def update_graph(self, batch: TensorDictBase) -> None:
+        """Graph bookkeeping from a collected batch ``[num_envs, T]`` (single writer)."""
+        c, g = self.config, self.graph
+        mask = None
+        if c.edges_from_random_steps:
+            expl = batch.get("exploring")
+            mask = torch.zeros_like(expl)
+            mask[:, 1:] = expl[:, :-1]  # the action that led to step t was random
+        g.record(
+            landmark=batch.get("landmark"),
+            localized=batch.get("localized"),
+            transition_from=batch.get("landmark_from"),
+            transition_mask=mask,
+            failed_edges=batch.get("failed_edge"),
+        )
+        obs = batch.get(self.obs_key).flatten(0, 1)
+        if not bool(g.valid.any()):
+            g.add(obs[:1], self._state_sf(obs[:1]))
+            g.rebuild()
+        cand = (batch.get("landmark_sfs") < c.delta_add).flatten()
+        if cand.any():
+            g.offer_candidates(obs[cand], generator=self.generator)
+        f = self.frames
+        if f - self._last["add"] >= c.n_add:
+            self._last["add"] = f
+            if g.add_candidates(self._state_sf, generator=self.generator):
+                g.rebuild()
+        if f - self._last["update"] >= c.n_update:
+            self._last["update"] = f
+            g.refresh_sf(self._state_sf)
+        if f - self._last["edges"] >= c.n_form_edges:
+            self._last["edges"] = f
+            g.rebuild()
+
+    def learn(self) -> dict:
+        """One gradient step of the SF loss (and the time-contrastive feature loss)."""
+        c = self.config
+        sample = self.replay.sample().reshape(-1, c.slice_len)
+        out = {}
+        if self.tcl_loss is not None and (c.feature_train_frames is None or self.frames < c.feature_train_frames):
+            tl = self.tcl_loss(sample)
+            self.feature_optim.zero_grad()
+            tl["loss_tcl"].backward()
+            self.feature_optim.step()
+            out.update({k: float(v.detach()) for k, v in tl.items()})
+        sl = self.sf_loss(sample)
+        self.sf_optim.zero_grad()
+        sl["loss_sf"].backward()
+        torch.nn.utils.clip_grad_norm_(self.sf_model.sf_net.parameters(), c.grad_clip)
+        self.sf_optim.step()
+        self.target_updater.step()
+        self.updates += 1
+        out.update({k: float(v.detach()) for k, v in sl.items()})
+        return out
+
+    # ---------------------------------------------------------------- loop
+    def train(self) -> list[dict]:
+        """Run until ``config.total_frames``; returns the logged history."""
+        c = self.config
+        torch.manual_seed(c.seed + self.frames)
+        remaining = c.total_frames - self.frames
+        if remaining < c.frames_per_batch:
+            return self.history
+        env = self.make_env()
+        collector = Collector(
+            env,
+            self.policy,
+            frames_per_batch=c.frames_per_batch,
+            total_frames=remaining - remaining % c.frames_per_batch,
+        )
+        bar = None
+        if self.progress:
+            from tqdm.auto import tqdm
+
+            bar = tqdm(total=c.total_frames, initial=self.frames, desc="SFL", unit="f")
+        t0 = time.perf_counter()
+        frames0 = self.frames
+        keep = [self.obs_key, "action", "exploring", ("next", self.obs_key), ("next", "terminated"), ("collector", "traj_ids")]
+        stats: dict = {}
+        try:
+            for batch in collector:
+                self.frames += batch.numel()
+                self.update_graph(batch)
+                self.replay.extend(batch.select(*keep).reshape(-1))
+                if self.frames >= c.init_random_frames and len(self.replay) > c.slice_len * 4:
+                    for _ in range(max(1, batch.numel() // c.frames_per_update)):
+                        stats = self.learn()
+                collector.update_policy_weights_()
+                row = {
+                    "frames": self.frames,
+                    "landmarks": int(self.graph.num_landmarks),
+                    "edges": int(self.graph.adjacency.sum()),
+                    "explore_frac": float(batch.get("exploring").float().mean()),
+                    "fps": (self.frames - frames0) / max(time.perf_counter() - t0, 1e-9),
+                    **stats,
+                }
+                if c.eval_interval and self.eval_fn and self.frames - self._last["eval"] >= c.eval_interval:
+                    self._last["eval"] = self.frames
+                    row.update(self.eval_fn(self))
+                self._log(row)
+                if bar is not None:
+                    bar.update(batch.numel())
+                    bar.set_postfix(L=row["landmarks"], E=row["edges"], fps=int(row["fps"]))
+                if self.checkpoint_path and c.checkpoint_interval and self.frames - self._last["ckpt"] >= c.checkpoint_interval:
+                    self._last["ckpt"] = self.frames
+                    self.save(self.checkpoint_path)
+        finally:
+            collector.shutdown()
+            if bar is not None:
+                bar.close()
+        self.wall_time = time.perf_counter() - t0
+        if self.checkpoint_path:
+            self.save(self.checkpoint_path)
+        return self.history
+
+    def _log(self, row: dict) -> None:
+        self.history.append(row)
+        if self.logger is not None:
+            for k, v in row.items():
+                if k != "frames" and isinstance(v, (int, float)) and math.isfinite(v):
+                    self.logger.log_scalar(k, v, step=row["frames"])
+
+    # ---------------------------------------------------------- checkpoint
+    def state_dict(self) -> dict:
+        sd = {
+            "frames": self.frames,
+            "updates": self.updates,
+            "last": dict(self._last),
+            "sf_model": self.sf_model.state_dict(),
+            "graph": self.graph.state_dict(),
+            "sf_loss": self.sf_loss.state_dict(),
+            "sf_optim": self.sf_optim.state_dict(),
+            "target_counter": self.target_updater.counter,
+            "replay": self.replay.state_dict(),
+            "generator": self.generator.get_state(),
+            "config": dataclasses.asdict(self.config),
+        }
+        if self.tcl_loss is not None:
+            sd["feature_optim"] = self.feature_optim.state_dict()
+        return sd
+
+    def save(self, path: str | os.PathLike) -> None:
+        atomic_save(self.state_dict(), path)
+
+    def load(self, path: str | os.PathLike) -> None:
+        sd = torch.load(path, weights_only=False)
+        self.frames = sd["frames"]
+        self.updates = sd["updates"]
+        self._last.update(sd["last"])
+        self.sf_model.load_state_dict(sd["sf_model"])
+        self.graph.load_state_dict(sd["graph"])
+        self.sf_loss.load_state_dict(sd["sf_loss"])
+        self.sf_optim.load_state_dict(sd["sf_optim"])
+        self.target_updater.counter = sd["target_counter"]
+        self.replay.load_state_dict(sd["replay"])
+        self.generator.set_state(sd["generator"])
+        if self.tcl_loss is not None and "feature_optim" in sd:
+            self.feature_optim.load_state_dict(sd["feature_optim"])
