@@ -16,6 +16,7 @@ The goal is the cell whose geodesic distance from the start is closest to ``--go
 Usage::
 
     python benchmarks/make_maze_pictures.py --rows 9 --cols 9 --seed 0 --loops 0.1 --sptm
+    python benchmarks/make_maze_pictures.py --bench   # timings only (markdown table)
 """
 
 from __future__ import annotations
@@ -79,6 +80,92 @@ def open_direction(maze, r: int, c: int) -> float:
     return 0.0
 
 
+def bench(seed: int, sizes=((9, 9), (15, 15), (25, 25)), repeats: int = 3) -> None:
+    """Median wall time of each step for mazes of several sizes (loops=0.1, 4 texture variants)."""
+    import vizdoom as vzd
+
+    from torchrl_sfl.envs.geometry import MapGeometry, freedoom2_textures
+    from torchrl_sfl.envs.mazes import generate_maze
+
+    freedoom2_textures()  # parse the IWAD's texture list once, outside the timings
+    print("| maze | linedefs | WAD KiB | generate | write_wad | vizdoom init | occupancy (8 u) | "
+          "distance_field (1st: + adjacency) | geodesic_distance (cached field) | from_wad + occupancy |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    old = os.getcwd()
+    for rows, cols in sizes:
+        t = {k: [] for k in ("gen", "wad", "init", "occ", "field", "geo", "read")}
+        for rep in range(repeats):
+            with tempfile.TemporaryDirectory() as tmp:
+                os.chdir(tmp)
+                try:
+                    t0 = time.perf_counter()
+                    maze = generate_maze(rows, cols, seed=seed + rep, loops=0.1, texture_variants=4)
+                    t["gen"].append(time.perf_counter() - t0)
+                    t0 = time.perf_counter()
+                    wad = maze.write_wad(Path(tmp) / "m.wad")
+                    t["wad"].append(time.perf_counter() - t0)
+                    game = vzd.DoomGame()
+                    game.set_doom_scenario_path(str(wad))
+                    game.set_doom_map("map01")
+                    game.set_window_visible(False)
+                    game.set_screen_resolution(vzd.ScreenResolution.RES_160X120)
+                    t0 = time.perf_counter()
+                    game.init()
+                    t["init"].append(time.perf_counter() - t0)
+                    game.close()
+                    t0 = time.perf_counter()
+                    geo = maze.geometry
+                    geo.occupancy()
+                    t["occ"].append(time.perf_counter() - t0)
+                    t0 = time.perf_counter()
+                    geo.distance_field(maze.cell_center(0, 0))
+                    t["field"].append(time.perf_counter() - t0)
+                    t0 = time.perf_counter()
+                    geo.geodesic_distance(maze.cell_center(0, 0), maze.cell_center(rows - 1, cols - 1))
+                    t["geo"].append(time.perf_counter() - t0)
+                    t0 = time.perf_counter()
+                    MapGeometry.from_wad(wad, "MAP03").occupancy()
+                    t["read"].append(time.perf_counter() - t0)
+                    n_lines, size = len(maze.linedefs(0)[0]), wad.stat().st_size / 1024
+                finally:
+                    os.chdir(old)
+        ms = {k: 1e3 * float(np.median(v)) for k, v in t.items()}
+        print(f"| {rows}x{cols} | {n_lines} | {size:.0f} | {ms['gen']:.0f} ms | {ms['wad']:.0f} ms | "
+              f"{ms['init']:.0f} ms | {ms['occ']:.0f} ms | {ms['field']:.0f} ms | {ms['geo']:.0f} ms | "
+              f"{ms['read']:.0f} ms |")
+
+    sptm = ROOT.parent / "shared" / "maps" / "sptm"
+    if not sptm.is_dir():
+        print(f"(no SPTM maps at {sptm}: skipping the reference-map rows)")
+        return
+    print()
+    print("| map | occupancy + adjacency | distance_field | geodesic grid-only (A*) | exact refinement | "
+          "grid-only / exact - 1: mean, max | pairs |")
+    print("|---|---|---|---|---|---|---|")
+    for f, m in (("D3_battle_navigation_split.wad", "MAP01"), ("deepmind_small.wad_manymaps_test.wad", "MAP05"),
+                 ("open_space_five.wad_manymaps_test.wad", "MAP05"), ("office1.wad_manymaps_test.wad", "MAP05"),
+                 ("office2.wad_manymaps_test.wad", "MAP05")):
+        g = MapGeometry.from_wad(sptm / f, m)
+        t0 = time.perf_counter()
+        g._adjacency(g.occupancy())
+        t_occ = time.perf_counter() - t0
+        pts = g.sample_free(np.random.default_rng(seed), 40)
+        t0 = time.perf_counter()
+        grid_d = np.array([g.geodesic_distance(pts[i], pts[i + 20], exact=False) for i in range(20)])
+        t_grid = (time.perf_counter() - t0) / 20
+        t0 = time.perf_counter()
+        exact_d = np.array([g.geodesic_distance(pts[i], pts[i + 20]) for i in range(20)])
+        t_exact = (time.perf_counter() - t0) / 20 - t_grid  # the A* part is repeated inside
+        t0 = time.perf_counter()
+        for i in range(5):
+            g.distance_field(pts[i])
+        t_field = (time.perf_counter() - t0) / 5
+        ok = np.isfinite(exact_d) & (exact_d > 0)
+        rel = grid_d[ok] / exact_d[ok] - 1
+        print(f"| {f.split('.')[0]} {m} | {t_occ * 1e3:.0f} ms | {t_field * 1e3:.0f} ms | {t_grid * 1e3:.0f} ms | "
+              f"{max(t_exact, 0) * 1e3:.0f} ms | {100 * rel.mean():.2f}%, {100 * rel.max():.2f}% | {ok.sum()} |")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--rows", type=int, default=9)
@@ -89,7 +176,12 @@ def main() -> None:
     ap.add_argument("--goal-distance", type=float, default=500.0)
     ap.add_argument("--out", type=Path, default=ROOT / "docs" / "images")
     ap.add_argument("--sptm", action="store_true", help="also draw the SPTM reference maps")
+    ap.add_argument("--bench", action="store_true",
+                    help="only time generation, WAD writing, engine load and geometry queries")
     args = ap.parse_args()
+    if args.bench:
+        bench(args.seed)
+        return
 
     import matplotlib
 
@@ -113,7 +205,7 @@ def main() -> None:
     centres = np.array([maze.cell_center(r, c) for r in range(maze.rows) for c in range(maze.cols)])
     d = geo.lookup(field, centres)
     k = int(np.argmin(np.abs(d - args.goal_distance)))
-    goal = tuple(centres[k])
+    goal = tuple(float(v) for v in centres[k])
     goal_cell = maze.cell_of(*goal)
     t0 = time.perf_counter()
     path = geo.geodesic_path(start, goal)
