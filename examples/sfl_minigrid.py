@@ -15,6 +15,7 @@ Outputs land in ``--out`` (default ``runs/sfl_minigrid``): ``log/`` (CSV scalars
 from __future__ import annotations
 
 import argparse
+import ast
 import functools
 import json
 import time
@@ -42,7 +43,23 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--out", default="runs/sfl_minigrid")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--fresh", action="store_true", help="ignore an existing checkpoint")
+    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                   help="override an SFLConfig field, e.g. --set frames_per_update=8 (repeatable)")
     return p.parse_args(argv)
+
+
+def parse_overrides(items: list[str]) -> dict:
+    """``["a=1", "b=0.5", "c=median", "d=None"]`` -> typed values for SFLConfig."""
+    out = {}
+    for item in items:
+        if "=" not in item:
+            raise ValueError(f"--set {item!r}: expected FIELD=VALUE")
+        k, v = item.split("=", 1)
+        try:
+            out[k] = ast.literal_eval(v)
+        except (ValueError, SyntaxError):
+            out[k] = v  # plain strings such as 'median'
+    return out
 
 
 def main(argv=None) -> dict:
@@ -67,6 +84,7 @@ def main(argv=None) -> dict:
                      eval_interval=args.eval_interval, eval_episodes=args.eval_episodes)
     if args.frames is not None:
         overrides["total_frames"] = args.frames
+    overrides.update(parse_overrides(args.set))
     config = SFLConfig.preset(preset, **overrides)
 
     # --- networks, landmark graph, frontier-exploration policy (train) and its eval twin

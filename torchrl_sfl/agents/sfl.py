@@ -306,17 +306,18 @@ class SFLTrainer:
             transition_mask=mask,
             failed_edges=batch.get("failed_edge"),
         )
-        obs = batch.get(self.obs_key).flatten(0, 1)
+        # time-major, so that the ring buffer's newest candidates are the latest steps
+        obs = batch.get(self.obs_key).transpose(0, 1).flatten(0, 1)
         if not bool(g.valid.any()):
             g.add(obs[:1], self._state_sf(obs[:1]))
             g.rebuild()
-        cand = (batch.get("landmark_sfs") < c.delta_add).flatten()
+        cand = (batch.get("landmark_sfs") < c.delta_add).transpose(0, 1).flatten()
         if cand.any():
-            g.offer_candidates(obs[cand], generator=self.generator)
+            g.offer_candidates(obs[cand])
         f = self.frames
         if f - self._last["add"] >= c.n_add:
             self._last["add"] = f
-            if g.add_candidates(self._state_sf, generator=self.generator):
+            if g.add_candidates(self._state_sf):
                 g.rebuild()
         if f - self._last["update"] >= c.n_update:
             self._last["update"] = f

@@ -118,7 +118,7 @@ class LandmarkGraph(nn.Module):
         delta_add: a state is a candidate when its best SFS to the landmarks is below this.
         delta_edge: transition-count threshold, or ``"median"``.
         n_cand: at most this many candidates are added per ``add_candidates`` call.
-        candidate_capacity: size of the candidate reservoir kept between additions.
+        candidate_capacity: size of the candidate ring buffer kept between additions.
         top_k: keep each vertex's top-k edges (``None`` disables).
         temporal_filter: keep edges between landmarks added at similar times, with window
             ``max(int(temporal_fraction * |L|), temporal_min)`` (``None`` disables).
@@ -193,7 +193,7 @@ class LandmarkGraph(nn.Module):
         self.register_buffer("next_hop", torch.full((C, C), -1, dtype=torch.long))
         self.register_buffer("hops", torch.full((C, C), -1, dtype=torch.long))
         self.register_buffer("next_order", torch.zeros((), dtype=torch.long))
-        # Candidate reservoir (learner side, checkpointed with the graph).
+        # Candidate ring buffer (learner side, checkpointed with the graph).
         K = candidate_capacity
         self.register_buffer("cand_obs", torch.zeros(K, *self.obs_shape, dtype=obs_dtype))
         self.register_buffer("cand_seen", torch.zeros((), dtype=torch.long))
@@ -263,36 +263,35 @@ class LandmarkGraph(nn.Module):
             slots.append(i)
         return torch.tensor(slots, dtype=torch.long)
 
-    def offer_candidates(self, obs: torch.Tensor, *, generator: torch.Generator | None = None) -> None:
-        """Reservoir-sample candidate observations (states with best SFS < ``delta_add``)."""
+    def offer_candidates(self, obs: torch.Tensor) -> None:
+        """Append candidate observations (states whose best SFS is below ``delta_add``) to a
+        ring buffer; when it is full the oldest candidates are overwritten."""
         K = self.cand_obs.shape[0]
-        for o in obs:
-            n = int(self.cand_seen)
-            if n < K:
-                self.cand_obs[n] = o
-            else:
-                j = int(torch.randint(0, n + 1, (1,), generator=generator))
-                if j < K:
-                    self.cand_obs[j] = o
-            self.cand_seen += 1
+        obs = obs[-K:]
+        n = obs.shape[0]
+        if n == 0:
+            return
+        start = int(self.cand_seen) % K
+        idx = (torch.arange(n) + start) % K
+        self.cand_obs[idx] = obs.to(self.cand_obs.dtype)
+        self.cand_seen += n
 
-    def add_candidates(
-        self,
-        sf_fn: Callable[[torch.Tensor], torch.Tensor],
-        *,
-        generator: torch.Generator | None = None,
-    ) -> int:
-        """Re-check up to ``n_cand`` buffered candidates against the current landmarks
-        (including ones added in this call) and add those still below ``delta_add``.
+    def add_candidates(self, sf_fn: Callable[[torch.Tensor], torch.Tensor]) -> int:
+        """Re-check buffered candidates, newest first, against the current landmarks
+        (including ones added in this call) and add up to ``n_cand`` that are still below
+        ``delta_add``. Newest first: the latest candidates come from the latest exploration
+        at the frontier.
 
         ``sf_fn`` maps observations to normalised state SFs with the current network.
         Returns the number of landmarks added; the candidate buffer is emptied.
         """
-        n = min(int(self.cand_seen), self.cand_obs.shape[0])
+        K = self.cand_obs.shape[0]
+        seen = int(self.cand_seen)
+        n = min(seen, K)
         if n == 0:
             return 0
-        perm = torch.randperm(n, generator=generator)
-        cands = self.cand_obs[perm]
+        newest_first = (seen - 1 - torch.arange(n)) % K
+        cands = self.cand_obs[newest_first]
         with torch.no_grad():
             cand_sf = sf_fn(cands)
         added = 0
