@@ -55,8 +55,9 @@ def mean_se(values: Sequence[float]) -> tuple[float, float]:
     """Mean and standard error (sample std with ddof=1 over sqrt(n)); SE is NaN for n == 1.
 
     Example:
-        >>> mean_se([0.2, 0.4, 0.6])
-        (0.4, 0.11547005383792516)
+        >>> m, se = mean_se([0.25, 0.5, 0.75])
+        >>> round(m, 6), round(se, 6)
+        (0.5, 0.144338)
     """
     n = len(values)
     if n == 0:
