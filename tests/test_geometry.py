@@ -63,6 +63,17 @@ def test_inside_test_uses_one_sided_orientation():
     assert grid.largest_component().sum() == grid.free.sum() == 64 * 64 - 16 * 16
 
 
+def test_unoriented_walls_outside_is_border_connected():
+    # walls without orientation: only space connected to the grid border is outside
+    geo = MapGeometry(_box(256, 256), bbox=(-64, -64, 320, 320))
+    grid = geo.occupancy(resolution=8.0, player_radius=16.0)
+    cell = lambda x, y: tuple(grid.world_to_cell((x, y)))  # noqa: E731
+    assert grid.inside[cell(128, 128)] and grid.free[cell(128, 128)]
+    assert not grid.inside[cell(-40, 128)] and not grid.free[cell(300, 300)]
+    assert grid.free.sum() == 28 * 28  # centres 20..236 inside the room
+    assert not geo.is_free(-40, 128) and geo.is_free(128, 128)
+
+
 def test_distance_field_straight_corridor_exact():
     geo = MapGeometry(_box(640, 64), one_sided=np.ones(4, bool))
     f = geo.distance_field((20, 36))

@@ -576,8 +576,13 @@ class MapGeometry:
 
     def is_free(self, x: float, y: float, player_radius: float = 16.0) -> bool:
         """Whether a player (square of half-side ``player_radius``) fits at ``(x, y)`` (exact)."""
-        return bool(self._inside(np.float64(x), np.float64(y))) and not bool(
-            self._touches_wall(np.float64(x), np.float64(y), float(player_radius)))
+        if self.one_sided.any():
+            inside = bool(self._inside(np.float64(x), np.float64(y)))
+        else:  # unoriented walls: outside = connected to the border, read from an 8-unit grid
+            grid = self.occupancy(8.0, 0.0)
+            c = grid.world_to_cell(np.array([x, y], float))
+            inside = bool(grid.in_bounds(c)) and bool(grid.inside[c[0], c[1]])
+        return inside and not bool(self._touches_wall(np.float64(x), np.float64(y), float(player_radius)))
 
     # -- occupancy ---------------------------------------------------------------------------
     def occupancy(self, resolution: float = 8.0, player_radius: float = 16.0) -> OccupancyGrid:
@@ -595,16 +600,27 @@ class MapGeometry:
         xs = xmin + (np.arange(nx) + 0.5) * resolution
         ys = ymin + (np.arange(ny) + 0.5) * resolution
         X, Y = np.meshgrid(xs, ys)
-        inside = self._inside(X, Y)
-        if not self.one_sided.any():
-            inside = self._border_outside(inside, X, Y, player_radius)
-        blocked = np.zeros((ny, nx), bool)
+        inside = self._border_outside(xs, ys) if not self.one_sided.any() else self._inside(X, Y)
         r = float(player_radius)
+        blocked = self._wall_mask(xs, ys, r)
+        for ox, oy, orad in self.obstacles:
+            blocked |= (np.abs(X - ox) < r + orad) & (np.abs(Y - oy) < r + orad)
+        grid = OccupancyGrid(free=inside & ~blocked, inside=inside, origin=(xmin, ymin),
+                             resolution=float(resolution), player_radius=r)
+        self._grids[key] = grid
+        return grid
+
+    def _wall_mask(self, xs: np.ndarray, ys: np.ndarray, r: float) -> np.ndarray:
+        """``[len(ys), len(xs)]`` cells whose centre's open box of half-side ``r`` meets a wall."""
+        x0, y0 = xs[0], ys[0]
+        h = xs[1] - xs[0] if len(xs) > 1 else 1.0
+        ny, nx = len(ys), len(xs)
+        blocked = np.zeros((ny, nx), bool)
         for (x1, y1), (x2, y2) in self.walls:
-            ix0 = max(int(math.floor((min(x1, x2) - r - xmin) / resolution - 0.5)), 0)
-            ix1 = min(int(math.ceil((max(x1, x2) + r - xmin) / resolution - 0.5)) + 1, nx)
-            iy0 = max(int(math.floor((min(y1, y2) - r - ymin) / resolution - 0.5)), 0)
-            iy1 = min(int(math.ceil((max(y1, y2) + r - ymin) / resolution - 0.5)) + 1, ny)
+            ix0 = max(int(math.floor((min(x1, x2) - r - x0) / h)) - 1, 0)
+            ix1 = min(int(math.ceil((max(x1, x2) + r - x0) / h)) + 2, nx)
+            iy0 = max(int(math.floor((min(y1, y2) - r - y0) / h)) - 1, 0)
+            iy1 = min(int(math.ceil((max(y1, y2) + r - y0) / h)) + 2, ny)
             if ix0 >= ix1 or iy0 >= iy1:
                 continue
             cx = xs[ix0:ix1][None, :]
@@ -614,17 +630,16 @@ class MapGeometry:
                    & (min(y1, y2) < cy + r) & (max(y1, y2) > cy - r)
                    & (np.abs(nxv * (cx - x1) + nyv * (cy - y1)) < r * (abs(nxv) + abs(nyv))))
             blocked[iy0:iy1, ix0:ix1] |= hit
-        for ox, oy, orad in self.obstacles:
-            blocked |= (np.abs(X - ox) < r + orad) & (np.abs(Y - oy) < r + orad)
-        grid = OccupancyGrid(free=inside & ~blocked, inside=inside, origin=(xmin, ymin),
-                             resolution=float(resolution), player_radius=r)
-        self._grids[key] = grid
-        return grid
+        return blocked
 
-    def _border_outside(self, inside: np.ndarray, X: np.ndarray, Y: np.ndarray, r: float) -> np.ndarray:
-        # Without orientation, treat everything as inside except space connected to the border.
-        touch = self._touches_wall(X, Y, 1e-6)
-        open_ = ~touch
+    def _border_outside(self, xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
+        """Inside mask for walls without orientation: all but the space connected to the border.
+
+        Walls are drawn as the cells they cross (a 4-connected barrier), so the flood fill
+        from the border cannot leak through a closed outline.
+        """
+        h = xs[1] - xs[0] if len(xs) > 1 else 1.0
+        open_ = ~self._wall_mask(xs, ys, 0.5 * h * (1 + 1e-9))
         lab = _label_components(open_)
         border = set(np.unique(np.concatenate([lab[0], lab[-1], lab[:, 0], lab[:, -1]])).tolist()) - {-1}
         outside = np.isin(lab, list(border)) if border else np.zeros_like(open_)
@@ -937,15 +952,15 @@ class MapGeometry:
         if len(comp) == 0:
             raise ValueError("the map has no free space at this resolution/player_radius")
         out = np.zeros((n, 2))
-        k = 0
-        tries = 0
-        while k < n:
-            tries += 1
+        for k in range(n):
             c = comp[rng.integers(len(comp))]
-            xy = grid.cell_to_world(c) + (rng.random(2) - 0.5) * grid.resolution
-            if self.is_free(xy[0], xy[1], player_radius) or tries > 100 * (n + 10):
-                out[k] = xy if self.is_free(xy[0], xy[1], player_radius) else grid.cell_to_world(c)
-                k += 1
+            centre = grid.cell_to_world(c)
+            out[k] = centre  # free by construction; used if 20 jittered draws all fail
+            for _ in range(20):
+                xy = centre + (rng.random(2) - 0.5) * grid.resolution
+                if self.is_free(xy[0], xy[1], player_radius):
+                    out[k] = xy
+                    break
         return out
 
     def rasterize(self, resolution: float = 4.0, *, player_radius: float = 0.0) -> tuple[np.ndarray, tuple]:

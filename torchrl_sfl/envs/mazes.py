@@ -91,7 +91,6 @@ class Maze:
     ceiling_texture: str = "CEIL1_1"
     light_level: int = 192
     _geometry: MapGeometry | None = field(default=None, repr=False)
-    _lines: tuple | None = field(default=None, repr=False)
 
     # -- layout ------------------------------------------------------------------------------
     @property
