@@ -301,8 +301,23 @@ def _perfect_maze(rows: int, cols: int, rng: np.random.Generator) -> np.ndarray:
     return open_
 
 
+def _known_textures() -> frozenset[str]:
+    """freedoom2 wall textures; without vizdoom installed, only :data:`DEFAULT_TEXTURES`."""
+    try:
+        return freedoom2_textures()
+    except ImportError:
+        return frozenset(DEFAULT_TEXTURES)
+
+
+def _known_flats() -> frozenset[str]:
+    try:
+        return freedoom2_flats()
+    except ImportError:
+        return frozenset({"FLOOR0_1", "CEIL1_1", "FLAT5_1", "CEIL3_5", "FLOOR4_8", "FLAT1"})
+
+
 def _check_textures(textures: Sequence[str] | None) -> tuple[str, ...]:
-    known = freedoom2_textures()
+    known = _known_textures()
     if textures is None:
         return tuple(t for t in DEFAULT_TEXTURES if t in known)
     textures = tuple(str(t).upper() for t in textures)
@@ -310,7 +325,7 @@ def _check_textures(textures: Sequence[str] | None) -> tuple[str, ...]:
         raise ValueError("textures is empty: give at least one freedoom2 wall texture name")
     bad = [t for t in textures if t not in known]
     if bad:
-        raise ValueError(f"unknown wall texture(s) {bad}: not in the freedoom2 IWAD; "
+        raise ValueError(f"unknown wall texture(s) {bad}: not a freedoom2 wall texture; "
                          f"use e.g. {list(DEFAULT_TEXTURES[:6])} (see geometry.freedoom2_textures())")
     return textures
 
@@ -347,6 +362,8 @@ def generate_maze(
         wall_height: floor-to-ceiling height.
         wall_thickness: thickness of the solid walls and pillars.
         textures: wall texture pool (freedoom2 names); default :data:`DEFAULT_TEXTURES`.
+            Names are checked against the freedoom2 IWAD shipped with vizdoom (without vizdoom
+            installed, against :data:`DEFAULT_TEXTURES` only).
         n_objects: number of landmark things; default ``max(1, rows * cols // 6)``, at most
             one per cell.
         floor_texture, ceiling_texture: freedoom2 flats.
@@ -376,7 +393,7 @@ def generate_maze(
     if wall_height < 64:
         raise ValueError(f"wall_height={wall_height} must be >= 64 (the player is 56 tall)")
     pool = _check_textures(textures)
-    flats = freedoom2_flats()
+    flats = _known_flats()
     for nm, fl in (("floor_texture", floor_texture), ("ceiling_texture", ceiling_texture)):
         if fl.upper() not in flats:
             raise ValueError(f"{nm}={fl!r} is not a freedoom2 flat (e.g. 'FLOOR0_1', 'CEIL1_1')")
