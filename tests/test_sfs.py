@@ -1,0 +1,155 @@
+"""SFS against closed-form successor representations, and the SFS window median.
+
+For a tabular MDP with one-hot features the successor features of a policy are the rows of
+``M = (I - gamma P_pi)^-1`` (the successor representation). The state-action SFs are
+``psi(s, a) = e_s + gamma P_a[s] M``, so ``mean_a psi(s, a)`` must equal ``M[s]`` for the
+uniform random policy and SFS must equal the cosine of the closed-form rows.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from torchrl_sfl.landmarks.sfs import masked_sfs, normalize, sfs, state_sf, window_median
+
+
+def _chain_mdp(n: int) -> np.ndarray:
+    """``P[a, s, s']`` of an n-state chain, actions left/stay/right, walls at both ends."""
+    P = np.zeros((3, n, n))
+    for s in range(n):
+        for a, step in enumerate((-1, 0, 1)):
+            P[a, s, min(max(s + step, 0), n - 1)] = 1.0
+    return P
+
+
+def _grid_mdp(w: int, h: int) -> np.ndarray:
+    """``P[a, s, s']`` of a w x h grid, actions up/down/left/right, walls block."""
+    n = w * h
+    P = np.zeros((4, n, n))
+    for y in range(h):
+        for x in range(w):
+            s = y * w + x
+            for a, (dx, dy) in enumerate(((0, -1), (0, 1), (-1, 0), (1, 0))):
+                nx_, ny_ = min(max(x + dx, 0), w - 1), min(max(y + dy, 0), h - 1)
+                P[a, s, ny_ * w + nx_] = 1.0
+    return P
+
+
+def _closed_form(P: np.ndarray, gamma: float) -> tuple[np.ndarray, np.ndarray]:
+    """(M, psi_sa) for the uniform random policy with one-hot features."""
+    A, n, _ = P.shape
+    P_pi = P.mean(axis=0)
+    M = np.linalg.inv(np.eye(n) - gamma * P_pi)
+    psi_sa = np.eye(n)[:, None, :] + gamma * np.einsum("asj,jk->sak", P, M)  # (n, A, n)
+    return M, psi_sa
+
+
+def _cosine(M: np.ndarray) -> np.ndarray:
+    Mn = M / np.linalg.norm(M, axis=1, keepdims=True)
+    return Mn @ Mn.T
+
+
+@pytest.mark.parametrize(
+    "P, gamma",
+    [(_chain_mdp(7), 0.9), (_chain_mdp(5), 0.5), (_grid_mdp(4, 3), 0.95)],
+    ids=["chain7-0.9", "chain5-0.5", "grid4x3-0.95"],
+)
+def test_state_sf_and_sfs_match_closed_form(P, gamma):
+    M, psi_sa = _closed_form(P, gamma)
+    psi = torch.from_numpy(psi_sa)
+    # sanity of the closed form itself: psi(s, a) satisfies the Bellman equation of pi_bar
+    n = M.shape[0]
+    bellman = np.eye(n)[:, None, :] + gamma * np.einsum("asj,jk->sak", P, psi_sa.mean(axis=1))
+    np.testing.assert_allclose(psi_sa, bellman, atol=1e-10)
+
+    # state SF = row of M for the uniform policy (mean over actions, unnormalised)
+    np.testing.assert_allclose(state_sf(psi, normalized=False).numpy(), M, atol=1e-10)
+    # normalised state SF has unit norm and the direction of M's row
+    ssf = state_sf(psi)
+    np.testing.assert_allclose(ssf.norm(dim=-1).numpy(), np.ones(n), atol=1e-10)
+    np.testing.assert_allclose(ssf.numpy(), M / np.linalg.norm(M, axis=1, keepdims=True), atol=1e-10)
+    # SFS = cosine similarity of the closed-form rows
+    S = sfs(ssf, ssf).numpy()
+    np.testing.assert_allclose(S, _cosine(M), atol=1e-10)
+    np.testing.assert_allclose(np.diag(S), np.ones(n), atol=1e-10)
+    np.testing.assert_allclose(S, S.T, atol=1e-12)
+    # normalise after averaging (the authors' code), not before: the two differ here
+    avg_of_normalised = normalize(normalize(psi).mean(dim=-2))
+    assert not torch.allclose(avg_of_normalised, ssf, atol=1e-6)
+
+
+def test_sfs_decreases_with_distance_on_a_chain():
+    # A behavioural property the landmark graph relies on: on a chain, SFS to a state falls
+    # monotonically with the number of steps away from it.
+    M, psi_sa = _closed_form(_chain_mdp(9), 0.9)
+    ssf = state_sf(torch.from_numpy(psi_sa))
+    row = sfs(ssf[4:5], ssf)[0]
+    left, right = row[:5].flip(0), row[4:]
+    assert torch.all(left[:-1] > left[1:]) and torch.all(right[:-1] > right[1:])
+
+
+def test_sfs_batched_shapes_and_masking():
+    g = torch.Generator().manual_seed(0)
+    q = normalize(torch.randn(6, 8, generator=g))
+    lm = normalize(torch.randn(4, 8, generator=g))
+    out = sfs(q, lm)
+    assert out.shape == (6, 4)
+    np.testing.assert_allclose(
+        out.numpy(), torch.nn.functional.cosine_similarity(q[:, None], lm[None], dim=-1).numpy(), atol=1e-6
+    )
+    valid = torch.tensor([True, False, True, False])
+    m = masked_sfs(q, lm, valid)
+    assert torch.isneginf(m[:, ~valid]).all()
+    assert torch.equal(m[:, valid], out[:, valid])
+    with pytest.raises(ValueError, match="width"):
+        sfs(q, torch.zeros(4, 7))
+    with pytest.raises(ValueError, match=r"\(\*batch, A, d\)"):
+        state_sf(torch.zeros(3))
+
+
+def test_normalize_handles_zero_vector():
+    out = normalize(torch.tensor([[0.0, 0.0], [3.0, 4.0]]))
+    assert torch.equal(out[0], torch.zeros(2))
+    assert torch.allclose(out[1], torch.tensor([0.6, 0.8]))
+
+
+def _reference_median(history: torch.Tensor, count: torch.Tensor | None) -> torch.Tensor:
+    B, W, L = history.shape
+    out = torch.empty(B, L)
+    for b in range(B):
+        c = W if count is None else min(max(int(count[b]), 1), W)
+        for l in range(L):
+            vals = sorted(history[b, W - c :, l].tolist())
+            out[b, l] = vals[(c - 1) // 2]  # lower median
+    return out
+
+
+def test_window_median_full_windows_exact():
+    g = torch.Generator().manual_seed(1)
+    for W in (1, 2, 3, 8):
+        h = torch.rand(5, W, 4, generator=g)
+        assert torch.equal(window_median(h), _reference_median(h, None))
+    # hand case: W=4, lower median of (0.4, 0.1, 0.3, 0.2) is 0.2
+    h = torch.tensor([[[0.4], [0.1], [0.3], [0.2]]])
+    assert window_median(h).item() == pytest.approx(0.2)
+
+
+def test_window_median_partial_windows_exact():
+    g = torch.Generator().manual_seed(2)
+    W, L, B = 8, 5, 10
+    h = torch.rand(B, W, L, generator=g)
+    count = torch.tensor([1, 2, 3, 4, 5, 6, 7, 8, 0, 12])  # 0 -> 1, 12 -> W (clamped)
+    assert torch.equal(window_median(h, count), _reference_median(h, count))
+    # only the last `count` entries count: stale values in front must not leak in
+    h = torch.tensor([[[9.0], [9.0], [0.1], [0.5], [0.3]]])
+    assert window_median(h, torch.tensor([3])).item() == pytest.approx(0.3)
+    assert window_median(h, torch.tensor([2])).item() == pytest.approx(0.3)  # lower of (0.5, 0.3)
+    assert window_median(h, torch.tensor([1])).item() == pytest.approx(0.3)
+    # -inf entries (unused landmark slots) stay -inf for every count
+    h = torch.tensor([[[0.2, -float("inf")], [0.4, -float("inf")], [0.6, -float("inf")]]])
+    out = window_median(h, torch.tensor([2]))
+    assert out[0, 0].item() == pytest.approx(0.4) and torch.isneginf(out[0, 1])
+    with pytest.raises(ValueError, match=r"\(B, W, L\)"):
+        window_median(torch.zeros(3, 4))
