@@ -311,3 +311,52 @@ def test_rasterize_and_map_plots():
     with pytest.raises(ValueError, match="weights has 1 entries for 2 edges"):
         plot_landmark_graph(ax, pos, edges=[(0, 1), (1, 2)], weights=np.array([1.0]))
     plt.close("all")
+
+
+@needs_sptm
+def test_engine_collision_agrees_with_free_space(tmp_path, monkeypatch):
+    """Walk into walls of Test-1 (deepmind_small MAP05) in ViZDoom and compare with is_free.
+
+    From 10 sampled free positions, run 40 steps east/north/west/south. Wherever the engine
+    ends, our geometry must call the position free; where the player has stopped (no motion in
+    two more steps) away from the map's solid goal objects, one more unit forward must be
+    blocked: the engine stops the 16-unit box within 1 unit of where our walls say.
+    """
+    vzd = pytest.importorskip("vizdoom")
+    monkeypatch.chdir(tmp_path)
+    path = SPTM / "deepmind_small.wad_manymaps_test.wad"
+    geo = MapGeometry.from_wad(path, "MAP05")
+    objects = geo.things[geo.things[:, 3] != 1][:, :2]
+    game = vzd.DoomGame()
+    game.set_doom_scenario_path(str(path))
+    game.set_doom_map("map05")
+    game.set_window_visible(False)
+    game.set_screen_resolution(vzd.ScreenResolution.RES_160X120)
+    game.add_game_args("+sv_cheats 1 +cl_run 1")
+    game.set_episode_start_time(10)
+    game.set_available_buttons([vzd.Button.MOVE_FORWARD, vzd.Button.TURN_LEFT_RIGHT_DELTA])
+    game.set_available_game_variables([vzd.GameVariable.POSITION_X, vzd.GameVariable.POSITION_Y,
+                                       vzd.GameVariable.ANGLE])
+    game.init()
+    try:
+        game.new_episode()
+        n_stopped = 0
+        for x, y in geo.sample_free(np.random.default_rng(0), 10).astype(int):
+            for ang in (0, 90, 180, 270):
+                game.send_game_command(f"warp {x} {y}")
+                game.make_action([0, 0], 1)
+                cur = game.get_state().game_variables[2]
+                game.make_action([0, (cur - ang + 180) % 360 - 180], 1)
+                for _ in range(40):
+                    game.make_action([1, 0], 1)
+                a = game.get_state().game_variables[:2].copy()
+                game.make_action([1, 0], 2)
+                b = game.get_state().game_variables[:2]
+                assert geo.is_free(*b), f"engine at {tuple(b)} where geometry says blocked"
+                d = np.array([math.cos(math.radians(ang)), math.sin(math.radians(ang))])
+                if np.linalg.norm(b - a) < 1e-3 and np.min(np.linalg.norm(objects - b, axis=1)) > 48:
+                    assert not geo.is_free(*(b + d)), f"stopped at {tuple(b)} heading {ang} with free space ahead"
+                    n_stopped += 1
+        assert n_stopped >= 20
+    finally:
+        game.close()
