@@ -190,11 +190,18 @@ class EvalTable:
         return self.to_markdown()
 
 
-def aggregate(results: Sequence[EvalResult]) -> EvalTable:
+def aggregate(results: Sequence[EvalResult], *, match_tasks: bool = True) -> EvalTable:
     """Combine per-seed results into mean and standard error over seeds.
 
     Each seed contributes one success rate per difficulty (and per task); the table reports
     their mean and standard error (``std(ddof=1) / sqrt(n_seeds)``; NaN for a single seed).
+
+    Args:
+        results: one :class:`EvalResult` per seed.
+        match_tasks: require identical task lists in every seed (default). ``False`` only
+            requires the same number of tasks with the same difficulties, for protocols whose
+            tasks change with the seed (e.g. one MultiRoom layout per seed); the table then
+            lists the first seed's tasks.
 
     Example:
         >>> t = Task(start=[1, 1, 0], goal=[6, 7], budget=10)
@@ -209,6 +216,13 @@ def aggregate(results: Sequence[EvalResult]) -> EvalTable:
         raise ValueError("aggregate needs at least one EvalResult")
     tasks = results[0].tasks
     for r in results[1:]:
+        if not match_tasks:
+            if [t.difficulty for t in r.tasks] != [t.difficulty for t in tasks]:
+                raise ValueError(
+                    f"results of seeds {results[0].seed} and {r.seed} have different task "
+                    "difficulties; even with match_tasks=False they must line up"
+                )
+            continue
         if r.tasks != tasks:
             raise ValueError(
                 f"results of seeds {results[0].seed} and {r.seed} evaluate different tasks; "
