@@ -80,6 +80,7 @@ class SFLConfig:
     symmetric_counts: bool = False
     max_failures: float = 1.0
     failure_decay: float = 0.25
+    replace: str = "least_visited"  # the authors' code; "redundant" is ours (see LandmarkGraph)
     edges_from_random_steps: bool = True  # the authors' code
     # --- loop
     num_envs: int = 8
@@ -194,6 +195,7 @@ def build_sfl_modules(
         symmetric=config.symmetric_counts,
         max_failures=config.max_failures,
         failure_decay=config.failure_decay,
+        replace=config.replace,
     )
 
     def policy(mode: str, eps: float) -> FrontierExplorationPolicy:

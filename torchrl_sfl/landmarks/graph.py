@@ -127,6 +127,10 @@ class LandmarkGraph(nn.Module):
         failure_penalty: weight added per failure to an edge that is kept.
         failure_decay: failure counts are multiplied by this at every rebuild (the authors'
             code: 0.25 per rebuild every 20K steps, i.e. failures fade after ~80K steps).
+        replace: which landmark a new one replaces when the graph is full:
+            ``"least_visited"`` (the authors' code) or ``"redundant"`` (ours: the landmark
+            with the highest SFS to another landmark, so that frontier landmarks, which are
+            new and so rarely visited, are not the first to go).
 
     Example:
         >>> import torch
@@ -156,8 +160,12 @@ class LandmarkGraph(nn.Module):
         max_failures: float = 1.0,
         failure_penalty: float = 0.0,
         failure_decay: float = 0.25,
+        replace: str = "least_visited",
     ) -> None:
         super().__init__()
+        if replace not in ("least_visited", "redundant"):
+            raise ValueError(f"replace={replace!r}: use 'least_visited' or 'redundant'")
+        self.replace = replace
         if capacity < 1:
             raise ValueError(f"capacity={capacity} must be >= 1")
         if not -1.0 <= delta_add <= 1.0:
@@ -226,7 +234,7 @@ class LandmarkGraph(nn.Module):
         self.hops[idx, idx] = torch.where(self.valid, torch.zeros_like(idx), -torch.ones_like(idx))
 
     def add(self, obs: torch.Tensor, sf: torch.Tensor) -> torch.Tensor:
-        """Insert landmarks (no threshold check); a full graph replaces its least-visited one.
+        """Insert landmarks (no threshold check); a full graph replaces one (see ``replace``).
 
         Returns the slot indices used.
         """
@@ -240,8 +248,12 @@ class LandmarkGraph(nn.Module):
             free = (~self.valid).nonzero()
             if free.numel():
                 i = int(free[0])
-            else:
+            elif self.replace == "least_visited":
                 i = int(self.visits.argmin())
+            else:  # "redundant": the landmark most similar to another one
+                sim = masked_sfs(self.sf, self.sf, self.valid)
+                sim.fill_diagonal_(float("-inf"))
+                i = int(sim.max(dim=1).values.argmax())
             self.obs[i] = o
             self.sf[i] = f
             self.valid[i] = True

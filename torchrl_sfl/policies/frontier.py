@@ -41,7 +41,11 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
       ``"exploring"`` and are the only ones that train the successor features.
     * **goal mode** (evaluation, ``mode="eval"``): the goal observation ``goal_key`` is
       localised to its nearest landmark, the agent plans there through the graph and then
-      heads for the goal's own SF. Evaluation never explores.
+      heads for the goal's own SF. Evaluation does not explore, except that a navigation
+      policy stuck for ``n_land`` steps on one hop (``2 n_land`` in goal mode, counted while
+      the localised landmark does not change) takes ``n_land`` random steps and re-plans:
+      the greedy SF policy can otherwise pick a no-op (turning in place, toggling with no
+      door) forever.
 
     The state (``sfl_*`` keys) must be carried between steps by the env: append
     :meth:`make_primer` (and ``InitTracker``) to it.
@@ -191,27 +195,35 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
             hop = torch.where(plan, torch.zeros_like(hop), hop)
             waypoint = torch.where(plan, torch.full_like(waypoint, -1), waypoint)
 
-        # (2) landmark mode bookkeeping.
+        # (2) landmark / goal mode bookkeeping.
         lm = mode == LANDMARK
+        gm = mode == GOAL
         valid_pair = (cur >= 0) & (target >= 0)
         nh = torch.where(valid_pair, g.next_hop[cur.clamp_min(0), target.clamp_min(0)], torch.full_like(cur, -1))
         arrived = lm & valid_pair & (cur == target) & localized
         stuck = lm & (nh < 0)
-        progress = nh != waypoint
-        hop = torch.where(lm & ~progress, hop + 1, torch.zeros_like(hop))
+        # progress: the next hop changed (landmark mode) or the landmark changed (goal mode)
+        prev_cur = td.get("landmark_from").reshape(B)
+        progress = torch.where(gm, cur != prev_cur, nh != waypoint)
+        hop = torch.where((lm | gm) & ~progress, hop + 1, torch.zeros_like(hop))
         failed = lm & ~arrived & ~stuck & (hop > self.n_land)
         failed_edge = torch.full((B, 2), -1, dtype=torch.long)
         failed_edge[failed, 0] = cur[failed]
         failed_edge[failed, 1] = nh[failed]
-        hop = torch.where(failed, torch.zeros_like(hop), hop)
         budget = torch.where(lm, budget - 1, budget)
         if ev:
-            to_goal = arrived | stuck
-            mode = torch.where(lm & to_goal, torch.full_like(mode, GOAL), mode)
+            # Evaluation never explores for its own sake, but a navigation policy that stops
+            # making progress (n_land steps on one hop, 2 n_land in goal mode) takes n_land
+            # random steps to get unstuck, then plans again to the goal.
+            mode = torch.where(lm & (arrived | stuck), torch.full_like(mode, GOAL), mode)
+            unstuck = failed | (gm & (hop > 2 * self.n_land))
+            mode = torch.where(unstuck, torch.full_like(mode, EXPLORE), mode)
+            expl = torch.where(unstuck, torch.full_like(expl, self.n_land), expl)
         else:
             done_lm = arrived | stuck | failed | (lm & (budget < 0))
             mode = torch.where(lm & done_lm, torch.full_like(mode, EXPLORE), mode)
             expl = torch.where(lm & done_lm, torch.full_like(expl, self.n_explore), expl)
+        hop = torch.where(mode == EXPLORE, torch.zeros_like(hop), hop)
         waypoint = torch.where(mode == LANDMARK, nh, torch.full_like(nh, -1))
 
         # (3) actions.
