@@ -58,6 +58,7 @@ class SFLConfig:
     feature_dim: int = 64
     feature_lr: float = 5e-4
     tcl_margin: float = 2.0
+    tcl_triplets_per_slice: int | None = None  # anchors per replay slice (None: slice_len)
     train_features: bool = True
     feature_train_frames: int | None = None  # freeze the encoder after this many frames
     # --- landmark graph, planner, navigation (table 6, C.5, D)
@@ -152,6 +153,21 @@ PRESETS: dict[str, dict] = {
         sf_ignore_terminal=False, total_frames=2_000_000,
     ),
 }
+
+# CPU-sized ViZDoom presets (issue 6, docs/sfl_vizdoom.md): the paper's algorithmic settings
+# (W=8 median, delta_add/local 0.8/0.9, median delta_edge, symmetric counts, top-k or temporal
+# filter, failure forgetting, n-step 5, gamma 0.95, N_front/N_explore, 8 envs) with the
+# sizes scaled to a 2-core CPU and a ~100K-step budget: 4x32 = 128-d learned features
+# (ViZDoomEncoder.preset("cpu"), grayscale 80x60), SF MLP 512-256, replay 25K (4x80x60 uint8
+# stacks, obs + next obs: ~1 GB), N_cand/N_add/N_update/N_form_edges 10/2K/1K/2K, max
+# landmarks 300/500, target update 250 updates, one learner step per 64 env steps.
+_VIZDOOM_CPU = dict(
+    feature_dim=128, sf_hidden=(512, 256), replay_size=25_000, target_update=250,
+    n_cand=10, n_add=2_000, n_update=1_000, n_form_edges=2_000, frames_per_update=64,
+    tcl_triplets_per_slice=4, init_random_frames=2_000, total_frames=100_000,
+)
+PRESETS["vizdoom-cpu-fixed"] = dict(PRESETS["vizdoom-fixed"], **_VIZDOOM_CPU, max_landmarks=300)
+PRESETS["vizdoom-cpu-random"] = dict(PRESETS["vizdoom-random"], **_VIZDOOM_CPU, max_landmarks=500)
 
 
 def atomic_save(obj, path: str | os.PathLike) -> None:
@@ -265,7 +281,7 @@ class SFLTrainer:
         self.sf_optim = torch.optim.Adam(sf_model.sf_net.parameters(), lr=c.lr)
         self.tcl_loss = None
         if c.train_features:
-            self.tcl_loss = TimeContrastiveLoss(sf_model.encoder, margin=c.tcl_margin, triplets_per_slice=c.slice_len)
+            self.tcl_loss = TimeContrastiveLoss(sf_model.encoder, margin=c.tcl_margin, triplets_per_slice=c.tcl_triplets_per_slice or c.slice_len)
             self.tcl_loss.set_keys(observation=obs_key)
             self.feature_optim = torch.optim.Adam(sf_model.encoder.parameters(), lr=c.feature_lr)
         self.replay = TensorDictReplayBuffer(
