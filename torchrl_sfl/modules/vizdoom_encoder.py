@@ -1,0 +1,203 @@
+"""Per-frame convolutional encoder for stacked ViZDoom frames (the ``phi`` of SFL in ViZDoom).
+
+Supplement C.2 of Hoang et al. (2021) encodes each of the 4 stacked first-person frames with
+SPTM's ResNet-18 (512 features per frame) and concatenates them into a 2048-d feature. Those
+pretrained weights are not available, so this encoder is trained inside the package (by the
+time-contrastive loss on the agent's own exploration data, see
+:class:`~torchrl_sfl.objectives.contrastive.TimeContrastiveLoss`). It keeps the paper's
+structure: one frame network shared by all frames of the stack, features concatenated in
+stack order, the concatenation rescaled to a fixed L2 norm (10, as the MiniGrid encoder, so
+that the triplet margin of 2 is meaningful).
+
+Two presets (:data:`VIZDOOM_ENCODER_PRESETS`):
+
+* ``"cpu"``: grayscale 80x60 frames (``ViZDoomGoalEnv(grayscale=True, downsample=2)``), a
+  three-layer Atari-style conv net (16-32-32 channels), 32 features per frame -> 128-d.
+* ``"paper"``: RGB 160x120 frames, a ResNet-18 trunk (BasicBlocks 64-128-256-512, global
+  average pooling) -> 512 features per frame -> 2048-d, as SPTM's network; meant for GPUs.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import torch
+from torch import nn
+
+from torchrl_sfl.modules.encoders import fixed_norm
+
+__all__ = ["ViZDoomEncoder", "VIZDOOM_ENCODER_PRESETS", "ResNet18Trunk"]
+
+#: Encoder presets: frame format and widths. ``frame_size`` is (H, W).
+VIZDOOM_ENCODER_PRESETS: dict[str, dict] = {
+    "cpu": dict(frame_channels=1, frame_size=(60, 80), arch="conv", per_frame_dim=32, channels=(16, 32, 32)),
+    "paper": dict(frame_channels=3, frame_size=(120, 160), arch="resnet18", per_frame_dim=512),
+}
+
+
+class _BasicBlock(nn.Module):
+    def __init__(self, cin: int, cout: int, stride: int) -> None:
+        super().__init__()
+        self.conv1 = nn.Conv2d(cin, cout, 3, stride, 1, bias=False)
+        self.bn1 = nn.BatchNorm2d(cout)
+        self.conv2 = nn.Conv2d(cout, cout, 3, 1, 1, bias=False)
+        self.bn2 = nn.BatchNorm2d(cout)
+        self.down = None
+        if stride != 1 or cin != cout:
+            self.down = nn.Sequential(nn.Conv2d(cin, cout, 1, stride, bias=False), nn.BatchNorm2d(cout))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        y = torch.relu(self.bn1(self.conv1(x)))
+        y = self.bn2(self.conv2(y))
+        return torch.relu(y + (x if self.down is None else self.down(x)))
+
+
+class ResNet18Trunk(nn.Module):
+    """ResNet-18 feature trunk (no classifier): ``(N, C, H, W) -> (N, 512)``.
+
+    The standard layout (7x7/2 stem, 3x3/2 max pool, four stages of two BasicBlocks with
+    64, 128, 256, 512 channels, global average pooling), written here because torchvision
+    is not importable beside the CPU torch build of this project.
+
+    Example:
+        >>> import torch
+        >>> ResNet18Trunk(3)(torch.zeros(2, 3, 120, 160)).shape
+        torch.Size([2, 512])
+    """
+
+    def __init__(self, in_channels: int = 3) -> None:
+        super().__init__()
+        self.stem = nn.Sequential(
+            nn.Conv2d(in_channels, 64, 7, 2, 3, bias=False), nn.BatchNorm2d(64), nn.ReLU(), nn.MaxPool2d(3, 2, 1)
+        )
+        layers = []
+        cin = 64
+        for cout, stride in ((64, 1), (128, 2), (256, 2), (512, 2)):
+            layers += [_BasicBlock(cin, cout, stride), _BasicBlock(cout, cout, 1)]
+            cin = cout
+        self.layers = nn.Sequential(*layers)
+        self.pool = nn.AdaptiveAvgPool2d(1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.pool(self.layers(self.stem(x))).flatten(1)
+
+
+class ViZDoomEncoder(nn.Module):
+    """Shared per-frame encoder over a frame stack, features concatenated (supplement C.2).
+
+    Input: uint8 (or float in [0, 255]) stacks ``(*batch, frame_stack * frame_channels, H, W)``
+    as :func:`~torchrl_sfl.envs.vizdoom.make_vizdoom_env` emits them (``CatFrames`` along
+    channels, oldest frame first). Each frame goes through the same network; the per-frame
+    features are concatenated in stack order and rescaled to L2 norm ``out_norm``.
+
+    Args:
+        frame_stack: frames per observation (4 in the paper).
+        frame_channels: 1 (grayscale) or 3 (RGB).
+        frame_size: ``(H, W)`` of one frame: (60, 80) or (120, 160).
+        arch: ``"conv"`` (three conv layers + linear, CPU-sized) or ``"resnet18"``
+            (SPTM's trunk, then a linear layer if ``per_frame_dim != 512``).
+        per_frame_dim: features per frame; the output width is ``frame_stack * per_frame_dim``.
+        channels: the three conv widths of ``arch="conv"`` (kernels 8/4/3, strides 4/2/1).
+        out_norm: L2 norm of the output (``None``: unnormalised).
+
+    Raises:
+        ValueError: bad sizes or an input whose shape does not match.
+
+    Example:
+        >>> import torch
+        >>> enc = ViZDoomEncoder.preset("cpu")
+        >>> obs = torch.randint(0, 256, (5, 4, 60, 80), dtype=torch.uint8)
+        >>> enc(obs).shape, enc.feature_dim
+        (torch.Size([5, 128]), 128)
+        >>> round(enc(obs).norm(dim=-1)[0].item(), 3)
+        10.0
+    """
+
+    def __init__(
+        self,
+        *,
+        frame_stack: int = 4,
+        frame_channels: int = 1,
+        frame_size: Sequence[int] = (60, 80),
+        arch: str = "conv",
+        per_frame_dim: int = 32,
+        channels: Sequence[int] = (16, 32, 32),
+        out_norm: float | None = 10.0,
+    ) -> None:
+        super().__init__()
+        if isinstance(frame_stack, bool) or not isinstance(frame_stack, int) or frame_stack < 1:
+            raise ValueError(f"frame_stack={frame_stack!r} must be an int >= 1")
+        if frame_channels not in (1, 3):
+            raise ValueError(f"frame_channels={frame_channels!r} must be 1 (grayscale) or 3 (RGB)")
+        frame_size = tuple(int(s) for s in frame_size)
+        if len(frame_size) != 2 or min(frame_size) < 36:
+            raise ValueError(f"frame_size={frame_size!r} must be (H, W) with both >= 36 pixels")
+        if arch not in ("conv", "resnet18"):
+            raise ValueError(f"arch={arch!r}: use 'conv' or 'resnet18'")
+        if per_frame_dim < 1:
+            raise ValueError(f"per_frame_dim={per_frame_dim!r} must be >= 1")
+        if out_norm is not None and not out_norm > 0:
+            raise ValueError(f"out_norm={out_norm!r} must be > 0 or None")
+        self.frame_stack = frame_stack
+        self.frame_channels = frame_channels
+        self.frame_size = frame_size
+        self.arch = arch
+        self.per_frame_dim = per_frame_dim
+        self.out_norm = out_norm
+        if arch == "conv":
+            if len(channels) != 3 or min(channels) < 1:
+                raise ValueError(f"channels={tuple(channels)!r} must be three positive widths")
+            c1, c2, c3 = channels
+            trunk = nn.Sequential(
+                nn.Conv2d(frame_channels, c1, 8, stride=4), nn.ReLU(),
+                nn.Conv2d(c1, c2, 4, stride=2), nn.ReLU(),
+                nn.Conv2d(c2, c3, 3, stride=1), nn.ReLU(),
+                nn.Flatten(),
+            )
+        else:
+            trunk = ResNet18Trunk(frame_channels)
+        with torch.no_grad():
+            was = trunk.training
+            trunk.eval()
+            n = trunk(torch.zeros(1, frame_channels, *frame_size)).shape[-1]
+            trunk.train(was)
+        self.trunk = trunk
+        self.head = nn.Identity() if (arch == "resnet18" and per_frame_dim == n) else nn.Linear(n, per_frame_dim)
+
+    @classmethod
+    def preset(cls, name: str, **overrides) -> "ViZDoomEncoder":
+        """An encoder from :data:`VIZDOOM_ENCODER_PRESETS` (``"cpu"`` or ``"paper"``)."""
+        if name not in VIZDOOM_ENCODER_PRESETS:
+            raise ValueError(f"unknown encoder preset {name!r}; choose one of {sorted(VIZDOOM_ENCODER_PRESETS)}")
+        return cls(**{**VIZDOOM_ENCODER_PRESETS[name], **overrides})
+
+    @property
+    def feature_dim(self) -> int:
+        """Output width: ``frame_stack * per_frame_dim``."""
+        return self.frame_stack * self.per_frame_dim
+
+    @property
+    def obs_shape(self) -> tuple[int, int, int]:
+        """Expected observation shape ``(frame_stack * frame_channels, H, W)``."""
+        return (self.frame_stack * self.frame_channels, *self.frame_size)
+
+    def frame_features(self, frames: torch.Tensor) -> torch.Tensor:
+        """Features of single frames ``(N, frame_channels, H, W)`` -> ``(N, per_frame_dim)``."""
+        x = frames.float()
+        if frames.dtype == torch.uint8:
+            x = x / 255.0
+        return self.head(self.trunk(x))
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        if tuple(obs.shape[-3:]) != self.obs_shape:
+            raise ValueError(
+                f"ViZDoomEncoder expects observations (*batch, {', '.join(map(str, self.obs_shape))}) "
+                f"({self.frame_stack} stacked frames of {self.frame_channels} channels); got {tuple(obs.shape)}. "
+                "Match the env's grayscale/downsample options to the encoder preset."
+            )
+        batch = obs.shape[:-3]
+        frames = obs.reshape(-1, self.frame_channels, *self.frame_size)
+        f = self.frame_features(frames).reshape(*batch, self.feature_dim)
+        if self.out_norm is not None:
+            f = fixed_norm(f, self.out_norm)
+        return f
