@@ -50,6 +50,27 @@ ACTION_NAMES: tuple[str, ...] = (
 _CWD_LOCK = threading.Lock()
 
 
+class _Episode:
+    """Per-episode engine state, kept off ``nn.Module.__setattr__`` (slow) on the hot path."""
+
+    __slots__ = ("t", "goal_xy", "last_pixels", "last_pose", "goal_pixels")
+
+    def __init__(self, frame_shape: tuple[int, int, int]) -> None:
+        self.t = 0
+        self.goal_xy: tuple[float, float] | None = None
+        self.last_pixels = torch.zeros(frame_shape, dtype=torch.uint8)
+        self.last_pose = torch.zeros(3)
+        self.goal_pixels = torch.zeros(frame_shape, dtype=torch.uint8)
+
+
+def _new_td(source: dict, device) -> TensorDict:
+    """A batch-size-() TensorDict from trusted tensors (skips per-entry validation)."""
+    return _TD_NEW(source, batch_size=torch.Size([]), device=device)
+
+
+_TD_NEW = getattr(TensorDict, "_new_unsafe", TensorDict)
+
+
 def _check_pose(name: str, value) -> tuple[float, float, float]:
     t = torch.as_tensor(value, dtype=torch.float64).reshape(-1)
     if t.numel() != 3 or not bool(torch.isfinite(t).all()):
@@ -293,12 +314,8 @@ class ViZDoomGoalEnv(EnvBase):
             a[i] = 1.0
             self._action_table.append(a)
         self._noop = self._action_table[0]
-        self._t = 0
-        self._goal_xy: tuple[float, float] | None = None
         self._r2 = self.success_radius**2
-        self._last_pixels = torch.zeros(self._frame_shape, dtype=torch.uint8)
-        self._last_pose = torch.zeros(3)
-        self._goal_pixels = torch.zeros(self._frame_shape, dtype=torch.uint8)
+        self._ep = _Episode(self._frame_shape)
 
     # -- engine helpers ------------------------------------------------------------------------
     def _frame(self, buf: np.ndarray) -> torch.Tensor:
@@ -376,14 +393,14 @@ class ViZDoomGoalEnv(EnvBase):
             # rendering the goal moves the player: come back to the map's spawn afterwards
             gv = state.game_variables
             start = (float(gv[0]), float(gv[1]), float(gv[2]))
-        goal_pixels = self._goal_pixels
+        ep = self._ep
         if goal is not None:
             state = self._warp(*goal)
             goal_pixels = self._frame(state.screen_buffer)
-            self._goal_xy = (goal[0], goal[1])
+            ep.goal_xy = (goal[0], goal[1])
         else:
             goal_pixels = torch.zeros(self._frame_shape, dtype=torch.uint8)
-            self._goal_xy = None
+            ep.goal_xy = None
         if start is not None:
             state = self._warp(*start)
         else:
@@ -391,11 +408,9 @@ class ViZDoomGoalEnv(EnvBase):
             g.set_action(self._noop)
             g.advance_action(1, True)
             state = g.get_state()
-        self._goal_pixels = goal_pixels
         pixels = self._frame(state.screen_buffer)
         pose = self._read_pose(state)
-        self._last_pixels, self._last_pose = pixels, pose
-        self._t = 0
+        ep.goal_pixels, ep.last_pixels, ep.last_pose, ep.t = goal_pixels, pixels, pose, 0
         nan3 = torch.full((3,), float("nan"))
         start_t = pose.clone() if start is None else torch.tensor(start, dtype=torch.float32)
         goal_t = nan3 if goal is None else torch.tensor(goal, dtype=torch.float32)
@@ -417,39 +432,48 @@ class ViZDoomGoalEnv(EnvBase):
         )
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        g = self._game
+        g, ep = self._game, self._ep
         g.set_action(self._action_table[int(tensordict.get("action"))])
         g.advance_action(self.frame_skip, True)
-        self._t += 1
+        ep.t += 1
+        success = False
         if g.is_episode_finished():
             # the map ended the episode (exit line, death): keep the last frame, stop here
-            pixels, pose, ended = self._last_pixels, self._last_pose, True
+            pixels, pose, ended = ep.last_pixels, ep.last_pose, True
         else:
             state = g.get_state()
             pixels = self._frame(state.screen_buffer)
             gv = state.game_variables
             pose = torch.from_numpy(gv.astype(np.float32))
-            self._last_pixels, self._last_pose, ended = pixels, pose, False
-        success = False
-        if self._goal_xy is not None and not ended:
-            dx = float(gv[0]) - self._goal_xy[0]
-            dy = float(gv[1]) - self._goal_xy[1]
-            success = dx * dx + dy * dy <= self._r2
-        truncated = ended or self._t >= self.max_steps
-        return TensorDict(
+            ep.last_pixels, ep.last_pose, ended = pixels, pose, False
+            if ep.goal_xy is not None:
+                dx = gv[0] - ep.goal_xy[0]
+                dy = gv[1] - ep.goal_xy[1]
+                success = bool(dx * dx + dy * dy <= self._r2)
+        truncated = (ended or ep.t >= self.max_steps) and not success
+        # one small tensor for the flags; each entry is a view of its own element
+        flags = torch.tensor([success, success, success or truncated, truncated])
+        return _new_td(
             {
                 "pixels": pixels,
-                "goal_pixels": self._goal_pixels,
+                "goal_pixels": ep.goal_pixels,
                 "pose": pose,
-                "success": torch.tensor([success]),
+                "success": flags[0:1],
+                "terminated": flags[1:2],
+                "done": flags[2:3],
+                "truncated": flags[3:4],
                 "reward": torch.tensor([1.0 if success else 0.0]),
-                "done": torch.tensor([success or truncated]),
-                "terminated": torch.tensor([success]),
-                "truncated": torch.tensor([truncated and not success]),
             },
-            batch_size=(),
-            device=self.device,
+            self.device,
         )
+
+    def _step_proc_data(self, next_tensordict_out: TensorDictBase) -> TensorDictBase:
+        # EnvBase.step post-processes every step (reward reshape, missing done keys, spec
+        # type checks): ``_step`` already returns every key with its spec's shape and dtype,
+        # so that generic pass (~60 us a step here, half the engine's own time) is skipped.
+        if self.run_type_checks:
+            return super()._step_proc_data(next_tensordict_out)
+        return next_tensordict_out
 
     def _set_seed(self, seed: int | None) -> None:
         self._np_rng = np.random.default_rng(seed)
