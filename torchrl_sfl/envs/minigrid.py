@@ -532,6 +532,7 @@ class MiniGridGoalEnv(EnvBase):
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         start = kwargs.pop(self.start_key, None)
         goal = kwargs.pop(self.goal_key, None)
+        kwargs.pop("set_state", None)  # TorchRL-internal flag, nothing to restore here
         if kwargs:
             raise ValueError(
                 f"unknown reset arguments {sorted(kwargs)}; allowed {self.start_key!r}, {self.goal_key!r}"
