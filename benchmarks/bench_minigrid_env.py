@@ -7,6 +7,8 @@ Measured per layout, on one fixed sequence of uniformly random actions (``--step
   same grid (:meth:`MiniGridGoalEnv.make_minigrid_env`);
 * ``ours _step``: the env's dynamics, encoder and output TensorDict (``env._step(td)``);
 * ``ours EnvBase.step``: the public TorchRL path, ``td = env.step(td)["next"]``;
+* ``ours step_and_maybe_reset``: the loop TorchRL collectors run
+  (``_, td = env.step_and_maybe_reset(td)``);
 * ``ours rollout``: ``env.rollout(steps, policy)`` with a policy that replays the same
   actions (adds TorchRL's step_mdp and stacking of the trajectory);
 * encoder only: ``FullyObsWrapper.observation()`` vs the env's cached-grid encoder.
@@ -73,6 +75,15 @@ def _ours_step(env: MiniGridGoalEnv, actions: list[torch.Tensor]) -> float:
     return len(actions) / (time.perf_counter() - t0)
 
 
+def _ours_collector_step(env: MiniGridGoalEnv, actions: list[torch.Tensor]) -> float:
+    td = env.reset()
+    t0 = time.perf_counter()
+    for a in actions:
+        td.set("action", a)
+        _, td = env.step_and_maybe_reset(td)
+    return len(actions) / (time.perf_counter() - t0)
+
+
 def _ours_rollout(env: MiniGridGoalEnv, actions: list[torch.Tensor]) -> float:
     it = iter(actions)
 
@@ -131,11 +142,12 @@ def main() -> None:
         actions = rng.integers(0, 4, size=args.steps)
         tactions = [torch.tensor(int(a)) for a in actions]
         _check_identical(env, actions[:2000])
-        res = {k: [] for k in ("raw", "core", "step", "rollout", "enc_raw", "enc_ours")}
+        res = {k: [] for k in ("raw", "core", "step", "smr", "rollout", "enc_raw", "enc_ours")}
         for _ in range(args.repeats):
             res["raw"].append(_raw(env, actions))
             res["core"].append(_ours_core(env, tactions))
             res["step"].append(_ours_step(env, tactions))
+            res["smr"].append(_ours_collector_step(env, tactions))
             res["rollout"].append(_ours_rollout(env, tactions))
             er, eo = _encoder(env, args.steps)
             res["enc_raw"].append(er)
@@ -146,14 +158,16 @@ def main() -> None:
 
     date = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
     lines = [
-        "| layout | minigrid+FullyObs steps/s | ours `_step` | ours `EnvBase.step` | ours `rollout` "
-        "| ratio `_step` | ratio `EnvBase.step` | ratio `rollout` | encoder ratio |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| layout | minigrid+FullyObs steps/s | ours `_step` | ours `EnvBase.step` "
+        "| ours `step_and_maybe_reset` | ours `rollout` "
+        "| ratio `_step` | ratio `EnvBase.step` | ratio `step_and_maybe_reset` | ratio `rollout` | encoder ratio |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name, m in rows:
         lines.append(
-            f"| {name} | {m['raw']:,.0f} | {m['core']:,.0f} | {m['step']:,.0f} | {m['rollout']:,.0f} "
-            f"| {m['core'] / m['raw']:.1f}x | {m['step'] / m['raw']:.1f}x | {m['rollout'] / m['raw']:.1f}x "
+            f"| {name} | {m['raw']:,.0f} | {m['core']:,.0f} | {m['step']:,.0f} | {m['smr']:,.0f} "
+            f"| {m['rollout']:,.0f} | {m['core'] / m['raw']:.1f}x | {m['step'] / m['raw']:.1f}x "
+            f"| {m['smr'] / m['raw']:.1f}x | {m['rollout'] / m['raw']:.1f}x "
             f"| {m['enc_ours'] / m['enc_raw']:.1f}x |"
         )
     table = "\n".join(lines)
@@ -172,8 +186,10 @@ def main() -> None:
                 table,
                 "",
                 "`_step` is the env's own work (dynamics, cached-grid encoder, output TensorDict); "
-                "`EnvBase.step` adds TorchRL's public step; `rollout` adds step_mdp and trajectory "
-                "stacking. The encoder ratio compares `FullyObsWrapper.observation()` with the cached "
+                "`EnvBase.step` adds TorchRL's public step; `step_and_maybe_reset` (what collectors call) "
+                "adds step_mdp and the done check; `rollout` also stores and stacks the trajectory. "
+                "The gap between `EnvBase.step` and the last two columns is TorchRL's per-step "
+                "bookkeeping, outside the env. The encoder ratio compares `FullyObsWrapper.observation()` with the cached "
                 "encoder alone. The dev box is shared with other developers, so absolute numbers vary "
                 "between runs; the ratios of a row come from the same run.",
             ]
