@@ -1,0 +1,308 @@
+"""SuccessorFeatureLoss: convergence to the closed-form SR, exploring mask, n-step targets;
+TimeContrastiveLoss and its triplet sampler."""
+
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+import pytest
+import torch
+from tensordict import TensorDict
+from torch import nn
+from torchrl.objectives import HardUpdate
+
+from torchrl_sfl.modules.successor import SuccessorFeatureModel, SuccessorFeatureNetwork
+from torchrl_sfl.objectives.contrastive import TimeContrastiveLoss, sample_triplet_indices
+from torchrl_sfl.objectives.successor import SuccessorFeatureLoss
+
+N_STATES, N_ACTIONS = 5, 2  # a 5-state ring, actions left / right
+
+
+def _ring_closed_form(gamma: float) -> torch.Tensor:
+    """psi(s, a) of the uniform random policy on the ring with one-hot features, (N, A, N)."""
+    P = np.zeros((N_ACTIONS, N_STATES, N_STATES))
+    for s in range(N_STATES):
+        P[0, s, (s - 1) % N_STATES] = 1.0
+        P[1, s, (s + 1) % N_STATES] = 1.0
+    M = np.linalg.inv(np.eye(N_STATES) - gamma * P.mean(axis=0))
+    return torch.tensor(np.eye(N_STATES)[:, None] + gamma * np.einsum("asj,jk->sak", P, M), dtype=torch.float32)
+
+
+def _random_walks(B: int, T: int, g: torch.Generator) -> TensorDict:
+    """[B, T] slices of uniform random walks on the ring, one-hot observations."""
+    s = torch.randint(0, N_STATES, (B,), generator=g)
+    states, actions = [s], []
+    for _ in range(T):
+        a = torch.randint(0, N_ACTIONS, (B,), generator=g)
+        s = torch.where(a == 1, (s + 1) % N_STATES, (s - 1) % N_STATES)
+        actions.append(a)
+        states.append(s)
+    oh = torch.eye(N_STATES)[torch.stack(states, 1)]
+    return TensorDict(
+        {
+            "pixels": oh[:, :-1],
+            "action": torch.stack(actions, 1),
+            "exploring": torch.ones(B, T, dtype=torch.bool),
+            "next": {"pixels": oh[:, 1:], "terminated": torch.zeros(B, T, 1, dtype=torch.bool)},
+        },
+        [B, T],
+    )
+
+
+def _tabular_model(d: int = N_STATES, A: int = N_ACTIONS) -> SuccessorFeatureModel:
+    # identity "encoder" (one-hot features) + linear SF net: represents any tabular SR
+    return SuccessorFeatureModel(nn.Identity(), SuccessorFeatureNetwork(feature_dim=d, num_actions=A, hidden=()))
+
+
+@pytest.mark.parametrize("n_steps, tol", [(1, 1e-3), (3, 3e-2)])
+def test_sf_loss_converges_to_closed_form_sr(n_steps, tol):
+    torch.manual_seed(0)
+    g = torch.Generator().manual_seed(0)
+    gamma = 0.6
+    truth = _ring_closed_form(gamma)
+    model = _tabular_model()
+    loss = SuccessorFeatureLoss(model, gamma=gamma, n_steps=n_steps)
+    updater = HardUpdate(loss, value_network_update_interval=10)
+    opt = torch.optim.Adam(model.sf_net.parameters(), lr=0.02)
+    sched = torch.optim.lr_scheduler.ExponentialLR(opt, 0.995)
+    with torch.no_grad():
+        err0 = (model(torch.eye(N_STATES)) - truth).abs().max().item()
+    for _ in range(800):
+        out = loss(_random_walks(64, 6, g))
+        opt.zero_grad()
+        out["loss_sf"].backward()
+        opt.step()
+        updater.step()
+        sched.step()
+    with torch.no_grad():
+        err = (model(torch.eye(N_STATES)) - truth).abs().max().item()
+    assert err0 > 1.0  # the untrained net is far from the SR
+    assert err < tol, f"max |psi - psi_closed_form| = {err:.4g} after training (n_steps={n_steps})"
+
+
+def _random_slices(B: int, T: int, d: int, A: int, seed: int) -> TensorDict:
+    g = torch.Generator().manual_seed(seed)
+    obs = torch.randn(B, T + 1, d, generator=g)
+    return TensorDict(
+        {
+            "pixels": obs[:, :-1].clone(),
+            "action": torch.randint(0, A, (B, T), generator=g),
+            "exploring": torch.ones(B, T, dtype=torch.bool),
+            "next": {"pixels": obs[:, 1:].clone(), "terminated": torch.zeros(B, T, 1, dtype=torch.bool)},
+        },
+        [B, T],
+    )
+
+
+def _loss_and_grads(loss: SuccessorFeatureLoss, td: TensorDict):
+    for p in loss.sf_net_params.values(True, True):
+        p.grad = None
+    out = loss(td)
+    out["loss_sf"].backward()
+    grads = [p.grad.clone() for p in loss.sf_net_params.values(True, True)]
+    return out, grads
+
+
+def test_exploring_mask_excludes_non_random_steps():
+    torch.manual_seed(0)
+    d, A, B, T = 4, 3, 3, 6
+    model = SuccessorFeatureModel(nn.Identity(), SuccessorFeatureNetwork(feature_dim=d, num_actions=A, hidden=(8,)))
+    loss = SuccessorFeatureLoss(model, gamma=0.9, n_steps=1)
+    td = _random_slices(B, T, d, A, seed=1)
+    mask = torch.tensor(
+        [[1, 0, 1, 1, 0, 0], [1, 1, 1, 1, 1, 1], [0, 0, 0, 1, 1, 0]], dtype=torch.bool
+    )
+    td["exploring"] = mask
+    ref, ref_grads = _loss_and_grads(loss, td)
+    assert ref["sf_valid_fraction"].item() == pytest.approx(mask.float().mean().item())
+
+    # corrupt everything that only masked (landmark-following) transitions read: their
+    # actions, and the successor observation of a masked last step of a slice
+    bad = td.clone()
+    g = torch.Generator().manual_seed(7)
+    bad["action"] = torch.where(mask, td["action"], (td["action"] + 1 + torch.randint(0, A - 1, (B, T), generator=g)) % A)
+    last_masked = ~mask[:, -1]
+    bad["next", "pixels"][last_masked, -1] = 1e3
+    assert not torch.equal(bad["action"], td["action"])
+    out, grads = _loss_and_grads(loss, bad)
+    torch.testing.assert_close(out["loss_sf"], ref["loss_sf"])
+    torch.testing.assert_close(out["sf_td_error"], ref["sf_td_error"])
+    for g1, g2 in zip(grads, ref_grads):
+        torch.testing.assert_close(g1, g2)
+
+    # the same corruption on a random-policy step does change the loss (the test can fail)
+    bad2 = td.clone()
+    bad2["action"][1, 2] = (td["action"][1, 2] + 1) % A
+    out2, _ = _loss_and_grads(loss, bad2)
+    assert not torch.allclose(out2["loss_sf"], ref["loss_sf"])
+
+    # the loss is the mean over random-policy transitions only
+    per_step = []
+    for b in range(B):
+        for t in range(T):
+            if mask[b, t]:
+                one = td[b : b + 1, t : t + 1]
+                per_step.append(loss(one)["loss_sf"])
+    torch.testing.assert_close(ref["loss_sf"], torch.stack(per_step).mean())
+
+    # no random step at all: zero loss (not nan), zero valid fraction
+    none = td.clone()
+    none["exploring"] = torch.zeros(B, T, dtype=torch.bool)
+    out = loss(none)
+    assert out["loss_sf"].item() == 0.0 and out["sf_valid_fraction"].item() == 0.0
+
+
+def test_n_step_mask_needs_all_n_actions_random():
+    d, A = 3, 2
+    model = _tabular_model(d, A)
+    loss = SuccessorFeatureLoss(model, gamma=0.9, n_steps=2)
+    td = _random_slices(1, 6, d, A, seed=3)
+    td["exploring"][0, 3] = False
+    # starts t = 0..4; those whose actions t, t+1 include step 3 (t = 2, 3) are excluded
+    assert loss(td)["sf_valid_fraction"].item() == pytest.approx(3 / 5)
+
+
+def _hand_target(target_net: nn.Module, phi: torch.Tensor, t: int, n: int, gamma: float, not_term: float):
+    y = sum(gamma**k * phi[t + k] for k in range(n))
+    with torch.no_grad():
+        boot = target_net(phi[t + n].unsqueeze(0))[0].mean(dim=0)
+    return y + gamma**n * not_term * boot
+
+
+@pytest.mark.parametrize("terminal", [False, True])
+@pytest.mark.parametrize("ignore_terminal", [False, True])
+def test_n_step_target_matches_hand_computation(terminal, ignore_terminal):
+    torch.manual_seed(0)
+    d, A, T, n, gamma = 3, 2, 3, 2, 0.5
+    model = SuccessorFeatureModel(nn.Identity(), SuccessorFeatureNetwork(feature_dim=d, num_actions=A, hidden=(5,)))
+    # huge Huber threshold: the loss is exactly 0.5 * squared error
+    loss = SuccessorFeatureLoss(model, gamma=gamma, n_steps=n, delta_clip=1e6, ignore_terminal=ignore_terminal)
+    target_net = copy.deepcopy(model.sf_net)  # the target params are the initial copy
+    with torch.no_grad():  # move the online net away from the target net
+        for p in model.sf_net.parameters():
+            p.add_(0.3 * torch.randn_like(p))
+    td = _random_slices(1, T, d, A, seed=5)
+    if terminal:
+        td["next", "terminated"][0, -1] = True
+    phi = torch.cat([td["pixels"][0], td["next", "pixels"][0, -1:]])  # s_0 .. s_T
+    sq, ab = [], []
+    for t in range(T - n + 1):
+        # transition t + n - 1 ends in s_{t+n}; only the last one (t=1) is terminal here
+        nt = 0.0 if (terminal and not ignore_terminal and t + n - 1 == T - 1) else 1.0
+        y = _hand_target(target_net, phi, t, n, gamma, nt)
+        with torch.no_grad():
+            pred = model.sf_net(phi[t].unsqueeze(0))[0, td["action"][0, t]]
+        sq.append((0.5 * (pred - y) ** 2).mean())
+        ab.append((pred - y).abs().mean())
+    out = loss(td)
+    torch.testing.assert_close(out["loss_sf"].detach(), torch.stack(sq).mean())
+    torch.testing.assert_close(out["sf_td_error"], torch.stack(ab).mean())
+    # HardUpdate copies the online net into the target: the loss must change accordingly
+    HardUpdate(loss, value_network_update_interval=1).step()
+    target_net.load_state_dict(model.sf_net.state_dict())
+    nt = 0.0 if (terminal and not ignore_terminal) else 1.0
+    y = _hand_target(target_net, phi, 1, n, gamma, nt)
+    with torch.no_grad():
+        pred = model.sf_net(phi[1].unsqueeze(0))[0, td["action"][0, 1]]
+    y0 = _hand_target(target_net, phi, 0, n, gamma, 1.0)
+    with torch.no_grad():
+        pred0 = model.sf_net(phi[0].unsqueeze(0))[0, td["action"][0, 0]]
+    expected = torch.stack([(0.5 * (pred0 - y0) ** 2).mean(), (0.5 * (pred - y) ** 2).mean()]).mean()
+    torch.testing.assert_close(loss(td)["loss_sf"].detach(), expected)
+
+
+def test_sf_loss_keys_encoder_gradients_and_errors():
+    d, A = 4, 2
+    enc = nn.Linear(6, d)
+    model = SuccessorFeatureModel(enc, SuccessorFeatureNetwork(feature_dim=d, num_actions=A, hidden=(8,)))
+    loss = SuccessorFeatureLoss(model, gamma=0.9)
+    loss.set_keys(observation="obs", next_observation=("next", "obs"))
+    td = _random_slices(2, 4, 6, A, seed=0)
+    td.rename_key_("pixels", "obs")
+    td.rename_key_(("next", "pixels"), ("next", "obs"))
+    out = loss(td)
+    out["loss_sf"].backward()
+    # the SF loss trains the SF net only; the encoder has its own loss
+    assert enc.weight.grad is None
+    assert model.sf_net.net[0].weight.grad is not None and model.sf_net.net[0].weight.grad.abs().sum() > 0
+    with pytest.raises(ValueError, match=r"\[B, T\]"):
+        loss(td[0])
+    with pytest.raises(ValueError, match="too short"):
+        long = SuccessorFeatureLoss(model, n_steps=5)
+        long.set_keys(observation="obs", next_observation=("next", "obs"))
+        long(td)
+    with pytest.raises(ValueError, match="gamma"):
+        SuccessorFeatureLoss(model, gamma=1.0)
+    with pytest.raises(ValueError, match="n_steps"):
+        SuccessorFeatureLoss(model, n_steps=0)
+
+
+# --------------------------------------------------------------- time contrastive
+@pytest.mark.parametrize("T", [11, 16, 40])
+def test_triplet_indices_windows(T):
+    g = torch.Generator().manual_seed(0)
+    a, p, n = sample_triplet_indices(T, 5000, generator=g)
+    for x in (a, p, n):
+        assert x.min() >= 0 and x.max() < T  # inside the slice
+    dp, dn = (p - a).abs(), (n - a).abs()
+    assert set(dp.unique().tolist()) <= {1, 2}  # positives within +-2, never the anchor
+    assert dn.min() >= 10 and dn.max() <= 15  # negatives 10..15 steps away
+    assert set((p - a).unique().tolist()) == ({-2, -1, 1, 2} if T > 4 else set())
+    # every admissible negative offset occurs (both directions, uniform over the window)
+    offs = set((n - a).unique().tolist())
+    admissible = {o for o in list(range(-15, -9)) + list(range(10, 16)) if o < T and -o < T}
+    assert offs == admissible
+    # anchors are exactly the steps that have a negative in the slice
+    assert set(a.unique().tolist()) == {t for t in range(T) if t + 10 < T or t - 10 >= 0}
+
+
+def test_triplet_indices_errors_and_custom_windows():
+    with pytest.raises(ValueError, match="neg_min"):
+        sample_triplet_indices(10, 4)
+    a, p, n = sample_triplet_indices(30, 2000, pos_radius=1, neg_min=5, neg_max=6, generator=torch.Generator().manual_seed(1))
+    assert set((p - a).abs().unique().tolist()) == {1}
+    assert set((n - a).abs().unique().tolist()) == {5, 6}
+    with pytest.raises(ValueError, match="pos_radius"):
+        TimeContrastiveLoss(nn.Identity(), pos_radius=3, neg_min=3)
+
+
+class _TimeEncoder(nn.Module):
+    """Scripted encoder: the observation is the time step itself, f(o_t) = scale * t."""
+
+    def __init__(self, scale: float) -> None:
+        super().__init__()
+        self.scale = nn.Parameter(torch.tensor(scale))
+
+    def forward(self, obs):
+        return obs.float() * self.scale
+
+
+@pytest.mark.parametrize("squared", [False, True])
+def test_time_contrastive_loss_value(squared):
+    B, T, k, margin = 3, 20, 8, 2.0
+    obs = torch.arange(T, dtype=torch.float32).view(1, T, 1).expand(B, T, 1).clone()
+    td = TensorDict({"pixels": obs}, [B, T])
+    for scale in (1.0, 0.1):
+        enc = _TimeEncoder(scale)
+        loss = TimeContrastiveLoss(
+            enc, margin=margin, triplets_per_slice=k, squared=squared, generator=torch.Generator().manual_seed(3)
+        )
+        out = loss(td)
+        # replay the same draws to get the triplets, then compute the hinge by hand
+        a, p, n = sample_triplet_indices(T, B * k, generator=torch.Generator().manual_seed(3))
+        d_ap, d_an = scale * (a - p).abs().float(), scale * (a - n).abs().float()
+        if squared:
+            d_ap, d_an = d_ap**2, d_an**2
+        expected = torch.relu(margin + d_ap - d_an).mean()
+        torch.testing.assert_close(out["loss_tcl"].detach(), expected)
+        assert out["tcl_accuracy"].item() == 1.0  # time order is respected by f
+    # scale 1: every negative is >= 10 units away, positive <= 2: hinge inactive
+    enc = _TimeEncoder(1.0)
+    assert TimeContrastiveLoss(enc, margin=margin)(td)["loss_tcl"].item() == 0.0
+    # scale 0.1: the hinge is active and its gradient pushes scale up (spreads time apart)
+    enc = _TimeEncoder(0.1)
+    TimeContrastiveLoss(enc, margin=margin)(td)["loss_tcl"].backward()
+    assert enc.scale.grad < 0
+    with pytest.raises(ValueError, match=r"\[B, T\]"):
+        TimeContrastiveLoss(enc)(td[0])
