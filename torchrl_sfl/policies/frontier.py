@@ -206,7 +206,7 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
         prev_cur = td.get("landmark_from").reshape(B)
         progress = torch.where(gm, cur != prev_cur, nh != waypoint)
         hop = torch.where((lm | gm) & ~progress, hop + 1, torch.zeros_like(hop))
-        failed = lm & ~arrived & ~stuck & (hop > self.n_land)
+        failed = lm & ~arrived & ~stuck & (hop >= self.n_land)  # n_land steps without reaching the hop
         failed_edge = torch.full((B, 2), -1, dtype=torch.long)
         failed_edge[failed, 0] = cur[failed]
         failed_edge[failed, 1] = nh[failed]
