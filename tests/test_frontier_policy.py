@@ -1,0 +1,276 @@
+"""FrontierExplorationPolicy: the per-env mode machine on a scripted tabular chain.
+
+The world is a 10-cell chain (actions left, right, stay); the SF model is a lookup table of
+the closed-form successor features of the uniform random policy (one-hot features), so
+localisation and the SF navigation policy are exact and the test drives the policy step by
+step like an env would, carrying only the state the policy's primer declares.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from tensordict import TensorDict
+from torch import nn
+
+from torchrl_sfl.landmarks import LandmarkGraph, normalize, state_sf
+from torchrl_sfl.policies.frontier import EXPLORE, GOAL, LANDMARK, FrontierExplorationPolicy
+from torchrl_sfl.transforms.landmark import LandmarkGraphTransform
+
+N_CELLS, LEFT, RIGHT, STAY = 10, 0, 1, 2
+LANDMARK_CELLS = (0, 3, 6, 9)  # landmark i sits on cell 3 i
+
+
+def _chain_sf(gamma: float = 0.9) -> torch.Tensor:
+    P = np.zeros((3, N_CELLS, N_CELLS))
+    for s in range(N_CELLS):
+        for a, step in enumerate((-1, 1, 0)):
+            P[a, s, min(max(s + step, 0), N_CELLS - 1)] = 1.0
+    M = np.linalg.inv(np.eye(N_CELLS) - gamma * P.mean(axis=0))
+    return torch.tensor(np.eye(N_CELLS)[:, None] + gamma * np.einsum("asj,jk->sak", P, M), dtype=torch.float32)
+
+
+class TableSF(nn.Module):
+    """Scripted SF model: observation = cell index, psi(s, .) = table[s]."""
+
+    def __init__(self, table: torch.Tensor) -> None:
+        super().__init__()
+        self.register_buffer("table", table)
+
+    @property
+    def num_actions(self) -> int:
+        return self.table.shape[1]
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.table[obs.reshape(-1).long()]
+
+    def state_sf(self, obs: torch.Tensor) -> torch.Tensor:
+        return state_sf(self(obs))
+
+
+def _setup(*, visits=(1e6, 1e6, 1e6, 1.0), mode="train", table=None, **kw):
+    model = TableSF(_chain_sf() if table is None else table)
+    d = model.table.shape[-1]
+    g = LandmarkGraph(capacity=6, obs_shape=(1,), sf_dim=d, obs_dtype=torch.long, delta_edge=1.0)
+    cells = torch.tensor(LANDMARK_CELLS).view(-1, 1)
+    g.add(cells, model.state_sf(cells))
+    # edges 0 <-> 1 <-> 2 <-> 3 (5 transitions each way)
+    src = torch.tensor([0, 1, 1, 2, 2, 3]).repeat(5)
+    dst = torch.tensor([1, 0, 2, 1, 3, 2]).repeat(5)
+    g.record(landmark=dst, localized=torch.ones_like(dst, dtype=torch.bool), transition_from=src)
+    g.rebuild()
+    g.visits.copy_(torch.tensor([*visits, 0.0, 0.0]))
+    loc = LandmarkGraphTransform(g, model, in_key="cell")
+    kw.setdefault("epsilon", 0.0)
+    policy = FrontierExplorationPolicy(
+        loc, num_actions=3, mode=mode, goal_key="goal_cell", generator=torch.Generator().manual_seed(0), **kw
+    )
+    return policy, g, model
+
+
+def _step_cell(cell: int, action: int, walls: frozenset = frozenset()) -> int:
+    nxt = min(max(cell + (-1, 1, 0)[action], 0), N_CELLS - 1)
+    return cell if (min(cell, nxt), max(cell, nxt)) in walls and nxt != cell else nxt
+
+
+def _run(policy, start: int, steps: int, *, walls=frozenset(), goal=None, hook=None):
+    """Drive one env for ``steps`` steps; returns the list of per-step outputs."""
+    keys = list(policy.state_spec().keys())
+    cell = start
+    td = TensorDict({"cell": torch.tensor([[cell]]), "is_init": torch.ones(1, 1, dtype=torch.bool)}, [1])
+    if goal is not None:
+        td["goal_cell"] = torch.tensor([[goal]])
+    log = []
+    for t in range(steps):
+        if hook is not None:
+            hook(t, policy)
+        out = policy(td)
+        row = {k: out[k][0].clone() for k in ("action", "exploring", "failed_edge", "landmark", *keys)}
+        row["cell"] = cell
+        log.append(row)
+        cell = _step_cell(cell, int(out["action"][0]), walls)
+        nxt = out.select(*keys).clone()
+        nxt["cell"] = torch.tensor([[cell]])
+        nxt["is_init"] = torch.zeros(1, 1, dtype=torch.bool)
+        if goal is not None:
+            nxt["goal_cell"] = torch.tensor([[goal]])
+        td = nxt
+    return log
+
+
+def test_scripted_world_localises_to_the_nearest_landmark():
+    policy, g, model = _setup()
+    s, idx = g.localize(model.state_sf(torch.arange(N_CELLS)))
+    assert idx.tolist() == [0, 0, 1, 1, 1, 2, 2, 2, 3, 3]
+    assert g.next_hop[0, 3] == 1 and g.hops[0, 3] == 3
+
+
+def test_episode_start_plans_to_frontier_then_explores_after_arriving():
+    n_explore = 6
+
+    def hook(t, policy):  # after arriving, make landmark 0 the only likely frontier
+        if t == 10:
+            policy.graph.visits.copy_(torch.tensor([1.0, 1e6, 1e6, 1e6, 0.0, 0.0]))
+
+    policy, g, _ = _setup(n_land=4, n_front=40, n_explore=n_explore)
+    log = _run(policy, 0, 30, hook=hook)
+    first = log[0]
+    # episode start: landmark mode towards the frontier (landmark 3, the least visited),
+    # heading for the next hop (landmark 1), budget min(n_land * hops, n_front) = 12
+    assert first["sfl_mode"] == LANDMARK and first["sfl_target"] == 3 and first["sfl_waypoint"] == 1
+    assert first["sfl_budget"] == 12 - 1  # one budget step spent on this step
+    assert not first["exploring"] and first["action"] == RIGHT
+    # the greedy SF policy walks straight right; cell 8 already localises to landmark 3
+    assert [r["cell"] for r in log[:9]] == list(range(9))
+    assert [int(r["landmark"]) for r in log[:9]] == [0, 0, 1, 1, 1, 2, 2, 2, 3]
+    assert [int(r["sfl_waypoint"]) for r in log[:8]] == [1, 1, 2, 2, 2, 3, 3, 3]
+    assert not any(bool(r["exploring"]) for r in log[:8])
+    # arrived at step 8 -> exactly n_explore random steps flagged exploring, then a new plan
+    expl = [bool(r["exploring"]) for r in log]
+    assert expl[8 : 8 + n_explore] == [True] * n_explore
+    assert not expl[8 + n_explore]
+    assert log[8]["sfl_mode"] == EXPLORE and log[8]["sfl_explore_left"] == n_explore - 1
+    replan = log[8 + n_explore]
+    assert replan["sfl_mode"] == LANDMARK and replan["sfl_target"] == 0
+    assert all((r["failed_edge"] == -1).all() for r in log)
+    # exploring steps act at random (the greedy action here would always be RIGHT or STAY)
+    assert len({int(r["action"]) for r in log[8 : 8 + n_explore]}) > 1
+
+
+@pytest.mark.parametrize("n_land, n_front, budget", [(4, 40, 12), (4, 5, 5), (1, 40, 3), (20, 40, 40)])
+def test_budget_is_min_of_n_land_times_hops_and_n_front(n_land, n_front, budget):
+    policy, g, _ = _setup(n_land=n_land, n_front=n_front, n_explore=3)
+    log = _run(policy, 0, 1)
+    assert g.hops[0, 3] == 3 and log[0]["sfl_target"] == 3
+    assert log[0]["sfl_budget"] == budget - 1  # after this step's action
+
+
+def test_time_out_after_budget_steps():
+    # n_front = 5 < 8 steps needed: exactly 5 landmark-mode steps, then exploration
+    policy, g, _ = _setup(n_land=4, n_front=5, n_explore=3)
+    log = _run(policy, 0, 7)
+    assert [bool(r["exploring"]) for r in log] == [False] * 5 + [True] * 2
+    assert [r["cell"] for r in log[:6]] == list(range(6))
+    assert all((r["failed_edge"] == -1).all() for r in log)  # a time-out is not a failed edge
+
+
+@pytest.mark.parametrize("n_land", [2, 3, 5])
+def test_failure_after_n_land_steps_without_progress(n_land):
+    # a wall between cells 1 and 2: the agent heads for landmark 1 (cell 3), gets stuck on
+    # cell 1 (still localised at landmark 0), and the hop 0 -> 1 fails
+    policy, g, _ = _setup(n_land=n_land, n_front=40, n_explore=4)
+    walls = frozenset({(1, 2)})
+    log = _run(policy, 0, n_land + 3, walls=walls)
+    failed = [i for i, r in enumerate(log) if (r["failed_edge"] >= 0).all()]
+    # the waypoint is set at step 0; after n_land steps towards it without reaching it
+    # (step n_land observes the result of the n_land-th action) the edge fails
+    assert failed == [n_land], [r["failed_edge"].tolist() for r in log]
+    assert log[n_land]["failed_edge"].tolist() == [0, 1]
+    assert [bool(r["exploring"]) for r in log[: n_land + 1]] == [False] * n_land + [True]
+    assert [r["cell"] for r in log[: n_land + 1]] == [0] + [1] * n_land
+    # the learner records the failure and the rebuilt graph drops the edge
+    g.record(
+        landmark=torch.tensor([0]),
+        localized=torch.tensor([False]),
+        failed_edges=torch.stack([r["failed_edge"] for r in log]),
+    )
+    g.rebuild()
+    assert not g.adjacency[0, 1] and g.adjacency[1, 0]
+    assert g.next_hop[0, 3] == -1  # 0 is cut off from the rest until the failure decays
+
+
+def test_progress_resets_the_hop_counter():
+    # no wall: each hop takes at most 3 steps, n_land = 3 never fails over a long path
+    policy, g, _ = _setup(n_land=3, n_front=40, n_explore=2)
+    log = _run(policy, 0, 10)
+    assert all((r["failed_edge"] == -1).all() for r in log)
+    assert max(int(r["sfl_hop_steps"]) for r in log) <= 2
+
+
+def test_eval_goes_to_goal_landmark_then_goal_mode():
+    goal = 8  # localises to landmark 3 (cell 9)
+    policy, g, model = _setup(mode="eval", n_land=8, n_front=40)
+    log = _run(policy, 0, 14, goal=goal)
+    assert log[0]["sfl_goal_landmark"] == 3
+    assert torch.allclose(log[0]["sfl_goal_sf"], model.state_sf(torch.tensor([goal]))[0])
+    assert log[0]["sfl_target"] == 3 and log[0]["sfl_mode"] == LANDMARK
+    modes = [int(r["sfl_mode"]) for r in log]
+    cells = [r["cell"] for r in log]
+    # landmark mode until localised at landmark 3 (cell 8 is already nearest to it) ...
+    k = modes.index(GOAL)
+    assert all(m == LANDMARK for m in modes[:k]) and all(m == GOAL for m in modes[k:])
+    assert cells[k] == 8 and int(log[k]["landmark"]) == 3
+    assert cells[:k + 1] == list(range(9))
+    # ... then the goal's own SF: the agent stays on the goal cell instead of walking on to 9
+    assert all(c == goal for c in cells[k:])
+    assert all(int(r["action"]) == STAY for r in log[k:])
+    # evaluation does not explore and reports no failures on an unobstructed path
+    assert not any(bool(r["exploring"]) for r in log)
+    assert all((r["failed_edge"] == -1).all() for r in log)
+
+
+def test_eval_with_unreachable_goal_landmark_heads_for_the_goal_directly():
+    policy, g, model = _setup(mode="eval")
+    # cut 2 -> 3: landmark 3 is unreachable from the start's landmark 0
+    g.counts[2, 3] = 0
+    g.rebuild()
+    log = _run(policy, 0, 3, goal=9)
+    assert log[0]["sfl_goal_landmark"] == 3 and log[0]["sfl_mode"] == GOAL
+    assert [int(r["action"]) for r in log] == [RIGHT] * 3
+
+
+def test_greedy_action_is_argmax_of_normalised_sf_against_waypoint():
+    g0 = torch.Generator().manual_seed(3)
+    d, A, B = 6, 4, 32
+    table = torch.randn(N_CELLS, A, d, generator=g0)
+    policy, g, model = _setup(table=table, visits=(1.0, 1.0, 1.0, 1.0), n_land=8)
+    policy.num_actions = A
+    cells = torch.randint(0, N_CELLS, (B, 1), generator=g0)
+    td = TensorDict({"cell": cells, "is_init": torch.ones(B, 1, dtype=torch.bool)}, [B])
+    out = policy(td)
+    wp = out["sfl_waypoint"]
+    lm_mode = out["sfl_mode"] == LANDMARK
+    assert lm_mode.sum() > B // 2 and (wp[lm_mode] >= 0).all()
+    psi = table[cells.squeeze(1)]
+    q = (psi / psi.norm(dim=-1, keepdim=True) * g.sf[wp.clamp_min(0)].unsqueeze(1)).sum(-1)
+    assert torch.equal(out["action"][lm_mode], q.argmax(dim=1)[lm_mode])
+    assert torch.equal(out["exploring"], ~lm_mode)
+    # epsilon = 1: uniform random actions regardless of the SFs
+    policy.epsilon = 1.0
+    acts = torch.cat([policy(td.clone())["action"] for _ in range(20)])
+    counts = torch.bincount(acts, minlength=A).float() / acts.numel()
+    assert (counts - 1 / A).abs().max() < 0.06
+
+
+def test_empty_graph_explores_and_state_spec():
+    model = TableSF(_chain_sf())
+    g = LandmarkGraph(capacity=4, obs_shape=(1,), sf_dim=N_CELLS, obs_dtype=torch.long)
+    policy = FrontierExplorationPolicy(LandmarkGraphTransform(g, model, in_key="cell"), num_actions=3, n_explore=3)
+    log = _run(policy, 4, 7)
+    assert all(bool(r["exploring"]) for r in log)
+    assert all(int(r["sfl_target"]) == -1 for r in log)
+    spec = policy.state_spec()
+    for k in ("sfl_mode", "sfl_target", "sfl_waypoint", "sfl_hop_steps", "sfl_budget", "sfl_explore_left", "landmark_last"):
+        assert k in spec.keys()
+    assert "sfl_goal_sf" not in spec.keys()
+    ev = FrontierExplorationPolicy(LandmarkGraphTransform(g, model, in_key="cell"), num_actions=3, mode="eval")
+    assert "sfl_goal_sf" in ev.state_spec().keys() and "sfl_goal_landmark" in ev.state_spec().keys()
+
+
+def test_validation_errors():
+    model = TableSF(_chain_sf())
+    g = LandmarkGraph(capacity=4, obs_shape=(1,), sf_dim=N_CELLS, obs_dtype=torch.long)
+    loc = LandmarkGraphTransform(g, model, in_key="cell")
+    for kw, match in (
+        (dict(mode="test"), "mode"),
+        (dict(n_land=0), "n_land"),
+        (dict(n_front=0), "n_front"),
+        (dict(n_explore=0), "n_explore"),
+        (dict(epsilon=1.5), "epsilon"),
+    ):
+        with pytest.raises(ValueError, match=match):
+            FrontierExplorationPolicy(loc, num_actions=3, **kw)
+    policy = FrontierExplorationPolicy(loc, num_actions=3)
+    with pytest.raises(ValueError, match="one batch dimension"):
+        policy(TensorDict({"cell": torch.zeros(2, 2, 1, dtype=torch.long)}, [2, 2]))
