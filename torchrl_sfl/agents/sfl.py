@@ -160,10 +160,10 @@ PRESETS: dict[str, dict] = {
 # sizes scaled to a 2-core CPU and a ~100K-step budget: 4x32 = 128-d learned features
 # (ViZDoomEncoder.preset("cpu"), grayscale 80x60), SF MLP 512-256, replay 25K (4x80x60 uint8
 # stacks, obs + next obs: ~1 GB), N_cand/N_add/N_update/N_form_edges 10/2K/1K/2K, max
-# landmarks 300/500, target update 250 updates, one learner step per 64 env steps.
+# landmarks 300/500, target update 250 updates, one learner step per 128 env steps.
 _VIZDOOM_CPU = dict(
     feature_dim=128, sf_hidden=(512, 256), replay_size=25_000, target_update=250,
-    n_cand=10, n_add=2_000, n_update=1_000, n_form_edges=2_000, frames_per_update=64,
+    n_cand=10, n_add=2_000, n_update=1_000, n_form_edges=2_000, frames_per_update=128,
     tcl_triplets_per_slice=4, init_random_frames=2_000, total_frames=100_000,
 )
 PRESETS["vizdoom-cpu-fixed"] = dict(PRESETS["vizdoom-fixed"], **_VIZDOOM_CPU, max_landmarks=300)
