@@ -1,0 +1,326 @@
+"""Train and evaluate SFL on ViZDoom with features learned in-project.
+
+Reads top to bottom: the environment (4 stacked frames, goal frame stacked 4 times), the
+start-goal tasks of the chosen protocol, the per-frame encoder (trained by the
+time-contrastive loss on the agent's own data, in place of SPTM's frozen ResNet-18), the
+SF network, landmark graph and frontier policy, the training loop (8 envs as the paper's 8
+samplers), then the evaluation (success within 63 map units of the goal inside the step
+budget) and ground-truth diagnostics of the landmark graph (landmark coverage of the map and
+localisation error against the true poses).
+
+    python examples/sfl_vizdoom.py                       # demo: generated 5x5 maze, ~10 min
+    python examples/sfl_vizdoom.py --wad ../shared/maps/sptm/deepmind_small.wad_manymaps_test.wad \\
+        --map map05 --protocol fixed --frames 200000     # Test-1, fixed spawn (disc protocol)
+    python examples/sfl_vizdoom.py --wad ../shared/maps/sptm/office2.wad_manymaps_test.wad \\
+        --map map05 --protocol random --frames 2000000 --preset vizdoom-random --encoder paper
+
+Outputs land in ``--out`` (default ``runs/sfl_vizdoom``), one folder per seed: ``log/`` (CSV
+scalars), ``checkpoint.pt`` (atomic; rerunning resumes), ``result.json``; and
+``summary.json`` with the success table over seeds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import collections
+import functools
+import json
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+from torchrl.envs import CatFrames, Compose, InitTracker, TransformedEnv
+from torchrl.record.loggers import CSVLogger
+
+from torchrl_sfl.agents.sfl import SFLConfig, SFLTrainer, build_sfl_modules
+from torchrl_sfl.envs.tasks import (
+    FIXED_SPAWN_BUDGETS,
+    RANDOM_SPAWN_BUDGETS,
+    RANDOM_SPAWN_RINGS,
+    fixed_spawn_pairs,
+    pairs_to_tasks,
+    random_spawn_pairs,
+)
+from torchrl_sfl.envs.vizdoom import ACTION_NAMES, ViZDoomGoalEnv
+from torchrl_sfl.evaluation import Evaluator, aggregate
+from torchrl_sfl.modules.vizdoom_encoder import VIZDOOM_ENCODER_PRESETS, ViZDoomEncoder
+from torchrl_sfl.transforms.frames import GoalFrameStack
+
+TEST1 = "deepmind_small"
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--wad", default=None, help="WAD file (default: generate a maze)")
+    p.add_argument("--map", default=None, help="map in the WAD, e.g. map05")
+    p.add_argument("--maze", default="5x5", help="generated maze size ROWSxCOLS (when no --wad)")
+    p.add_argument("--maze-seed", type=int, default=0)
+    p.add_argument("--protocol", default="fixed", choices=["fixed", "random"],
+                   help="fixed spawn (train and test from one start) or random spawn")
+    p.add_argument("--start", default=None, help="fixed-spawn start 'x,y,angle' (default: Test-1's "
+                   "(128,-64,0) on deepmind_small, else the map's own spawn)")
+    p.add_argument("--frames", type=int, default=None, help="training env steps (paper: 2M; default preset's)")
+    p.add_argument("--preset", default=None, help="SFLConfig preset (default vizdoom-cpu-<protocol>)")
+    p.add_argument("--encoder", default=None, choices=sorted(VIZDOOM_ENCODER_PRESETS),
+                   help="encoder preset (default: cpu for vizdoom-cpu-* presets, else paper)")
+    p.add_argument("--seeds", type=int, default=1, help="number of training seeds (0..n-1)")
+    p.add_argument("--seed", type=int, default=0, help="first seed")
+    p.add_argument("--pairs", type=int, default=50, help="start-goal pairs per difficulty (paper 50)")
+    p.add_argument("--num-envs", type=int, default=8)
+    p.add_argument("--threads", type=int, default=1, help="torch threads of the learner")
+    p.add_argument("--out", default="runs/sfl_vizdoom")
+    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--fresh", action="store_true", help="ignore existing checkpoints")
+    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                   help="override an SFLConfig field, e.g. --set n_add=4000 (repeatable)")
+    return p.parse_args(argv)
+
+
+def parse_overrides(items: list[str]) -> dict:
+    out = {}
+    for item in items:
+        if "=" not in item:
+            raise ValueError(f"--set {item!r}: expected FIELD=VALUE")
+        k, v = item.split("=", 1)
+        try:
+            out[k] = ast.literal_eval(v)
+        except (ValueError, SyntaxError):
+            out[k] = v
+    return out
+
+
+# ----------------------------------------------------------------------------- environment
+class StartPoseViZDoomEnv(ViZDoomGoalEnv):
+    """``ViZDoomGoalEnv`` whose resets without a ``"start_pose"`` start at ``train_start``.
+
+    The fixed-spawn protocol trains from the test start pose (Test-1: ``(128, -64, 0)``),
+    which is not the map's own player spawn; collectors reset without reset keys.
+    """
+
+    def __init__(self, *args, train_start=None, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.train_start = None if train_start is None else torch.tensor(train_start, dtype=torch.float32)
+
+    def _reset(self, tensordict=None, **kwargs):
+        if self.train_start is not None and self._poses_from(tensordict, self.start_key) is None:
+            td = TensorDict({}, []) if tensordict is None else tensordict.clone(False)
+            td.set(self.start_key, self.train_start.clone())
+            tensordict = td
+        return super()._reset(tensordict, **kwargs)
+
+
+def make_env(*, frame_stack: int = 4, **kwargs) -> TransformedEnv:
+    """One env: 4-frame stack on ``pixels``, goal frame stacked 4 times (supplement C.1)."""
+    env = StartPoseViZDoomEnv(**kwargs)
+    return TransformedEnv(env, Compose(
+        CatFrames(N=frame_stack, dim=-3, in_keys=["pixels"], out_keys=["pixels"]),
+        GoalFrameStack(frame_stack, in_keys=["goal_pixels"], out_keys=["goal_pixels"]),
+    ))
+
+
+def fixed_start_ring_pairs(geometry, start, *, n_per_level: int, seed: int = 0, player_radius: float = 16.0):
+    """Fixed-spawn pairs on maps without published discs: goals binned by geodesic distance
+    from the fixed start in the random-spawn rings (0-200, 200-400, 400-600 units)."""
+    rng = np.random.default_rng(seed)
+    field = geometry.distance_field(start[:2], resolution=8.0, player_radius=player_radius)
+    grid = geometry.occupancy(8.0, player_radius)
+    out = {}
+    for lv, (lo, hi) in RANDOM_SPAWN_RINGS.items():
+        cells = np.argwhere((field >= lo) & (field < hi) & grid.free)
+        pairs = []
+        while cells.size and len(pairs) < n_per_level:
+            cx, cy = grid.cell_to_world(cells[rng.integers(len(cells))])
+            x, y = float(math.trunc(cx)), float(math.trunc(cy))
+            if geometry.is_free(x, y, player_radius):
+                pairs.append((tuple(start), (x, y, float(round(rng.uniform(0, 360), 3)))))
+        if pairs:
+            out[lv] = pairs
+    return out
+
+
+# ------------------------------------------------------------- ground-truth diagnostics
+class PoseDiagnosticsTrainer(SFLTrainer):
+    """SFLTrainer that also remembers the true pose of every landmark (from the candidate
+    step it was taken from) and the poses of localised steps. The agent never sees poses;
+    they only measure coverage and localisation error afterwards."""
+
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        C = self.graph.capacity
+        self.landmark_pose = torch.full((C, 2), float("nan"))
+        self._order_seen = torch.full((C,), -1, dtype=torch.long)
+        self._cand_pose: collections.OrderedDict = collections.OrderedDict()
+        self._loc_err: collections.deque = collections.deque(maxlen=20_000)
+        g = torch.Generator().manual_seed(12345)
+        self._hash_w = torch.randint(1, 2**20, (int(np.prod(self.graph.obs_shape)),), generator=g)
+
+    def _hash(self, obs: torch.Tensor) -> list[int]:
+        return (obs.flatten(1).long() * self._hash_w).sum(1).tolist()
+
+    def update_graph(self, batch) -> None:
+        c = self.config
+        obs = batch.get(self.obs_key).transpose(0, 1).flatten(0, 1)
+        pose = batch.get("pose").transpose(0, 1).flatten(0, 1)[:, :2]
+        cand = (batch.get("landmark_sfs") < c.delta_add).transpose(0, 1).flatten()
+        if not bool(self.graph.valid.any()):
+            cand[0] = True  # the first landmark is seeded from the first step
+        for h, p in zip(self._hash(obs[cand]), pose[cand]):
+            self._cand_pose[h] = p
+        while len(self._cand_pose) > 4 * self.graph.cand_obs.shape[0]:
+            self._cand_pose.popitem(last=False)
+        # localisation error of this batch against the landmark poses known so far
+        lm = batch.get("landmark").transpose(0, 1).flatten()
+        loc = batch.get("localized").transpose(0, 1).flatten() & (lm >= 0)
+        if loc.any():
+            d = (pose[loc] - self.landmark_pose[lm[loc]]).norm(dim=1)
+            self._loc_err.extend(d[torch.isfinite(d)].tolist())
+        super().update_graph(batch)
+        g = self.graph
+        new = g.valid & (g.order != self._order_seen)
+        for i in new.nonzero().squeeze(1).tolist():
+            p = self._cand_pose.get(self._hash(g.obs[i : i + 1])[0])
+            self.landmark_pose[i] = p if p is not None else float("nan")
+            self._order_seen[i] = g.order[i]
+
+    def diagnostics(self, geometry, radius: float = 96.0) -> dict:
+        """Landmark coverage (fraction of free 16-unit cells within ``radius`` map units of a
+        landmark) and localisation error (distance of a localised step to its landmark)."""
+        ok = self.graph.valid & torch.isfinite(self.landmark_pose).all(1)
+        grid = geometry.occupancy(16.0, 16.0)
+        cells = np.argwhere(grid.free)
+        xy = torch.as_tensor(np.stack([grid.cell_to_world(c) for c in cells]), dtype=torch.float32)
+        lp = self.landmark_pose[ok]
+        cov = float((torch.cdist(xy, lp).min(1).values <= radius).float().mean()) if lp.numel() else 0.0
+        err = torch.tensor(list(self._loc_err)) if self._loc_err else torch.tensor([float("nan")])
+        return {
+            "landmarks_with_pose": int(ok.sum()),
+            f"coverage_r{int(radius)}": cov,
+            "loc_err_median": float(err.median()),
+            f"loc_within_r{int(radius)}": float((err <= radius).float().mean()),
+        }
+
+
+# ------------------------------------------------------------------------------------ main
+def run_seed(args, seed: int, env_kwargs: dict, tasks, encoder_preset: str, preset: str, geometry) -> dict:
+    torch.manual_seed(seed)
+    overrides = dict(seed=seed, num_envs=args.num_envs, frames_per_batch=16 * args.num_envs)
+    if args.frames is not None:
+        overrides["total_frames"] = args.frames
+    overrides.update(parse_overrides(args.set))
+    encoder = ViZDoomEncoder.preset(encoder_preset)
+    overrides.setdefault("feature_dim", encoder.feature_dim)
+    config = SFLConfig.preset(preset, **overrides)
+    if config.feature_dim != encoder.feature_dim:
+        raise ValueError(f"feature_dim={config.feature_dim} but encoder {encoder_preset!r} emits {encoder.feature_dim}")
+
+    # --- networks, landmark graph, frontier-exploration policy (train) and its eval twin
+    sf_model, graph, train_policy, eval_policy = build_sfl_modules(
+        config, encoder=encoder, obs_shape=encoder.obs_shape, num_actions=len(ACTION_NAMES)
+    )
+
+    # --- training: 8 envs (SerialEnv), collector, replay, TCL + SF losses, graph upkeep
+    env_fn = functools.partial(make_env, seed=seed, **env_kwargs)
+    out = Path(args.out) / f"seed{seed}"
+    ckpt = out / "checkpoint.pt"
+    if args.fresh and ckpt.exists():
+        ckpt.unlink()
+    trainer = PoseDiagnosticsTrainer(
+        config, env_fn=env_fn, sf_model=sf_model, graph=graph, policy=train_policy,
+        logger=CSVLogger(exp_name="log", log_dir=str(out)), checkpoint_path=ckpt, progress=not args.no_progress,
+    )
+    t0 = time.perf_counter()
+    history = trainer.train()
+    train_time = time.perf_counter() - t0
+
+    # --- evaluation: one episode per start-goal pair, eval-mode policy (goal = 4x goal frame)
+    eval_env = TransformedEnv(make_env(seed=10_000 + seed, **{**env_kwargs, "random_start": False}),
+                              Compose(InitTracker(), eval_policy.make_primer()))
+    t1 = time.perf_counter()
+    res = Evaluator(eval_env, tasks, episodes_per_task=1).run(eval_policy, seed=seed)
+    eval_time = time.perf_counter() - t1
+    eval_env.close()
+    fps = [h["fps"] for h in history[-5:]] if history else [float("nan")]
+    result = {
+        "seed": seed,
+        "preset": preset,
+        "encoder": encoder_preset,
+        "success": res.difficulty_success_rates(),
+        "env_steps": trainer.frames,
+        "train_wall_s": round(train_time, 1),
+        "eval_wall_s": round(eval_time, 1),
+        "train_fps": sum(fps) / len(fps),
+        "landmarks": int(graph.num_landmarks),
+        "edges": int(graph.adjacency.sum()),
+        **trainer.diagnostics(geometry),
+        "last": {k: v for k, v in (history[-1] if history else {}).items() if isinstance(v, (int, float))},
+    }
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "result.json").write_text(json.dumps(result, indent=2))
+    print(json.dumps({k: v for k, v in result.items() if k != "last"}))
+    return {"result": result, "eval": res}
+
+
+def main(argv=None) -> dict:
+    args = parse_args(argv)
+    torch.set_num_threads(args.threads)
+    preset = args.preset or f"vizdoom-cpu-{args.protocol}"
+    encoder_preset = args.encoder or ("cpu" if preset.startswith("vizdoom-cpu") else "paper")
+    enc_cfg = VIZDOOM_ENCODER_PRESETS[encoder_preset]
+    env_kwargs = dict(grayscale=enc_cfg["frame_channels"] == 1, downsample=120 // enc_cfg["frame_size"][0],
+                      random_start=args.protocol == "random")
+    if args.wad is None:
+        rows, cols = (int(v) for v in args.maze.lower().split("x"))
+        env_kwargs["maze_kwargs"] = dict(rows=rows, cols=cols, seed=args.maze_seed)
+        name = f"maze{rows}x{cols}-s{args.maze_seed}"
+    else:
+        env_kwargs["wad"] = str(Path(args.wad).expanduser().resolve())
+        env_kwargs["map"] = args.map
+        name = f"{Path(args.wad).name.split('.')[0]}-{args.map or 'first'}"
+
+    # --- tasks of the protocol (pairs seed 0: the same tasks for every training seed)
+    probe = ViZDoomGoalEnv(**env_kwargs)
+    geometry = probe.geometry
+    spawn = probe.reset()["pose"].tolist()
+    probe.close()
+    if args.protocol == "random":
+        pairs = random_spawn_pairs(geometry, n_per_level=args.pairs, seed=0)
+        budgets = RANDOM_SPAWN_BUDGETS
+    else:
+        if args.start is not None:
+            start = tuple(float(v) for v in args.start.split(","))
+        elif TEST1 in name:
+            start = (128.0, -64.0, 0.0)
+        else:
+            start = tuple(float(v) for v in spawn)
+        env_kwargs["train_start"] = start
+        if TEST1 in name and args.start is None:
+            pairs = fixed_spawn_pairs(geometry, n_per_level=args.pairs, seed=0)
+            budgets = FIXED_SPAWN_BUDGETS
+        else:
+            pairs = fixed_start_ring_pairs(geometry, start, n_per_level=args.pairs, seed=0)
+            budgets = RANDOM_SPAWN_BUDGETS
+    tasks = pairs_to_tasks(pairs, budgets)
+
+    runs = [run_seed(args, s, env_kwargs, tasks, encoder_preset, preset, geometry)
+            for s in range(args.seed, args.seed + args.seeds)]
+    table = aggregate([r["eval"] for r in runs])
+    print(f"\n{name}, {args.protocol} spawn, preset {preset}, encoder {encoder_preset}")
+    print(table.to_markdown())
+    summary = {
+        "map": name, "protocol": args.protocol, "preset": preset, "encoder": encoder_preset,
+        "seeds": table.seeds, "success_mean": table.mean, "success_se": table.se,
+        "env_steps": [r["result"]["env_steps"] for r in runs],
+        "train_wall_s": [r["result"]["train_wall_s"] for r in runs],
+        "runs": [r["result"] for r in runs],
+    }
+    Path(args.out).mkdir(parents=True, exist_ok=True)
+    (Path(args.out) / "summary.json").write_text(json.dumps(summary, indent=2, default=float))
+    return summary
+
+
+if __name__ == "__main__":
+    main()
