@@ -294,7 +294,7 @@ class ViZDoomGoalEnv(EnvBase):
             g.add_available_button(b)
         for v in (vzd.GameVariable.POSITION_X, vzd.GameVariable.POSITION_Y, vzd.GameVariable.ANGLE):
             g.add_available_game_variable(v)
-        g.set_objects_info_enabled(self.remove_objects)
+        g.set_objects_info_enabled(True)  # needed to find the things to remove; cheap
         g.set_mode(vzd.Mode.PLAYER)
         if seed is not None:
             g.set_seed(int(seed) % (2**31))
