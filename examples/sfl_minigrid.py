@@ -81,7 +81,8 @@ def main(argv=None) -> dict:
     probe.close()
 
     overrides = dict(seed=args.seed, num_envs=args.num_envs, frames_per_batch=16 * args.num_envs,
-                     eval_interval=args.eval_interval, eval_episodes=args.eval_episodes)
+                     eval_interval=args.eval_interval, eval_episodes=args.eval_episodes,
+                     checkpoint_interval=10_000)
     if args.frames is not None:
         overrides["total_frames"] = args.frames
     overrides.update(parse_overrides(args.set))

@@ -54,6 +54,7 @@ class SFLConfig:
     grad_clip: float = 1.0
     delta_clip: float = 1.0
     sf_ignore_terminal: bool = True  # ours: goal termination is a task artefact, not dynamics
+    sf_random_steps_only: bool = True  # the paper; False (n_steps=1 only) trains on all steps
     # --- features (supplement C.2)
     feature_dim: int = 64
     feature_lr: float = 5e-4
@@ -70,6 +71,7 @@ class SFLConfig:
     n_explore: int = 40
     eps_train: float = 0.1
     eps_eval: float = 0.05
+    eval_unstick: bool = True  # ours: random steps when evaluation navigation stalls
     n_cand: int = 1
     n_add: int = 3_000
     n_update: int = 1_000
@@ -215,6 +217,7 @@ def build_sfl_modules(
     )
 
     def policy(mode: str, eps: float) -> FrontierExplorationPolicy:
+        extra = {"unstick": config.eval_unstick} if mode == "eval" else {}
         loc = LandmarkGraphTransform(
             graph, sf_model, in_key=obs_key, window=config.window, delta_local=config.delta_local
         )
@@ -226,6 +229,7 @@ def build_sfl_modules(
             n_front=config.n_front,
             n_explore=config.n_explore,
             epsilon=eps,
+            **extra,
         )
 
     return sf_model, graph, policy("train", config.eps_train), policy("eval", config.eps_eval)
@@ -274,7 +278,12 @@ class SFLTrainer:
         self.progress = progress
         self.generator = torch.Generator().manual_seed(c.seed)
         self.sf_loss = SuccessorFeatureLoss(
-            sf_model, gamma=c.gamma, n_steps=c.n_steps, delta_clip=c.delta_clip, ignore_terminal=c.sf_ignore_terminal
+            sf_model,
+            gamma=c.gamma,
+            n_steps=c.n_steps,
+            delta_clip=c.delta_clip,
+            ignore_terminal=c.sf_ignore_terminal,
+            random_steps_only=c.sf_random_steps_only,
         )
         self.sf_loss.set_keys(observation=obs_key, next_observation=("next", obs_key))
         self.target_updater = HardUpdate(self.sf_loss, value_network_update_interval=c.target_update)

@@ -44,6 +44,10 @@ class SuccessorFeatureLoss(LossModule):
         ignore_terminal: bootstrap through ``terminated`` too. The SF describes the maze's
             dynamics under the random policy; a training env that ends episodes at a goal
             cell (MiniGrid) would otherwise make that cell absorbing in the SF.
+        random_steps_only: train only on transitions whose actions were random (the
+            paper). With ``n_steps=1`` the target bootstraps with the uniform policy's mean
+            over actions whatever action was taken, so every transition is valid data for
+            ``psi(s, a)``; ``False`` uses them all (an option of ours, off by default).
 
     Keys (``set_keys``): ``observation`` ("pixels"), ``action``, ``exploring``,
     ``terminated`` (read under ``"next"``), ``next_observation`` (("next", "pixels")).
@@ -91,6 +95,7 @@ class SuccessorFeatureLoss(LossModule):
         n_steps: int = 1,
         delta_clip: float = 1.0,
         ignore_terminal: bool = False,
+        random_steps_only: bool = True,
     ) -> None:
         if not 0.0 <= gamma < 1.0:
             raise ValueError(f"gamma={gamma} must be in [0, 1)")
@@ -103,6 +108,12 @@ class SuccessorFeatureLoss(LossModule):
         self.n_steps = n_steps
         self.delta_clip = delta_clip
         self.ignore_terminal = ignore_terminal
+        if not random_steps_only and n_steps > 1:
+            raise ValueError(
+                "random_steps_only=False is only valid for n_steps=1: an n-step return follows "
+                "the behaviour policy's intermediate actions, so they must be random"
+            )
+        self.random_steps_only = random_steps_only
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:  # no value estimator
         pass
@@ -147,6 +158,8 @@ class SuccessorFeatureLoss(LossModule):
         a = action[:, :S]
         pred = psi.gather(2, a.view(B, S, 1, 1).expand(B, S, 1, d)).squeeze(2)
         mask = torch.stack([exploring[:, k : k + S] for k in range(n)], dim=2).all(dim=2).float()
+        if not self.random_steps_only:
+            mask = torch.ones_like(mask)
         per = F.huber_loss(pred, target, delta=self.delta_clip, reduction="none").mean(dim=-1)
         denom = mask.sum().clamp_min(1.0)
         loss = (per * mask).sum() / denom

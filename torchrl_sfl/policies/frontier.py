@@ -59,6 +59,8 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
         n_explore: random steps at the frontier.
         epsilon: epsilon of the navigation policy.
         goal_key: key of the goal observation (evaluation).
+        unstick: in evaluation, take ``n_land`` random steps when navigation stalls (see
+            goal mode above); ``False`` keeps following the plan (a failed hop is retried).
         generator: optional torch generator (actions and frontier sampling).
 
     Example:
@@ -87,6 +89,7 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
         n_explore: int = 40,
         epsilon: float = 0.1,
         goal_key: str = "goal_pixels",
+        unstick: bool = True,
         generator: torch.Generator | None = None,
     ) -> None:
         super().__init__()
@@ -106,6 +109,7 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
         self.n_explore = n_explore
         self.epsilon = epsilon
         self.goal_key = goal_key
+        self.unstick = unstick
         self.generator = generator
         in_keys = [localizer.in_key, "is_init", *_STATE_KEYS, *localizer.state_spec().keys()]
         if mode == "eval":

@@ -1,0 +1,116 @@
+"""SFL on the paper's MiniGrid protocol: FourRoom 9x9 and MultiRoom-2/3/4, several seeds.
+
+Each run trains with ``examples/sfl_minigrid.py`` (fixed start, goal given as an
+observation, 100 evaluation episodes) and stores ``result.json`` under
+``--out/<layout>/seed<k>``; finished runs are skipped, so a killed benchmark resumes. With
+``--write`` the SFL row of the success table in ``docs/results.md`` is replaced, with mean
++- standard error over seeds, env steps, wall time and training env steps/s.
+
+    python benchmarks/sfl_minigrid.py --layouts fourroom --seeds 0 1 2 3 4 --write
+    python benchmarks/sfl_minigrid.py --layouts multiroom-2 multiroom-3 multiroom-4 --seeds 0 1 2 3 4 --write
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import platform
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "examples"))
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+import sfl_minigrid  # noqa: E402  (examples/sfl_minigrid.py)
+
+from torchrl_sfl.evaluation import mean_se  # noqa: E402
+
+COLUMNS = ["fourroom", "multiroom-2", "multiroom-3", "multiroom-4"]
+HEADERS = {"fourroom": "FourRoom", "multiroom-2": "MultiRoom-2", "multiroom-3": "MultiRoom-3", "multiroom-4": "MultiRoom-4"}
+
+
+def run_one(layout: str, seed: int, out: Path, frames: int | None, extra: list[str]) -> dict:
+    res_file = out / "result.json"
+    if res_file.exists():
+        return json.loads(res_file.read_text())
+    argv = ["--out", str(out), "--seed", str(seed), "--no-progress"]
+    if layout.startswith("multiroom"):
+        argv += ["--layout", "multiroom", "--num-rooms", layout.split("-")[1]]
+    else:
+        argv += ["--layout", layout]
+    if frames is not None:
+        argv += ["--frames", str(frames)]
+    for item in extra:
+        argv += ["--set", item]
+    return sfl_minigrid.main(argv)
+
+
+def write_row(results: dict[str, list[dict]], command: str, results_md: Path) -> None:
+    cells, notes = [], []
+    for col in COLUMNS:
+        rs = results.get(col)
+        if not rs:
+            cells.append("not run")
+            continue
+        m, se = mean_se([100.0 * r["success"] for r in rs])
+        cells.append(f"{m:.1f} ± {se:.1f}")
+        steps = sorted({r["env_steps"] for r in rs})
+        wall = sum(r["train_wall_s"] for r in rs) / len(rs)
+        fps = sum(r["train_fps"] for r in rs) / len(rs)
+        notes.append(
+            f"{HEADERS[col]}: {len(rs)} seeds ({', '.join(str(r['seed']) for r in rs)}), "
+            f"{'/'.join(str(s) for s in steps)} env steps, {wall:.0f} s training per run, "
+            f"{fps:.0f} env steps/s; per-seed success {[round(100 * r['success']) for r in rs]}"
+        )
+    row = "| SFL (ours) | " + " | ".join(cells) + " |"
+    date = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
+    note = (
+        f"- SFL (ours): `{command}`; 100 evaluation episodes per seed; 2-core CPU dev box "
+        f"(Python {platform.python_version()}); {date}. " + "; ".join(notes) + "."
+    )
+    text = results_md.read_text() if results_md.exists() else "# Results\n"
+    lines = text.split("\n")
+    lines = [ln for ln in lines if not ln.startswith("| SFL (ours) |") and not ln.startswith("- SFL (ours):")]
+    # insert the row after the last method row of the MiniGrid table, the note after its notes
+    idx = max((i for i, ln in enumerate(lines) if ln.startswith("| Random actions |")), default=None)
+    if idx is None:
+        lines += ["", "| method | FourRoom | MultiRoom-2 | MultiRoom-3 | MultiRoom-4 |", "|---|---|---|---|---|", row, "", note]
+    else:
+        lines.insert(idx + 1, row)
+        j = max(i for i, ln in enumerate(lines) if ln.startswith("- Random actions:"))
+        lines.insert(j + 1, note)
+    results_md.write_text("\n".join(lines))
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--layouts", nargs="+", default=["fourroom"], choices=COLUMNS)
+    p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2, 3, 4])
+    p.add_argument("--frames", type=int, default=None)
+    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE")
+    p.add_argument("--out", default="runs/bench_sfl_minigrid")
+    p.add_argument("--write", action="store_true", help="update docs/results.md")
+    args = p.parse_args(argv)
+    command = "python benchmarks/sfl_minigrid.py " + " ".join(argv if argv is not None else sys.argv[1:])
+    results: dict[str, list[dict]] = {}
+    out = Path(args.out)
+    for layout in args.layouts:
+        for seed in args.seeds:
+            r = run_one(layout, seed, out / layout / f"seed{seed}", args.frames, args.set)
+            results.setdefault(layout, []).append(r)
+            print(f"{layout} seed {seed}: success {r['success']:.2f} in {r['train_wall_s']:.0f} s", flush=True)
+    # keep the other columns' finished runs in the row too
+    for col in COLUMNS:
+        if col in results:
+            continue
+        done = sorted((out / col).glob("seed*/result.json"))
+        if done:
+            results[col] = [json.loads(f.read_text()) for f in done]
+    if args.write:
+        write_row(results, command, ROOT / "docs" / "results.md")
+
+
+if __name__ == "__main__":
+    main()
