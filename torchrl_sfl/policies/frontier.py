@@ -220,9 +220,11 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
             # making progress (n_land steps on one hop, 2 n_land in goal mode) takes n_land
             # random steps to get unstuck, then plans again to the goal.
             mode = torch.where(lm & (arrived | stuck), torch.full_like(mode, GOAL), mode)
-            unstuck = failed | (gm & (hop > 2 * self.n_land))
-            mode = torch.where(unstuck, torch.full_like(mode, EXPLORE), mode)
-            expl = torch.where(unstuck, torch.full_like(expl, self.n_land), expl)
+            if self.unstick:
+                unstuck = failed | (gm & (hop > 2 * self.n_land))
+                mode = torch.where(unstuck, torch.full_like(mode, EXPLORE), mode)
+                expl = torch.where(unstuck, torch.full_like(expl, self.n_land), expl)
+            hop = torch.where(failed, torch.zeros_like(hop), hop)
         else:
             done_lm = arrived | stuck | failed | (lm & (budget < 0))
             mode = torch.where(lm & done_lm, torch.full_like(mode, EXPLORE), mode)
