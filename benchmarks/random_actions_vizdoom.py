@@ -36,7 +36,7 @@ MAZE_KWARGS = dict(rows=12, cols=12, cell_size=160.0, loops=0.2, seed=0)
 
 
 def run_map(key: str, seeds: list[int], n_pairs: int, out_dir: Path, *, frame_skip: int, radius: float,
-            maps_dir: Path) -> dict:
+            maps_dir: Path, metric: str = "geodesic") -> dict:
     from torchrl_sfl.envs.tasks import RANDOM_SPAWN_BUDGETS, load_tasks, random_spawn_pairs, save_pairs
     from torchrl_sfl.envs.vizdoom import ViZDoomGoalEnv
     from torchrl_sfl.evaluation import Evaluator, aggregate
@@ -54,9 +54,10 @@ def run_map(key: str, seeds: list[int], n_pairs: int, out_dir: Path, *, frame_sk
     try:
         for seed in seeds:
             t0 = time.time()
-            pairs = random_spawn_pairs(env.geometry, n_per_level=n_pairs, seed=seed)
-            pf = save_pairs(out_dir / f"pairs_{key}_seed{seed}.json", pairs, RANDOM_SPAWN_BUDGETS,
-                            meta={"wad": wad or f"generate_maze({MAZE_KWARGS})", "map": map_name, "seed": seed})
+            pairs = random_spawn_pairs(env.geometry, n_per_level=n_pairs, seed=seed, metric=metric)
+            pf = save_pairs(out_dir / f"pairs_{key}_{metric}_seed{seed}.json", pairs, RANDOM_SPAWN_BUDGETS,
+                            meta={"wad": wad or f"generate_maze({MAZE_KWARGS})", "map": map_name, "seed": seed,
+                                  "metric": metric})
             tasks = load_tasks(pf)
             t1 = time.time()
             res = Evaluator(env, tasks).run(None, seed=seed)
@@ -81,6 +82,8 @@ def main() -> None:
     p.add_argument("--frame-skip", type=int, default=4)
     p.add_argument("--radius", type=float, default=63.0, help="success radius, map units")
     p.add_argument("--maps-dir", default=str(SPTM))
+    p.add_argument("--metric", default="geodesic", choices=["geodesic", "euclidean"],
+                   help="distance that bins goals into easy/medium/hard (protocol: geodesic)")
     p.add_argument("--out-dir", default=None, help="pair files go here (default: a temp dir)")
     p.add_argument("--json", default=None)
     a = p.parse_args()
@@ -91,14 +94,14 @@ def main() -> None:
     out_dir.mkdir(parents=True, exist_ok=True)
     report = {
         "command": "python benchmarks/random_actions_vizdoom.py --maps " + " ".join(a.maps) + " --seeds "
-                   + " ".join(map(str, a.seeds)) + f" --pairs {a.pairs} --frame-skip {a.frame_skip} --radius {a.radius:g}",
+                   + " ".join(map(str, a.seeds)) + f" --pairs {a.pairs} --frame-skip {a.frame_skip} --radius {a.radius:g} --metric {a.metric}",
         "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
         "machine": f"{os.cpu_count()}-core CPU dev box",
         "maps": {},
     }
     for key in a.maps:
         report["maps"][key] = run_map(key, a.seeds, a.pairs, out_dir, frame_skip=a.frame_skip, radius=a.radius,
-                                      maps_dir=Path(a.maps_dir))
+                                      maps_dir=Path(a.maps_dir), metric=a.metric)
         r = report["maps"][key]
         print(f"== {key}: ours " + " / ".join(f"{m:.1f}+-{s:.1f}" for m, s in r["mean_se"].values())
               + (f"   paper {r['paper']}" if r["paper"] else ""), flush=True)

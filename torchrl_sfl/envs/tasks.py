@@ -120,6 +120,7 @@ def random_spawn_pairs(
     player_radius: float = 16.0,
     resolution: float = 8.0,
     max_starts: int | None = None,
+    metric: str = "geodesic",
 ) -> Pairs:
     """Random-spawn start-goal pairs binned by geodesic distance (SGM protocol).
 
@@ -141,6 +142,9 @@ def random_spawn_pairs(
         player_radius: clearance from walls of every pose (16 = the player).
         resolution: grid cell size of the distance field, map units.
         max_starts: give up after this many starts (default ``50 * n_per_level``).
+        metric: ``"geodesic"`` (wall-aware path length, the protocol) or ``"euclidean"``
+            (straight-line distance, goals still restricted to positions reachable from the
+            start), for checking how the choice changes difficulty.
 
     Returns:
         ``{level: [(start_pose, goal_pose), ...]}`` in the order of ``levels``.
@@ -150,6 +154,8 @@ def random_spawn_pairs(
             (e.g. a map smaller than the ring).
     """
     _check_n(n_per_level)
+    if metric not in ("geodesic", "euclidean"):
+        raise ValueError(f"metric={metric!r} must be 'geodesic' or 'euclidean'")
     rings = dict(RANDOM_SPAWN_RINGS if rings is None else rings)
     for name, ring in rings.items():
         if len(ring) != 2 or not 0 <= ring[0] < ring[1]:
@@ -178,6 +184,9 @@ def random_spawn_pairs(
             continue
         start = (sx, sy, float(round(rng.uniform(0.0, 360.0), 3)))
         field = geometry.distance_field((sx, sy), resolution=resolution, player_radius=player_radius)
+        if metric == "euclidean":
+            centres = grid.cell_to_world(np.stack(np.indices(grid.shape), -1).reshape(-1, 2)).reshape(*grid.shape, 2)
+            field = np.where(np.isfinite(field), np.hypot(centres[..., 0] - sx, centres[..., 1] - sy), np.inf)
         for lv in levels:
             if len(out[lv]) >= n_per_level:
                 continue
@@ -191,8 +200,11 @@ def random_spawn_pairs(
                 xy = _int_free_point(geometry, rng, float(cx), float(cy), half, player_radius)
                 if xy is None:
                     continue
-                d = float(geometry.lookup(field, np.array(xy), resolution=resolution,
-                                          player_radius=player_radius))
+                if metric == "euclidean":
+                    d = math.hypot(xy[0] - sx, xy[1] - sy)
+                else:
+                    d = float(geometry.lookup(field, np.array(xy), resolution=resolution,
+                                              player_radius=player_radius))
                 if lo <= d < hi:
                     goal = (xy[0], xy[1], float(round(rng.uniform(0.0, 360.0), 3)))
                     out[lv].append((start, goal))
