@@ -163,3 +163,16 @@ def test_pair_file_bad_input(tmp_path):
         load_tasks(_write(tmp_path / "noformat.json", {"pairs": good["pairs"], "budgets": good["budgets"]}))
     with pytest.raises(ValueError, match="budget of 'easy'"):
         load_tasks(_write(tmp_path / "badbudget.json", {**good, "budgets": {"easy": 0}}))
+
+
+def test_euclidean_metric_bins_by_straight_line(u_map):
+    pairs = random_spawn_pairs(u_map, n_per_level=6, seed=2, metric="euclidean")
+    longer = 0
+    for lv, ps in pairs.items():
+        lo, hi = RANDOM_SPAWN_RINGS[lv]
+        for s, g in ps:
+            assert lo <= math.dist(s[:2], g[:2]) < hi
+            longer += u_map.geodesic_distance(s[:2], g[:2]) > hi + 12
+    assert longer >= 1  # goals behind the divider are farther by walking
+    with pytest.raises(ValueError, match="metric"):
+        random_spawn_pairs(u_map, n_per_level=1, metric="manhattan")
