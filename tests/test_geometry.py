@@ -360,3 +360,48 @@ def test_engine_collision_agrees_with_free_space(tmp_path, monkeypatch):
         assert n_stopped >= 20
     finally:
         game.close()
+
+
+def _visibility_shortest(geo, pairs, r=16.0):
+    """Brute-force exact shortest paths: visibility graph over every grown-wall corner."""
+    import networkx as nx
+
+    corners = np.array([c for c in geo._corner_points(r) if geo.is_free(*c, r)])
+    g = nx.Graph()
+    for i in range(len(corners)):
+        for j in range(i + 1, len(corners)):
+            if geo.segment_free(corners[i], corners[j], r):
+                g.add_edge(i, j, weight=float(np.linalg.norm(corners[i] - corners[j])))
+    out = []
+    for p, q in pairs:
+        h = g.copy()
+        for name, pt in (("p", p), ("q", q)):
+            h.add_node(name)
+            for i, c in enumerate(corners):
+                if geo.segment_free(pt, c, r):
+                    h.add_edge(name, i, weight=float(np.linalg.norm(np.subtract(pt, c))))
+        if geo.segment_free(p, q, r):
+            h.add_edge("p", "q", weight=math.dist(p, q))
+        out.append(nx.shortest_path_length(h, "p", "q", weight="weight"))
+    return np.array(out)
+
+
+@pytest.mark.parametrize("seed,loops,objects,max_err", [(0, 0.0, False, 0.01), (2, 0.3, True, 8.0)])
+def test_geodesic_vs_visibility_graph(seed, loops, objects, max_err):
+    """Against the exact shortest path (visibility graph of all grown-wall corners, 5x5 maze).
+
+    Perfect maze: one route, every bend at a corner -> exact (0.01). With loops and objects the
+    grid search can pick a route around an obstacle that is longer in continuous space by less
+    than the grid's error; the result is never shorter than the truth and at most one cell longer.
+    """
+    maze = generate_maze(5, 5, seed=seed, loops=loops, objects=objects)
+    geo = maze.geometry
+    rng = np.random.default_rng(seed)
+    cells = [(r, c) for r in range(5) for c in range(5)]
+    pairs = [tuple(np.array(maze.cell_center(*cells[i])) for i in rng.choice(25, 2, replace=False))
+             for _ in range(25)]
+    truth = _visibility_shortest(geo, pairs)
+    ours = np.array([geo.geodesic_distance(p, q) for p, q in pairs])
+    err = ours - truth
+    assert err.min() >= -1e-6
+    assert err.max() <= max_err
