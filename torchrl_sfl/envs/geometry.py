@@ -237,7 +237,8 @@ class MapData:
         vertices: ``(V, 2)`` float map coordinates.
         lines: ``(L, 4)`` int ``v1, v2, sidefront, sideback`` (-1 for none).
         line_flags: ``(L,)`` int; bit 0 = blocking (also set for UDMF ``blocking``/``blockplayers``).
-        sides: ``(S, 4)`` object array of ``upper, lower, middle`` texture names and sector index.
+        side_textures: per sidedef, the ``(upper, lower, middle)`` texture names (``"-"`` = none).
+        side_sectors: ``(S,)`` int sector index of each sidedef.
         sectors: ``(K, 2)`` float floor and ceiling heights.
         things: ``(T, 4)`` float ``x, y, angle, type``.
     """
