@@ -1,0 +1,249 @@
+"""SFL on ViZDoom (issue 6): learned per-frame encoder, median localisation, end-to-end agent."""
+
+from __future__ import annotations
+
+import functools
+import importlib.util
+from pathlib import Path
+
+import pytest
+import torch
+import torch.nn.functional as F
+from tensordict import TensorDict
+
+from torchrl_sfl.landmarks.graph import LandmarkGraph
+from torchrl_sfl.modules.vizdoom_encoder import VIZDOOM_ENCODER_PRESETS, ViZDoomEncoder
+from torchrl_sfl.objectives.contrastive import TimeContrastiveLoss, sample_triplet_indices
+from torchrl_sfl.transforms.landmark import LandmarkGraphTransform
+
+ROOT = Path(__file__).resolve().parents[1]
+SPTM = ROOT.parent / "shared" / "maps" / "sptm"
+
+
+def _example():
+    spec = importlib.util.spec_from_file_location("sfl_vizdoom_example", ROOT / "examples" / "sfl_vizdoom.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+# ------------------------------------------------------------------------------ encoder
+def test_encoder_shapes_norm_and_per_frame_sharing():
+    torch.manual_seed(0)
+    enc = ViZDoomEncoder.preset("cpu")
+    assert enc.feature_dim == 128 and enc.obs_shape == (4, 60, 80)
+    x = torch.randint(0, 256, (3, 4, 60, 80), dtype=torch.uint8)
+    f = enc(x)
+    assert f.shape == (3, 128)
+    torch.testing.assert_close(f.norm(dim=-1), torch.full((3,), 10.0))
+    # the same frame network on every frame, features concatenated in stack order
+    raw = ViZDoomEncoder.preset("cpu", out_norm=None)
+    raw.load_state_dict(enc.state_dict())
+    per = raw.frame_features(x.reshape(12, 1, 60, 80)).reshape(3, 4, 32)
+    torch.testing.assert_close(raw(x).reshape(3, 4, 32), per)
+    swapped = x[:, [1, 0, 2, 3]]
+    torch.testing.assert_close(raw(swapped).reshape(3, 4, 32), per[:, [1, 0, 2, 3]])
+    # batch dims are kept
+    assert enc(x.reshape(3, 1, 4, 60, 80)).shape == (3, 1, 128)
+
+
+def test_encoder_paper_preset_is_resnet18_2048():
+    cfg = VIZDOOM_ENCODER_PRESETS["paper"]
+    assert cfg["frame_channels"] == 3 and cfg["frame_size"] == (120, 160)
+    enc = ViZDoomEncoder.preset("paper").eval()
+    assert enc.feature_dim == 2048 and enc.obs_shape == (12, 120, 160)
+    n_params = sum(p.numel() for p in enc.trunk.parameters())
+    assert 11_000_000 < n_params < 11_300_000  # ResNet-18 without its classifier: 11.18M
+    with torch.no_grad():
+        assert enc(torch.zeros(1, 12, 120, 160, dtype=torch.uint8)).shape == (1, 2048)
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(frame_stack=0), "frame_stack"),
+        (dict(frame_channels=2), "frame_channels"),
+        (dict(frame_size=(20, 80)), "frame_size"),
+        (dict(arch="vit"), "arch"),
+        (dict(per_frame_dim=0), "per_frame_dim"),
+        (dict(out_norm=-1.0), "out_norm"),
+    ],
+)
+def test_encoder_bad_arguments(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        ViZDoomEncoder(**kwargs)
+
+
+def test_encoder_rejects_mismatched_frames():
+    enc = ViZDoomEncoder.preset("cpu")
+    with pytest.raises(ValueError, match="grayscale/downsample"):
+        enc(torch.zeros(2, 12, 120, 160, dtype=torch.uint8))
+    with pytest.raises(ValueError, match="unknown encoder preset"):
+        ViZDoomEncoder.preset("huge")
+
+
+def _synthetic_trajectory(T: int = 400, places: int = 40):
+    """Frames of a slow walk over ``places`` textured places, each frame overlaid with a
+    stronger independent random distractor: telling near from far frames needs learning
+    to ignore the distractor."""
+    g = torch.Generator().manual_seed(0)
+    tex = torch.rand(places, 1, 6, 8, generator=g)
+    place = (torch.arange(T) // 4) % places
+    sig = F.interpolate(tex[place], size=(60, 80), mode="bilinear", align_corners=False)
+    dis = F.interpolate(torch.rand(T, 1, 6, 8, generator=g), size=(60, 80), mode="bilinear", align_corners=False)
+    frames = (70 * sig + 160 * dis).clamp(0, 255).to(torch.uint8)
+    idx = (torch.arange(T)[:, None] + torch.arange(-3, 1)[None]).clamp_min(0)
+    stacks = frames[idx].reshape(T, 4, 60, 80)  # CatFrames layout, oldest first
+    return frames, stacks
+
+
+def _triplet_accuracy(enc: ViZDoomEncoder, frames: torch.Tensor) -> float:
+    """Fraction of (anchor, +-2-step positive, 10..15-step negative) triplets of single-frame
+    stacks (no frames shared between stacks) with d(anchor, pos) < d(anchor, neg)."""
+    with torch.no_grad():
+        f = enc(frames.repeat(1, 4, 1, 1))
+    a, p, n = sample_triplet_indices(frames.shape[0], 400, generator=torch.Generator().manual_seed(1))
+    return float(((f[a] - f[p]).norm(dim=1) < (f[a] - f[n]).norm(dim=1)).float().mean())
+
+
+def test_time_contrastive_training_separates_near_from_far_frames():
+    torch.set_num_threads(1)
+    frames, stacks = _synthetic_trajectory()
+    torch.manual_seed(0)
+    enc = ViZDoomEncoder.preset("cpu")
+    before = _triplet_accuracy(enc, frames)
+    loss = TimeContrastiveLoss(enc, triplets_per_slice=8, generator=torch.Generator().manual_seed(2))
+    opt = torch.optim.Adam(enc.parameters(), lr=1e-3)
+    g = torch.Generator().manual_seed(3)
+    L = 32
+    for _ in range(120):
+        starts = torch.randint(0, stacks.shape[0] - L, (8,), generator=g)
+        td = TensorDict({"pixels": stacks[starts[:, None] + torch.arange(L)]}, [8, L])
+        out = loss(td)
+        opt.zero_grad()
+        out["loss_tcl"].backward()
+        opt.step()
+    after = _triplet_accuracy(enc, frames)
+    assert before < 0.65, before  # the distractor hides the place from a random encoder
+    assert after > 0.8, after
+    assert after - before > 0.2
+
+
+# ------------------------------------------------------------------ median localisation
+def _reference_landmarks(S_seq, init_seq, W):
+    """Plain-Python Algorithm-2 localisation with a lower-median window reset at episode starts."""
+    out, hist = [], []
+    for S, init in zip(S_seq, init_seq):
+        if init:
+            hist = []
+        hist = (hist + [S])[-W:]
+        med = []
+        for j in range(len(S)):
+            col = sorted(h[j] for h in hist)
+            med.append(col[(len(col) - 1) // 2])
+        out.append(max(range(len(S)), key=lambda j: med[j]))
+    return out
+
+
+def test_window_median_localisation_w8_resets_on_is_init():
+    lm = torch.tensor([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+    graph = LandmarkGraph(capacity=4, obs_shape=(1,), sf_dim=3)
+    graph.add(torch.zeros(3, 1, dtype=torch.uint8), lm)
+    tr = LandmarkGraphTransform(graph, None, in_key="obs", window=8, delta_local=0.5)
+    one = LandmarkGraphTransform(graph, None, in_key="obs", window=1, delta_local=0.5)
+    g = torch.Generator().manual_seed(0)
+    # 6 steps near landmark 0 with one outlier step at landmark 2, then near 1, a reset, near 2
+    near = [0, 0, 0, 2, 0, 0, 1, 1, 1, 1, 1, 1, 2, 2, 0, 2, 2]
+    init = [1] + [0] * 11 + [1] + [0] * 4
+    S_seq, lw8, lw1 = [], [], []
+    state = {}
+    for k, i in zip(near, init):
+        v = lm[k] * 0.9 + 0.1 * torch.rand(3, generator=g)
+        v = v / v.norm()
+        sf = v.expand(7, 3).reshape(1, 7, 3)  # psi(s, a) equal over 7 actions -> state SF v
+        S_seq.append((lm @ v).tolist())
+        td = TensorDict({"sf": sf, "is_init": torch.tensor([[bool(i)]]), **state}, [1])
+        out = tr(td)
+        lw8.append(int(out["landmark"]))
+        state = {k2: out[k2] for k2 in ("sfs_history", "sfs_count", "landmark_last")}
+        lw1.append(int(one(TensorDict({"sf": sf, "is_init": torch.tensor([[bool(i)]])}, [1]))["landmark"]))
+    assert lw8 == _reference_landmarks(S_seq, init, 8)
+    assert lw1 == near  # W=1 follows every step, outliers included
+    assert lw8[3] == 0  # the single outlier step is voted down by the median
+    assert lw8[6] == 0 and lw8[9] == 1  # the median switches after half the window moved on
+    assert lw8[12] == 2  # is_init: the window restarts at the reset step, no memory of landmark 1
+    assert int(out["sfs_count"]) == 5
+
+
+# ------------------------------------------------------------------ end-to-end agent
+def test_sfl_vizdoom_agent_runs_end_to_end_on_tiny_maze(tmp_path, monkeypatch):
+    pytest.importorskip("vizdoom")
+    monkeypatch.chdir(tmp_path)
+    torch.set_num_threads(1)
+    ex = _example()
+    from torchrl.envs import Compose, InitTracker, TransformedEnv
+
+    from torchrl_sfl.agents.sfl import SFLConfig, SFLTrainer, build_sfl_modules
+    from torchrl_sfl.evaluation import Evaluator, Task
+
+    enc = ViZDoomEncoder.preset("cpu")
+    cfg = SFLConfig.preset(
+        "vizdoom-cpu-fixed", num_envs=2, frames_per_batch=32, total_frames=384, init_random_frames=96,
+        n_add=64, n_update=64, n_form_edges=64, n_explore=20, n_front=40, frames_per_update=32,
+        replay_size=512, seed=0,
+    )
+    sf_model, graph, train_policy, eval_policy = build_sfl_modules(
+        cfg, encoder=enc, obs_shape=enc.obs_shape, num_actions=7
+    )
+    env_kwargs = dict(grayscale=True, downsample=2, maze_kwargs=dict(rows=3, cols=3, seed=1),
+                      max_steps=100, train_start=(48.0, 48.0, 0.0))
+    trainer = ex.PoseDiagnosticsTrainer(
+        cfg, env_fn=functools.partial(ex.make_env, seed=0, **env_kwargs), sf_model=sf_model, graph=graph,
+        policy=train_policy, progress=False, checkpoint_path=tmp_path / "ckpt.pt",
+    )
+    enc_before = [p.detach().clone() for p in enc.parameters()]
+    history = trainer.train()
+    assert trainer.frames == 384 and len(history) == 12
+    assert trainer.updates > 0 and "loss_tcl" in history[-1] and "loss_sf" in history[-1]
+    assert any((a != p).any() for a, p in zip(enc_before, enc.parameters()))  # features learned
+    assert int(graph.num_landmarks) >= 1 and len(trainer.replay) == 384
+    assert (tmp_path / "ckpt.pt").exists()
+    # every landmark's true pose is known and lies inside the 3x3 maze (288 x 288 units)
+    poses = trainer.landmark_pose[graph.valid]
+    assert torch.isfinite(poses).all() and ((poses > 0) & (poses < 288)).all()
+    from torchrl_sfl.envs.mazes import generate_maze
+
+    diag = trainer.diagnostics(generate_maze(rows=3, cols=3, seed=1).geometry)
+    assert 0.0 < diag["coverage_r96"] <= 1.0 and diag["landmarks_with_pose"] == int(graph.num_landmarks)
+    # evaluation: one goal one cell away (48 units), the eval-mode policy within its budget
+    eval_env = TransformedEnv(ex.make_env(seed=1, **env_kwargs), Compose(InitTracker(), eval_policy.make_primer()))
+    res = Evaluator(eval_env, [Task(start=(48.0, 48.0, 0.0), goal=(144.0, 48.0, 0.0), budget=50)]).run(
+        eval_policy, seed=0
+    )
+    eval_env.close()
+    assert len(res.success[0]) == 1 and isinstance(res.success[0][0], bool)
+
+
+def test_fixed_start_env_resets_to_train_start(tmp_path, monkeypatch):
+    pytest.importorskip("vizdoom")
+    monkeypatch.chdir(tmp_path)
+    ex = _example()
+    env = ex.make_env(grayscale=True, downsample=2, maze_kwargs=dict(rows=3, cols=3, seed=1),
+                      train_start=(144.0, 48.0, 90.0))
+    td = env.reset()
+    assert td["pose"].tolist() == [144.0, 48.0, 90.0] and td["pixels"].shape == (4, 60, 80)
+    # an explicit start still wins
+    td = env.reset(TensorDict({"start_pose": torch.tensor([48.0, 144.0, 0.0])}, []))
+    assert td["pose"].tolist()[:2] == [48.0, 144.0]
+    env.close()
+
+
+def test_test1_fixed_spawn_start_is_free():
+    if not SPTM.is_dir():
+        pytest.skip(f"SPTM maps not found at {SPTM}")
+    pytest.importorskip("vizdoom")
+    from torchrl_sfl.envs.geometry import MapGeometry
+    from torchrl_sfl.envs.tasks import FIXED_SPAWN_START
+
+    geo = MapGeometry.from_wad(SPTM / "deepmind_small.wad_manymaps_test.wad", "MAP05")
+    assert geo.is_free(FIXED_SPAWN_START[0], FIXED_SPAWN_START[1], 16.0)
