@@ -1,8 +1,8 @@
 """Map geometry for ViZDoom mazes: free space, wall-aware distances, rasterisation.
 
 A :class:`MapGeometry` is a set of blocking wall segments in map units. It answers the
-questions the SFL evaluation protocols ask of a map (Hoang et al. 2021, section 6 and
-supplement D): where can the player stand (free space shrunk by the player's collision box),
+questions the SFL evaluation protocols ask of a map (Hoang et al. 2021, ViZDoom experiments
+and supplement D; the random-spawn protocol is SGM's): where can the player stand (free space shrunk by the player's collision box),
 how far apart are two positions along a wall-aware path (the SGM random-spawn protocol bins
 goals by path length < 200, 200-400, 400-600 units), and what does the map look like from
 above (plots).
