@@ -315,3 +315,28 @@ def test_parallel_env_forwards_reset_poses():
         assert env.step(td)["next", "success"].squeeze(-1).tolist() == [True, False]
     finally:
         env.close()
+
+
+def _engine_children() -> list[str]:
+    import shutil
+    import subprocess
+
+    if shutil.which("ps") is None:
+        pytest.skip("ps not available to list child processes")
+    out = subprocess.run(["ps", "-o", "pid=,stat=,comm=", "--ppid", str(os.getpid())],
+                         capture_output=True, text=True).stdout.splitlines()
+    return [line for line in out if "vizdoom" in line and " Z" not in line]
+
+
+def test_close_and_del_stop_the_engine_process():
+    import gc
+
+    before = _engine_children()
+    env = ViZDoomGoalEnv(maze_kwargs=SMALL)
+    assert len(_engine_children()) == len(before) + 1
+    env.close()
+    assert _engine_children() == before
+    env = ViZDoomGoalEnv(maze_kwargs=SMALL)
+    del env
+    gc.collect()
+    assert _engine_children() == before
