@@ -36,13 +36,13 @@ MAZE_KWARGS = dict(rows=12, cols=12, cell_size=160.0, loops=0.2, seed=0)
 
 
 def run_map(key: str, seeds: list[int], n_pairs: int, out_dir: Path, *, frame_skip: int, radius: float,
-            maps_dir: Path, metric: str = "geodesic") -> dict:
+            maps_dir: Path, metric: str = "geodesic", always_run: bool = True) -> dict:
     from torchrl_sfl.envs.tasks import RANDOM_SPAWN_BUDGETS, load_tasks, random_spawn_pairs, save_pairs
     from torchrl_sfl.envs.vizdoom import ViZDoomGoalEnv
     from torchrl_sfl.evaluation import Evaluator, aggregate
 
     wad, map_name, paper = MAPS[key]
-    kw = dict(frame_skip=frame_skip, success_radius=radius)
+    kw = dict(frame_skip=frame_skip, success_radius=radius, always_run=always_run)
     if wad is None:
         env = ViZDoomGoalEnv(maze_kwargs=MAZE_KWARGS, **kw)
     else:
@@ -84,6 +84,7 @@ def main() -> None:
     p.add_argument("--maps-dir", default=str(SPTM))
     p.add_argument("--metric", default="geodesic", choices=["geodesic", "euclidean"],
                    help="distance that bins goals into easy/medium/hard (protocol: geodesic)")
+    p.add_argument("--walk", action="store_true", help="+cl_run 0 instead of the authors' +cl_run 1")
     p.add_argument("--out-dir", default=None, help="pair files go here (default: a temp dir)")
     p.add_argument("--json", default=None)
     a = p.parse_args()
@@ -94,14 +95,15 @@ def main() -> None:
     out_dir.mkdir(parents=True, exist_ok=True)
     report = {
         "command": "python benchmarks/random_actions_vizdoom.py --maps " + " ".join(a.maps) + " --seeds "
-                   + " ".join(map(str, a.seeds)) + f" --pairs {a.pairs} --frame-skip {a.frame_skip} --radius {a.radius:g} --metric {a.metric}",
+                   + " ".join(map(str, a.seeds)) + f" --pairs {a.pairs} --frame-skip {a.frame_skip} --radius {a.radius:g} --metric {a.metric}"
+                   + (" --walk" if a.walk else ""),
         "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
         "machine": f"{os.cpu_count()}-core CPU dev box",
         "maps": {},
     }
     for key in a.maps:
         report["maps"][key] = run_map(key, a.seeds, a.pairs, out_dir, frame_skip=a.frame_skip, radius=a.radius,
-                                      maps_dir=Path(a.maps_dir), metric=a.metric)
+                                      maps_dir=Path(a.maps_dir), metric=a.metric, always_run=not a.walk)
         r = report["maps"][key]
         print(f"== {key}: ours " + " / ".join(f"{m:.1f}+-{s:.1f}" for m, s in r["mean_se"].values())
               + (f"   paper {r['paper']}" if r["paper"] else ""), flush=True)

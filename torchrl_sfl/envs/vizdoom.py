@@ -124,6 +124,8 @@ class ViZDoomGoalEnv(EnvBase):
         random_start, random_goal: default poses are uniform free positions (largest
             connected free component) with a uniform angle.
         player_radius: half-width of the player used for the free-space check (16 in Doom).
+        always_run: ``+cl_run 1`` (the authors' setting; about twice the walking speed).
+            ``False`` walks (``+cl_run 0``), for checking its effect.
         seed: seed of the engine and of random default poses.
         device: torch device of the outputs.
 
@@ -164,6 +166,7 @@ class ViZDoomGoalEnv(EnvBase):
         random_start: bool = False,
         random_goal: bool = False,
         player_radius: float = 16.0,
+        always_run: bool = True,
         seed: int | None = None,
         device: str | torch.device = "cpu",
     ) -> None:
@@ -192,6 +195,7 @@ class ViZDoomGoalEnv(EnvBase):
         self.random_start = bool(random_start)
         self.random_goal = bool(random_goal)
         self.player_radius = float(player_radius)
+        self.always_run = bool(always_run)
         self._np_rng = np.random.default_rng(seed)
         self._geometry = None
         self.maze = None
@@ -286,7 +290,7 @@ class ViZDoomGoalEnv(EnvBase):
         g.set_render_particles(False)
         g.set_episode_start_time(10)
         g.set_episode_timeout(0)
-        g.add_game_args("+sv_cheats 1 +cl_run 1 +vid_aspect 3")
+        g.add_game_args(f"+sv_cheats 1 +cl_run {int(self.always_run)} +vid_aspect 3")
         buttons = [vzd.Button.MOVE_FORWARD, vzd.Button.MOVE_BACKWARD, vzd.Button.MOVE_LEFT,
                    vzd.Button.MOVE_RIGHT, vzd.Button.TURN_LEFT, vzd.Button.TURN_RIGHT,
                    vzd.Button.TURN_LEFT_RIGHT_DELTA]
