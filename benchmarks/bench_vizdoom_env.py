@@ -3,13 +3,15 @@
 The raw loop uses the same engine settings as the env (160x120 channels-first RGB, 7
 buttons, action repeat 4, ``+cl_run 1``, objects info on) and does per agent step what any
 user of DoomGame must do: ``make_action(action, 4)``, ``get_state()``, read the screen buffer and
-the pose variables. The env is measured three ways: ``env.step`` on a reused tensordict with
-pre-sampled actions (the env's own overhead, the same loop as the raw one), ``env.rollout``
+the pose variables. The env is measured five ways: ``env._step`` alone (the env's own work),
+``env.step`` on a reused tensordict with pre-sampled actions (the same loop as the raw one),
+``env.step_and_maybe_reset`` (what collectors call), ``env.rollout``
 with a uniform random policy (the usual TorchRL loop, which also stacks every step's
 tensordict), and ``make_vizdoom_env`` (4-frame CatFrames + goal stack + InitTracker) in the
 ``env.step`` loop. Each round measures all four back to back from the same start pose with
 the same action sequence; the reported ratio is the median over rounds of env/raw within a
-round (robust to the load of a shared machine), beside the ratio of medians.
+round (robust to the load of a shared machine), beside the ratio of medians. Target: the env's
+``step`` at >= 0.7x the raw loop.
 
 Usage (heavy: wrap in the lock):
     flock /tmp/heavy.lock python benchmarks/bench_vizdoom_env.py --steps 500 --rounds 15
@@ -108,6 +110,28 @@ def bench_env_step(env, steps: int, seed: int, start) -> float:
     return steps / (time.perf_counter() - t0)
 
 
+def bench_private_step(env, steps: int, seed: int, start) -> float:
+    """``env._step`` alone: the env's own work without TorchRL's public ``step`` wrapper."""
+    actions = torch.tensor(_actions(steps, seed))
+    td = _reset(env, start)
+    t0 = time.perf_counter()
+    for i in range(steps):
+        td.set("action", actions[i])
+        env._step(td)
+    return steps / (time.perf_counter() - t0)
+
+
+def bench_step_and_maybe_reset(env, steps: int, seed: int, start) -> float:
+    """``env.step_and_maybe_reset`` (what collectors call: step + step_mdp + done check)."""
+    actions = torch.tensor(_actions(steps, seed))
+    td = _reset(env, start)
+    t0 = time.perf_counter()
+    for i in range(steps):
+        td.set("action", actions[i])
+        _, td = env.step_and_maybe_reset(td)
+    return steps / (time.perf_counter() - t0)
+
+
 def bench_rollout(env, steps: int, seed: int, start) -> float:
     """``env.rollout`` with the same action sequence (a policy replaying it)."""
     actions = torch.tensor(_actions(steps, seed))
@@ -143,13 +167,16 @@ def main() -> None:
     # max_steps above the measurement so no episode ends inside a timed loop
     env = ViZDoomGoalEnv(wad=a.wad, map=a.map, max_steps=10 * a.steps, seed=a.seed)
     tenv = make_vizdoom_env(wad=a.wad, map=a.map, max_steps=10 * a.steps, seed=a.seed)
-    res = {"raw": [], "env_step": [], "env_rollout": [], "stacked_step": []}
+    res = {"raw": [], "env__step": [], "env_step": [], "env_step_and_maybe_reset": [], "env_rollout": [],
+           "stacked_step": []}
     try:
         bench_raw(g, 200, a.seed, a.start)  # warm-up
         bench_env_step(env, 200, a.seed, a.start)
         for r in range(a.rounds):
             res["raw"].append(bench_raw(g, a.steps, a.seed + r, a.start))
+            res["env__step"].append(bench_private_step(env, a.steps, a.seed + r, a.start))
             res["env_step"].append(bench_env_step(env, a.steps, a.seed + r, a.start))
+            res["env_step_and_maybe_reset"].append(bench_step_and_maybe_reset(env, a.steps, a.seed + r, a.start))
             res["env_rollout"].append(bench_rollout(env, a.steps, a.seed + r, a.start))
             res["stacked_step"].append(bench_env_step(tenv, a.steps, a.seed + r, a.start))
             print(f"round {r}: " + ", ".join(f"{k} {v[-1]:.0f}" for k, v in res.items()), flush=True)
