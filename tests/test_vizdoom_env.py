@@ -340,3 +340,21 @@ def test_close_and_del_stop_the_engine_process():
     del env
     gc.collect()
     assert _engine_children() == before
+
+
+def test_goal_frame_stack_repeats_and_tracks_changes():
+    from torchrl_sfl.transforms.frames import GoalFrameStack
+
+    t = GoalFrameStack(4)
+    g = torch.arange(12, dtype=torch.uint8).reshape(3, 2, 2)
+    a = t(TensorDict({"goal_pixels": g}))["goal_pixels"]
+    assert a.shape == (12, 2, 2) and all(torch.equal(a[3 * i:3 * i + 3], g) for i in range(4))
+    assert t(TensorDict({"goal_pixels": g}))["goal_pixels"] is a  # reused while unchanged
+    g[0] = 7  # in-place change of the goal -> recomputed
+    b = t(TensorDict({"goal_pixels": g}))["goal_pixels"]
+    assert b is not a and b[9, 0, 0].item() == 7
+    b[0] = 1  # in-place change of the output -> not handed out again
+    c = t(TensorDict({"goal_pixels": g}))["goal_pixels"]
+    assert c is not b and c[0, 0, 0].item() == 7
+    with pytest.raises(ValueError, match="N=0"):
+        GoalFrameStack(0)

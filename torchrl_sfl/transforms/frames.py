@@ -48,13 +48,21 @@ class GoalFrameStack(Transform):
             raise ValueError(f"out_keys={out_keys} must have one entry per in_key {in_keys}")
         super().__init__(in_keys=in_keys, out_keys=out_keys)
         self.N = N
+        # the goal is constant within an episode and envs hand back the same tensor every
+        # step: repeat it once and reuse the result while neither tensor was modified
+        self._cache: tuple | None = None
 
     def _apply_transform(self, obs: torch.Tensor) -> torch.Tensor:
         if obs.ndim < 3:
             raise ValueError(f"GoalFrameStack expects images (..., C, H, W), got shape {tuple(obs.shape)}")
+        c = self._cache
+        if c is not None and c[0] is obs and c[1] == obs._version and c[3] == c[2]._version:
+            return c[2]
         reps = [1] * obs.ndim
         reps[-3] = self.N
-        return obs.repeat(*reps)
+        out = obs.repeat(*reps)
+        self._cache = (obs, obs._version, out, out._version)
+        return out
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
         return self._call(tensordict_reset)
