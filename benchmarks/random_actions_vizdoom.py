@@ -82,7 +82,7 @@ def main() -> None:
     p.add_argument("--frame-skip", type=int, default=4)
     p.add_argument("--radius", type=float, default=63.0, help="success radius, map units")
     p.add_argument("--maps-dir", default=str(SPTM))
-    p.add_argument("--metric", default="geodesic", choices=["geodesic", "euclidean"],
+    p.add_argument("--metric", default="geodesic", choices=["geodesic", "euclidean", "euclidean_radial"],
                    help="distance that bins goals into easy/medium/hard (protocol: geodesic)")
     p.add_argument("--walk", action="store_true", help="+cl_run 0 instead of the authors' +cl_run 1")
     p.add_argument("--out-dir", default=None, help="pair files go here (default: a temp dir)")

@@ -143,8 +143,11 @@ def random_spawn_pairs(
         resolution: grid cell size of the distance field, map units.
         max_starts: give up after this many starts (default ``50 * n_per_level``).
         metric: ``"geodesic"`` (wall-aware path length, the protocol) or ``"euclidean"``
-            (straight-line distance, goals still restricted to positions reachable from the
-            start), for checking how the choice changes difficulty.
+            (straight-line distance, goal uniform over the ring's area) or
+            ``"euclidean_radial"`` (straight-line distance drawn uniformly in the ring and a
+            uniform direction, as the SFL authors' env code samples goals; this favours
+            goals near the ring's inner edge). Euclidean goals are still restricted to free
+            positions reachable from the start. For checking how the choice changes difficulty.
 
     Returns:
         ``{level: [(start_pose, goal_pose), ...]}`` in the order of ``levels``.
@@ -154,8 +157,8 @@ def random_spawn_pairs(
             (e.g. a map smaller than the ring).
     """
     _check_n(n_per_level)
-    if metric not in ("geodesic", "euclidean"):
-        raise ValueError(f"metric={metric!r} must be 'geodesic' or 'euclidean'")
+    if metric not in ("geodesic", "euclidean", "euclidean_radial"):
+        raise ValueError(f"metric={metric!r} must be 'geodesic', 'euclidean' or 'euclidean_radial'")
     rings = dict(RANDOM_SPAWN_RINGS if rings is None else rings)
     for name, ring in rings.items():
         if len(ring) != 2 or not 0 <= ring[0] < ring[1]:
@@ -184,6 +187,23 @@ def random_spawn_pairs(
             continue
         start = (sx, sy, float(round(rng.uniform(0.0, 360.0), 3)))
         field = geometry.distance_field((sx, sy), resolution=resolution, player_radius=player_radius)
+        if metric == "euclidean_radial":
+            for lv in levels:
+                if len(out[lv]) >= n_per_level:
+                    continue
+                lo, hi = rings[lv]
+                for _ in range(64):
+                    d, th = rng.uniform(lo, hi), rng.uniform(0.0, 2 * math.pi)
+                    x = float(math.trunc(sx + d * math.cos(th)))
+                    y = float(math.trunc(sy + d * math.sin(th)))
+                    if not (lo <= math.hypot(x - sx, y - sy) < hi) or not geometry.is_free(x, y, player_radius):
+                        continue
+                    if not np.isfinite(geometry.lookup(field, np.array((x, y)), resolution=resolution,
+                                                       player_radius=player_radius)):
+                        continue
+                    out[lv].append((start, (x, y, float(round(rng.uniform(0.0, 360.0), 3)))))
+                    break
+            continue
         if metric == "euclidean":
             centres = grid.cell_to_world(np.stack(np.indices(grid.shape), -1).reshape(-1, 2)).reshape(*grid.shape, 2)
             field = np.where(np.isfinite(field), np.hypot(centres[..., 0] - sx, centres[..., 1] - sy), np.inf)
