@@ -176,3 +176,13 @@ def test_euclidean_metric_bins_by_straight_line(u_map):
     assert longer >= 1  # goals behind the divider are farther by walking
     with pytest.raises(ValueError, match="metric"):
         random_spawn_pairs(u_map, n_per_level=1, metric="manhattan")
+
+
+def test_euclidean_radial_sampler(u_map):
+    pairs = random_spawn_pairs(u_map, n_per_level=8, seed=4, metric="euclidean_radial")
+    for lv, ps in pairs.items():
+        lo, hi = RANDOM_SPAWN_RINGS[lv]
+        assert len(ps) == 8
+        for s, g in ps:
+            assert lo <= math.dist(s[:2], g[:2]) < hi
+            assert u_map.is_free(g[0], g[1]) and math.isfinite(u_map.geodesic_distance(s[:2], g[:2]))
