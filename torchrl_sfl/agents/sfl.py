@@ -89,7 +89,7 @@ class SFLConfig:
     num_envs: int = 8
     frames_per_batch: int = 128
     total_frames: int = 60_000
-    frames_per_update: int = 32
+    frames_per_update: int = 32  # env steps per gradient step
     init_random_frames: int = 1_000
     slice_len: int = 16
     eval_interval: int = 0  # frames between evaluations (0: only at the end)
@@ -135,9 +135,15 @@ class SFLConfig:
 
 
 #: Paper settings. MiniGrid: tables 5/6 right column; ViZDoom: left column plus D.1-D.3.
+# MiniGrid deviations from the tables, each chosen from a traced failure (docs/sfl.md):
+# one SF update per 8 env steps (the SF of a gamma=0.99 random walk needs many target
+# updates), the encoder frozen after 20K frames of time-contrastive training (a drifting
+# feature map kept moving the SF targets), and full graphs replacing their most redundant
+# landmark rather than the least visited one (which was always the newest frontier one).
+_MINIGRID = dict(frames_per_update=8, feature_train_frames=20_000, replace="redundant", total_frames=120_000)
 PRESETS: dict[str, dict] = {
-    "minigrid-fourroom": dict(max_landmarks=10),
-    "minigrid-multiroom": dict(max_landmarks=30),
+    "minigrid-fourroom": dict(_MINIGRID, max_landmarks=10),
+    "minigrid-multiroom": dict(_MINIGRID, max_landmarks=30),
     "vizdoom-fixed": dict(
         sf_hidden=(2048, 1024), sf_batch_norm=True, lr=1e-4, n_steps=5, gamma=0.95,
         replay_size=100_000, target_update=1000, grad_clip=5.0, delta_add=0.8, delta_local=0.9,
