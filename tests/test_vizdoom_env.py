@@ -358,3 +358,22 @@ def test_goal_frame_stack_repeats_and_tracks_changes():
     assert c is not b and c[0, 0, 0].item() == 7
     with pytest.raises(ValueError, match="N=0"):
         GoalFrameStack(0)
+
+
+def test_default_start_pose():
+    env = ViZDoomGoalEnv(maze_kwargs=SMALL, default_start=(144.0, 48.0, 180.0))
+    try:
+        td = env.reset()
+        assert td["pose"].tolist()[:2] == [144.0, 48.0] and _angle_err(td["pose"][2].item(), 180.0) < 0.01
+        td = _reset(env, start=(48.0, 48.0, 0.0))  # an explicit start wins
+        assert td["pose"].tolist()[:2] == [48.0, 48.0]
+    finally:
+        env.close()
+    with pytest.raises(ValueError, match="not both"):
+        ViZDoomGoalEnv(maze_kwargs=SMALL, default_start=(48.0, 48.0, 0.0), random_start=True)
+    env = ViZDoomGoalEnv(maze_kwargs=SMALL, default_start=(0.0, 0.0, 0.0))
+    try:
+        with pytest.raises(ValueError, match="default_start"):
+            env.reset()
+    finally:
+        env.close()

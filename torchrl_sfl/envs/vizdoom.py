@@ -123,6 +123,9 @@ class ViZDoomGoalEnv(EnvBase):
         remove_objects: delete every non-player thing at reset (paper: yes).
         random_start, random_goal: default poses are uniform free positions (largest
             connected free component) with a uniform angle.
+        default_start: ``[x, y, angle]`` used when a reset gives no start pose (e.g. the
+            fixed-spawn protocol's start for training with collectors, which reset without
+            keys); checked for free space at reset. Exclusive with ``random_start``.
         player_radius: half-width of the player used for the free-space check (16 in Doom).
         always_run: ``+cl_run 1`` (the authors' setting; about twice the walking speed).
             ``False`` walks (``+cl_run 0``), for checking its effect.
@@ -165,6 +168,7 @@ class ViZDoomGoalEnv(EnvBase):
         remove_objects: bool = True,
         random_start: bool = False,
         random_goal: bool = False,
+        default_start: Sequence[float] | None = None,
         player_radius: float = 16.0,
         always_run: bool = True,
         seed: int | None = None,
@@ -183,6 +187,10 @@ class ViZDoomGoalEnv(EnvBase):
             raise ValueError(f"success_radius={success_radius!r} must be > 0 map units")
         if not player_radius >= 0:
             raise ValueError(f"player_radius={player_radius!r} must be >= 0 map units")
+        if default_start is not None:
+            default_start = _check_pose("default_start", default_start)
+            if random_start:
+                raise ValueError("pass default_start=... or random_start=True, not both")
         if wad is not None and maze_kwargs is not None:
             raise ValueError("pass either wad=... or maze_kwargs=... (maze_kwargs generates a WAD)")
         super().__init__(device=device, batch_size=torch.Size([]))
@@ -194,6 +202,7 @@ class ViZDoomGoalEnv(EnvBase):
         self.remove_objects = bool(remove_objects)
         self.random_start = bool(random_start)
         self.random_goal = bool(random_goal)
+        self.default_start = default_start
         self.player_radius = float(player_radius)
         self.always_run = bool(always_run)
         self._np_rng = np.random.default_rng(seed)
@@ -380,6 +389,8 @@ class ViZDoomGoalEnv(EnvBase):
         goal = self._poses_from(tensordict, self.goal_key)
         if start is not None:
             start = self._validate_pose(self.start_key, start)
+        elif self.default_start is not None:
+            start = self._validate_pose("default_start", self.default_start)
         elif self.random_start:
             start = self._random_pose()
         if goal is not None:
