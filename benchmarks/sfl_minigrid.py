@@ -92,8 +92,9 @@ def main(argv=None) -> None:
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE")
     p.add_argument("--out", default="runs/bench_sfl_minigrid")
     p.add_argument("--write", action="store_true", help="update docs/results.md")
+    p.add_argument("--command", default=None, help="the command to cite in docs (default: this one)")
     args = p.parse_args(argv)
-    command = "python benchmarks/sfl_minigrid.py " + " ".join(argv if argv is not None else sys.argv[1:])
+    command = args.command or "python benchmarks/sfl_minigrid.py " + " ".join(argv if argv is not None else sys.argv[1:])
     results: dict[str, list[dict]] = {}
     out = Path(args.out)
     for layout in args.layouts:
