@@ -200,6 +200,8 @@ class MSSTrainer:
         self.updates = 0
         self._next_refresh = config.warmup_steps
         self._traj_offset = 0
+        #: cells visited during training (from the env's ground-truth "agent_pos"; metrics)
+        self.visited_cells: set[tuple[int, int]] = set()
 
     # ------------------------------------------------------------- pieces
     @torch.no_grad()
@@ -287,6 +289,9 @@ class MSSTrainer:
             self.env_steps += n
             done = flat["next", "done"].reshape(-1)
             episodes += int(done.sum())
+            if ("next", "agent_pos") in flat.keys(True):  # ground truth, metrics only
+                for x, y in flat["next", "agent_pos"].reshape(-1, 2).tolist():
+                    self.visited_cells.add((x, y))
             successes += int((flat["next", "success"].reshape(-1) & done).sum())
             if self.env_steps >= self._next_refresh:
                 self.refresh_landmarks()
@@ -306,6 +311,7 @@ class MSSTrainer:
                 logger.log_scalar("train/episodes", episodes, step=self.env_steps)
                 logger.log_scalar("train/env_goal_successes", successes, step=self.env_steps)
                 logger.log_scalar("train/landmarks", self.planner.n, step=self.env_steps)
+                logger.log_scalar("train/cells_visited", len(self.visited_cells), step=self.env_steps)
                 next_log += log_interval
             if time_budget_s is not None and time.perf_counter() - t0 > time_budget_s:
                 break
@@ -319,6 +325,7 @@ class MSSTrainer:
             "updates": self.updates,
             "wall_s": time.perf_counter() - t0,
             "train_episodes": episodes,
+            "cells_visited": len(self.visited_cells),
             **stats,
         }
 

@@ -17,7 +17,8 @@ longer than that path (or no path exists). When ``s`` is already at its first la
 * evaluation: every step, plan towards the episode goal (``"goal_pixels"``) and act
   ``eps_eval``-greedily on ``Q(s, subgoal)``;
 * training (supplement C.6, MiniGrid): at each episode start draw a *planner goal* (a random
-  landmark) and an *exploration goal* (a random stored state); at every step, with
+  landmark) and an *exploration goal* (a random stored state), each redrawn once reached
+  (our reading: a reached goal would otherwise pin the agent in place); at every step, with
   probability ``eps_plan`` act greedily on ``Q(s, subgoal)`` of the plan to the planner
   goal, otherwise ``eps_explore``-greedily on ``Q(s, exploration goal)``. Before any
   landmark exists it acts uniformly at random.
@@ -229,8 +230,10 @@ class MSSPolicy(TensorDictModuleBase):
         plan_goal_key, explore_goal_key: per-episode training goals (carried by a
             ``TensorDictPrimer``), redrawn where ``is_init_key`` is set.
         out_goal_key: goal the action was conditioned on (relabelled by HER).
-        goal_pool: optional ``(N, *obs_shape)`` stored states to draw exploration goals
-            from (set with :meth:`set_goal_pool`).
+        reached_fn: ``(obs, goal) -> bool (B,)`` deciding that a training goal is reached and
+            is redrawn; exact equality of observations by default (MiniGrid).
+
+    Exploration goals are drawn from a pool of stored states set with :meth:`set_goal_pool`.
 
     Training or evaluation behaviour follows ``policy.train()`` / ``policy.eval()``.
     """
@@ -250,6 +253,7 @@ class MSSPolicy(TensorDictModuleBase):
         out_goal_key: NestedKey = "mss_goal",
         is_init_key: NestedKey = "is_init",
         action_key: NestedKey = "action",
+        reached_fn=None,
     ) -> None:
         super().__init__()
         for name, v in (("eps_plan", eps_plan), ("eps_explore", eps_explore), ("eps_eval", eps_eval)):
@@ -261,6 +265,7 @@ class MSSPolicy(TensorDictModuleBase):
         self.observation_key, self.goal_key = observation_key, goal_key
         self.plan_goal_key, self.explore_goal_key = plan_goal_key, explore_goal_key
         self.out_goal_key, self.is_init_key, self.action_key = out_goal_key, is_init_key, action_key
+        self.reached_fn = reached_fn
         self.in_keys = [observation_key, goal_key, plan_goal_key, explore_goal_key, is_init_key]
         self.out_keys = [action_key, out_goal_key, "mss_planned", plan_goal_key, explore_goal_key]
         self.register_buffer("goal_pool", torch.zeros(0, *planner.landmarks.shape[1:], dtype=planner.landmarks.dtype))
@@ -268,6 +273,11 @@ class MSSPolicy(TensorDictModuleBase):
     def set_goal_pool(self, states: torch.Tensor) -> None:
         """States to draw exploration goals from (a random replay subset)."""
         self.goal_pool = states.to(self.planner.landmarks.dtype).clone()
+
+    def _reached(self, obs: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+        if self.reached_fn is not None:
+            return torch.as_tensor(self.reached_fn(obs, goal)).reshape(obs.shape[0]).bool()
+        return (obs == goal).reshape(obs.shape[0], -1).all(-1)
 
     def _eps_greedy(self, q: torch.Tensor, eps: float) -> torch.Tensor:
         a = q.argmax(-1)
@@ -293,12 +303,15 @@ class MSSPolicy(TensorDictModuleBase):
             init = td.get(self.is_init_key, None)
             init = torch.ones(B, dtype=torch.bool) if init is None else init.reshape(B).bool()
             n, pool = self.planner.n, self.goal_pool
-            if init.any() and n > 0:
-                k = int(init.sum())
-                pg[init] = self.planner.landmarks[torch.randint(n, (k,))].to(pg.dtype)
-            if init.any() and pool.shape[0] > 0:
-                k = int(init.sum())
-                eg[init] = pool[torch.randint(pool.shape[0], (k,))].to(eg.dtype)
+            # new goals at episode start, and as soon as the current one is reached
+            new_pg = init | self._reached(obs, pg)
+            new_eg = init | self._reached(obs, eg)
+            if new_pg.any() and n > 0:
+                k = int(new_pg.sum())
+                pg[new_pg] = self.planner.landmarks[torch.randint(n, (k,))].to(pg.dtype)
+            if new_eg.any() and pool.shape[0] > 0:
+                k = int(new_eg.sum())
+                eg[new_eg] = pool[torch.randint(pool.shape[0], (k,))].to(eg.dtype)
             if n == 0 or pool.shape[0] == 0:  # warm-up: uniform random actions
                 action = torch.randint(self.uvfa.num_actions, (B,))
                 sub = zero

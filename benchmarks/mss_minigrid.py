@@ -1,0 +1,154 @@
+"""Benchmark: MSS on the paper's MiniGrid protocol (success rate, mean +- SE over seeds).
+
+Protocol (METHOD.md section 6, supplement C.1): FourRoom 9x9, fixed start (1, 1) facing 0,
+goal (6, 7), budget 100 steps; MultiRoom with 2/3/4 rooms, ``layout_seed = seed``, budget
+40 x rooms; 100 evaluation episodes per run, goal given as the goal observation. Each run
+trains :class:`~torchrl_sfl.agents.mss.MSSTrainer` with the table-8 preset for at most
+``--steps`` env steps or ``--time-budget`` seconds (whichever comes first), then evaluates
+with :class:`~torchrl_sfl.evaluation.Evaluator`.
+
+Run it under the shared lock (2-core machine, other jobs):
+
+    flock /tmp/heavy.lock python benchmarks/mss_minigrid.py --envs fourroom --seeds 0 1 2 3 4
+
+Per-run results go to ``--out`` (JSON, appended run by run, so an interrupted benchmark
+keeps what it finished; ``--resume`` skips runs already there). ``--write-results`` puts the
+MSS row in docs/results.md (section ``## MSS (MiniGrid)``), from every run in ``--out``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+from torchrl_sfl.agents.mss import MSS_PRESETS, MSSTrainer
+from torchrl_sfl.envs import MiniGridGoalEnv
+from torchrl_sfl.evaluation import Evaluator, Task, mean_se
+
+ENVS = ("fourroom", "multiroom2", "multiroom3", "multiroom4")
+COLUMNS = {"fourroom": "FourRoom", "multiroom2": "MultiRoom-2", "multiroom3": "MultiRoom-3",
+           "multiroom4": "MultiRoom-4"}
+SECTION = "## MSS (MiniGrid)"
+
+
+def env_factory(name: str, seed: int):
+    if name == "fourroom":
+        return lambda: MiniGridGoalEnv(layout="fourroom")
+    if name.startswith("multiroom") and name[-1].isdigit():
+        n = int(name[len("multiroom"):])
+        return lambda: MiniGridGoalEnv(layout="multiroom", num_rooms=n, layout_seed=seed)
+    raise ValueError(f"unknown env {name!r}; choose from {ENVS}")
+
+
+def run_one(name: str, seed: int, *, steps: int, time_budget: float, episodes: int) -> dict:
+    make_env = env_factory(name, seed)
+    cfg = MSS_PRESETS["fourroom" if name == "fourroom" else "multiroom"]
+    t0 = time.perf_counter()
+    trainer = MSSTrainer(make_env, cfg, seed=seed)
+    log = trainer.train(steps, progress=False, time_budget_s=time_budget)
+    train_s = time.perf_counter() - t0
+    env = make_env()
+    task = Task(start=list(env.default_start_pose), goal=list(env.default_goal_pos),
+                budget=env.max_steps, difficulty=name)
+    trainer.policy.eval()
+    t1 = time.perf_counter()
+    res = Evaluator(env, [task], episodes_per_task=episodes).run(trainer.policy, seed=seed)
+    return {
+        "env": name, "seed": seed, "success_rate": res.success_rate,
+        "env_steps": log["env_steps"], "updates": log["updates"],
+        "train_s": round(train_s, 1), "eval_s": round(time.perf_counter() - t1, 1),
+        "landmarks": trainer.planner.n, "cells_visited": log.get("cells_visited"),
+        "start": task.start, "goal": task.goal, "budget": task.budget, "episodes": episodes,
+        "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+    }
+
+
+def write_results(runs: list[dict], path: Path, command: str, threads: int) -> str:
+    by_env: dict[str, list[dict]] = {}
+    for r in runs:
+        by_env.setdefault(r["env"], []).append(r)
+    cells, steps, walls, seeds = [], [], [], []
+    for e in ENVS:
+        rs = sorted(by_env.get(e, []), key=lambda r: r["seed"])
+        if not rs:
+            cells.append("not run"); steps.append("-"); walls.append("-"); seeds.append("-")
+            continue
+        m, se = mean_se([100.0 * r["success_rate"] for r in rs])
+        cells.append(f"{m:.1f} +- {se:.1f}%")
+        steps.append(f"{sum(r['env_steps'] for r in rs) // len(rs)}")
+        walls.append(f"{sum(r['train_s'] + r['eval_s'] for r in rs) / len(rs):.0f} s")
+        seeds.append(",".join(str(r["seed"]) for r in rs))
+    dates = sorted({r["date"] for r in runs})
+    block = "\n".join([
+        SECTION,
+        "",
+        "Success rate of MSS (supplement C.6, table-8 presets) on the paper's fixed-start,",
+        "fixed-goal MiniGrid protocol: 100 evaluation episodes per run, mean +- SE over seeds.",
+        f"Command: `{command}`. Machine: 2-core CPU dev box, shared with other jobs,",
+        f"torch threads = {threads}. Runs dated {dates[0]} .. {dates[-1]}.",
+        "Training is capped per run (env steps or wall time, see columns) far below the",
+        "paper's budget, so these are short-budget numbers, not a reproduction of its curves.",
+        "",
+        "| | " + " | ".join(COLUMNS[e] for e in ENVS) + " |",
+        "|---|" + "---|" * len(ENVS),
+        "| MSS success | " + " | ".join(cells) + " |",
+        "| env steps per run (mean) | " + " | ".join(steps) + " |",
+        "| wall time per run (train + eval, mean) | " + " | ".join(walls) + " |",
+        "| seeds | " + " | ".join(seeds) + " |",
+        "",
+    ])
+    text = path.read_text() if path.exists() else "# Results\n\n"
+    if SECTION in text:
+        start = text.index(SECTION)
+        nxt = text.find("\n## ", start + len(SECTION))
+        text = text[:start] + block + ("" if nxt < 0 else text[nxt + 1:])
+    else:
+        text = text.rstrip("\n") + "\n\n" + block
+    path.write_text(text)
+    return block
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description="MSS on the MiniGrid protocol")
+    p.add_argument("--envs", nargs="+", default=list(ENVS), choices=ENVS)
+    p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2, 3, 4])
+    p.add_argument("--steps", type=int, default=30_000, help="max env steps per run")
+    p.add_argument("--time-budget", type=float, default=240.0, help="max train seconds per run")
+    p.add_argument("--eval-episodes", type=int, default=100)
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--out", default="runs/mss_minigrid.json")
+    p.add_argument("--resume", action="store_true")
+    p.add_argument("--write-results", default=None, help="e.g. docs/results.md")
+    p.add_argument("--report-only", action="store_true",
+                   help="run nothing; write the table from the runs already in --out")
+    args = p.parse_args()
+    torch.set_num_threads(args.threads)
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    runs = json.loads(out.read_text()) if (args.resume and out.exists()) else []
+    done = {(r["env"], r["seed"]) for r in runs}
+    if args.report_only:
+        runs = json.loads(out.read_text())
+    for e in [] if args.report_only else args.envs:
+        for s in args.seeds:
+            if (e, s) in done:
+                continue
+            r = run_one(e, s, steps=args.steps, time_budget=args.time_budget,
+                        episodes=args.eval_episodes)
+            runs.append(r)
+            out.write_text(json.dumps(runs, indent=1))
+            print(json.dumps(r), flush=True)
+    if args.write_results:
+        cmd = "python benchmarks/mss_minigrid.py " + " ".join(sys.argv[1:])
+        print(write_results(runs, Path(args.write_results), cmd, args.threads))
+
+
+if __name__ == "__main__":
+    main()
