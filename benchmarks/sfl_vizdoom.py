@@ -92,8 +92,13 @@ def render(directory: Path) -> str:
         wall = ", ".join(f"{w / 60:.0f} min" for w in s["train_wall_s"])
         paper = PAPER.get(exp, {})
         ref = "; ".join(f"{k} {'/'.join(map(str, v))}" for k, v in paper.items()) or "–"
+        rnd = [r.get("random_actions_success") for r in s["runs"]]
+        rnd_cells = "–"
+        if rnd and all(rnd):
+            mean = {lv: sum(r[lv] for r in rnd) / len(rnd) for lv in levels}
+            rnd_cells = " / ".join(_cell(mean[lv]) for lv in levels)
         rows.append(
-            f"| {NAMES.get(exp, exp)} | {'/'.join(lv.capitalize() for lv in levels)} | **{cells}** | {ref} | "
+            f"| {NAMES.get(exp, exp)} | {'/'.join(lv.capitalize() for lv in levels)} | **{cells}** | {rnd_cells} | {ref} | "
             f"{steps} | {wall} | {', '.join(map(str, s['seeds']))} | {s['preset']}, encoder {s['encoder']} |"
         )
         for r in s["runs"]:
@@ -111,8 +116,8 @@ def render(directory: Path) -> str:
         "runs/sfl_vizdoom_bench --write` (= `python examples/sfl_vizdoom.py` with the map flags of "
         "`benchmarks/sfl_vizdoom.py:experiment_args`); 2-core CPU dev box, shared with other jobs.",
         "",
-        "| map, protocol | levels | ours (bold) | paper | env steps | train wall | seeds | preset |",
-        "|---|---|---|---|---|---|---|---|",
+        "| map, protocol | levels | ours (bold) | random actions, same tasks | paper | env steps | train wall | seeds | preset |",
+        "|---|---|---|---|---|---|---|---|---|",
         *rows,
         "",
         "Ground-truth diagnostics of the final landmark graph (the agent never sees poses): coverage = "
@@ -142,7 +147,8 @@ def main(argv=None) -> None:
     for name in args.runs:
         out = directory / name
         argv_ex = experiment_args(name, out) + ["--out", str(out), "--seeds", str(args.seeds),
-                                                 "--pairs", str(args.pairs), "--no-progress", "--fresh"]
+                                                 "--pairs", str(args.pairs), "--no-progress", "--fresh",
+                                                 "--random-baseline"]
         if args.frames is not None:
             argv_ex += ["--frames", str(args.frames)]
         argv_ex += args.extra

@@ -72,6 +72,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--pairs", type=int, default=50, help="start-goal pairs per difficulty (paper 50)")
     p.add_argument("--num-envs", type=int, default=8)
     p.add_argument("--threads", type=int, default=1, help="torch threads of the learner")
+    p.add_argument("--random-baseline", action="store_true",
+                   help="also evaluate uniform random actions on the same tasks (same env, budgets)")
     p.add_argument("--out", default="runs/sfl_vizdoom")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--fresh", action="store_true", help="ignore existing checkpoints")
@@ -240,8 +242,12 @@ def run_seed(args, seed: int, env_kwargs: dict, tasks, encoder_preset: str, pres
     eval_env = TransformedEnv(make_env(seed=10_000 + seed, **{**env_kwargs, "random_start": False}),
                               Compose(InitTracker(), eval_policy.make_primer()))
     t1 = time.perf_counter()
-    res = Evaluator(eval_env, tasks, episodes_per_task=1).run(eval_policy, seed=seed)
+    evaluator = Evaluator(eval_env, tasks, episodes_per_task=1)
+    res = evaluator.run(eval_policy, seed=seed)
     eval_time = time.perf_counter() - t1
+    random_success = None
+    if args.random_baseline:  # policy=None: uniform random actions from the action spec
+        random_success = evaluator.run(None, seed=seed).difficulty_success_rates()
     eval_env.close()
     fps = [h["fps"] for h in history[-5:]] if history else [float("nan")]
     result = {
@@ -249,6 +255,7 @@ def run_seed(args, seed: int, env_kwargs: dict, tasks, encoder_preset: str, pres
         "preset": preset,
         "encoder": encoder_preset,
         "success": res.difficulty_success_rates(),
+        "random_actions_success": random_success,
         "env_steps": trainer.frames,
         "train_wall_s": round(train_time, 1),
         "eval_wall_s": round(eval_time, 1),
