@@ -47,6 +47,57 @@ def env_factory(name: str, seed: int):
     raise ValueError(f"unknown env {name!r}; choose from {ENVS}")
 
 
+@torch.no_grad()
+def diagnostics(trainer: MSSTrainer, env: MiniGridGoalEnv, *, pairs: int = 400) -> dict:
+    """Cheap learning diagnostics (ground truth used for metrics only).
+
+    ``noop_frac``: share of the last 5000 stored transitions whose next state equals the
+    state. ``uvfa_dist_corr``: Pearson correlation between the UVFA distance and the true
+    shortest-path step count over random pairs of (cell, heading) states; door-free layouts
+    (FourRoom) only.
+    """
+    st = trainer.rb.storage[:]
+    n = len(trainer.rb)
+    last = st[max(0, n - 5000):n]
+    out = {"noop_frac": round(float(
+        (last["pixels"] == last["next", "pixels"]).flatten(1).all(1).float().mean()), 3)}
+    if env.door_positions:
+        return out
+    free = env.free_cells()
+    fset = set(free)
+    dx, dy = (1, 0, -1, 0), (0, 1, 0, -1)
+    states = [(x, y, d) for (x, y) in free for d in range(4)]
+
+    def nbrs(s):
+        x, y, d = s
+        fwd = (x + dx[d], y + dy[d], d) if (x + dx[d], y + dy[d]) in fset else s
+        return [(x, y, (d - 1) % 4), (x, y, (d + 1) % 4), fwd]
+
+    def obs(s):
+        g = [1, 1] if s[:2] != (1, 1) else [1, 2]
+        return env.reset(env.reset_tensordict(start=list(s), goal=g))["pixels"]
+
+    gen = torch.Generator().manual_seed(0)
+    a_obs, b_obs, true = [], [], []
+    for _ in range(pairs):
+        a = states[int(torch.randint(len(states), (), generator=gen))]
+        b = states[int(torch.randint(len(states), (), generator=gen))]
+        dist, frontier = {a: 0}, [a]
+        while frontier and b not in dist:
+            nxt = []
+            for u in frontier:
+                for v in nbrs(u):
+                    if v not in dist:
+                        dist[v] = dist[u] + 1
+                        nxt.append(v)
+            frontier = nxt
+        a_obs.append(obs(a)); b_obs.append(obs(b)); true.append(float(dist[b]))
+    ud = trainer.uvfa.distance(torch.stack(a_obs), torch.stack(b_obs))
+    corr = torch.corrcoef(torch.stack([ud, torch.tensor(true)]))[0, 1]
+    out["uvfa_dist_corr"] = round(float(corr), 3)
+    return out
+
+
 def run_one(name: str, seed: int, *, steps: int, time_budget: float, episodes: int) -> dict:
     make_env = env_factory(name, seed)
     cfg = MSS_PRESETS["fourroom" if name == "fourroom" else "multiroom"]
@@ -60,13 +111,16 @@ def run_one(name: str, seed: int, *, steps: int, time_budget: float, episodes: i
     trainer.policy.eval()
     t1 = time.perf_counter()
     res = Evaluator(env, [task], episodes_per_task=episodes).run(trainer.policy, seed=seed)
+    eval_s = time.perf_counter() - t1
+    diag = diagnostics(trainer, make_env())
     return {
-        "env": name, "seed": seed, "success_rate": res.success_rate,
+        "env": name, "seed": seed, "success_rate": res.success_rate, **diag,
         "env_steps": log["env_steps"], "updates": log["updates"],
-        "train_s": round(train_s, 1), "eval_s": round(time.perf_counter() - t1, 1),
+        "train_s": round(train_s, 1), "eval_s": round(eval_s, 1),
         "landmarks": trainer.planner.n, "cells_visited": log.get("cells_visited"),
         "start": task.start, "goal": task.goal, "budget": task.budget, "episodes": episodes,
         "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+        "command": "python benchmarks/mss_minigrid.py " + " ".join(sys.argv[1:]),
     }
 
 
@@ -75,23 +129,35 @@ def write_results(runs: list[dict], path: Path, command: str, threads: int) -> s
     for r in runs:
         by_env.setdefault(r["env"], []).append(r)
     cells, steps, walls, seeds = [], [], [], []
+    diag_noop, diag_cells, diag_corr = [], [], []
     for e in ENVS:
         rs = sorted(by_env.get(e, []), key=lambda r: r["seed"])
         if not rs:
             cells.append("not run"); steps.append("-"); walls.append("-"); seeds.append("-")
+            diag_noop.append("-"); diag_cells.append("-"); diag_corr.append("-")
             continue
         m, se = mean_se([100.0 * r["success_rate"] for r in rs])
-        cells.append(f"{m:.1f} +- {se:.1f}%")
+        cells.append(f"{m:.1f} +- {se:.1f}%" if len(rs) > 1 else f"{m:.1f}% (1 seed, no SE)")
         steps.append(f"{sum(r['env_steps'] for r in rs) // len(rs)}")
         walls.append(f"{sum(r['train_s'] + r['eval_s'] for r in rs) / len(rs):.0f} s")
         seeds.append(",".join(str(r["seed"]) for r in rs))
+        nf = [r["noop_frac"] for r in rs if "noop_frac" in r]
+        cv = [r["cells_visited"] for r in rs if r.get("cells_visited") is not None]
+        dc = [r["uvfa_dist_corr"] for r in rs if "uvfa_dist_corr" in r]
+        diag_noop.append(f"{sum(nf) / len(nf):.2f}" if nf else "-")
+        diag_cells.append(f"{sum(cv) / len(cv):.0f}" if cv else "-")
+        diag_corr.append(f"{sum(dc) / len(dc):.2f}" if dc else "-")
     dates = sorted({r["date"] for r in runs})
+    cmds = sorted({r.get("command", command) for r in runs})
+    eps = sorted({r["episodes"] for r in runs})
     block = "\n".join([
         SECTION,
         "",
         "Success rate of MSS (supplement C.6, table-8 presets) on the paper's fixed-start,",
-        "fixed-goal MiniGrid protocol: 100 evaluation episodes per run, mean +- SE over seeds.",
-        f"Command: `{command}`. Machine: 2-core CPU dev box, shared with other jobs,",
+        f"fixed-goal MiniGrid protocol: {'/'.join(map(str, eps))} evaluation episodes per run, "
+        "mean +- SE over seeds.",
+        "Commands: " + "; ".join(f"`{c}`" for c in cmds) + ".",
+        "Machine: 2-core CPU dev box, shared with other jobs,",
         f"torch threads = {threads}. Runs dated {dates[0]} .. {dates[-1]}.",
         "Training is capped per run (env steps or wall time, see columns) far below the",
         "paper's budget, so these are short-budget numbers, not a reproduction of its curves.",
@@ -102,6 +168,9 @@ def write_results(runs: list[dict], path: Path, command: str, threads: int) -> s
         "| env steps per run (mean) | " + " | ".join(steps) + " |",
         "| wall time per run (train + eval, mean) | " + " | ".join(walls) + " |",
         "| seeds | " + " | ".join(seeds) + " |",
+        "| diag: no-op share of last 5K transitions | " + " | ".join(diag_noop) + " |",
+        "| diag: cells visited in training | " + " | ".join(diag_cells) + " |",
+        "| diag: corr(UVFA distance, true steps), 400 random pairs | " + " | ".join(diag_corr) + " |",
         "",
     ])
     text = path.read_text() if path.exists() else "# Results\n\n"
