@@ -146,6 +146,18 @@ def test_policy_training_goals_persist_within_episode_and_eval_mode():
     pol.eval()
     r = base.rollout(5, pol)
     assert r["mss_planned"].all() and r["action"].shape == (5,)
+    # batched input (3 envs): per-env goals, reset only where is_init is set
+    pol.train()
+    obs = r["pixels"][:3].clone()
+    td = TensorDict(
+        pixels=obs, goal_pixels=r["goal_pixels"][:3],
+        mss_plan_goal=torch.zeros_like(obs), mss_explore_goal=torch.zeros_like(obs),
+        is_init=torch.tensor([[True], [False], [True]]), batch_size=[3],
+    )
+    out = pol(td)
+    assert out["action"].shape == (3,) and out["mss_goal"].shape == obs.shape
+    assert (out["mss_plan_goal"][1] == 0).all()  # env 1 not re-initialised
+    assert not (out["mss_plan_goal"][0] == 0).all() and not (out["mss_plan_goal"][2] == 0).all()
 
 
 # --------------------------------------------------------------------------- training
