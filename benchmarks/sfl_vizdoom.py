@@ -85,7 +85,7 @@ def render(directory: Path) -> str:
     rows, diag = [], []
     for f in sorted(directory.glob("*/summary.json")):
         s = json.loads(f.read_text())
-        exp = f.parent.name
+        exp, _, tag = f.parent.name.partition("@")
         levels = [lv for lv in LEVELS if lv in s["success_mean"]]
         cells = " / ".join(_cell(s["success_mean"][lv]) for lv in levels)
         steps = ", ".join(f"{n // 1000}K" for n in s["env_steps"])
@@ -97,13 +97,14 @@ def render(directory: Path) -> str:
         if rnd and all(rnd):
             mean = {lv: sum(r[lv] for r in rnd) / len(rnd) for lv in levels}
             rnd_cells = " / ".join(_cell(mean[lv]) for lv in levels)
+        label = NAMES.get(exp, exp) + (f" [{tag}]" if tag else "")
         rows.append(
-            f"| {NAMES.get(exp, exp)} | {'/'.join(lv.capitalize() for lv in levels)} | **{cells}** | {rnd_cells} | {ref} | "
+            f"| {label} | {'/'.join(lv.capitalize() for lv in levels)} | **{cells}** | {rnd_cells} | {ref} | "
             f"{steps} | {wall} | {', '.join(map(str, s['seeds']))} | {s['preset']}, encoder {s['encoder']} |"
         )
         for r in s["runs"]:
             diag.append(
-                f"| {NAMES.get(exp, exp)} | {r['seed']} | {r['landmarks']} | {r['edges']} | "
+                f"| {label} | {r['seed']} | {r['landmarks']} | {r['edges']} | "
                 f"{100 * r['coverage_r96']:.0f}% | {r['loc_err_median']:.0f} | {100 * r['loc_within_r96']:.0f}% | "
                 f"{r['train_fps']:.0f} |"
             )
@@ -140,12 +141,13 @@ def main(argv=None) -> None:
     p.add_argument("--pairs", type=int, default=50)
     p.add_argument("--dir", default="runs/sfl_vizdoom_bench")
     p.add_argument("--write", action="store_true", help="rewrite our section of docs/results.md")
+    p.add_argument("--tag", default="", help="suffix of the run folders (<experiment>@<tag>), e.g. 300k")
     p.add_argument("--extra", nargs=argparse.REMAINDER, default=[], help="more example flags")
     args = p.parse_args(argv)
     directory = Path(args.dir)
     ex = _example()
     for name in args.runs:
-        out = directory / name
+        out = directory / (f"{name}@{args.tag}" if args.tag else name)
         argv_ex = experiment_args(name, out) + ["--out", str(out), "--seeds", str(args.seeds),
                                                  "--pairs", str(args.pairs), "--no-progress", "--fresh",
                                                  "--random-baseline"]
