@@ -1,0 +1,86 @@
+"""Diagnose a trained SFL MiniGrid agent from its checkpoint, against ground truth.
+
+Prints where the landmarks are (the agent cell of each stored landmark observation), their
+visits, which landmark the goal observation localises to, the fraction of free cells whose
+localised landmark lies in the same room as the cell (FourRoom only), and the SFS of every
+cell (agent facing +x) to the goal:
+
+    python benchmarks/sfl_minigrid_diagnostics.py runs/bench_sfl_minigrid/fourroom/seed0/checkpoint.pt
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+
+import numpy as np
+import torch
+
+from torchrl_sfl.agents.sfl import SFLConfig, SFLTrainer, build_sfl_modules
+from torchrl_sfl.envs import MiniGridGoalEnv
+from torchrl_sfl.modules import MiniGridEncoder
+
+
+def fourroom_room(x: int, y: int) -> int:
+    """Room id (0 top-left, 1 top-right, 2 bottom-left, 3 bottom-right) of a FourRoom 9x9
+    cell; -1 for the doorways (4,3), (2,4), (6,5), (4,7). The left rooms split at y=4, the
+    right ones at y=5."""
+    if (x, y) in ((4, 3), (2, 4), (6, 5), (4, 7)):
+        return -1
+    if x < 4:
+        return 0 if y < 4 else 2
+    return 1 if y < 5 else 3
+
+
+def agent_cell(obs: torch.Tensor) -> tuple[int, int]:
+    x, y = (obs[..., 0] == 10).nonzero()[0].tolist()
+    return x, y
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("checkpoint")
+    args = p.parse_args(argv)
+    sd = torch.load(args.checkpoint, weights_only=False)
+    cfg = SFLConfig(**{**sd["config"], "sf_hidden": tuple(sd["config"]["sf_hidden"])})
+    obs_shape = tuple(sd["graph"]["obs"].shape[1:])
+    layout = "fourroom" if obs_shape[0] == 9 else None
+    if layout is None:
+        raise SystemExit(f"only the FourRoom 9x9 layout is diagnosed; got a {obs_shape} grid")
+    env_fn = functools.partial(MiniGridGoalEnv, layout=layout)
+    sf_model, graph, policy, _ = build_sfl_modules(
+        cfg, encoder=MiniGridEncoder(grid_size=obs_shape[0]), obs_shape=obs_shape, num_actions=4
+    )
+    SFLTrainer(cfg, env_fn=env_fn, sf_model=sf_model, graph=graph, policy=policy, progress=False,
+               checkpoint_path=args.checkpoint)
+    env = env_fn()
+    goal_obs = env.reset()["goal_pixels"]
+    idx = graph.valid.nonzero().squeeze(1).tolist()
+    cells = {i: agent_cell(graph.obs[i]) for i in idx}
+    print(f"frames {sd['frames']}, landmarks {len(idx)}, edges {int(graph.adjacency.sum())}")
+    for i in idx:
+        print(f"  landmark {i}: cell {cells[i]} room {fourroom_room(*cells[i])} visits {int(graph.visits[i])}")
+    gsf = sf_model.state_sf(goal_obs[None])
+    g_lm = int(graph.localize(gsf)[1])
+    gx, gy = env.default_goal_pos
+    print(f"goal {env.default_goal_pos} (room {fourroom_room(gx, gy)}) localises to landmark {g_lm} at "
+          f"{cells[g_lm]} (room {fourroom_room(*cells[g_lm])})")
+    sfs_map = np.full(obs_shape[:2], np.nan)
+    same = total = 0
+    for x, y in env.free_cells():
+        o = goal_obs if (x, y) == (gx, gy) else env.reset(env.reset_tensordict(start=[x, y, 0]))["pixels"]
+        s = sf_model.state_sf(o[None])
+        sfs_map[y, x] = float(s[0] @ gsf[0])
+        lm = int(graph.localize(s)[1])
+        r = fourroom_room(x, y)
+        if r >= 0:
+            total += 1
+            same += fourroom_room(*cells[lm]) == r
+    print(f"cells localised to a landmark in their own room: {same}/{total} = {same / max(total, 1):.2f}")
+    np.set_printoptions(precision=2, linewidth=120, nanstr="  . ")
+    print("SFS of each cell (rows y, columns x, agent facing +x) to the goal observation:")
+    print(sfs_map)
+
+
+if __name__ == "__main__":
+    main()
