@@ -265,9 +265,16 @@ def run_seed(args, seed: int, env_kwargs: dict, tasks, encoder_preset: str, pres
         **trainer.diagnostics(geometry),
         "last": {k: v for k, v in (history[-1] if history else {}).items() if isinstance(v, (int, float))},
     }
+    # the final graph with true landmark positions, for plots (torchrl_sfl.plotting.maps)
+    slots = graph.valid.nonzero().squeeze(1)
+    result["graph"] = {
+        "slots": slots.tolist(),
+        "xy": [[round(float(v), 1) for v in xy] for xy in trainer.landmark_pose[slots]],
+        "edges": graph.adjacency.nonzero().tolist(),
+    }
     out.mkdir(parents=True, exist_ok=True)
     (out / "result.json").write_text(json.dumps(result, indent=2))
-    print(json.dumps({k: v for k, v in result.items() if k != "last"}))
+    print(json.dumps({k: v for k, v in result.items() if k not in ("last", "graph")}))
     return {"result": result, "eval": res}
 
 
