@@ -13,7 +13,8 @@ Measured per layout, on one fixed sequence of uniformly random actions (``--step
   actions (adds TorchRL's step_mdp and stacking of the trajectory);
 * encoder only: ``FullyObsWrapper.observation()`` vs the env's cached-grid encoder.
 
-Each measurement is the median of ``--repeats`` runs. The first steps also check that both
+Each speed is the median of ``--repeats`` runs; each ratio is the median over repeats of the
+ratio measured within one repeat (both sides a few seconds apart). The first steps also check that both
 sides produce identical encodings. Run heavy: ``flock /tmp/heavy.lock python
 benchmarks/bench_minigrid_env.py --write`` writes the table into docs/benchmarks.md.
 """
@@ -153,6 +154,10 @@ def main() -> None:
             res["enc_raw"].append(er)
             res["enc_ours"].append(eo)
         med = {k: statistics.median(v) for k, v in res.items()}
+        # ratios: median over repeats of the ratio within a repeat (robust to load drift)
+        for k in ("core", "step", "smr", "rollout"):
+            med[f"r_{k}"] = statistics.median(a / b for a, b in zip(res[k], res["raw"]))
+        med["r_enc"] = statistics.median(a / b for a, b in zip(res["enc_ours"], res["enc_raw"]))
         rows.append((name, med))
         print(name, {k: round(v) for k, v in med.items()}, flush=True)
 
@@ -166,9 +171,8 @@ def main() -> None:
     for name, m in rows:
         lines.append(
             f"| {name} | {m['raw']:,.0f} | {m['core']:,.0f} | {m['step']:,.0f} | {m['smr']:,.0f} "
-            f"| {m['rollout']:,.0f} | {m['core'] / m['raw']:.1f}x | {m['step'] / m['raw']:.1f}x "
-            f"| {m['smr'] / m['raw']:.1f}x | {m['rollout'] / m['raw']:.1f}x "
-            f"| {m['enc_ours'] / m['enc_raw']:.1f}x |"
+            f"| {m['rollout']:,.0f} | {m['r_core']:.1f}x | {m['r_step']:.1f}x "
+            f"| {m['r_smr']:.1f}x | {m['r_rollout']:.1f}x | {m['r_enc']:.1f}x |"
         )
     table = "\n".join(lines)
     print(table)
@@ -190,7 +194,7 @@ def main() -> None:
                 "adds step_mdp and the done check; `rollout` also stores and stacks the trajectory. "
                 "The gap between `EnvBase.step` and the last two columns is TorchRL's per-step "
                 "bookkeeping, outside the env. The encoder ratio compares `FullyObsWrapper.observation()` with the cached "
-                "encoder alone. The dev box is shared with other developers, so absolute numbers vary "
+                "encoder alone. Ratios are medians of per-repeat ratios. The dev box is shared with other developers, so absolute numbers vary "
                 "between runs; the ratios of a row come from the same run.",
             ]
         )
