@@ -133,6 +133,46 @@ def render(directory: Path) -> str:
     return "\n".join(lines)
 
 
+def plot_graphs(directory: Path, images: Path) -> list[Path]:
+    """One top-down picture per run: the map, the final landmarks at their true positions and
+    the graph's edges (``result.json["graph"]``)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    from torchrl_sfl.envs.geometry import MapGeometry
+    from torchrl_sfl.envs.mazes import generate_maze
+    from torchrl_sfl.plotting.maps import plot_landmark_graph, plot_map
+
+    written = []
+    for f in sorted(directory.glob("*/seed*/result.json")):
+        r = json.loads(f.read_text())
+        if "graph" not in r:
+            continue
+        exp = f.parent.parent.name
+        base = exp.partition("@")[0]
+        a = experiment_args(base, f.parent.parent)
+        geo = (MapGeometry.from_wad(a[a.index("--wad") + 1], a[a.index("--map") + 1]) if "--wad" in a
+               else generate_maze(rows=5, cols=5, seed=0).geometry)
+        slots = r["graph"]["slots"]
+        pos = np.array(r["graph"]["xy"], dtype=float).reshape(-1, 2)
+        index = {s_: i for i, s_ in enumerate(slots)}
+        edges = [(index[i], index[j]) for i, j in r["graph"]["edges"] if i in index and j in index]
+        ok = np.isfinite(pos).all(1)
+        ax = plot_map(geo, objects=False, title=f"{exp} seed {r['seed']}: {r['landmarks']} landmarks, {r['edges']} edges, "
+                                 f"{r['env_steps'] // 1000}K steps")
+        plot_landmark_graph(ax, np.where(ok[:, None], pos, np.nan),
+                            np.array([e for e in edges if ok[e[0]] and ok[e[1]]]).reshape(-1, 2))
+        out = images / f"sfl_vizdoom_{exp.replace('@', '_')}_seed{r['seed']}.png"
+        images.mkdir(parents=True, exist_ok=True)
+        ax.figure.savefig(out, dpi=90, bbox_inches="tight")
+        plt.close(ax.figure)
+        written.append(out)
+    return written
+
+
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--runs", nargs="*", default=[], choices=sorted(NAMES))
@@ -141,6 +181,7 @@ def main(argv=None) -> None:
     p.add_argument("--pairs", type=int, default=50)
     p.add_argument("--dir", default="runs/sfl_vizdoom_bench")
     p.add_argument("--write", action="store_true", help="rewrite our section of docs/results.md")
+    p.add_argument("--plot", action="store_true", help="draw each run's final graph to docs/images/")
     p.add_argument("--tag", default="", help="suffix of the run folders (<experiment>@<tag>), e.g. 300k")
     p.add_argument("--extra", nargs=argparse.REMAINDER, default=[], help="more example flags")
     args = p.parse_args(argv)
@@ -157,6 +198,9 @@ def main(argv=None) -> None:
         print(f"[{time.strftime('%H:%M:%S')}] {name}: examples/sfl_vizdoom.py {' '.join(argv_ex)}", flush=True)
         ex.main(argv_ex)
     body = render(directory)
+    if args.plot:
+        for path in plot_graphs(directory, ROOT / "docs" / "images"):
+            print("wrote", path)
     print(body)
     if args.write:
         from torchrl_sfl.evaluation.report import replace_section
