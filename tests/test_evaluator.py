@@ -83,6 +83,8 @@ def test_aggregate_rejects_mismatched_tasks_and_bad_inputs():
         Evaluator(env, [EASY], episodes_per_task=0)
     with pytest.raises(ValueError, match="tasks is empty"):
         Evaluator(env, [])
+    with pytest.raises(ValueError, match="success_key='reached' is not an output"):
+        Evaluator(env, [EASY], success_key="reached")
 
 
 def test_evaluator_deterministic_policy_exact():

@@ -354,6 +354,11 @@ class Evaluator:
                     f"ParallelEnv does not forward reset keys {missing} that are absent from its "
                     "state spec; evaluate with SerialEnv or a single env"
                 )
+        out_keys = set(env.full_observation_spec.keys(True, True)) | set(env.full_done_spec.keys(True, True))
+        if success_key not in out_keys:
+            raise ValueError(
+                f"success_key={success_key!r} is not an output of the env; its outputs are {sorted(map(str, out_keys))}"
+            )
         self.env = env
         self.tasks = tasks
         self.episodes_per_task = episodes_per_task
