@@ -62,6 +62,8 @@ class SFLConfig:
     tcl_triplets_per_slice: int | None = None  # anchors per replay slice (None: slice_len)
     train_features: bool = True
     feature_train_frames: int | None = None  # freeze the encoder after this many frames
+    feature_pretrain_frames: int | None = None  # once, at this many frames: a features-only phase
+    feature_pretrain_updates: int = 0  # TCL-only steps of that phase (landmark SFs refreshed after)
     # --- landmark graph, planner, navigation (table 6, C.5, D)
     max_landmarks: int = 10
     delta_add: float = 0.99
@@ -359,6 +361,25 @@ class SFLTrainer:
             self._last["edges"] = f
             g.rebuild()
 
+    def pretrain_features(self, updates: int) -> dict:
+        """A features-only phase: ``updates`` time-contrastive steps on replay slices, then the
+        landmark SFs are recomputed with the new features. Run once by :meth:`train` when
+        ``config.feature_pretrain_frames`` is reached (our addition for ViZDoom, where the
+        paper's encoder came pretrained)."""
+        out: dict = {}
+        if self.tcl_loss is None:
+            return out
+        c = self.config
+        for _ in range(updates):
+            tl = self.tcl_loss(self.replay.sample().reshape(-1, c.slice_len))
+            self.feature_optim.zero_grad()
+            tl["loss_tcl"].backward()
+            self.feature_optim.step()
+            out = {f"pretrain_{k}": float(v.detach()) for k, v in tl.items()}
+        if bool(self.graph.valid.any()):
+            self.graph.refresh_sf(self._state_sf)
+        return out
+
     def learn(self) -> dict:
         """One gradient step of the SF loss (and the time-contrastive feature loss)."""
         c = self.config
@@ -409,6 +430,10 @@ class SFLTrainer:
                 self.frames += batch.numel()
                 self.update_graph(batch)
                 self.replay.extend(batch.select(*keep).reshape(-1))
+                if (c.feature_pretrain_frames is not None and c.feature_pretrain_updates > 0
+                        and self.frames >= c.feature_pretrain_frames and not self._last.get("pretrained")):
+                    self._last["pretrained"] = 1
+                    stats.update(self.pretrain_features(c.feature_pretrain_updates))
                 if self.frames >= c.init_random_frames and len(self.replay) > c.slice_len * 4:
                     for _ in range(max(1, batch.numel() // c.frames_per_update)):
                         stats = self.learn()
