@@ -190,7 +190,7 @@ def test_sfl_vizdoom_agent_runs_end_to_end_on_tiny_maze(tmp_path, monkeypatch):
     cfg = SFLConfig.preset(
         "vizdoom-cpu-fixed", num_envs=2, frames_per_batch=32, total_frames=384, init_random_frames=96,
         n_add=64, n_update=64, n_form_edges=64, n_explore=20, n_front=40, frames_per_update=32,
-        replay_size=512, seed=0,
+        replay_size=512, seed=0, feature_pretrain_frames=192, feature_pretrain_updates=3,
     )
     sf_model, graph, train_policy, eval_policy = build_sfl_modules(
         cfg, encoder=enc, obs_shape=enc.obs_shape, num_actions=7
@@ -205,6 +205,9 @@ def test_sfl_vizdoom_agent_runs_end_to_end_on_tiny_maze(tmp_path, monkeypatch):
     history = trainer.train()
     assert trainer.frames == 384 and len(history) == 12
     assert trainer.updates > 0 and "loss_tcl" in history[-1] and "loss_sf" in history[-1]
+    assert trainer._last.get("pretrained") == 1  # the features-only phase ran once
+    # landmark SFs were refreshed with the final encoder at the last N_update
+    torch.testing.assert_close(graph.sf[graph.valid], sf_model.state_sf(graph.obs[graph.valid]), atol=0.2, rtol=0)
     assert any((a != p).any() for a, p in zip(enc_before, enc.parameters()))  # features learned
     assert int(graph.num_landmarks) >= 1 and len(trainer.replay) == 384
     assert (tmp_path / "ckpt.pt").exists()
