@@ -19,13 +19,14 @@ import platform
 import sys
 from pathlib import Path
 
+import importlib.util
+
+from torchrl_sfl.evaluation import mean_se
+
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "examples"))
-sys.path.insert(0, str(ROOT / "benchmarks"))
-
-import sfl_minigrid  # noqa: E402  (examples/sfl_minigrid.py)
-
-from torchrl_sfl.evaluation import mean_se  # noqa: E402
+_spec = importlib.util.spec_from_file_location("sfl_minigrid_example", ROOT / "examples" / "sfl_minigrid.py")
+example = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(example)
 
 COLUMNS = ["fourroom", "multiroom-2", "multiroom-3", "multiroom-4"]
 HEADERS = {"fourroom": "FourRoom", "multiroom-2": "MultiRoom-2", "multiroom-3": "MultiRoom-3", "multiroom-4": "MultiRoom-4"}
@@ -44,7 +45,7 @@ def run_one(layout: str, seed: int, out: Path, frames: int | None, extra: list[s
         argv += ["--frames", str(frames)]
     for item in extra:
         argv += ["--set", item]
-    return sfl_minigrid.main(argv)
+    return example.main(argv)
 
 
 def write_row(results: dict[str, list[dict]], command: str, results_md: Path) -> None:
