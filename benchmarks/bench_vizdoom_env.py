@@ -49,6 +49,8 @@ def raw_game(wad: str, map_name: str, tmp: str):
     g.set_render_hud(False)
     g.set_render_weapon(False)
     g.set_render_crosshair(False)
+    g.set_render_decals(False)
+    g.set_render_particles(False)
     g.set_episode_start_time(10)
     g.set_episode_timeout(0)
     g.add_game_args("+sv_cheats 1 +cl_run 1 +vid_aspect 3")
