@@ -100,7 +100,8 @@ def render(directory: Path) -> str:
         label = NAMES.get(exp, exp) + (f" [{tag}]" if tag else "")
         rows.append(
             f"| {label} | {'/'.join(lv.capitalize() for lv in levels)} | **{cells}** | {rnd_cells} | {ref} | "
-            f"{steps} | {wall} | {', '.join(map(str, s['seeds']))} | {s['preset']}, encoder {s['encoder']} |"
+            f"{steps} | {wall} | {', '.join(map(str, s['seeds']))} | {s['preset']}, encoder {s['encoder']} | "
+            f"{time.strftime('%Y-%m-%d %H:%M', time.gmtime(f.stat().st_mtime))} |"
         )
         for r in s["runs"]:
             diag.append(
@@ -117,8 +118,9 @@ def render(directory: Path) -> str:
         "runs/sfl_vizdoom_bench --write` (= `python examples/sfl_vizdoom.py` with the map flags of "
         "`benchmarks/sfl_vizdoom.py:experiment_args`); 2-core CPU dev box, shared with other jobs.",
         "",
-        "| map, protocol | levels | ours (bold) | random actions, same tasks | paper | env steps | train wall | seeds | preset |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| map, protocol | levels | ours (bold) | random actions, same tasks | paper | env steps | train wall | "
+        "training seeds | preset | finished (UTC) |",
+        "|---|---|---|---|---|---|---|---|---|---|",
         *rows,
         "",
         "Ground-truth diagnostics of the final landmark graph (the agent never sees poses): coverage = "
