@@ -15,7 +15,6 @@ Outputs land in ``--out`` (default ``runs/sfl_minigrid``): ``log/`` (CSV scalars
 from __future__ import annotations
 
 import argparse
-import ast
 import functools
 import json
 import time
@@ -25,7 +24,7 @@ import torch
 from torchrl.envs import Compose, InitTracker, SerialEnv, TransformedEnv
 from torchrl.record.loggers import CSVLogger
 
-from torchrl_sfl.agents.sfl import SFLConfig, SFLTrainer, build_sfl_modules
+from torchrl_sfl.agents.sfl import SFLConfig, SFLTrainer, build_sfl_modules, parse_overrides
 from torchrl_sfl.envs import MiniGridGoalEnv
 from torchrl_sfl.evaluation import Evaluator, Task, aggregate
 from torchrl_sfl.modules import MiniGridEncoder
@@ -46,20 +45,6 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                    help="override an SFLConfig field, e.g. --set frames_per_update=8 (repeatable)")
     return p.parse_args(argv)
-
-
-def parse_overrides(items: list[str]) -> dict:
-    """``["a=1", "b=0.5", "c=median", "d=None"]`` -> typed values for SFLConfig."""
-    out = {}
-    for item in items:
-        if "=" not in item:
-            raise ValueError(f"--set {item!r}: expected FIELD=VALUE")
-        k, v = item.split("=", 1)
-        try:
-            out[k] = ast.literal_eval(v)
-        except (ValueError, SyntaxError):
-            out[k] = v  # plain strings such as 'median'
-    return out
 
 
 def main(argv=None) -> dict:

@@ -6,6 +6,7 @@ where a value is our reading rather than a published number the field's comment 
 
 from __future__ import annotations
 
+import ast
 import dataclasses
 import math
 import os
@@ -29,7 +30,28 @@ from torchrl_sfl.objectives.successor import SuccessorFeatureLoss
 from torchrl_sfl.policies.frontier import FrontierExplorationPolicy
 from torchrl_sfl.transforms.landmark import LandmarkGraphTransform
 
-__all__ = ["SFLConfig", "PRESETS", "SFLTrainer", "build_sfl_modules", "atomic_save"]
+__all__ = ["SFLConfig", "PRESETS", "SFLTrainer", "build_sfl_modules", "atomic_save", "parse_overrides"]
+
+
+def parse_overrides(items: Sequence[str]) -> dict:
+    """Command-line ``FIELD=VALUE`` strings to typed :class:`SFLConfig` overrides.
+
+    Values are read as Python literals where possible, else kept as strings.
+
+    Example:
+        >>> parse_overrides(["n_add=4000", "delta_edge=median", "top_k=None"])
+        {'n_add': 4000, 'delta_edge': 'median', 'top_k': None}
+    """
+    out = {}
+    for item in items:
+        if "=" not in item:
+            raise ValueError(f"--set {item!r}: expected FIELD=VALUE, e.g. --set n_add=4000")
+        k, v = item.split("=", 1)
+        try:
+            out[k] = ast.literal_eval(v)
+        except (ValueError, SyntaxError):
+            out[k] = v  # plain strings such as 'median'
+    return out
 
 
 @dataclass(kw_only=True)
