@@ -183,7 +183,7 @@ def test_sfl_vizdoom_agent_runs_end_to_end_on_tiny_maze(tmp_path, monkeypatch):
     ex = _example()
     from torchrl.envs import Compose, InitTracker, TransformedEnv
 
-    from torchrl_sfl.agents.sfl import SFLConfig, SFLTrainer, build_sfl_modules
+    from torchrl_sfl.agents.sfl import SFLConfig, build_sfl_modules
     from torchrl_sfl.evaluation import Evaluator, Task
 
     enc = ViZDoomEncoder.preset("cpu")
