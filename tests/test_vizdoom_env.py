@@ -377,3 +377,16 @@ def test_default_start_pose():
             env.reset()
     finally:
         env.close()
+
+
+def test_unknown_map_name_in_generated_wad_raises(tmp_path):
+    from torchrl_sfl.envs.mazes import generate_maze
+
+    wad = generate_maze(3, 3, seed=0, texture_variants=2).write_wad(tmp_path / "maze.wad")
+    with pytest.raises(ValueError, match=r"map='MAP09'.*\['MAP01', 'MAP02'\]"):
+        ViZDoomGoalEnv(wad=wad, map="MAP09")
+    env = ViZDoomGoalEnv(wad=wad, map="map02")
+    try:
+        assert env.map_name == "MAP02" and env.reset()["pixels"].shape == (3, 120, 160)
+    finally:
+        env.close()
