@@ -11,6 +11,11 @@ import importlib
 _LAZY = {
     "MiniGridGoalEnv": "torchrl_sfl.envs.minigrid",
     "ViZDoomGoalEnv": "torchrl_sfl.envs.vizdoom",
+    "make_vizdoom_env": "torchrl_sfl.envs.vizdoom",
+    "generate_maze": "torchrl_sfl.envs.mazes",
+    "Maze": "torchrl_sfl.envs.mazes",
+    "MapGeometry": "torchrl_sfl.envs.geometry",
+    "retexture_wad": "torchrl_sfl.envs.retexture",
 }
 
 __all__ = list(_LAZY)
