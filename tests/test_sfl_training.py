@@ -1,0 +1,98 @@
+"""A tiny seeded end-to-end SFLTrainer run on FourRoom improves on its untrained start."""
+
+from __future__ import annotations
+
+import copy
+import functools
+
+import pytest
+import torch
+
+from torchrl_sfl.agents.sfl import SFLConfig, SFLTrainer, build_sfl_modules
+from torchrl_sfl.envs import MiniGridGoalEnv
+from torchrl_sfl.modules import MiniGridEncoder
+from torchrl_sfl.objectives.contrastive import TimeContrastiveLoss
+
+
+def _bellman_residual(model, batch) -> float:
+    """Mean |psi(s, a) - (phi(s) + gamma mean_a' psi(s', a'))| on random-policy steps,
+    each model against itself (gamma 0.99, the preset's)."""
+    obs, nxt, act = batch["pixels"], batch["next", "pixels"], batch["action"].long()
+    with torch.no_grad():
+        model.eval()
+        phi = model.features(obs)
+        psi = model(obs).gather(1, act.view(-1, 1, 1).expand(-1, 1, phi.shape[-1])).squeeze(1)
+        boot = model(nxt).mean(dim=1)
+    return float((psi - (phi + 0.99 * boot)).abs().mean())
+
+
+@pytest.fixture(scope="module")
+def trained():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # small nets: one thread is faster and leaves the other core free
+    torch.manual_seed(0)
+    cfg = SFLConfig.preset(
+        "minigrid-fourroom",
+        total_frames=3072,
+        num_envs=4,
+        frames_per_batch=64,
+        frames_per_update=16,
+        n_add=500,
+        n_update=500,
+        n_form_edges=500,
+        init_random_frames=256,
+        batch_size=64,
+        slice_len=16,
+        seed=0,
+    )
+    env_fn = functools.partial(MiniGridGoalEnv, layout="fourroom")
+    encoder = MiniGridEncoder(grid_size=9, feature_dim=cfg.feature_dim)
+    sf_model, graph, train_policy, _ = build_sfl_modules(cfg, encoder=encoder, obs_shape=(9, 9, 3), num_actions=4)
+    untrained = copy.deepcopy(sf_model)
+    trainer = SFLTrainer(cfg, env_fn=env_fn, sf_model=sf_model, graph=graph, policy=train_policy, progress=False)
+    try:
+        history = trainer.train()
+    finally:
+        torch.set_num_threads(threads)
+    return trainer, untrained, history
+
+
+def test_training_runs_and_grows_the_graph(trained):
+    trainer, _, history = trained
+    assert trainer.frames == 3072 and trainer.updates > 0
+    assert history[0]["landmarks"] == 1  # the first observation seeds the graph
+    g = trainer.graph
+    assert int(g.num_landmarks) >= 3, history[-1]
+    assert int(g.adjacency.sum()) >= 2, history[-1]
+    # planning works on the learned graph: some pair of landmarks is >= 1 hop apart
+    assert (g.hops[g.valid][:, g.valid] >= 1).any()
+    # with an empty graph the first batch only explores; later batches follow landmarks
+    assert history[0]["explore_frac"] == 1.0
+    assert min(h["explore_frac"] for h in history[-10:]) < 1.0
+
+
+def test_training_improves_features_and_successor_features(trained):
+    trainer, untrained, history = trained
+    assert sum("tcl_accuracy" in h for h in history) >= 10  # both losses were trained
+    torch.manual_seed(1)
+    sample = trainer.replay.sample(1024).reshape(-1, trainer.config.slice_len)
+    tcl = {}
+    for name, model in (("before", untrained), ("after", trainer.sf_model)):
+        loss = TimeContrastiveLoss(model.encoder, triplets_per_slice=32, generator=torch.Generator().manual_seed(0))
+        with torch.no_grad():
+            out = loss(sample)
+        tcl[name] = (out["loss_tcl"].item(), out["tcl_accuracy"].item())
+    # time-contrastive features: the triplet loss on the same 2048 replay triplets falls
+    # (seed 0: 1.45 -> 0.84) and the ranking accuracy rises
+    assert tcl["after"][0] < 0.75 * tcl["before"][0], tcl
+    assert tcl["after"][1] > tcl["before"][1], tcl
+    # successor features: the logged TD error falls over training (seed 0: ~0.5 -> ~0.2) ...
+    td = [h["sf_td_error"] for h in history if "sf_td_error" in h]
+    assert sum(td[-3:]) / 3 < 0.7 * sum(td[:3]) / 3, td
+    # ... and the Bellman residual of psi on random-policy replay transitions, each model
+    # against itself, is lower than the untrained model's (seed 0: 1.08 -> 0.96)
+    batch = sample.reshape(-1)
+    batch = batch[batch["exploring"]]
+    assert batch.numel() > 500
+    before, after = _bellman_residual(untrained, batch), _bellman_residual(trainer.sf_model, batch)
+    assert after < 0.95 * before, (before, after)
