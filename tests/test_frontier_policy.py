@@ -274,3 +274,35 @@ def test_validation_errors():
     policy = FrontierExplorationPolicy(loc, num_actions=3)
     with pytest.raises(ValueError, match="one batch dimension"):
         policy(TensorDict({"cell": torch.zeros(2, 2, 1, dtype=torch.long)}, [2, 2]))
+
+
+def test_localizer_window_median_and_episode_resets():
+    # LandmarkGraphTransform with W=3 (the ViZDoom setting, W=8 there), as a policy module:
+    # SFs at angle a give SFS cos(a) to landmark 0 and sin(a) to landmark 1
+    g = LandmarkGraph(capacity=3, obs_shape=(1,), sf_dim=2, obs_dtype=torch.float32)
+    g.add(torch.zeros(2, 1), torch.eye(2))
+    t = LandmarkGraphTransform(g, None, in_key="obs", window=3, delta_local=0.5)
+    angles = [0.1, 1.4, 1.3, 1.2, 0.2, 1.5, 0.1]
+    inits = [True, False, False, False, True, False, False]
+    state, rows, episode = {}, [], []
+    for a, init in zip(angles, inits):
+        sf = torch.tensor([[[np.cos(a), np.sin(a)]]], dtype=torch.float32)
+        td = TensorDict({"sf": sf, "is_init": torch.tensor([[init]]), **state}, [1])
+        out = t(td)
+        state = {k: out[k] for k in t.state_spec().keys()}
+        rows.append({k: out[k][0].clone() for k in ("landmark", "landmark_sfs", "localized", "landmark_from")})
+        episode = [] if init else episode
+        episode.append(torch.tensor([np.cos(a), np.sin(a)], dtype=torch.float32))
+        win = torch.stack(episode[-3:])
+        med = win.sort(dim=0).values[(win.shape[0] - 1) // 2]  # lower median per landmark
+        assert int(out["landmark"][0]) == int(med.argmax())
+        assert out["landmark_sfs"][0].item() == pytest.approx(med.max().item(), abs=1e-6)
+        assert bool(out["localized"][0]) == (med.max().item() > 0.5)
+    # the lower median lags one step behind a change of landmark and resets per episode
+    assert [int(r["landmark"]) for r in rows] == [0, 0, 1, 1, 0, 1, 0]
+    # landmark_from: the last localised landmark before this step (-1 at an episode start)
+    assert int(rows[0]["landmark_from"]) == -1 and int(rows[4]["landmark_from"]) == -1
+    assert int(rows[3]["landmark_from"]) == 1 and int(rows[2]["landmark_from"]) == 0
+    # step 5 (angles 0.2, 1.5): lower medians (cos 1.5, sin 0.2) ~ (0.07, 0.20): argmax 1,
+    # but below delta_local, so not localised and landmark_from stays at landmark 0
+    assert not bool(rows[5]["localized"]) and int(rows[6]["landmark_from"]) == 0
