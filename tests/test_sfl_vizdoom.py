@@ -250,3 +250,25 @@ def test_test1_fixed_spawn_start_is_free():
 
     geo = MapGeometry.from_wad(SPTM / "deepmind_small.wad_manymaps_test.wad", "MAP05")
     assert geo.is_free(FIXED_SPAWN_START[0], FIXED_SPAWN_START[1], 16.0)
+
+
+def test_fixed_start_ring_pairs_lie_in_their_geodesic_rings():
+    import numpy as np
+
+    from torchrl_sfl.envs.mazes import generate_maze
+    from torchrl_sfl.envs.tasks import RANDOM_SPAWN_RINGS
+
+    ex = _example()
+    geo = generate_maze(rows=5, cols=5, seed=0).geometry
+    start = (48.0, 48.0, 0.0)
+    pairs = ex.fixed_start_ring_pairs(geo, start, n_per_level=5, seed=0)
+    assert list(pairs) == ["easy", "medium", "hard"]
+    field = geo.distance_field(start[:2], resolution=8.0, player_radius=16.0)
+    for lv, ps in pairs.items():
+        lo, hi = RANDOM_SPAWN_RINGS[lv]
+        assert len(ps) == 5
+        for s, g in ps:
+            assert s == start and geo.is_free(g[0], g[1], 16.0)
+            d = float(geo.lookup(field, np.array(g[:2]), resolution=8.0, player_radius=16.0))
+            assert lo - 16 <= d < hi + 16, (lv, g, d)  # cell centre vs truncated point: < 1 cell
+    assert pairs == ex.fixed_start_ring_pairs(geo, start, n_per_level=5, seed=0)  # deterministic
