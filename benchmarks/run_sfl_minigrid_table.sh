@@ -1,6 +1,6 @@
 #!/bin/bash
 # The SFL MiniGrid table of docs/results.md: FourRoom 5 seeds at the preset's 120K frames,
-# MultiRoom-2/3/4 2 seeds at 60K frames with one SF update per 16 env steps (CPU time).
+# MultiRoom-2/3/4 1 seed at 60K frames with one SF update per 16 env steps (CPU time).
 # Each run takes the shared heavy-job lock so that timings are not perturbed by other jobs;
 # finished runs are skipped, so rerunning resumes. The last call writes the table row.
 set -euo pipefail
@@ -11,7 +11,7 @@ for s in 0 1 2 3 4; do
   flock "$LOCK" python benchmarks/sfl_minigrid.py --layouts fourroom --seeds "$s" --out "$OUT"
 done
 for L in multiroom-2 multiroom-3 multiroom-4; do
-  for s in 0 1; do
+  for s in 0; do
     flock "$LOCK" python benchmarks/sfl_minigrid.py --layouts "$L" --seeds "$s" --frames 60000 \
       --set frames_per_update=16 --out "$OUT"
   done
