@@ -446,10 +446,17 @@ class SFLTrainer:
         t0 = time.perf_counter()
         frames0 = self.frames
         keep = [self.obs_key, "action", "exploring", ("next", self.obs_key), ("next", "terminated"), ("collector", "traj_ids")]
+        # A new collector numbers trajectories from 0 again: shift its ids past the ones already
+        # in the replay (after a resume), so SliceSampler never joins two trajectories.
+        traj_offset = 0
+        if len(self.replay):
+            traj_offset = int(self.replay.storage[: len(self.replay)].get(("collector", "traj_ids")).max()) + 1
         stats: dict = {}
         try:
             for batch in collector:
                 self.frames += batch.numel()
+                if traj_offset:
+                    batch.set(("collector", "traj_ids"), batch.get(("collector", "traj_ids")) + traj_offset)
                 self.update_graph(batch)
                 self.replay.extend(batch.select(*keep).reshape(-1))
                 if (c.feature_pretrain_frames is not None and c.feature_pretrain_updates > 0
