@@ -56,7 +56,7 @@ def write_row(results: dict[str, list[dict]], command: str, results_md: Path) ->
             cells.append("not run")
             continue
         m, se = mean_se([100.0 * r["success"] for r in rs])
-        cells.append(f"{m:.1f} ± {se:.1f}")
+        cells.append(f"{m:.1f} ± {se:.1f}" if len(rs) > 1 else f"{m:.1f} (1 seed)")
         steps = sorted({r["env_steps"] for r in rs})
         wall = sum(r["train_wall_s"] for r in rs) / len(rs)
         fps = sum(r["train_fps"] for r in rs) / len(rs)
