@@ -22,7 +22,6 @@ scalars), ``checkpoint.pt`` (atomic; rerunning resumes), ``result.json``; and
 from __future__ import annotations
 
 import argparse
-import ast
 import collections
 import functools
 import json
@@ -36,7 +35,7 @@ from tensordict import TensorDict
 from torchrl.envs import CatFrames, Compose, InitTracker, TransformedEnv
 from torchrl.record.loggers import CSVLogger
 
-from torchrl_sfl.agents.sfl import SFLConfig, SFLTrainer, build_sfl_modules
+from torchrl_sfl.agents.sfl import SFLConfig, SFLTrainer, build_sfl_modules, parse_overrides
 from torchrl_sfl.envs.tasks import (
     FIXED_SPAWN_BUDGETS,
     RANDOM_SPAWN_BUDGETS,
@@ -80,39 +79,6 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                    help="override an SFLConfig field, e.g. --set n_add=4000 (repeatable)")
     return p.parse_args(argv)
-
-
-def parse_overrides(items: list[str]) -> dict:
-    out = {}
-    for item in items:
-        if "=" not in item:
-            raise ValueError(f"--set {item!r}: expected FIELD=VALUE")
-        k, v = item.split("=", 1)
-        try:
-            out[k] = ast.literal_eval(v)
-        except (ValueError, SyntaxError):
-            out[k] = v
-    return out
-
-
-# ----------------------------------------------------------------------------- environment
-class StartPoseViZDoomEnv(ViZDoomGoalEnv):
-    """``ViZDoomGoalEnv`` whose resets without a ``"start_pose"`` start at ``train_start``.
-
-    The fixed-spawn protocol trains from the test start pose (Test-1: ``(128, -64, 0)``),
-    which is not the map's own player spawn; collectors reset without reset keys.
-    """
-
-    def __init__(self, *args, train_start=None, **kwargs) -> None:
-        super().__init__(*args, **kwargs)
-        self.train_start = None if train_start is None else torch.tensor(train_start, dtype=torch.float32)
-
-    def _reset(self, tensordict=None, **kwargs):
-        if self.train_start is not None and self._poses_from(tensordict, self.start_key) is None:
-            td = TensorDict({}, []) if tensordict is None else tensordict.clone(False)
-            td.set(self.start_key, self.train_start.clone())
-            tensordict = td
-        return super()._reset(tensordict, **kwargs)
 
 
 def make_env(*, frame_stack: int = 4, **kwargs) -> TransformedEnv:
