@@ -81,6 +81,26 @@ def parse_args(argv=None) -> argparse.Namespace:
     return p.parse_args(argv)
 
 
+# ----------------------------------------------------------------------------- environment
+class StartPoseViZDoomEnv(ViZDoomGoalEnv):
+    """``ViZDoomGoalEnv`` whose resets without a ``"start_pose"`` start at ``train_start``.
+
+    The fixed-spawn protocol trains from the test start pose (Test-1: ``(128, -64, 0)``),
+    which is not the map's own player spawn; collectors reset without reset keys.
+    """
+
+    def __init__(self, *args, train_start=None, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.train_start = None if train_start is None else torch.tensor(train_start, dtype=torch.float32)
+
+    def _reset(self, tensordict=None, **kwargs):
+        if self.train_start is not None and self._poses_from(tensordict, self.start_key) is None:
+            td = TensorDict({}, []) if tensordict is None else tensordict.clone(False)
+            td.set(self.start_key, self.train_start.clone())
+            tensordict = td
+        return super()._reset(tensordict, **kwargs)
+
+
 def make_env(*, frame_stack: int = 4, **kwargs) -> TransformedEnv:
     """One env: 4-frame stack on ``pixels``, goal frame stacked 4 times (supplement C.1)."""
     env = StartPoseViZDoomEnv(**kwargs)
