@@ -48,7 +48,7 @@ def run_one(layout: str, seed: int, out: Path, frames: int | None, extra: list[s
     return example.main(argv)
 
 
-def write_row(results: dict[str, list[dict]], command: str, results_md: Path) -> None:
+def write_row(results: dict[str, list[dict]], command: str, results_md: Path, label: str = "SFL (ours)") -> None:
     cells, notes = [], []
     for col in COLUMNS:
         rs = results.get(col)
@@ -65,22 +65,22 @@ def write_row(results: dict[str, list[dict]], command: str, results_md: Path) ->
             f"{'/'.join(str(s) for s in steps)} env steps, {wall:.0f} s training per run, "
             f"{fps:.0f} env steps/s; per-seed success {[round(100 * r['success']) for r in rs]}"
         )
-    row = "| SFL (ours) | " + " | ".join(cells) + " |"
+    row = f"| {label} | " + " | ".join(cells) + " |"
     date = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
     note = (
-        f"- SFL (ours): `{command}`; 100 evaluation episodes per seed; 2-core CPU dev box "
+        f"- {label}: `{command}`; 100 evaluation episodes per seed; 2-core CPU dev box "
         f"(Python {platform.python_version()}); {date}. " + "; ".join(notes) + "."
     )
     text = results_md.read_text() if results_md.exists() else "# Results\n"
     lines = text.split("\n")
-    lines = [ln for ln in lines if not ln.startswith("| SFL (ours) |") and not ln.startswith("- SFL (ours):")]
+    lines = [ln for ln in lines if not ln.startswith(f"| {label} |") and not ln.startswith(f"- {label}:")]
     # insert the row after the last method row of the MiniGrid table, the note after its notes
-    idx = max((i for i, ln in enumerate(lines) if ln.startswith("| Random actions |")), default=None)
+    idx = max((i for i, ln in enumerate(lines) if ln.startswith("| Random actions |") or ln.startswith("| SFL (ours")), default=None)
     if idx is None:
         lines += ["", "| method | FourRoom | MultiRoom-2 | MultiRoom-3 | MultiRoom-4 |", "|---|---|---|---|---|", row, "", note]
     else:
         lines.insert(idx + 1, row)
-        j = max(i for i, ln in enumerate(lines) if ln.startswith("- Random actions:"))
+        j = max(i for i, ln in enumerate(lines) if ln.startswith("- Random actions:") or ln.startswith("- SFL (ours"))
         lines.insert(j + 1, note)
     results_md.write_text("\n".join(lines))
 
@@ -94,6 +94,7 @@ def main(argv=None) -> None:
     p.add_argument("--out", default="runs/bench_sfl_minigrid")
     p.add_argument("--write", action="store_true", help="update docs/results.md")
     p.add_argument("--command", default=None, help="the command to cite in docs (default: this one)")
+    p.add_argument("--label", default="SFL (ours)", help="the table row's method name")
     args = p.parse_args(argv)
     command = args.command or "python benchmarks/sfl_minigrid.py " + " ".join(argv if argv is not None else sys.argv[1:])
     results: dict[str, list[dict]] = {}
@@ -111,7 +112,7 @@ def main(argv=None) -> None:
         if done:
             results[col] = [json.loads(f.read_text()) for f in done]
     if args.write:
-        write_row(results, command, ROOT / "docs" / "results.md")
+        write_row(results, command, ROOT / "docs" / "results.md", label=args.label)
 
 
 if __name__ == "__main__":
