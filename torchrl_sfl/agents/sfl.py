@@ -165,25 +165,20 @@ class SFLConfig:
 # feature map kept moving the SF targets), and full graphs replacing their most redundant
 # landmark rather than the least visited one (which was always the newest frontier one).
 _MINIGRID = dict(frames_per_update=8, feature_train_frames=20_000, replace="redundant", total_frames=120_000)
+# ViZDoom, tables 5/6 left column, W=8 median SFS (D.1) and median edge threshold (D.2).
+_VIZDOOM = dict(
+    sf_hidden=(2048, 1024), sf_batch_norm=True, lr=1e-4, n_steps=5, gamma=0.95,
+    replay_size=100_000, target_update=1000, grad_clip=5.0, delta_add=0.8, delta_local=0.9,
+    delta_edge="median", n_front=1000, n_explore=500, eps_train=0.05, eps_eval=0.05,
+    n_cand=50, n_add=20_000, n_update=10_000, n_form_edges=20_000, n_land=30,
+    window=8, symmetric_counts=True, sf_ignore_terminal=False, total_frames=2_000_000,
+)
 PRESETS: dict[str, dict] = {
     "minigrid-fourroom": dict(_MINIGRID, max_landmarks=10),
     "minigrid-multiroom": dict(_MINIGRID, max_landmarks=30),
-    "vizdoom-fixed": dict(
-        sf_hidden=(2048, 1024), sf_batch_norm=True, lr=1e-4, n_steps=5, gamma=0.95,
-        replay_size=100_000, target_update=1000, grad_clip=5.0, delta_add=0.8, delta_local=0.9,
-        delta_edge="median", n_front=1000, n_explore=500, eps_train=0.05, eps_eval=0.05,
-        n_cand=50, n_add=20_000, n_update=10_000, n_form_edges=20_000, n_land=30,
-        max_landmarks=2500, window=8, temporal_filter=True, symmetric_counts=True,
-        sf_ignore_terminal=False, total_frames=2_000_000,
-    ),
-    "vizdoom-random": dict(
-        sf_hidden=(2048, 1024), sf_batch_norm=True, lr=1e-4, n_steps=5, gamma=0.95,
-        replay_size=100_000, target_update=1000, grad_clip=5.0, delta_add=0.8, delta_local=0.9,
-        delta_edge="median", n_front=1000, n_explore=500, eps_train=0.05, eps_eval=0.05,
-        n_cand=50, n_add=20_000, n_update=10_000, n_form_edges=20_000, n_land=30,
-        max_landmarks=5000, window=8, top_k=5, symmetric_counts=True,
-        sf_ignore_terminal=False, total_frames=2_000_000,
-    ),
+    # fixed spawn: temporal edge filter; random spawn: top-5 filter and a larger graph (D.3)
+    "vizdoom-fixed": dict(_VIZDOOM, max_landmarks=2500, temporal_filter=True),
+    "vizdoom-random": dict(_VIZDOOM, max_landmarks=5000, top_k=5),
 }
 
 # CPU-sized ViZDoom presets (issue 6, docs/sfl_vizdoom.md): the paper's algorithmic settings
