@@ -167,32 +167,9 @@ def bench(seed: int, sizes=((9, 9), (15, 15), (25, 25)), repeats: int = 3) -> No
               f"{max(t_exact, 0) * 1e3:.0f} ms | {100 * rel.mean():.2f}%, {100 * rel.max():.2f}% | {ok.sum()} |")
 
 
-def visibility_shortest(geo, pairs, r: float = 16.0) -> np.ndarray:
-    """Exact shortest paths of the player's box: visibility graph over all grown-wall corners."""
-    import networkx as nx
-
-    corners = np.array([c for c in geo._corner_points(r) if geo.is_free(*c, r)])
-    g = nx.Graph()
-    for i in range(len(corners)):
-        for j in range(i + 1, len(corners)):
-            if geo.segment_free(corners[i], corners[j], r):
-                g.add_edge(i, j, weight=float(np.linalg.norm(corners[i] - corners[j])))
-    out = []
-    for p, q in pairs:
-        h = g.copy()
-        for name, pt in (("p", p), ("q", q)):
-            h.add_node(name)
-            for i, c in enumerate(corners):
-                if geo.segment_free(pt, c, r):
-                    h.add_edge(name, i, weight=float(np.linalg.norm(np.subtract(pt, c))))
-        if geo.segment_free(p, q, r):
-            h.add_edge("p", "q", weight=math.dist(p, q))
-        out.append(nx.shortest_path_length(h, "p", "q", weight="weight"))
-    return np.array(out)
-
-
 def accuracy(n_pairs: int = 40) -> None:
     """geodesic_distance (exact refinement and grid-only) and distance_field vs the exact answer."""
+    from torchrl_sfl.envs.geometry import visibility_shortest_paths
     from torchrl_sfl.envs.mazes import generate_maze
 
     print("| maze (5x5) | pairs | refined - exact: mean, max | grid-only - exact: mean, max | "
@@ -205,7 +182,7 @@ def accuracy(n_pairs: int = 40) -> None:
         cells = [(r, c) for r in range(5) for c in range(5)]
         pairs = [tuple(np.array(maze.cell_center(*cells[i])) for i in rng.choice(25, 2, replace=False))
                  for _ in range(n_pairs)]
-        truth = visibility_shortest(geo, pairs)
+        truth = visibility_shortest_paths(geo, pairs)
         refined = np.array([geo.geodesic_distance(p, q) for p, q in pairs]) - truth
         grid = np.array([geo.geodesic_distance(p, q, exact=False) for p, q in pairs]) - truth
         field = np.array([float(geo.lookup(geo.distance_field(p), q)) for p, q in pairs]) / truth - 1

@@ -9,7 +9,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from torchrl_sfl.envs.geometry import MapGeometry, read_map, read_wad, wad_map_names, write_wad
+from torchrl_sfl.envs.geometry import (
+    MapGeometry,
+    read_map,
+    read_wad,
+    visibility_shortest_paths,
+    wad_map_names,
+    write_wad,
+)
 from torchrl_sfl.envs.mazes import generate_maze
 
 SPTM = Path(__file__).resolve().parents[1].parent / "shared" / "maps" / "sptm"
@@ -362,30 +369,6 @@ def test_engine_collision_agrees_with_free_space(tmp_path, monkeypatch):
         game.close()
 
 
-def _visibility_shortest(geo, pairs, r=16.0):
-    """Brute-force exact shortest paths: visibility graph over every grown-wall corner."""
-    import networkx as nx
-
-    corners = np.array([c for c in geo._corner_points(r) if geo.is_free(*c, r)])
-    g = nx.Graph()
-    for i in range(len(corners)):
-        for j in range(i + 1, len(corners)):
-            if geo.segment_free(corners[i], corners[j], r):
-                g.add_edge(i, j, weight=float(np.linalg.norm(corners[i] - corners[j])))
-    out = []
-    for p, q in pairs:
-        h = g.copy()
-        for name, pt in (("p", p), ("q", q)):
-            h.add_node(name)
-            for i, c in enumerate(corners):
-                if geo.segment_free(pt, c, r):
-                    h.add_edge(name, i, weight=float(np.linalg.norm(np.subtract(pt, c))))
-        if geo.segment_free(p, q, r):
-            h.add_edge("p", "q", weight=math.dist(p, q))
-        out.append(nx.shortest_path_length(h, "p", "q", weight="weight"))
-    return np.array(out)
-
-
 @pytest.mark.parametrize("seed,loops,objects,max_err", [(0, 0.0, False, 0.01), (2, 0.3, True, 8.0)])
 def test_geodesic_vs_visibility_graph(seed, loops, objects, max_err):
     """Against the exact shortest path (visibility graph of all grown-wall corners, 5x5 maze).
@@ -400,7 +383,7 @@ def test_geodesic_vs_visibility_graph(seed, loops, objects, max_err):
     cells = [(r, c) for r in range(5) for c in range(5)]
     pairs = [tuple(np.array(maze.cell_center(*cells[i])) for i in rng.choice(25, 2, replace=False))
              for _ in range(25)]
-    truth = _visibility_shortest(geo, pairs)
+    truth = visibility_shortest_paths(geo, pairs)
     ours = np.array([geo.geodesic_distance(p, q) for p, q in pairs])
     err = ours - truth
     assert err.min() >= -1e-6

@@ -975,3 +975,37 @@ class MapGeometry:
         img[grid.inside] = 2
         img[grid.free] = 1
         return img, grid.extent
+
+
+def visibility_shortest_paths(geometry: "MapGeometry", pairs, player_radius: float = 16.0) -> np.ndarray:
+    """Exact shortest paths of the player's box between point pairs, by brute force.
+
+    Builds the visibility graph over every free corner of the grown walls (networkx) and
+    runs Dijkstra per pair. Quadratic in the number of corners: a reference for tests and
+    accuracy benchmarks of :meth:`MapGeometry.geodesic_distance`, not for the hot path.
+
+    Returns:
+        ``(len(pairs),)`` path lengths in map units (``inf`` when unreachable raises
+        ``networkx.NetworkXNoPath``).
+    """
+    import networkx as nx
+
+    r = player_radius
+    corners = np.array([c for c in geometry._corner_points(r) if geometry.is_free(*c, r)])
+    g = nx.Graph()
+    for i in range(len(corners)):
+        for j in range(i + 1, len(corners)):
+            if geometry.segment_free(corners[i], corners[j], r):
+                g.add_edge(i, j, weight=float(np.linalg.norm(corners[i] - corners[j])))
+    out = []
+    for p, q in pairs:
+        h = g.copy()
+        for name, pt in (("p", p), ("q", q)):
+            h.add_node(name)
+            for i, c in enumerate(corners):
+                if geometry.segment_free(pt, c, r):
+                    h.add_edge(name, i, weight=float(np.linalg.norm(np.subtract(pt, c))))
+        if geometry.segment_free(p, q, r):
+            h.add_edge("p", "q", weight=math.dist(p, q))
+        out.append(nx.shortest_path_length(h, "p", "q", weight="weight"))
+    return np.array(out)
