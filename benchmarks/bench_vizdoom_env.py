@@ -39,26 +39,10 @@ DEFAULT_WAD = Path(__file__).resolve().parents[1].parent / "shared" / "maps" / "
 def raw_game(wad: str, map_name: str, tmp: str):
     import vizdoom as vzd
 
+    from torchrl_sfl.envs.vizdoom import configure_doom_game
+
     g = vzd.DoomGame()
-    g.set_doom_scenario_path(wad)
-    g.set_doom_map(map_name.lower())
-    g.set_doom_config_path(os.path.join(tmp, "_vizdoom.ini"))
-    g.set_screen_resolution(vzd.ScreenResolution.RES_160X120)
-    g.set_screen_format(vzd.ScreenFormat.CRCGCB)
-    g.set_window_visible(False)
-    g.set_render_hud(False)
-    g.set_render_weapon(False)
-    g.set_render_crosshair(False)
-    g.set_render_decals(False)
-    g.set_render_particles(False)
-    g.set_episode_start_time(10)
-    g.set_episode_timeout(0)
-    g.add_game_args("+sv_cheats 1 +cl_run 1 +vid_aspect 3")
-    for b in (vzd.Button.MOVE_FORWARD, vzd.Button.MOVE_BACKWARD, vzd.Button.MOVE_LEFT, vzd.Button.MOVE_RIGHT,
-              vzd.Button.TURN_LEFT, vzd.Button.TURN_RIGHT, vzd.Button.TURN_LEFT_RIGHT_DELTA):
-        g.add_available_button(b)
-    for v in (vzd.GameVariable.POSITION_X, vzd.GameVariable.POSITION_Y, vzd.GameVariable.ANGLE):
-        g.add_available_game_variable(v)
+    configure_doom_game(g, wad=wad, map_name=map_name, workdir=tmp)  # the env's exact settings
     g.set_objects_info_enabled(True)
     old = os.getcwd()
     os.chdir(tmp)

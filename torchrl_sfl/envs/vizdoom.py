@@ -78,6 +78,43 @@ def _check_pose(name: str, value) -> tuple[float, float, float]:
     return float(t[0]), float(t[1]), float(t[2]) % 360.0
 
 
+
+def configure_doom_game(
+    game, *, wad, map_name: str, workdir: str, grayscale: bool = False, always_run: bool = True
+) -> None:
+    """Apply the SFL/SPTM engine settings to an un-initialised ``vizdoom.DoomGame``.
+
+    160x120 channels-first frames (or GRAY8), no HUD/weapon/crosshair/decals/particles,
+    ``episode_start_time = 10``, no engine timeout, ``+sv_cheats 1 +cl_run 1 +vid_aspect 3``,
+    the 7 navigation buttons plus ``TURN_LEFT_RIGHT_DELTA`` (for setting the start angle) and
+    the pose game variables. The engine's ``_vizdoom.ini`` goes to ``workdir``. Shared by
+    :class:`ViZDoomGoalEnv` and the raw-engine baseline of ``benchmarks/bench_vizdoom_env.py``.
+    """
+    import vizdoom as vzd
+
+    g = game
+    g.set_doom_scenario_path(str(wad))
+    g.set_doom_map(map_name.lower())
+    g.set_doom_config_path(os.path.join(workdir, "_vizdoom.ini"))
+    g.set_screen_resolution(vzd.ScreenResolution.RES_160X120)
+    # CRCGCB is channels-first already: no transpose on the hot path
+    g.set_screen_format(vzd.ScreenFormat.GRAY8 if grayscale else vzd.ScreenFormat.CRCGCB)
+    g.set_window_visible(False)
+    g.set_render_hud(False)
+    g.set_render_weapon(False)
+    g.set_render_crosshair(False)
+    g.set_render_decals(False)
+    g.set_render_particles(False)
+    g.set_episode_start_time(10)
+    g.set_episode_timeout(0)
+    g.add_game_args(f"+sv_cheats 1 +cl_run {int(always_run)} +vid_aspect 3")
+    for b in (vzd.Button.MOVE_FORWARD, vzd.Button.MOVE_BACKWARD, vzd.Button.MOVE_LEFT,
+              vzd.Button.MOVE_RIGHT, vzd.Button.TURN_LEFT, vzd.Button.TURN_RIGHT,
+              vzd.Button.TURN_LEFT_RIGHT_DELTA):
+        g.add_available_button(b)
+    for v in (vzd.GameVariable.POSITION_X, vzd.GameVariable.POSITION_Y, vzd.GameVariable.ANGLE):
+        g.add_available_game_variable(v)
+
 class ViZDoomGoalEnv(EnvBase):
     """First-person goal-conditioned navigation in a ViZDoom map.
 
@@ -285,28 +322,10 @@ class ViZDoomGoalEnv(EnvBase):
 
         self._vzd = vzd
         g = vzd.DoomGame()
-        g.set_doom_scenario_path(str(self.wad))
-        g.set_doom_map(self.map_name.lower())
-        g.set_doom_config_path(os.path.join(self._tmpdir, "_vizdoom.ini"))
-        g.set_screen_resolution(vzd.ScreenResolution.RES_160X120)
-        # CRCGCB is channels-first already: no transpose on the hot path
-        g.set_screen_format(vzd.ScreenFormat.GRAY8 if self.grayscale else vzd.ScreenFormat.CRCGCB)
-        g.set_window_visible(False)
-        g.set_render_hud(False)
-        g.set_render_weapon(False)
-        g.set_render_crosshair(False)
-        g.set_render_decals(False)
-        g.set_render_particles(False)
-        g.set_episode_start_time(10)
-        g.set_episode_timeout(0)
-        g.add_game_args(f"+sv_cheats 1 +cl_run {int(self.always_run)} +vid_aspect 3")
-        buttons = [vzd.Button.MOVE_FORWARD, vzd.Button.MOVE_BACKWARD, vzd.Button.MOVE_LEFT,
-                   vzd.Button.MOVE_RIGHT, vzd.Button.TURN_LEFT, vzd.Button.TURN_RIGHT,
-                   vzd.Button.TURN_LEFT_RIGHT_DELTA]
-        for b in buttons:
-            g.add_available_button(b)
-        for v in (vzd.GameVariable.POSITION_X, vzd.GameVariable.POSITION_Y, vzd.GameVariable.ANGLE):
-            g.add_available_game_variable(v)
+        configure_doom_game(
+            g, wad=self.wad, map_name=self.map_name, workdir=self._tmpdir,
+            grayscale=self.grayscale, always_run=self.always_run,
+        )
         g.set_objects_info_enabled(True)  # needed to find the things to remove; cheap
         g.set_mode(vzd.Mode.PLAYER)
         if seed is not None:
@@ -319,7 +338,7 @@ class ViZDoomGoalEnv(EnvBase):
                 g.init()
             finally:
                 os.chdir(old)
-        n = len(buttons)
+        n = len(g.get_available_buttons())  # 7: six moves + TURN_LEFT_RIGHT_DELTA
         # one action list per categorical index (index 0 = no-op), built once
         self._action_table = [[0.0] * n]
         for i in range(6):
