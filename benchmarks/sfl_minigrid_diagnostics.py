@@ -6,6 +6,11 @@ localised landmark lies in the same room as the cell (FourRoom only), and the SF
 cell (agent facing +x) to the goal:
 
     python benchmarks/sfl_minigrid_diagnostics.py runs/bench_sfl_minigrid/fourroom/seed0/checkpoint.pt
+
+With ``--trace N`` it also runs N evaluation episodes (the benchmark's protocol) and prints,
+per episode, whether it succeeded and the sequence of (mode, localised landmark, waypoint)
+changes with the agent's cell, so that a failure can be attributed to planning (wrong goal
+landmark, no path), traversal (a hop that is never reached) or the final goal approach.
 """
 
 from __future__ import annotations
@@ -40,6 +45,8 @@ def agent_cell(obs: torch.Tensor) -> tuple[int, int]:
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("checkpoint")
+    p.add_argument("--trace", type=int, default=0, help="evaluation episodes to trace")
+    p.add_argument("--seed", type=int, default=0, help="evaluation seed of the traced episodes")
     args = p.parse_args(argv)
     sd = torch.load(args.checkpoint, weights_only=False)
     cfg = SFLConfig(**{**sd["config"], "sf_hidden": tuple(sd["config"]["sf_hidden"])})
@@ -80,6 +87,58 @@ def main(argv=None) -> None:
     np.set_printoptions(precision=2, linewidth=120, nanstr="  . ")
     print("SFS of each cell (rows y, columns x, agent facing +x) to the goal observation:")
     print(sfs_map)
+    adj = graph.adjacency
+    print("edges (cell -> cell, transition count):")
+    for i in idx:
+        outs = [f"{cells[j]}:{int(graph.counts[i, j])}" for j in adj[i].nonzero().squeeze(1).tolist()]
+        print(f"  {i} {cells[i]} -> {', '.join(outs) or '-'}")
+    if args.trace:
+        trace(args, cfg, env_fn, sf_model, graph, cells)
+
+
+def trace(args, cfg, env_fn, sf_model, graph, cells) -> None:
+    """Run evaluation episodes and print what each one did."""
+    from torchrl.envs import Compose, InitTracker, SerialEnv, TransformedEnv
+
+    from torchrl_sfl.policies.frontier import FrontierExplorationPolicy
+
+    eval_policy = build_sfl_modules(cfg, encoder=sf_model.encoder, obs_shape=graph.obs_shape, num_actions=4)[3]
+    # share the trained model and graph with the freshly built evaluation policy
+    eval_policy.localizer.graph = eval_policy.graph = graph
+    eval_policy.localizer.sf_model = sf_model
+    assert isinstance(eval_policy, FrontierExplorationPolicy)
+    probe = env_fn()
+    env = TransformedEnv(SerialEnv(args.trace, env_fn), Compose(InitTracker(), eval_policy.make_primer()))
+    env.set_seed(args.seed)
+    torch.manual_seed(args.seed)
+    B = args.trace
+    start = torch.tensor(list(probe.default_start_pose)).expand(B, -1).clone()
+    goal = torch.tensor(list(probe.default_goal_pos)).expand(B, -1).clone()
+    from tensordict import TensorDict
+
+    td = env.reset(TensorDict({probe.start_key: start, probe.goal_key: goal}, batch_size=[B]))
+    with torch.no_grad():
+        ro = env.rollout(probe.max_steps, eval_policy, tensordict=td, auto_reset=False, break_when_any_done=False)
+    names = {0: "L", 1: "X", 2: "G"}
+    succ = ro.get(("next", "success")).reshape(B, -1)
+    for b in range(B):
+        done_at = int(succ[b].float().argmax()) if succ[b].any() else ro.shape[1] - 1
+        events, last = [], None
+        for t in range(done_at + 1):
+            step = ro[b, t]
+            cell = agent_cell(step["pixels"])
+            mode = names[int(step["sfl_mode"])]
+            lm = int(step["landmark_last"])
+            wp = int(step["sfl_waypoint"])
+            key = (mode, lm, wp)
+            if key != last:
+                wpc = cells.get(wp, "-") if mode == "L" else ("goal" if mode == "G" else "-")
+                events.append(f"t{t}{cell}{mode} at {cells.get(lm, '?')}->{wpc}")
+                last = key
+        print(f"episode {b}: {'SUCCESS' if succ[b].any() else 'fail'} in {done_at + 1} steps; goal landmark "
+              f"{cells.get(int(ro[b, 0]['sfl_goal_landmark']), '?')}")
+        print("   " + " | ".join(events))
+    env.close()
 
 
 if __name__ == "__main__":

@@ -211,13 +211,34 @@ def test_eval_goes_to_goal_landmark_then_goal_mode():
 
 
 def test_eval_with_unreachable_goal_landmark_heads_for_the_goal_directly():
-    policy, g, model = _setup(mode="eval")
+    policy, g, model = _setup(mode="eval", goal_link="nearest")
     # cut 2 -> 3: landmark 3 is unreachable from the start's landmark 0
     g.counts[2, 3] = 0
     g.rebuild()
     log = _run(policy, 0, 3, goal=9)
     assert log[0]["sfl_goal_landmark"] == 3 and log[0]["sfl_mode"] == GOAL
     assert [int(r["action"]) for r in log] == [RIGHT] * 3
+
+
+def test_eval_links_the_goal_to_the_most_similar_reachable_landmark():
+    policy, g, model = _setup(mode="eval")  # goal_link="reachable" (default)
+    g.counts[2, 3] = 0  # landmark 3, the goal's nearest, is unreachable from landmark 0
+    g.rebuild()
+    log = _run(policy, 0, 12, goal=9)
+    sfs_goal = g.localize(model.state_sf(torch.tensor([9])))[0][0]
+    reach = g.reachable(torch.tensor([0]))[0]
+    best_reachable = int(sfs_goal.masked_fill(~reach, float("-inf")).argmax())
+    assert best_reachable == 2 and int(sfs_goal.argmax()) == 3
+    assert log[0]["sfl_goal_landmark"] == 2 and log[0]["sfl_target"] == 2 and log[0]["sfl_mode"] == LANDMARK
+    modes = [int(r["sfl_mode"]) for r in log]
+    k = modes.index(GOAL)  # goal mode once landmark 2 is reached, then straight on to the goal
+    assert int(log[k]["landmark"]) == 2
+    assert [r["cell"] for r in log][-1] == 9
+
+
+def test_goal_link_is_validated():
+    with pytest.raises(ValueError, match="goal_link"):
+        _setup(mode="eval", goal_link="closest")
 
 
 def test_greedy_action_is_argmax_of_normalised_sf_against_waypoint():

@@ -339,6 +339,31 @@ def test_add_candidates_respects_delta_add_and_n_cand():
         LandmarkGraph(capacity=8, obs_shape=(d,), sf_dim=d, n_cand=0)
 
 
+def test_novel_candidate_order_is_farthest_point_selection():
+    # landmark at angle 0; candidates at 10, 100, 45 and 60 degrees in a plane, offered in
+    # that order. "newest" tries 60 (added), 45 (cos 15 deg to 60: covered), 100 (added).
+    # "novel" picks the least similar to all landmarks each time: 100 (best cos -0.17),
+    # then 45 (best cos 0.71, against 60's 0.77 to the new landmark at 100).
+    ang = torch.tensor([10.0, 100.0, 45.0, 60.0]).deg2rad()
+    cands = torch.stack([ang.cos(), ang.sin()], dim=1)
+    for order, n_cand, expected in (("novel", 2, [100, 45]), ("newest", 2, [60, 100]), ("novel", 1, [100])):
+        g = LandmarkGraph(capacity=8, obs_shape=(2,), sf_dim=2, obs_dtype=torch.float32, delta_add=0.9,
+                          n_cand=n_cand, candidate_order=order)
+        g.add(torch.tensor([[1.0, 0.0]]), torch.tensor([[1.0, 0.0]]))
+        g.offer_candidates(cands)
+        assert g.add_candidates(_sf_fn) == len(expected)
+        got = [round(float(torch.atan2(o[1], o[0]).rad2deg())) for o in g.obs[g.valid][1:]]
+        assert got == expected, (order, got)
+    # the threshold still applies: candidates all within delta_add of a landmark are not added
+    g = LandmarkGraph(capacity=8, obs_shape=(2,), sf_dim=2, obs_dtype=torch.float32, delta_add=0.9,
+                      candidate_order="novel")
+    g.add(torch.tensor([[1.0, 0.0]]), torch.tensor([[1.0, 0.0]]))
+    g.offer_candidates(cands[:1])  # 10 degrees: cos 0.985 >= 0.9
+    assert g.add_candidates(_sf_fn) == 0
+    with pytest.raises(ValueError, match="candidate_order"):
+        LandmarkGraph(capacity=2, obs_shape=(2,), sf_dim=2, candidate_order="oldest")
+
+
 def test_candidate_buffer_keeps_the_newest_candidates():
     d = 6
     e = torch.eye(d)

@@ -153,3 +153,27 @@ def test_window_median_partial_windows_exact():
     assert out[0, 0].item() == pytest.approx(0.4) and torch.isneginf(out[0, 1])
     with pytest.raises(ValueError, match=r"\(B, W, L\)"):
         window_median(torch.zeros(3, 4))
+
+
+def test_centred_sf_model_subtracts_the_replay_mean_state_sf():
+    from torchrl_sfl.modules import MiniGridEncoder
+    from torchrl_sfl.modules.successor import SuccessorFeatureModel, SuccessorFeatureNetwork
+
+    torch.manual_seed(0)
+    enc = MiniGridEncoder(grid_size=9, feature_dim=8)
+    net = SuccessorFeatureNetwork(feature_dim=8, num_actions=3)
+    raw = SuccessorFeatureModel(enc, net)
+    cen = SuccessorFeatureModel(enc, net, center=True)
+    obs = torch.randint(0, 6, (40, 9, 9, 3), dtype=torch.uint8)
+    # before an offset is set the centred model equals the raw one
+    assert torch.allclose(cen.state_sf(obs), raw.state_sf(obs))
+    cen.set_offset(obs)
+    with torch.no_grad():
+        psi = raw(obs).mean(dim=1)
+    assert torch.allclose(cen.sf_offset, psi.mean(0), atol=1e-6)
+    expect = (psi - psi.mean(0)) / (psi - psi.mean(0)).norm(dim=-1, keepdim=True)
+    assert torch.allclose(cen.state_sf(obs), expect, atol=1e-5)
+    # centring removes the shared component: mean pairwise SFS drops
+    assert (cen.state_sf(obs) @ cen.state_sf(obs).T).mean() < (raw.state_sf(obs) @ raw.state_sf(obs).T).mean()
+    # the training output is untouched; the offset is a buffer, so it checkpoints
+    assert torch.equal(cen(obs), raw(obs)) and "sf_offset" in cen.state_dict()

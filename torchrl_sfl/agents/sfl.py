@@ -77,6 +77,8 @@ class SFLConfig:
     delta_clip: float = 1.0
     sf_ignore_terminal: bool = True  # ours: goal termination is a task artefact, not dynamics
     sf_random_steps_only: bool = True  # the paper; False (n_steps=1 only) trains on all steps
+    sf_center: bool = False  # ours: SFS/navigation on psi minus the replay's mean state SF
+    sf_center_samples: int = 2048  # replay states averaged for that mean (at every SF refresh)
     # --- features (supplement C.2)
     feature_dim: int = 64
     feature_lr: float = 5e-4
@@ -96,6 +98,7 @@ class SFLConfig:
     eps_train: float = 0.1
     eps_eval: float = 0.05
     eval_unstick: bool = True  # ours: random steps when evaluation navigation stalls
+    eval_goal_link: str = "reachable"  # ours; "nearest" joins the goal to its most similar landmark (code)
     n_cand: int = 1
     n_add: int = 3_000
     n_update: int = 1_000
@@ -108,6 +111,8 @@ class SFLConfig:
     max_failures: float = 1.0
     failure_decay: float = 0.25
     replace: str = "least_visited"  # the authors' code; "redundant" is ours (see LandmarkGraph)
+    candidate_order: str = "newest"  # "novel" is ours: farthest-point choice among buffered candidates
+    candidate_capacity: int = 256  # candidates kept between additions (ring buffer)
     edges_from_random_steps: bool = True  # the authors' code
     # --- loop
     num_envs: int = 8
@@ -224,7 +229,7 @@ def build_sfl_modules(
     sf_net = SuccessorFeatureNetwork(
         feature_dim=config.feature_dim, num_actions=num_actions, hidden=config.sf_hidden, batch_norm=config.sf_batch_norm
     )
-    sf_model = SuccessorFeatureModel(encoder, sf_net)
+    sf_model = SuccessorFeatureModel(encoder, sf_net, center=config.sf_center)
     graph = LandmarkGraph(
         capacity=config.max_landmarks,
         obs_shape=obs_shape,
@@ -239,10 +244,12 @@ def build_sfl_modules(
         max_failures=config.max_failures,
         failure_decay=config.failure_decay,
         replace=config.replace,
+        candidate_order=config.candidate_order,
+        candidate_capacity=config.candidate_capacity,
     )
 
     def policy(mode: str, eps: float) -> FrontierExplorationPolicy:
-        extra = {"unstick": config.eval_unstick} if mode == "eval" else {}
+        extra = {"unstick": config.eval_unstick, "goal_link": config.eval_goal_link} if mode == "eval" else {}
         loc = LandmarkGraphTransform(
             graph, sf_model, in_key=obs_key, window=config.window, delta_local=config.delta_local
         )
@@ -373,6 +380,10 @@ class SFLTrainer:
                 g.rebuild()
         if f - self._last["update"] >= c.n_update:
             self._last["update"] = f
+            if c.sf_center and len(self.replay) >= c.slice_len:
+                n = min(c.sf_center_samples, len(self.replay))
+                idx = torch.randint(len(self.replay), (n,), generator=self.generator)
+                self.sf_model.set_offset(self.replay.storage[idx].get(self.obs_key))
             g.refresh_sf(self._state_sf)
         if f - self._last["edges"] >= c.n_form_edges:
             self._last["edges"] = f

@@ -127,6 +127,11 @@ class LandmarkGraph(nn.Module):
         failure_penalty: weight added per failure to an edge that is kept.
         failure_decay: failure counts are multiplied by this at every rebuild (the authors'
             code: 0.25 per rebuild every 20K steps, i.e. failures fade after ~80K steps).
+        candidate_order: which buffered candidates :meth:`add_candidates` tries first:
+            ``"newest"`` (the latest exploration at the frontier) or ``"novel"`` (ours: the
+            candidate least similar to every landmark, re-evaluated after each addition,
+            i.e. farthest-point selection in SFS; with one addition per ``N_add`` steps it
+            spends the landmark budget on the least-covered place seen in that window).
         replace: which landmark a new one replaces when the graph is full:
             ``"least_visited"`` (the authors' code) or ``"redundant"`` (ours: the landmark
             with the highest SFS to another landmark, so that frontier landmarks, which are
@@ -161,8 +166,12 @@ class LandmarkGraph(nn.Module):
         failure_penalty: float = 0.0,
         failure_decay: float = 0.25,
         replace: str = "least_visited",
+        candidate_order: str = "newest",
     ) -> None:
         super().__init__()
+        if candidate_order not in ("newest", "novel"):
+            raise ValueError(f"candidate_order={candidate_order!r}: use 'newest' or 'novel'")
+        self.candidate_order = candidate_order
         if replace not in ("least_visited", "redundant"):
             raise ValueError(f"replace={replace!r}: use 'least_visited' or 'redundant'")
         self.replace = replace
@@ -307,6 +316,22 @@ class LandmarkGraph(nn.Module):
         with torch.no_grad():
             cand_sf = sf_fn(cands)
         added = 0
+        if self.candidate_order == "novel":
+            left = torch.ones(n, dtype=torch.bool)
+            while added < self.n_cand and left.any():
+                if self.valid.any():
+                    best = masked_sfs(cand_sf, self.sf, self.valid).max(dim=1).values
+                else:
+                    best = torch.full((n,), -1.0)
+                best = best.masked_fill(~left, float("inf"))
+                i = int(best.argmin())  # ties: the newest (lowest index)
+                if best[i] >= self.delta_add:
+                    break
+                self.add(cands[i : i + 1], cand_sf[i : i + 1])
+                left[i] = False
+                added += 1
+            self.cand_seen.zero_()
+            return added
         for o, f in zip(cands, cand_sf):
             if added >= self.n_cand:
                 break

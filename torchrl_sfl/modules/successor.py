@@ -75,6 +75,14 @@ class SuccessorFeatureModel(nn.Module):
         sf_net: :class:`SuccessorFeatureNetwork`.
         detach_features: stop SF gradients from reaching the encoder (the encoder is
             trained by its own loss, e.g. time-contrastive).
+        center: subtract a stored offset ``sf_offset`` (the mean state SF of the agent's
+            replay, set by :meth:`set_offset`) from ``psi(s, .)`` wherever SFs are *used*:
+            :meth:`state_sf`, :meth:`used_sf`, and so the SFS, localisation and the
+            navigation policy. Training (:meth:`forward`) is unchanged. Ours, not the
+            paper's: learned features share a large common component (with norm-10
+            features, ``|mean phi|`` was about 9), which the SF of a gamma=0.99 random
+            walk accumulates, so raw SFS values crowd into [0.9, 1] and alias places;
+            removing the common part restores the contrast (docs/sfl.md).
 
     Example:
         >>> import torch
@@ -85,11 +93,15 @@ class SuccessorFeatureModel(nn.Module):
         torch.Size([3, 4, 64])
     """
 
-    def __init__(self, encoder: nn.Module, sf_net: SuccessorFeatureNetwork, *, detach_features: bool = True) -> None:
+    def __init__(
+        self, encoder: nn.Module, sf_net: SuccessorFeatureNetwork, *, detach_features: bool = True, center: bool = False
+    ) -> None:
         super().__init__()
         self.encoder = encoder
         self.sf_net = sf_net
         self.detach_features = detach_features
+        self.center = center
+        self.register_buffer("sf_offset", torch.zeros(sf_net.feature_dim))
 
     @property
     def num_actions(self) -> int:
@@ -106,15 +118,32 @@ class SuccessorFeatureModel(nn.Module):
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         return self.sf_from_features(self.features(obs))
 
+    def used_sf(self, sf: torch.Tensor) -> torch.Tensor:
+        """``psi(s, .)`` as used for SFS and navigation: minus ``sf_offset`` if ``center``."""
+        return sf - self.sf_offset if self.center else sf
+
     @torch.no_grad()
-    def state_sf(self, obs: torch.Tensor, batch_size: int = 1024) -> torch.Tensor:
-        """Normalised state SFs of observations, in eval mode and in chunks."""
+    def set_offset(self, obs: torch.Tensor, batch_size: int = 1024) -> None:
+        """Set ``sf_offset`` to the mean (uncentred) state SF of ``obs`` (e.g. a replay sample)."""
         from torchrl_sfl.landmarks.sfs import state_sf
 
         was = self.training
         self.eval()
         try:
-            outs = [state_sf(self(obs[i : i + batch_size])) for i in range(0, obs.shape[0], batch_size)]
+            parts = [state_sf(self(obs[i : i + batch_size]), normalized=False) for i in range(0, obs.shape[0], batch_size)]
+        finally:
+            self.train(was)
+        self.sf_offset.copy_(torch.cat(parts).mean(0))
+
+    @torch.no_grad()
+    def state_sf(self, obs: torch.Tensor, batch_size: int = 1024) -> torch.Tensor:
+        """Normalised state SFs of observations (centred if ``center``), in eval mode and in chunks."""
+        from torchrl_sfl.landmarks.sfs import state_sf
+
+        was = self.training
+        self.eval()
+        try:
+            outs = [state_sf(self.used_sf(self(obs[i : i + batch_size]))) for i in range(0, obs.shape[0], batch_size)]
         finally:
             self.train(was)
         return torch.cat(outs) if outs else torch.zeros(0, self.sf_net.feature_dim)

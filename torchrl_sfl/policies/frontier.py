@@ -13,7 +13,7 @@ from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import TensorDictPrimer
 
 from torchrl_sfl.landmarks.planning import sample_frontier
-from torchrl_sfl.landmarks.sfs import normalize
+from torchrl_sfl.landmarks.sfs import masked_sfs, normalize
 from torchrl_sfl.transforms.landmark import LandmarkGraphTransform
 
 __all__ = ["FrontierExplorationPolicy", "LANDMARK", "EXPLORE", "GOAL"]
@@ -40,8 +40,13 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
     * **explore mode**: ``n_explore`` uniform random actions; these steps are flagged
       ``"exploring"`` and are the only ones that train the successor features.
     * **goal mode** (evaluation, ``mode="eval"``): the goal observation ``goal_key`` is
-      localised to its nearest landmark, the agent plans there through the graph and then
-      heads for the goal's own SF. Evaluation does not explore, except that a navigation
+      linked to a landmark (``goal_link``), the agent plans there through the graph and then
+      heads for the goal's own SF. ``goal_link="nearest"`` takes the landmark with the
+      highest SFS to the goal, like the authors' code, which joins the goal to that
+      landmark; ``"reachable"`` (default) takes the most similar landmark *among those
+      reachable from the agent's landmark* whenever it plans, so that a goal whose nearest
+      landmark is new and not yet connected (no transitions recorded) still gets a path to
+      its neighbourhood instead of none. Evaluation does not explore, except that a navigation
       policy stuck for ``n_land`` steps on one hop (``2 n_land`` in goal mode, counted while
       the localised landmark does not change) takes ``n_land`` random steps and re-plans:
       the greedy SF policy can otherwise pick a no-op (turning in place, toggling with no
@@ -61,6 +66,7 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
         goal_key: key of the goal observation (evaluation).
         unstick: in evaluation, take ``n_land`` random steps when navigation stalls (see
             goal mode above); ``False`` keeps following the plan (a failed hop is retried).
+        goal_link: ``"reachable"`` or ``"nearest"`` (see goal mode above).
         generator: optional torch generator (actions and frontier sampling).
 
     Example:
@@ -90,11 +96,14 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
         epsilon: float = 0.1,
         goal_key: str = "goal_pixels",
         unstick: bool = True,
+        goal_link: str = "reachable",
         generator: torch.Generator | None = None,
     ) -> None:
         super().__init__()
         if mode not in ("train", "eval"):
             raise ValueError(f"mode={mode!r}: use 'train' or 'eval'")
+        if goal_link not in ("reachable", "nearest"):
+            raise ValueError(f"goal_link={goal_link!r}: use 'reachable' or 'nearest'")
         for name, v in (("n_land", n_land), ("n_front", n_front), ("n_explore", n_explore), ("num_actions", num_actions)):
             if v < 1:
                 raise ValueError(f"{name}={v} must be >= 1")
@@ -110,6 +119,7 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
         self.epsilon = epsilon
         self.goal_key = goal_key
         self.unstick = unstick
+        self.goal_link = goal_link
         self.generator = generator
         in_keys = [localizer.in_key, "is_init", *_STATE_KEYS, *localizer.state_spec().keys()]
         if mode == "eval":
@@ -173,15 +183,19 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
             goal_sf = torch.zeros(B, g.sf_dim) if goal_sf is None else goal_sf.reshape(B, -1).clone()
             if init.any():
                 model = self.localizer.sf_model
-                gsf = model.state_sf(td.get(self.goal_key)[init])
-                goal_sf[init] = gsf
-                if has_graph:
-                    goal_lm[init] = g.localize(gsf)[1]
-            td.set("sfl_goal_sf", goal_sf)
-            td.set("sfl_goal_landmark", goal_lm)
+                goal_sf[init] = model.state_sf(td.get(self.goal_key)[init])
 
         # (1) plan where needed: episode start, or end of an exploration phase.
         plan = init | ((mode == EXPLORE) & (expl <= 0))
+        if ev and has_graph and plan.any():
+            s = masked_sfs(goal_sf, g.sf, g.valid)  # (B, C) SFS of each env's goal
+            if self.goal_link == "reachable":
+                reach = g.reachable(cur)
+                s = torch.where(reach.any(1, keepdim=True), s.masked_fill(~reach, float("-inf")), s)
+            goal_lm = torch.where(plan, s.argmax(dim=1), goal_lm)
+        if ev:
+            td.set("sfl_goal_sf", goal_sf)
+            td.set("sfl_goal_landmark", goal_lm)
         if plan.any():
             if not has_graph:
                 tgt = torch.full((B,), -1, dtype=torch.long)

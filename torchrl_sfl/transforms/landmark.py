@@ -94,6 +94,8 @@ class LandmarkGraphTransform(Transform):
             try:
                 with torch.no_grad():
                     sf = model(obs_td.get(self.in_key))
+                    if hasattr(model, "used_sf"):  # centred SFs (SuccessorFeatureModel(center=True))
+                        sf = model.used_sf(sf)
             finally:
                 model.train(was)
         else:
