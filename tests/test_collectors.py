@@ -40,9 +40,9 @@ def _assert_localised_with(policy, batch, atol=1e-5):
     assert (S.gather(1, lm.unsqueeze(1)).squeeze(1) >= best - atol).all()
     # planning state uses the learner's next-hop table
     mode = batch["sfl_mode"].reshape(-1)
-    wp, tgt, cur = (batch[k].reshape(-1) for k in ("sfl_waypoint", "sfl_target", "landmark_last"))
+    wp, tgt, src = (batch[k].reshape(-1) for k in ("sfl_waypoint", "sfl_target", "sfl_hop_from"))
     lm_rows = (mode == 0) & (tgt >= 0)
-    assert torch.equal(wp[lm_rows], policy.graph.next_hop[cur[lm_rows], tgt[lm_rows]])
+    assert torch.equal(wp[lm_rows], policy.graph.next_hop[src[lm_rows], tgt[lm_rows]])
 
 
 def _add_landmarks(policy, obs):

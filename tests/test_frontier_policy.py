@@ -327,3 +327,31 @@ def test_localizer_window_median_and_episode_resets():
     # step 5 (angles 0.2, 1.5): lower medians (cos 1.5, sin 0.2) ~ (0.07, 0.20): argmax 1,
     # but below delta_local, so not localised and landmark_from stays at landmark 0
     assert not bool(rows[5]["localized"]) and int(rows[6]["landmark_from"]) == 0
+
+
+def test_waypoint_advances_only_on_arrival_not_on_localisation_flicker():
+    # Scripted cells (actions ignored): start at cell 0 (landmark 0), bound for landmark 3;
+    # cell 3 is landmark 1 (reached: the waypoint advances to 2); then the localisation
+    # flickers back to landmark 0 (cell 1) and to 1 (cell 3) and back. The waypoint stays 2:
+    # re-deriving it from the flickering localisation would swing it between 1 and 2.
+    n_land = 5
+    policy, g, _ = _setup(n_land=n_land, n_front=40, n_explore=3)
+    keys = list(policy.state_spec().keys())
+    cells = [0, 3, 1, 3, 1, 3, 1, 3]
+    td = TensorDict({"cell": torch.tensor([[cells[0]]]), "is_init": torch.ones(1, 1, dtype=torch.bool)}, [1])
+    log = []
+    for c in cells:
+        td["cell"] = torch.tensor([[c]])
+        out = policy(td)
+        log.append({k: out[k][0].clone() for k in ("landmark", "failed_edge", *keys)})
+        td = out.select(*keys).clone()
+        td["is_init"] = torch.zeros(1, 1, dtype=torch.bool)
+    assert [int(r["landmark"]) for r in log] == [0, 1, 0, 1, 0, 1, 0, 1]
+    assert int(log[0]["sfl_target"]) == 3 and int(log[0]["sfl_waypoint"]) == 1
+    wps = [int(r["sfl_waypoint"]) for r in log]
+    assert wps[1:n_land + 1] == [2] * n_land  # no swing back to 1
+    assert [int(r["sfl_hop_from"]) for r in log[1:n_land + 1]] == [1] * n_land
+    # the hop 1 -> 2 began at step 1; n_land steps later it has failed and training explores
+    failed = [i for i, r in enumerate(log) if (r["failed_edge"] >= 0).all()]
+    assert failed == [n_land + 1] and log[n_land + 1]["failed_edge"].tolist() == [1, 2]
+    assert int(log[n_land + 1]["sfl_mode"]) == EXPLORE

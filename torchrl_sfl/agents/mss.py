@@ -151,6 +151,14 @@ class MSSTrainer:
         (64, True)
     """
 
+    #: collected entries not written to the replay buffer (never read by DQN, HER or the
+    #: landmark refresh; each is one observation per row)
+    REPLAY_EXCLUDE: tuple = (
+        "goal_pixels", ("next", "goal_pixels"),
+        "mss_plan_goal", ("next", "mss_plan_goal"),
+        "mss_explore_goal", ("next", "mss_explore_goal"),
+    )
+
     def __init__(self, env_fn: Callable[[], EnvBase], config: MSSConfig, *, seed: int = 0) -> None:
         if not isinstance(config, MSSConfig):
             raise ValueError(f"config must be an MSSConfig (see MSS_PRESETS); got {type(config)}")
@@ -284,7 +292,9 @@ class MSSTrainer:
             traj = flat.get(("collector", "traj_ids"))
             max_traj = max(max_traj, int(traj.max()))
             flat.set(("collector", "traj_ids"), traj + self._traj_offset)
-            self.rb.extend(flat)
+            # store what learning and HER read; the policy's per-episode goals and the env
+            # goal (observation-sized, never read from replay) stay out of the buffer
+            self.rb.extend(flat.exclude(*self.REPLAY_EXCLUDE))
             n = flat.shape[0]
             self.env_steps += n
             done = flat["next", "done"].reshape(-1)

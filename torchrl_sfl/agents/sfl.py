@@ -534,6 +534,7 @@ class SFLTrainer:
         self.frames = sd["frames"]
         self.updates = sd["updates"]
         self._last.update(sd["last"])
+        sd["sf_model"].setdefault("sf_offset", torch.zeros_like(self.sf_model.sf_offset))  # pre-centring checkpoints
         self.sf_model.load_state_dict(sd["sf_model"])
         self.graph.load_state_dict(sd["graph"])
         self.sf_loss.load_state_dict(sd["sf_loss"])

@@ -20,7 +20,7 @@ __all__ = ["FrontierExplorationPolicy", "LANDMARK", "EXPLORE", "GOAL"]
 
 LANDMARK, EXPLORE, GOAL = 0, 1, 2
 
-_STATE_KEYS = ("sfl_mode", "sfl_target", "sfl_waypoint", "sfl_hop_steps", "sfl_budget", "sfl_explore_left")
+_STATE_KEYS = ("sfl_mode", "sfl_target", "sfl_waypoint", "sfl_hop_from", "sfl_hop_steps", "sfl_budget", "sfl_explore_left")
 
 
 class FrontierExplorationPolicy(TensorDictModuleBase):
@@ -32,8 +32,11 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
       frontier landmark with probability proportional to ``1 / visits`` among the
       landmarks reachable from the current one, with a step budget of
       ``min(n_land * path_length, n_front)``. Each step heads for the next landmark of the
-      shortest path (one gather in the graph's next-hop table) with the SF navigation
-      policy ``argmax_a <psi(s,a)/|psi(s,a)|, psi_hat(waypoint)>``, epsilon-greedy.
+      shortest path (the waypoint, one gather in the graph's next-hop table) with the SF
+      navigation policy ``argmax_a <psi(s,a)/|psi(s,a)|, psi_hat(waypoint)>``,
+      epsilon-greedy. The waypoint advances along the path (Algorithm 3) only when the
+      agent localises at it or at a landmark closer to the target, not whenever the
+      localisation flickers.
       If the next landmark is not reached within ``n_land`` steps the edge is reported as
       failed (``"failed_edge"``, for the learner) and, in training, the agent starts
       exploring where it is.
@@ -135,6 +138,7 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
         spec["sfl_mode"] = Bounded(0, 2, shape=batch_shape, dtype=torch.long)
         spec["sfl_target"] = Bounded(-1, C - 1, shape=batch_shape, dtype=torch.long)
         spec["sfl_waypoint"] = Bounded(-1, C - 1, shape=batch_shape, dtype=torch.long)
+        spec["sfl_hop_from"] = Bounded(-1, C - 1, shape=batch_shape, dtype=torch.long)
         for k in ("sfl_hop_steps", "sfl_budget", "sfl_explore_left"):
             spec[k] = Bounded(0, big, shape=batch_shape, dtype=torch.long)
         if self.mode == "eval":
@@ -213,20 +217,34 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
             hop = torch.where(plan, torch.zeros_like(hop), hop)
             waypoint = torch.where(plan, torch.full_like(waypoint, -1), waypoint)
 
-        # (2) landmark / goal mode bookkeeping.
+        # (2) landmark / goal mode bookkeeping. The waypoint (next landmark of the path) is
+        # kept until the agent localises at it, or at a landmark fewer hops from the target
+        # (it skipped ahead); only then does it advance along the path. Re-deriving it from
+        # the current localisation at every step makes it flip whenever localisation
+        # flickers between two landmarks, and the agent then turns back and forth forever.
         lm = mode == LANDMARK
         gm = mode == GOAL
-        valid_pair = (cur >= 0) & (target >= 0)
-        nh = torch.where(valid_pair, g.next_hop[cur.clamp_min(0), target.clamp_min(0)], torch.full_like(cur, -1))
-        arrived = lm & valid_pair & (cur == target) & localized
-        stuck = lm & (nh < 0)
-        # progress: the next hop changed (landmark mode) or the landmark changed (goal mode)
+        hop_from = self._get(td, "sfl_hop_from", B, -1)
+        tgt_ok = target >= 0
+        tc = target.clamp_min(0)
+        on = (cur >= 0) & tgt_ok
+        nh_cur = torch.where(on, g.next_hop[cur.clamp_min(0), tc], torch.full_like(cur, -1))
+        h_cur = torch.where(on, g.hops[cur.clamp_min(0), tc], torch.full_like(cur, -1))
+        h_wp = torch.where((waypoint >= 0) & tgt_ok, g.hops[waypoint.clamp_min(0), tc], torch.full_like(cur, -1))
+        arrived = lm & tgt_ok & (cur == target) & localized
+        fresh = lm & (waypoint < 0)
+        reached = lm & localized & (waypoint >= 0) & ((cur == waypoint) | ((h_cur >= 0) & (h_cur < h_wp)))
+        advance = fresh | reached
+        hop_from = torch.where(advance, cur, hop_from)
+        nh = torch.where(advance, nh_cur, waypoint)
+        stuck = lm & ~arrived & (nh < 0)
+        # progress: a new hop began (landmark mode) or the landmark changed (goal mode)
         prev_cur = td.get("landmark_from").reshape(B)
-        progress = torch.where(gm, cur != prev_cur, nh != waypoint)
+        progress = torch.where(gm, cur != prev_cur, advance)
         hop = torch.where((lm | gm) & ~progress, hop + 1, torch.zeros_like(hop))
         failed = lm & ~arrived & ~stuck & (hop >= self.n_land)  # n_land steps without reaching the hop
         failed_edge = torch.full((B, 2), -1, dtype=torch.long)
-        failed_edge[failed, 0] = cur[failed]
+        failed_edge[failed, 0] = hop_from[failed]
         failed_edge[failed, 1] = nh[failed]
         budget = torch.where(lm, budget - 1, budget)
         if ev:
@@ -262,7 +280,7 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
         td.set("action", action)
         td.set("exploring", explore)
         td.set("failed_edge", failed_edge)
-        for k, v in zip(_STATE_KEYS, (mode, target, waypoint, hop, budget.clamp_min(0), expl.clamp_min(0))):
+        for k, v in zip(_STATE_KEYS, (mode, target, waypoint, hop_from, hop, budget.clamp_min(0), expl.clamp_min(0))):
             td.set(k, v)
         return td.squeeze(0) if unbatched else td
 

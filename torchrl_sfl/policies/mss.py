@@ -156,6 +156,68 @@ class MSSPlanner(nn.Module):
             raise ValueError(f"source={source}, target={target} must lie in [0, {n - 1}]")
         return extract_path(self.next_hop[:n, :n], source, target)
 
+    def _cache_key(self, uvfa: UVFANetwork) -> tuple:
+        # everything the landmark features depend on: the landmark buffers and the UVFA
+        # parameters (tensor version counters move with every in-place write, e.g. an
+        # optimizer step or load_state_dict)
+        return (
+            id(uvfa), self.landmarks.data_ptr(), self.landmarks._version,
+            self.num_landmarks._version,
+            tuple((p.data_ptr(), p._version) for p in self._params(uvfa)),
+        )
+
+    def _params(self, uvfa: UVFANetwork) -> tuple:
+        cache = getattr(self, "_params_cache", None)
+        if cache is None or cache[0] is not uvfa:
+            cache = (uvfa, tuple(uvfa.parameters()))
+            self._params_cache = cache
+        return cache[1]
+
+    @torch.no_grad()
+    def landmark_features(self, uvfa: UVFANetwork) -> torch.Tensor:
+        """``uvfa.encode(landmarks[:n])``, cached until the landmarks or the UVFA weights change.
+
+        The trainer updates the UVFA between collector batches only, so within a batch the
+        landmarks are encoded once instead of at every step.
+        """
+        key = self._cache_key(uvfa)
+        cache = getattr(self, "_feat_cache", None)
+        if cache is not None and cache[0] == key:
+            return cache[1]
+        f = uvfa.encode(self.landmarks[: self.n])
+        self._feat_cache = (key, f)
+        return f
+
+    @torch.no_grad()
+    def subgoal_from_features(
+        self, fs: torch.Tensor, fg: torch.Tensor, uvfa: UVFANetwork
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`subgoal` on encoded states ``fs`` and goals ``fg`` (``(B, feature_dim)``).
+
+        Returns:
+            ``(landmark_index (B,), subgoal_features (B, feature_dim))``; index ``-1`` means
+            the goal itself (its features are ``fg``).
+        """
+        B, n = fs.shape[0], self.n
+        if n == 0:
+            return torch.full((B,), -1, dtype=torch.long), fg
+        fl = self.landmark_features(uvfa)
+        d_sg = -uvfa.q_from_features(fs, fg).max(-1).values  # (B,)
+        d_sl = -uvfa.q_from_features(fs.unsqueeze(1), fl.unsqueeze(0)).max(-1).values  # (B, n)
+        d_lg = -uvfa.q_from_features(fl.unsqueeze(0), fg.unsqueeze(1)).max(-1).values  # (B, n)
+        idx = self.choose(d_sg, d_sl, d_lg, -self.clip)
+        m = idx >= 0
+        fsub = torch.where(m.unsqueeze(-1), fl[idx.clamp_min(0)], fg)
+        return idx, fsub
+
+    def landmark_obs(self, idx: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+        """Observations of waypoints ``idx`` (``-1``: the row of ``goal``)."""
+        sub = goal.clone()
+        m = idx >= 0
+        if m.any():
+            sub[m] = self.landmarks[idx[m]].to(sub.dtype)
+        return sub
+
     @torch.no_grad()
     def subgoal(
         self, obs: torch.Tensor, goal: torch.Tensor, uvfa: UVFANetwork
@@ -171,21 +233,22 @@ class MSSPlanner(nn.Module):
             ``(subgoal_obs (B, *obs_shape), landmark_index (B,))``; index ``-1`` means the
             goal itself.
         """
-        B, n = obs.shape[0], self.n
-        idx = torch.full((B,), -1, dtype=torch.long)
-        if n == 0:
-            return goal, idx
-        thr = -self.clip
-        fs, fg, fl = uvfa.encode(obs), uvfa.encode(goal), uvfa.encode(self.landmarks[:n])
-        d_sg = -uvfa.q_from_features(fs, fg).max(-1).values  # (B,)
-        d_sl = -uvfa.q_from_features(fs.unsqueeze(1), fl.unsqueeze(0)).max(-1).values  # (B, n)
-        d_lg = -uvfa.q_from_features(fl.unsqueeze(0), fg.unsqueeze(1)).max(-1).values  # (B, n)
-        idx = self.choose(d_sg, d_sl, d_lg, thr)
-        sub = goal.clone()
-        m = idx >= 0
-        if m.any():
-            sub[m] = self.landmarks[idx[m]].to(sub.dtype)
-        return sub, idx
+        B = obs.shape[0]
+        if self.n == 0:
+            return goal, torch.full((B,), -1, dtype=torch.long)
+        idx, _ = self.subgoal_from_features(uvfa.encode(obs), uvfa.encode(goal), uvfa)
+        return self.landmark_obs(idx, goal), idx
+
+    def _path_dist0(self, n: int) -> torch.Tensor:
+        # path_dist[:n, :n] with a zero diagonal, cached until path_dist is written
+        key = (self.path_dist.data_ptr(), self.path_dist._version, n)
+        cache = getattr(self, "_pd_cache", None)
+        if cache is not None and cache[0] == key:
+            return cache[1]
+        pd = self.path_dist[:n, :n].clone()
+        pd.fill_diagonal_(0.0)
+        self._pd_cache = (key, pd)
+        return pd
 
     def choose(
         self, d_sg: torch.Tensor, d_sl: torch.Tensor, d_lg: torch.Tensor, thr: float | None = None
@@ -197,8 +260,7 @@ class MSSPlanner(nn.Module):
         e_sl = torch.where(d_sl <= thr, d_sl.clamp_min(0.0), inf)
         e_lg = torch.where(d_lg <= thr, d_lg.clamp_min(0.0), inf)
         # via[b, i] = min_j path_dist[i, j] + e_lg[b, j] (path_dist has 0 on the diagonal)
-        pd = self.path_dist[:n, :n].clone()
-        pd.fill_diagonal_(0.0)
+        pd = self._path_dist0(n)
         c = pd.unsqueeze(0) + e_lg.unsqueeze(1)  # (B, n, n)
         via, jstar = c.min(-1)
         total = e_sl + via
@@ -286,51 +348,76 @@ class MSSPolicy(TensorDictModuleBase):
 
     @torch.no_grad()
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        td = tensordict.reshape(-1) if tensordict.ndim != 1 else tensordict
-        obs = td.get(self.observation_key)
-        B = obs.shape[0]
+        # work on flat (B, ...) tensors; reshaping the tensordict itself costs more than the
+        # whole forward for a single env
+        bs = tensordict.batch_size
+        nb = len(bs)
+        obs = tensordict.get(self.observation_key)
+        B = bs.numel()
+        obs = obs.reshape((B,) + tuple(obs.shape[nb:]))
+
+        def get(key):
+            v = tensordict.get(key, None)
+            return None if v is None else v.reshape((B,) + tuple(v.shape[nb:]))
+
+        def put(key, v):
+            tensordict.set(key, v.reshape(tuple(bs) + tuple(v.shape[1:])))
+
         planned = torch.zeros(B, dtype=torch.bool)
+        uvfa, planner = self.uvfa, self.planner
         if not self.training:
-            sub, _ = self.planner.subgoal(obs, td.get(self.goal_key), self.uvfa)
-            action = self._eps_greedy(self.uvfa(obs, sub), self.eps_eval)
+            # one encoding of the state and the goal serves the plan and the action: Q(s,
+            # subgoal) reads the waypoint's features (cached landmark features or the goal's)
+            goal = get(self.goal_key)
+            fs, fg = uvfa.encode(obs), uvfa.encode(goal)
+            idx, fsub = planner.subgoal_from_features(fs, fg, uvfa)
+            sub = planner.landmark_obs(idx, goal) if planner.n > 0 else goal
+            action = self._eps_greedy(uvfa.q_from_features(fs, fsub), self.eps_eval)
             planned[:] = True
         else:
             zero = torch.zeros_like(obs)
-            pg = td.get(self.plan_goal_key, None)
-            eg = td.get(self.explore_goal_key, None)
+            pg = get(self.plan_goal_key)
+            eg = get(self.explore_goal_key)
             pg = zero.clone() if pg is None else pg.clone()
             eg = zero.clone() if eg is None else eg.clone()
-            init = td.get(self.is_init_key, None)
+            init = get(self.is_init_key)
             init = torch.ones(B, dtype=torch.bool) if init is None else init.reshape(B).bool()
-            n, pool = self.planner.n, self.goal_pool
+            n, pool = planner.n, self.goal_pool
             # new goals at episode start, and as soon as the current one is reached
             new_pg = init | self._reached(obs, pg)
             new_eg = init | self._reached(obs, eg)
             if new_pg.any() and n > 0:
                 k = int(new_pg.sum())
-                pg[new_pg] = self.planner.landmarks[torch.randint(n, (k,))].to(pg.dtype)
+                pg[new_pg] = planner.landmarks[torch.randint(n, (k,))].to(pg.dtype)
             if new_eg.any() and pool.shape[0] > 0:
                 k = int(new_eg.sum())
                 eg[new_eg] = pool[torch.randint(pool.shape[0], (k,))].to(eg.dtype)
             if n == 0 or pool.shape[0] == 0:  # warm-up: uniform random actions
-                action = torch.randint(self.uvfa.num_actions, (B,))
+                action = torch.randint(uvfa.num_actions, (B,))
                 sub = zero
             else:
                 planned = torch.rand(B) < self.eps_plan
-                sub = eg.clone()
+                ex = ~planned
+                # each row is conditioned on one goal: the planner goal (planned rows) or the
+                # exploration goal; encode states and those goals once for plan and action
+                bshape = (B,) + (1,) * (obs.ndim - 1)
+                goal = torch.where(planned.reshape(bshape), pg, eg)
+                fs, fg = uvfa.encode(obs), uvfa.encode(goal)
+                sub, fsub = eg.clone(), fg
+                if planned.any():
+                    idx, f_p = planner.subgoal_from_features(fs[planned], fg[planned], uvfa)
+                    sub[planned] = planner.landmark_obs(idx, pg[planned])
+                    fsub = fg.clone()
+                    fsub[planned] = f_p
+                q = uvfa.q_from_features(fs, fsub)
                 action = torch.empty(B, dtype=torch.long)
                 if planned.any():
-                    s_p, _ = self.planner.subgoal(obs[planned], pg[planned], self.uvfa)
-                    sub[planned] = s_p
-                    action[planned] = self.uvfa(obs[planned], s_p).argmax(-1)
-                ex = ~planned
+                    action[planned] = q[planned].argmax(-1)
                 if ex.any():
-                    action[ex] = self._eps_greedy(self.uvfa(obs[ex], eg[ex]), self.eps_explore)
-            td.set(self.plan_goal_key, pg)
-            td.set(self.explore_goal_key, eg)
-        td.set(self.action_key, action)
-        td.set(self.out_goal_key, sub.to(obs.dtype))
-        td.set("mss_planned", planned.unsqueeze(-1))
-        if td is not tensordict:
-            tensordict.update(td.reshape(tensordict.shape))
+                    action[ex] = self._eps_greedy(q[ex], self.eps_explore)
+            put(self.plan_goal_key, pg)
+            put(self.explore_goal_key, eg)
+        put(self.action_key, action)
+        put(self.out_goal_key, sub.to(obs.dtype))
+        put("mss_planned", planned.unsqueeze(-1))
         return tensordict

@@ -403,9 +403,10 @@ class HERTransform(Transform):
     def _goal_sources(self, batch: TensorDictBase, rows: torch.Tensor) -> np.ndarray:
         """Storage indices (1-D) of the rows whose achieved next observation becomes the goal."""
         order, skeys, mult = self._sorted_index()
-        sub = batch[rows]
-        traj = sub.get(self.traj_key).reshape(len(rows), -1)[:, 0].to(torch.long).cpu().numpy()
-        pos = sub.get(self._pos_key()).reshape(len(rows), -1)[:, 0].to(torch.long).cpu().numpy()
+        # index only the two key entries (not the whole sampled tensordict)
+        b = batch.shape[0]
+        traj = batch.get(self.traj_key).reshape(b, -1)[rows, 0].to(torch.long).cpu().numpy()
+        pos = batch.get(self._pos_key()).reshape(b, -1)[rows, 0].to(torch.long).cpu().numpy()
         qkey = traj * mult + pos
         p = np.searchsorted(skeys, qkey, side="left")
         if (p >= len(skeys)).any() or (skeys[np.minimum(p, len(skeys) - 1)] != qkey).any():
