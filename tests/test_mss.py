@@ -189,3 +189,79 @@ def test_tiny_mss_training_step_runs_and_learns_something():
 def test_trainer_rejects_bad_config():
     with pytest.raises(ValueError, match="MSSConfig"):
         MSSTrainer(lambda: MiniGridGoalEnv(layout="fourroom"), {"lr": 1e-4})
+
+
+# ---------------------------------------------------------------- planner feature cache
+class _MetricUVFA(UVFANetwork):
+    # Q = -(feature distance) + a small per-action term: a metric, so that with a clip below
+    # the typical distance the planner does route through landmarks (a random UVFA does not)
+    def q_from_features(self, fs, fg):
+        fs, fg = torch.broadcast_tensors(fs, fg)
+        d = (fs - fg).norm(dim=-1, keepdim=True)
+        return -d + 0.01 * super().q_from_features(fs, fg)
+
+
+def _metric_setup(seed, n_landmarks):
+    torch.manual_seed(seed)
+    env = MiniGridGoalEnv(layout="fourroom")
+    r = env.rollout(60, lambda td: td.set("action", torch.randint(4, ())))
+    states = r["next", "pixels"]
+    net = _MetricUVFA(9, hidden=32)
+    obs, goal = states[:20], states.flip(0)[:20]
+    clip = -float(net.distance(obs, goal).quantile(0.7))
+    planner = MSSPlanner(n_landmarks, (9, 9, 3), clip=clip, reach_distance=0.05)
+    planner.build(states[::7][:n_landmarks], net)
+    return states, net, planner, obs, goal
+
+
+def _reference_subgoal(planner, obs, goal, net):
+    # the per-step computation before landmark features were cached: encode everything afresh
+    n = planner.n
+    fs, fg, fl = net.encode(obs), net.encode(goal), net.encode(planner.landmarks[:n])
+    d_sg = -net.q_from_features(fs, fg).max(-1).values
+    d_sl = -net.q_from_features(fs.unsqueeze(1), fl.unsqueeze(0)).max(-1).values
+    d_lg = -net.q_from_features(fl.unsqueeze(0), fg.unsqueeze(1)).max(-1).values
+    idx = planner.choose(d_sg, d_sl, d_lg)
+    sub = goal.clone()
+    sub[idx >= 0] = planner.landmarks[idx[idx >= 0]]
+    return sub, idx
+
+
+@torch.no_grad()
+def test_planner_landmark_feature_cache_follows_weights_and_landmarks():
+    states, net, planner, obs, goal = _metric_setup(0, 6)
+
+    def check():
+        sub, idx = planner.subgoal(obs, goal, net)
+        ref_sub, ref_idx = _reference_subgoal(planner, obs, goal, net)
+        assert torch.equal(idx, ref_idx) and torch.equal(sub, ref_sub)
+        return idx
+        assert torch.allclose(planner.landmark_features(net), net.encode(planner.landmarks[: planner.n]))
+
+    assert (check() >= 0).any()  # some waypoints are landmarks
+    f0 = planner.landmark_features(net)
+    assert planner.landmark_features(net) is f0  # cached while nothing changed
+    with torch.enable_grad():  # an optimizer step (in-place) invalidates the cache
+        opt = torch.optim.SGD(net.parameters(), lr=0.5)
+        net(obs, goal).sum().backward()
+        opt.step()
+    assert planner.landmark_features(net) is not f0
+    check()
+    planner.build(states[1::5][:4], net)  # new landmarks invalidate it too
+    assert planner.landmark_features(net).shape[0] == 4
+    check()
+    net.load_state_dict(_MetricUVFA(9, hidden=32).state_dict())  # so does loading weights
+    check()
+
+
+@torch.no_grad()
+def test_policy_action_matches_plan_then_act_on_subgoal():
+    # the policy acts on Q(s, subgoal) from the features computed for the plan; it must pick
+    # what encoding the subgoal observation afresh picks
+    states, net, planner, obs, goal = _metric_setup(0, 6)
+    pol = MSSPolicy(net, planner, eps_eval=0.0).eval()
+    out = pol(TensorDict(pixels=obs, goal_pixels=goal, batch_size=[20]))
+    sub, idx = _reference_subgoal(planner, obs, goal, net)
+    assert (idx >= 0).any() and (idx < 0).any()
+    assert torch.equal(out["mss_goal"], sub)
+    assert torch.equal(out["action"], net(obs, sub).argmax(-1))
