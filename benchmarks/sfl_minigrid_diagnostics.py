@@ -7,6 +7,14 @@ cell (agent facing +x) to the goal:
 
     python benchmarks/sfl_minigrid_diagnostics.py runs/bench_sfl_minigrid/fourroom/seed0/checkpoint.pt
 
+With ``--nav`` it measures the SF navigation policy against ground truth: over all pairs
+of states (cell, heading) at most 10 steps apart, the fraction where the greedy action
+``argmax_a <psi(s,a)/|psi(s,a)|, psi_hat(target)>`` shortens the true shortest path, for the
+learned SF, for the exact SF of the *learned features* (closed form ``(I - gamma P)^-1 Phi``
+of the uniform random policy) and for the exact SF of one-hot state features; plus the
+relative error of the learned SF against its closed form. This separates feature quality
+from SF-learning quality.
+
 With ``--trace N`` it also runs N evaluation episodes (the benchmark's protocol) and prints,
 per episode, whether it succeeded and the sequence of (mode, localised landmark, waypoint)
 changes with the agent's cell, so that a failure can be attributed to planning (wrong goal
@@ -46,6 +54,7 @@ def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("checkpoint")
     p.add_argument("--trace", type=int, default=0, help="evaluation episodes to trace")
+    p.add_argument("--nav", action="store_true", help="score the SF navigation policy against ground truth")
     p.add_argument("--seed", type=int, default=0, help="evaluation seed of the traced episodes")
     args = p.parse_args(argv)
     sd = torch.load(args.checkpoint, weights_only=False)
@@ -92,8 +101,79 @@ def main(argv=None) -> None:
     for i in idx:
         outs = [f"{cells[j]}:{int(graph.counts[i, j])}" for j in adj[i].nonzero().squeeze(1).tolist()]
         print(f"  {i} {cells[i]} -> {', '.join(outs) or '-'}")
+    if args.nav:
+        navigation_quality(env, sf_model, cfg.gamma)
     if args.trace:
         trace(args, cfg, env_fn, sf_model, graph, cells)
+
+
+def navigation_quality(env, sf_model, gamma: float, max_dist: int = 10) -> dict:
+    """Greedy SF navigation against BFS distances on the (cell, heading) state space."""
+    from collections import deque
+
+    def pose(o):
+        x, y = agent_cell(o)
+        return x, y, int(o[x, y, 2])
+
+    states = [(x, y, d) for x, y in env.free_cells() for d in range(4)]
+    index = {s: i for i, s in enumerate(states)}
+    obs, succ = [], {}
+    for s in states:
+        goal = [1, 1] if s[:2] != (1, 1) else [2, 1]  # any other cell: the goal is not drawn
+        obs.append(env.reset(env.reset_tensordict(start=list(s), goal=goal))["pixels"])
+        for a in range(env.num_actions):
+            td = env.reset(env.reset_tensordict(start=list(s), goal=goal))
+            td["action"] = torch.tensor(a)
+            succ[s, a] = pose(env.step(td)["next", "pixels"])
+    N, A = len(states), env.num_actions
+    P = np.zeros((A, N, N))
+    for (s, a), n in succ.items():
+        P[a, index[s], index[n]] = 1.0
+    pred = [[] for _ in range(N)]
+    for (s, a), n in succ.items():
+        pred[index[n]].append(index[s])
+    dist = np.full((N, N), -1)  # dist[s, t]
+    for t in range(N):
+        dist[t, t] = 0
+        q = deque([t])
+        while q:
+            u = q.popleft()
+            for v in pred[u]:
+                if dist[v, t] < 0:
+                    dist[v, t] = dist[u, t] + 1
+                    q.append(v)
+    nxt = np.array([[index[succ[s, a]] for a in range(A)] for s in states])  # (N, A)
+    O = torch.stack(obs)
+
+    def score(psi: np.ndarray) -> float:  # psi (N, A, d)
+        pn = psi / np.linalg.norm(psi, axis=2, keepdims=True)
+        t = psi.mean(1)
+        t = t / np.linalg.norm(t, axis=1, keepdims=True)
+        act = np.einsum("sad,td->tsa", pn, t).argmax(2)  # (target, state)
+        d = dist.T  # d[t, s]
+        d_next = dist[nxt[np.arange(N)[None, :], act], np.arange(N)[:, None]]
+        mask = (d > 0) & (d <= max_dist)
+        return float(((d_next < d) & (d_next >= 0))[mask].mean())
+
+    M = np.linalg.inv(np.eye(N) - gamma * P.mean(0))
+    sr = np.eye(N)[:, None] + gamma * np.einsum("asj,jk->sak", P, M)  # exact SR, one-hot features
+    with torch.no_grad():
+        raw = sf_model(O)
+        learned = raw.double().numpy()
+        used = sf_model.used_sf(raw).double().numpy()  # what the policy acts on (centred if sf_center)
+        phi = sf_model.features(O).double().numpy()
+    exact = np.einsum("sak,kd->sad", sr, phi)
+    out = {
+        "learned_sf": score(used),
+        "exact_sf_of_learned_features": score(exact),
+        "exact_sf_one_hot": score(sr),
+        "learned_sf_relative_error": float(np.linalg.norm(learned - exact) / np.linalg.norm(exact)),
+    }
+    print(f"greedy SF action shortens the true path (pairs <= {max_dist} steps apart): learned SF "
+          f"{out['learned_sf']:.2f}, exact SF of the learned features {out['exact_sf_of_learned_features']:.2f}, "
+          f"exact SF of one-hot states {out['exact_sf_one_hot']:.2f}; learned SF relative error "
+          f"{out['learned_sf_relative_error']:.2f}")
+    return out
 
 
 def trace(args, cfg, env_fn, sf_model, graph, cells) -> None:

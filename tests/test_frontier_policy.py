@@ -355,3 +355,17 @@ def test_waypoint_advances_only_on_arrival_not_on_localisation_flicker():
     failed = [i for i, r in enumerate(log) if (r["failed_edge"] >= 0).all()]
     assert failed == [n_land + 1] and log[n_land + 1]["failed_edge"].tolist() == [1, 2]
     assert int(log[n_land + 1]["sfl_mode"]) == EXPLORE
+
+
+@pytest.mark.parametrize("goal_steps", [None, 3])
+def test_goal_mode_step_limit_unsticks(goal_steps):
+    # a wall between cells 8 and 9 keeps the agent from the goal (cell 9); it reaches the
+    # goal landmark's area (cell 8 localises to landmark 3) and heads for the goal's SF
+    n_land = 4
+    policy, g, _ = _setup(mode="eval", n_land=n_land, goal_steps=goal_steps)
+    log = _run(policy, 0, 30, walls=frozenset({(8, 9)}), goal=9)
+    modes = [int(r["sfl_mode"]) for r in log]
+    k = modes.index(GOAL)
+    run = modes[k:].index(EXPLORE)  # steps spent in goal mode before unsticking
+    assert run == (goal_steps if goal_steps is not None else 2 * n_land + 1), modes
+    assert all(r["cell"] == 8 for r in log[k:k + run])

@@ -455,3 +455,29 @@ def test_constructor_validation():
         args.update(kw)
         with pytest.raises(ValueError, match=match):
             LandmarkGraph(**args)
+
+
+def test_similarity_top_k_filter_drops_transitions_between_dissimilar_landmarks():
+    # 4 landmarks on a line (similarity decays with distance); counts connect neighbours
+    # and, through an aliased localisation, the far pair 0 <-> 3
+    sim = torch.tensor([[1.0, 0.9, 0.8, 0.1], [0.9, 1.0, 0.9, 0.2], [0.8, 0.9, 1.0, 0.9], [0.1, 0.2, 0.9, 1.0]])
+    counts = torch.tensor([[0, 5, 0, 4], [5, 0, 5, 0], [0, 5, 0, 5], [4, 0, 5, 0]], dtype=torch.float32)
+    valid = torch.ones(4, dtype=torch.bool)
+    plain = filter_edges(counts, valid, threshold=1.0)
+    assert plain[0, 3] and plain[3, 0]
+    adj = filter_edges(counts, valid, threshold=1.0, similarity=sim, similarity_top_k=2)
+    assert not adj[0, 3] and not adj[3, 0]  # 3 is not among 0's two most similar (1, 2), nor 0 among 3's (2, 1)
+    assert torch.equal(adj, plain & ~torch.tensor([[0, 0, 0, 1], [0, 0, 0, 0], [0, 0, 0, 0], [1, 0, 0, 0]], dtype=torch.bool))
+    # invalid slots never count among the nearest
+    valid2 = torch.tensor([True, False, True, True])
+    adj2 = filter_edges(counts, valid2, threshold=1.0, similarity=sim, similarity_top_k=1)
+    assert adj2.nonzero().tolist() == [[2, 3], [3, 2]]  # 0's nearest valid is 2 (no counts); 2 <-> 3
+    with pytest.raises(ValueError, match="similarity"):
+        filter_edges(counts, valid, threshold=1.0, similarity_top_k=2)
+    # through the graph: rebuild uses the landmarks' own SFS
+    g = LandmarkGraph(capacity=4, obs_shape=(1,), sf_dim=4, sfs_top_k=1, obs_dtype=torch.float32)
+    g.add(torch.zeros(4, 1), torch.eye(4))
+    g.sf.copy_(normalize(torch.tensor([[1.0, 0.3, 0, 0], [0.3, 1.0, 0.3, 0], [0, 0.3, 1.0, 0.3], [0, 0, 0.3, 1.0]])))
+    g.counts.copy_(counts)
+    g.rebuild()
+    assert not g.adjacency[0, 3] and g.adjacency[0, 1] and g.adjacency[3, 2]

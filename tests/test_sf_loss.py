@@ -306,3 +306,42 @@ def test_time_contrastive_loss_value(squared):
     assert enc.scale.grad < 0
     with pytest.raises(ValueError, match=r"\[B, T\]"):
         TimeContrastiveLoss(enc)(td[0])
+
+
+def test_output_scale_reparametrises_the_sf_head():
+    from torchrl_sfl.agents.sfl import SFLConfig, build_sfl_modules
+    from torchrl_sfl.modules import MiniGridEncoder
+
+    torch.manual_seed(0)
+    plain = SuccessorFeatureNetwork(feature_dim=8, num_actions=3)
+    scaled = SuccessorFeatureNetwork(feature_dim=8, num_actions=3, output_scale=10.0)
+    scaled.load_state_dict(plain.state_dict())
+    x = torch.randn(5, 8)
+    torch.testing.assert_close(scaled(x), 10.0 * plain(x))
+    with pytest.raises(ValueError, match="output_scale"):
+        SuccessorFeatureNetwork(feature_dim=8, num_actions=3, output_scale=0.0)
+    cfg = SFLConfig.preset("minigrid-fourroom", sf_output_scale="horizon", gamma=0.98)
+    sf_model = build_sfl_modules(cfg, encoder=MiniGridEncoder(grid_size=9), obs_shape=(9, 9, 3), num_actions=4)[0]
+    assert sf_model.sf_net.output_scale == pytest.approx(50.0)
+    with pytest.raises(ValueError, match="sf_output_scale"):
+        build_sfl_modules(SFLConfig.preset("minigrid-fourroom", sf_output_scale="big"),
+                          encoder=MiniGridEncoder(grid_size=9), obs_shape=(9, 9, 3), num_actions=4)
+
+
+def test_scaled_head_learns_the_ring_sr_faster():
+    # gamma = 0.95: |psi| ~ 20; the same budget of Adam steps gets the scaled head closer
+    gamma = 0.95
+    target = _ring_closed_form(gamma)
+    errs = {}
+    for scale in (1.0, 1.0 / (1.0 - gamma)):
+        torch.manual_seed(0)
+        net = SuccessorFeatureNetwork(feature_dim=N_STATES, num_actions=N_ACTIONS, hidden=(64,), output_scale=scale)
+        opt = torch.optim.Adam(net.parameters(), lr=1e-3)
+        phi = torch.eye(N_STATES)
+        for _ in range(300):  # regress on the closed form directly: isolates the head's scale
+            loss = (net(phi) - target).pow(2).mean()
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        errs[scale] = float((net(phi) - target).norm() / target.norm())
+    assert errs[1.0 / (1.0 - gamma)] < 0.5 * errs[1.0], errs

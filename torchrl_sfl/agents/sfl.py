@@ -77,6 +77,7 @@ class SFLConfig:
     delta_clip: float = 1.0
     sf_ignore_terminal: bool = True  # ours: goal termination is a task artefact, not dynamics
     sf_random_steps_only: bool = True  # the paper; False (n_steps=1 only) trains on all steps
+    sf_output_scale: float | str = 1.0  # ours: "horizon" = 1 / (1 - gamma) (SuccessorFeatureNetwork)
     sf_center: bool = False  # ours: SFS/navigation on psi minus the replay's mean state SF
     sf_center_samples: int = 2048  # replay states averaged for that mean (at every SF refresh)
     # --- features (supplement C.2)
@@ -113,6 +114,8 @@ class SFLConfig:
     replace: str = "least_visited"  # the authors' code; "redundant" is ours (see LandmarkGraph)
     candidate_order: str = "newest"  # "novel" is ours: farthest-point choice among buffered candidates
     candidate_capacity: int = 256  # candidates kept between additions (ring buffer)
+    sfs_top_k: int | None = None  # ours: edges only to a landmark's k most SFS-similar landmarks
+    eval_goal_steps: int | None = None  # ours: unstick after this many goal-mode steps (None: 2 n_land w/o progress)
     edges_from_random_steps: bool = True  # the authors' code
     # --- loop
     num_envs: int = 8
@@ -226,8 +229,14 @@ def build_sfl_modules(
     Returns ``(sf_model, graph, train_policy, eval_policy)``; the two policies share the
     graph and the model.
     """
+    scale = config.sf_output_scale
+    if scale == "horizon":
+        scale = 1.0 / (1.0 - config.gamma)
+    elif isinstance(scale, str):
+        raise ValueError(f"SFLConfig.sf_output_scale={scale!r}: use a positive number or 'horizon'")
     sf_net = SuccessorFeatureNetwork(
-        feature_dim=config.feature_dim, num_actions=num_actions, hidden=config.sf_hidden, batch_norm=config.sf_batch_norm
+        feature_dim=config.feature_dim, num_actions=num_actions, hidden=config.sf_hidden,
+        batch_norm=config.sf_batch_norm, output_scale=scale,
     )
     sf_model = SuccessorFeatureModel(encoder, sf_net, center=config.sf_center)
     graph = LandmarkGraph(
@@ -246,10 +255,14 @@ def build_sfl_modules(
         replace=config.replace,
         candidate_order=config.candidate_order,
         candidate_capacity=config.candidate_capacity,
+        sfs_top_k=config.sfs_top_k,
     )
 
     def policy(mode: str, eps: float) -> FrontierExplorationPolicy:
-        extra = {"unstick": config.eval_unstick, "goal_link": config.eval_goal_link} if mode == "eval" else {}
+        extra = (
+            {"unstick": config.eval_unstick, "goal_link": config.eval_goal_link, "goal_steps": config.eval_goal_steps}
+            if mode == "eval" else {}
+        )
         loc = LandmarkGraphTransform(
             graph, sf_model, in_key=obs_key, window=config.window, delta_local=config.delta_local
         )

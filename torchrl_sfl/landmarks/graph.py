@@ -55,6 +55,8 @@ def filter_edges(
     temporal_window: int | None = None,
     failures: torch.Tensor | None = None,
     max_failures: float = 1.0,
+    similarity: torch.Tensor | None = None,
+    similarity_top_k: int | None = None,
 ) -> torch.Tensor:
     """Boolean adjacency ``i -> j`` from transition counts and the paper's filters.
 
@@ -65,7 +67,11 @@ def filter_edges(
       (SGM's k-nearest filter, random spawn);
     * ``temporal_window``: keep only edges with ``|order[i] - order[j]| < temporal_window``
       where ``order`` is the landmarks' insertion order (fixed spawn, supplement D.3);
-    * ``failures``: drop edges whose (decayed) failure count is ``>= max_failures``.
+    * ``failures``: drop edges whose (decayed) failure count is ``>= max_failures``;
+    * ``similarity_top_k`` (ours): keep ``i -> j`` only if ``j`` is among the ``k`` landmarks
+      most similar to ``i`` by ``similarity`` (the landmarks' SFS matrix). Transitions
+      between far-apart landmarks are counted when an intermediate state is localised to
+      the wrong landmark (feature aliasing); such landmark pairs have low SFS.
     """
     L = counts.shape[0]
     eye = torch.eye(L, dtype=torch.bool, device=counts.device)
@@ -77,6 +83,13 @@ def filter_edges(
         adj &= gap < temporal_window
     if failures is not None:
         adj &= failures < max_failures
+    if similarity_top_k is not None and similarity_top_k < L - 1:
+        if similarity is None:
+            raise ValueError("similarity_top_k needs the landmarks' similarity matrix")
+        sim = similarity.float().masked_fill(eye | ~valid.unsqueeze(0) | ~valid.unsqueeze(1), float("-inf"))
+        near = torch.zeros_like(adj)
+        near.scatter_(1, sim.topk(similarity_top_k, dim=1).indices, True)
+        adj &= near
     if top_k is not None and top_k < L:
         masked = torch.where(adj, counts.float(), torch.full_like(counts.float(), -1.0))
         kth = masked.topk(top_k, dim=1).indices
@@ -132,6 +145,8 @@ class LandmarkGraph(nn.Module):
             candidate least similar to every landmark, re-evaluated after each addition,
             i.e. farthest-point selection in SFS; with one addition per ``N_add`` steps it
             spends the landmark budget on the least-covered place seen in that window).
+        sfs_top_k: keep an edge ``i -> j`` only if ``j`` is among the ``k`` landmarks with
+            the highest SFS to ``i`` (ours, see :func:`filter_edges`; ``None`` disables).
         replace: which landmark a new one replaces when the graph is full:
             ``"least_visited"`` (the authors' code) or ``"redundant"`` (ours: the landmark
             with the highest SFS to another landmark, so that frontier landmarks, which are
@@ -167,11 +182,15 @@ class LandmarkGraph(nn.Module):
         failure_decay: float = 0.25,
         replace: str = "least_visited",
         candidate_order: str = "newest",
+        sfs_top_k: int | None = None,
     ) -> None:
         super().__init__()
         if candidate_order not in ("newest", "novel"):
             raise ValueError(f"candidate_order={candidate_order!r}: use 'newest' or 'novel'")
         self.candidate_order = candidate_order
+        if sfs_top_k is not None and sfs_top_k < 1:
+            raise ValueError(f"sfs_top_k={sfs_top_k} must be >= 1 or None")
+        self.sfs_top_k = sfs_top_k
         if replace not in ("least_visited", "redundant"):
             raise ValueError(f"replace={replace!r}: use 'least_visited' or 'redundant'")
         self.replace = replace
@@ -412,6 +431,8 @@ class LandmarkGraph(nn.Module):
             temporal_window=window,
             failures=self.failures,
             max_failures=self.max_failures,
+            similarity=self.sf @ self.sf.T if self.sfs_top_k is not None else None,
+            similarity_top_k=self.sfs_top_k,
         )
         self.adjacency.copy_(adj)
         w = edge_weights(counts, adj, failures=self.failures, failure_penalty=self.failure_penalty)

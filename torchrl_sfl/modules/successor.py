@@ -22,6 +22,13 @@ class SuccessorFeatureNetwork(nn.Module):
         num_actions: number of discrete actions ``|A|``.
         hidden: hidden layer widths.
         batch_norm: insert ``BatchNorm1d`` after each hidden linear layer.
+        output_scale: the MLP's output is multiplied by this constant. SFs of a
+            ``gamma``-discounted random walk reach ``|phi| / (1 - gamma)`` (about 1000 for
+            norm-10 features and gamma=0.99); an Adam step moves each weight by about the
+            learning rate, so an unscaled head needs a very long time to grow that large
+            and is still far off when the run ends. ``output_scale = 1 / (1 - gamma)``
+            lets the MLP work at the scale of ``phi``. It changes the parametrisation
+            only, not what is learned. Ours (docs/sfl.md); 1.0 is the plain MLP.
 
     Example:
         >>> import torch
@@ -37,8 +44,12 @@ class SuccessorFeatureNetwork(nn.Module):
         num_actions: int,
         hidden: Sequence[int] = (512,),
         batch_norm: bool = False,
+        output_scale: float = 1.0,
     ) -> None:
         super().__init__()
+        if not output_scale > 0:
+            raise ValueError(f"output_scale={output_scale} must be > 0")
+        self.output_scale = float(output_scale)
         if feature_dim < 1 or num_actions < 1:
             raise ValueError(
                 f"feature_dim={feature_dim} and num_actions={num_actions} must be >= 1"
@@ -64,6 +75,8 @@ class SuccessorFeatureNetwork(nn.Module):
             )
         batch = features.shape[:-1]
         out = self.net(features.reshape(-1, self.feature_dim))
+        if self.output_scale != 1.0:
+            out = out * self.output_scale
         return out.reshape(*batch, self.num_actions, self.feature_dim)
 
 

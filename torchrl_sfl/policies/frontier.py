@@ -70,6 +70,10 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
         unstick: in evaluation, take ``n_land`` random steps when navigation stalls (see
             goal mode above); ``False`` keeps following the plan (a failed hop is retried).
         goal_link: ``"reachable"`` or ``"nearest"`` (see goal mode above).
+        goal_steps: with ``unstick``, goal mode also unsticks after this many steps in a
+            row, whatever the localisation does (a greedy policy next to the goal can turn
+            back and forth while its localisation flickers, which counts as progress);
+            ``None`` keeps only the no-progress rule.
         generator: optional torch generator (actions and frontier sampling).
 
     Example:
@@ -100,6 +104,7 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
         goal_key: str = "goal_pixels",
         unstick: bool = True,
         goal_link: str = "reachable",
+        goal_steps: int | None = None,
         generator: torch.Generator | None = None,
     ) -> None:
         super().__init__()
@@ -123,10 +128,13 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
         self.goal_key = goal_key
         self.unstick = unstick
         self.goal_link = goal_link
+        if goal_steps is not None and goal_steps < 1:
+            raise ValueError(f"goal_steps={goal_steps} must be >= 1 or None")
+        self.goal_steps = goal_steps
         self.generator = generator
         in_keys = [localizer.in_key, "is_init", *_STATE_KEYS, *localizer.state_spec().keys()]
         if mode == "eval":
-            in_keys += [goal_key, "sfl_goal_sf", "sfl_goal_landmark"]
+            in_keys += [goal_key, "sfl_goal_sf", "sfl_goal_landmark", "sfl_goal_steps"]
         self.in_keys = in_keys
         self.out_keys = ["action", "exploring", "failed_edge", *_STATE_KEYS, "landmark", "localized"]
 
@@ -144,6 +152,7 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
         if self.mode == "eval":
             spec["sfl_goal_sf"] = Unbounded(shape=(*batch_shape, self.graph.sf_dim))
             spec["sfl_goal_landmark"] = Bounded(-1, C - 1, shape=batch_shape, dtype=torch.long)
+            spec["sfl_goal_steps"] = Bounded(0, big, shape=batch_shape, dtype=torch.long)
         return spec
 
     def make_primer(self) -> TensorDictPrimer:
@@ -242,6 +251,7 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
         prev_cur = td.get("landmark_from").reshape(B)
         progress = torch.where(gm, cur != prev_cur, advance)
         hop = torch.where((lm | gm) & ~progress, hop + 1, torch.zeros_like(hop))
+        goal_t = self._get(td, "sfl_goal_steps", B, 0) if ev else None
         failed = lm & ~arrived & ~stuck & (hop >= self.n_land)  # n_land steps without reaching the hop
         failed_edge = torch.full((B, 2), -1, dtype=torch.long)
         failed_edge[failed, 0] = hop_from[failed]
@@ -252,8 +262,11 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
             # making progress (n_land steps on one hop, 2 n_land in goal mode) takes n_land
             # random steps to get unstuck, then plans again to the goal.
             mode = torch.where(lm & (arrived | stuck), torch.full_like(mode, GOAL), mode)
+            goal_t = torch.where(gm, goal_t + 1, torch.zeros_like(goal_t))
             if self.unstick:
                 unstuck = failed | (gm & (hop > 2 * self.n_land))
+                if self.goal_steps is not None:
+                    unstuck = unstuck | (gm & (goal_t >= self.goal_steps))
                 mode = torch.where(unstuck, torch.full_like(mode, EXPLORE), mode)
                 expl = torch.where(unstuck, torch.full_like(expl, self.n_land), expl)
             hop = torch.where(failed, torch.zeros_like(hop), hop)
@@ -280,6 +293,8 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
         td.set("action", action)
         td.set("exploring", explore)
         td.set("failed_edge", failed_edge)
+        if ev:
+            td.set("sfl_goal_steps", torch.where(mode == GOAL, goal_t, torch.zeros_like(goal_t)))
         for k, v in zip(_STATE_KEYS, (mode, target, waypoint, hop_from, hop, budget.clamp_min(0), expl.clamp_min(0))):
             td.set(k, v)
         return td.squeeze(0) if unbatched else td
