@@ -1,20 +1,17 @@
 #!/bin/bash
-# The SFL MiniGrid table of docs/results.md: FourRoom 5 seeds at the preset's 120K frames,
-# MultiRoom-2/3/4 1 seed at 60K frames with one SF update per 16 env steps (CPU time).
-# Each run takes the shared heavy-job lock so that timings are not perturbed by other jobs;
-# finished runs are skipped, so rerunning resumes. The last call writes the table row.
+# The SFL MiniGrid table of docs/results.md: FourRoom and MultiRoom-2/3/4, seeds 0..4 each,
+# at the presets' 120K env steps. Two lanes run side by side (one per core of the 2-core dev
+# box; every run uses one torch thread), so each run's training time includes sharing the CPU
+# with the other lane. Finished runs are skipped, so rerunning resumes. The last call writes
+# the table row.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-OUT=${OUT:-runs/bench_sfl_minigrid}
-LOCK=${LOCK:-/tmp/heavy.lock}
-for s in 0 1 2 3 4; do
-  flock "$LOCK" python benchmarks/sfl_minigrid.py --layouts fourroom --seeds "$s" --out "$OUT"
+OUT=${OUT:-runs/bench_v2}
+mkdir -p "$OUT"
+for L in fourroom multiroom-3 multiroom-2 multiroom-4; do
+  python benchmarks/sfl_minigrid.py --layouts "$L" --seeds 0 2 4 --out "$OUT" &
+  python benchmarks/sfl_minigrid.py --layouts "$L" --seeds 1 3 --out "$OUT"
+  wait
 done
-for L in multiroom-2 multiroom-3 multiroom-4; do
-  for s in 0; do
-    flock "$LOCK" python benchmarks/sfl_minigrid.py --layouts "$L" --seeds "$s" --frames 60000 \
-      --set frames_per_update=16 --out "$OUT"
-  done
-done
-python benchmarks/sfl_minigrid.py --layouts fourroom --seeds 0 1 2 3 4 --out "$OUT" --write \
-  --command "bash benchmarks/run_sfl_minigrid_table.sh"
+python benchmarks/sfl_minigrid.py --layouts fourroom multiroom-2 multiroom-3 multiroom-4 --seeds 0 1 2 3 4 \
+  --out "$OUT" --write --command "bash benchmarks/run_sfl_minigrid_table.sh"

@@ -56,14 +56,20 @@ def main(argv=None) -> None:
     p.add_argument("--trace", type=int, default=0, help="evaluation episodes to trace")
     p.add_argument("--nav", action="store_true", help="score the SF navigation policy against ground truth")
     p.add_argument("--seed", type=int, default=0, help="evaluation seed of the traced episodes")
+    p.add_argument("--num-rooms", type=int, default=None,
+                   help="MultiRoom checkpoints (25x25): rooms of the layout; its layout seed is the run's seed")
     args = p.parse_args(argv)
     sd = torch.load(args.checkpoint, weights_only=False)
     cfg = SFLConfig(**{**sd["config"], "sf_hidden": tuple(sd["config"]["sf_hidden"])})
     obs_shape = tuple(sd["graph"]["obs"].shape[1:])
-    layout = "fourroom" if obs_shape[0] == 9 else None
-    if layout is None:
-        raise SystemExit(f"only the FourRoom 9x9 layout is diagnosed; got a {obs_shape} grid")
-    env_fn = functools.partial(MiniGridGoalEnv, layout=layout)
+    fourroom = obs_shape[0] == 9
+    if fourroom:
+        env_fn = functools.partial(MiniGridGoalEnv, layout="fourroom")
+    elif args.num_rooms:
+        env_fn = functools.partial(MiniGridGoalEnv, layout="multiroom", num_rooms=args.num_rooms, layout_seed=cfg.seed)
+    else:
+        raise SystemExit(f"a {obs_shape} grid: FourRoom is 9x9; for MultiRoom pass --num-rooms")
+    room = fourroom_room if fourroom else (lambda x, y: -1)
     sf_model, graph, policy, _ = build_sfl_modules(
         cfg, encoder=MiniGridEncoder(grid_size=obs_shape[0]), obs_shape=obs_shape, num_actions=4
     )
@@ -75,12 +81,17 @@ def main(argv=None) -> None:
     cells = {i: agent_cell(graph.obs[i]) for i in idx}
     print(f"frames {sd['frames']}, landmarks {len(idx)}, edges {int(graph.adjacency.sum())}")
     for i in idx:
-        print(f"  landmark {i}: cell {cells[i]} room {fourroom_room(*cells[i])} visits {int(graph.visits[i])}")
+        print(f"  landmark {i}: cell {cells[i]} room {room(*cells[i])} visits {int(graph.visits[i])}")
     gsf = sf_model.state_sf(goal_obs[None])
     g_lm = int(graph.localize(gsf)[1])
     gx, gy = env.default_goal_pos
-    print(f"goal {env.default_goal_pos} (room {fourroom_room(gx, gy)}) localises to landmark {g_lm} at "
-          f"{cells[g_lm]} (room {fourroom_room(*cells[g_lm])})")
+    print(f"goal {env.default_goal_pos} (room {room(gx, gy)}) localises to landmark {g_lm} at "
+          f"{cells[g_lm]} (room {room(*cells[g_lm])})")
+    if not fourroom:  # MultiRoom: landmarks, goal, edges and traces only
+        print_edges(graph, idx, cells)
+        if args.trace:
+            trace(args, cfg, env_fn, sf_model, graph, cells)
+        return
     sfs_map = np.full(obs_shape[:2], np.nan)
     same = total = 0
     for x, y in env.free_cells():
@@ -96,11 +107,7 @@ def main(argv=None) -> None:
     np.set_printoptions(precision=2, linewidth=120, nanstr="  . ")
     print("SFS of each cell (rows y, columns x, agent facing +x) to the goal observation:")
     print(sfs_map)
-    adj = graph.adjacency
-    print("edges (cell -> cell, transition count):")
-    for i in idx:
-        outs = [f"{cells[j]}:{int(graph.counts[i, j])}" for j in adj[i].nonzero().squeeze(1).tolist()]
-        print(f"  {i} {cells[i]} -> {', '.join(outs) or '-'}")
+    print_edges(graph, idx, cells)
     if args.nav:
         navigation_quality(env, sf_model, cfg.gamma)
     if args.trace:
@@ -174,6 +181,14 @@ def navigation_quality(env, sf_model, gamma: float, max_dist: int = 10) -> dict:
           f"exact SF of one-hot states {out['exact_sf_one_hot']:.2f}; learned SF relative error "
           f"{out['learned_sf_relative_error']:.2f}")
     return out
+
+
+def print_edges(graph, idx, cells) -> None:
+    adj = graph.adjacency
+    print("edges (cell -> cell, transition count):")
+    for i in idx:
+        outs = [f"{cells[j]}:{int(graph.counts[i, j])}" for j in adj[i].nonzero().squeeze(1).tolist()]
+        print(f"  {i} {cells[i]} -> {', '.join(outs) or '-'}")
 
 
 def trace(args, cfg, env_fn, sf_model, graph, cells) -> None:

@@ -61,7 +61,7 @@ class SFLConfig:
     Example:
         >>> cfg = SFLConfig.preset("minigrid-fourroom", total_frames=5_000)
         >>> cfg.max_landmarks, cfg.delta_add, cfg.total_frames
-        (10, 0.99, 5000)
+        (20, 0.99, 5000)
     """
 
     # --- successor features (table 5)
@@ -167,12 +167,21 @@ class SFLConfig:
 
 
 #: Paper settings. MiniGrid: tables 5/6 right column; ViZDoom: left column plus D.1-D.3.
-# MiniGrid deviations from the tables, each chosen from a traced failure (docs/sfl.md):
-# one SF update per 8 env steps (the SF of a gamma=0.99 random walk needs many target
-# updates), the encoder frozen after 20K frames of time-contrastive training (a drifting
-# feature map kept moving the SF targets), and full graphs replacing their most redundant
-# landmark rather than the least visited one (which was always the newest frontier one).
-_MINIGRID = dict(frames_per_update=8, feature_train_frames=20_000, replace="redundant", total_frames=120_000)
+# MiniGrid deviations from the tables, each chosen from a traced failure (docs/sfl.md,
+# docs/results.md): one SF update per 8 env steps, a target update every 50 updates and an SF
+# head scaled by 1/(1-gamma) (within 120K env steps the paper's settings leave the SF of a
+# gamma=0.99 random walk far from converged: 56 % relative error against its closed form,
+# and a greedy SF policy no better than a coin flip), the encoder trained for 60K frames then
+# frozen (a moving feature map shifts the SF targets; freezing at 20K left the goal room,
+# reached late, aliased with the others), full graphs replacing their most redundant landmark
+# rather than the least visited one (which was always the newest frontier one), candidates
+# chosen farthest-point first from a larger buffer, a goal-mode step limit in evaluation and
+# 20 landmarks in FourRoom instead of 10.
+_MINIGRID = dict(
+    frames_per_update=8, target_update=50, sf_output_scale="horizon", feature_train_frames=60_000,
+    replace="redundant", candidate_order="novel", candidate_capacity=4096, eval_goal_steps=16,
+    total_frames=120_000,
+)
 # ViZDoom, tables 5/6 left column, W=8 median SFS (D.1) and median edge threshold (D.2).
 _VIZDOOM = dict(
     sf_hidden=(2048, 1024), sf_batch_norm=True, lr=1e-4, n_steps=5, gamma=0.95,
@@ -182,7 +191,7 @@ _VIZDOOM = dict(
     window=8, symmetric_counts=True, sf_ignore_terminal=False, total_frames=2_000_000,
 )
 PRESETS: dict[str, dict] = {
-    "minigrid-fourroom": dict(_MINIGRID, max_landmarks=10),
+    "minigrid-fourroom": dict(_MINIGRID, max_landmarks=20),  # paper: 10 (docs/results.md compares)
     "minigrid-multiroom": dict(_MINIGRID, max_landmarks=30),
     # fixed spawn: temporal edge filter; random spawn: top-5 filter and a larger graph (D.3)
     "vizdoom-fixed": dict(_VIZDOOM, max_landmarks=2500, temporal_filter=True),
