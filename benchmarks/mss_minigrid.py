@@ -195,6 +195,7 @@ def main() -> None:
     p.add_argument("--out", default="runs/mss_minigrid.json")
     p.add_argument("--resume", action="store_true")
     p.add_argument("--write-results", default=None, help="e.g. docs/results.md")
+    p.add_argument("--command", default=None, help="the command to cite in docs (default: this one)")
     p.add_argument("--report-only", action="store_true",
                    help="run nothing; write the table from the runs already in --out")
     args = p.parse_args()
@@ -215,7 +216,7 @@ def main() -> None:
             out.write_text(json.dumps(runs, indent=1))
             print(json.dumps(r), flush=True)
     if args.write_results:
-        cmd = "python benchmarks/mss_minigrid.py " + " ".join(sys.argv[1:])
+        cmd = args.command or "python benchmarks/mss_minigrid.py " + " ".join(sys.argv[1:])
         print(write_results(runs, Path(args.write_results), cmd, args.threads))
 
 

@@ -32,9 +32,9 @@ COLUMNS = ["fourroom", "multiroom-2", "multiroom-3", "multiroom-4"]
 HEADERS = {"fourroom": "FourRoom", "multiroom-2": "MultiRoom-2", "multiroom-3": "MultiRoom-3", "multiroom-4": "MultiRoom-4"}
 
 
-def run_one(layout: str, seed: int, out: Path, frames: int | None, extra: list[str]) -> dict:
+def run_one(layout: str, seed: int, out: Path, frames: int | None, extra: list[str], reevaluate: bool = False) -> dict:
     res_file = out / "result.json"
-    if res_file.exists():
+    if res_file.exists() and not reevaluate:
         return json.loads(res_file.read_text())
     argv = ["--out", str(out), "--seed", str(seed), "--no-progress"]
     if layout.startswith("multiroom"):
@@ -95,13 +95,16 @@ def main(argv=None) -> None:
     p.add_argument("--write", action="store_true", help="update docs/results.md")
     p.add_argument("--command", default=None, help="the command to cite in docs (default: this one)")
     p.add_argument("--label", default="SFL (ours)", help="the table row's method name")
+    p.add_argument("--reevaluate", action="store_true",
+                   help="evaluate finished runs again from their checkpoints (after an evaluation-only change); "
+                        "training figures are kept")
     args = p.parse_args(argv)
     command = args.command or "python benchmarks/sfl_minigrid.py " + " ".join(argv if argv is not None else sys.argv[1:])
     results: dict[str, list[dict]] = {}
     out = Path(args.out)
     for layout in args.layouts:
         for seed in args.seeds:
-            r = run_one(layout, seed, out / layout / f"seed{seed}", args.frames, args.set)
+            r = run_one(layout, seed, out / layout / f"seed{seed}", args.frames, args.set, args.reevaluate)
             results.setdefault(layout, []).append(r)
             print(f"{layout} seed {seed}: success {r['success']:.2f} in {r['train_wall_s']:.0f} s", flush=True)
     # keep the other columns' finished runs in the row too

@@ -98,6 +98,7 @@ def main(argv=None) -> dict:
         config, env_fn=env_fn, sf_model=sf_model, graph=graph, policy=train_policy,
         eval_fn=evaluate, logger=logger, checkpoint_path=ckpt, progress=not args.no_progress,
     )
+    frames_before = trainer.frames
     t0 = time.perf_counter()
     history = trainer.train()
     train_time = time.perf_counter() - t0
@@ -117,6 +118,12 @@ def main(argv=None) -> dict:
         "landmarks": int(graph.num_landmarks),
         "edges": int(graph.adjacency.sum()),
     }
+    prev = out / "result.json"
+    if trainer.frames == frames_before and prev.exists():
+        # nothing left to train (a finished run evaluated again): keep the training figures
+        old = json.loads(prev.read_text())
+        result.update(train_wall_s=old["train_wall_s"], train_fps=old["train_fps"],
+                      reevaluated_utc=time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()))
     out.mkdir(parents=True, exist_ok=True)
     (out / "result.json").write_text(json.dumps(result, indent=2))
     print(json.dumps(result))

@@ -369,3 +369,30 @@ def test_goal_mode_step_limit_unsticks(goal_steps):
     run = modes[k:].index(EXPLORE)  # steps spent in goal mode before unsticking
     assert run == (goal_steps if goal_steps is not None else 2 * n_land + 1), modes
     assert all(r["cell"] == 8 for r in log[k:k + run])
+
+
+def test_eval_replans_around_a_hop_that_failed_in_this_episode():
+    # a shortcut 0 -> 2 (many transitions) is the planned first hop towards landmark 3; a wall
+    # between cells 1 and 2 makes it fail. The episode's copy of the graph drops it and the
+    # next plan goes 0 -> 1 -> 2 -> 3; the learner's graph keeps the shortcut, and a new
+    # episode starts without the ban.
+    policy, g, _ = _setup(mode="eval", n_land=3, goal_link="nearest")
+    g.counts[0, 2] = 50.0
+    g.rebuild()
+    assert g.next_hop[0, 3] == 2
+    log = _run(policy, 0, 6, walls=frozenset({(1, 2)}), goal=9)
+    failed = [r["failed_edge"].tolist() for r in log if (r["failed_edge"] >= 0).all()]
+    assert failed[0] == [0, 2]
+    ep = policy._episode
+    assert ep["banned"][0, 0, 2] and int(ep["banned"][0].sum()) == 1
+    assert ep["next_hop"][0, 0, 3] == 1 and ep["hops"][0, 0, 3] == 3
+    assert g.next_hop[0, 3] == 2 and g.adjacency[0, 2]  # the learner's graph is untouched
+    # a new episode (is_init) plans with the full graph again
+    log2 = _run(policy, 0, 1, goal=9)
+    assert not ep["banned"].any() and int(log2[0]["sfl_waypoint"]) == 2
+    # replan=False keeps following the graph's own tables
+    policy2, g2, _ = _setup(mode="eval", n_land=3, goal_link="nearest", replan=False)
+    g2.counts[0, 2] = 50.0
+    g2.rebuild()
+    _run(policy2, 0, 6, walls=frozenset({(1, 2)}), goal=9)
+    assert policy2._episode is None

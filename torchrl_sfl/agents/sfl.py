@@ -115,6 +115,7 @@ class SFLConfig:
     candidate_order: str = "newest"  # "novel" is ours: farthest-point choice among buffered candidates
     candidate_capacity: int = 256  # candidates kept between additions (ring buffer)
     sfs_top_k: int | None = None  # ours: edges only to a landmark's k most SFS-similar landmarks
+    eval_replan: bool = False  # ours: avoid a failed hop for the rest of an evaluation episode (hurt: docs/results.md)
     eval_goal_steps: int | None = None  # ours: unstick after this many goal-mode steps (None: 2 n_land w/o progress)
     edges_from_random_steps: bool = True  # the authors' code
     # --- loop
@@ -192,7 +193,10 @@ _VIZDOOM = dict(
 )
 PRESETS: dict[str, dict] = {
     "minigrid-fourroom": dict(_MINIGRID, max_landmarks=20),  # paper: 10 (docs/results.md compares)
-    "minigrid-multiroom": dict(_MINIGRID, max_landmarks=30),
+    # MultiRoom's 25x25 grids make each update ~4x dearer than FourRoom's on this CPU (about 100
+    # env steps/s per run at one update per 8 steps with two runs sharing the 2 cores): one
+    # update per 16 steps and 60K env steps keep a run near 5 minutes (CPU budget, not the paper).
+    "minigrid-multiroom": dict(_MINIGRID, max_landmarks=30, frames_per_update=16, total_frames=60_000),
     # fixed spawn: temporal edge filter; random spawn: top-5 filter and a larger graph (D.3)
     "vizdoom-fixed": dict(_VIZDOOM, max_landmarks=2500, temporal_filter=True),
     "vizdoom-random": dict(_VIZDOOM, max_landmarks=5000, top_k=5),
@@ -269,7 +273,8 @@ def build_sfl_modules(
 
     def policy(mode: str, eps: float) -> FrontierExplorationPolicy:
         extra = (
-            {"unstick": config.eval_unstick, "goal_link": config.eval_goal_link, "goal_steps": config.eval_goal_steps}
+            {"unstick": config.eval_unstick, "goal_link": config.eval_goal_link, "goal_steps": config.eval_goal_steps,
+             "replan": config.eval_replan}
             if mode == "eval" else {}
         )
         loc = LandmarkGraphTransform(

@@ -435,13 +435,21 @@ class LandmarkGraph(nn.Module):
             similarity_top_k=self.sfs_top_k,
         )
         self.adjacency.copy_(adj)
-        w = edge_weights(counts, adj, failures=self.failures, failure_penalty=self.failure_penalty)
-        nh, hops, _ = shortest_path_tables(w)
-        nh[~valid] = -1
-        hops[~valid] = -1
+        nh, hops = self.planning_tables()
         self.next_hop.copy_(nh)
         self.hops.copy_(hops)
         self.failures.mul_(self.failure_decay)
+
+    def planning_tables(self, banned: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Next-hop and hop-count tables over the current edges, without the ``banned``
+        ``(C, C)`` edges (an evaluation episode's failed hops; ``None``: the graph's tables)."""
+        counts = self.counts + self.counts.T if self.symmetric else self.counts
+        adj = self.adjacency if banned is None else self.adjacency & ~banned
+        w = edge_weights(counts, adj, failures=self.failures, failure_penalty=self.failure_penalty)
+        nh, hops, _ = shortest_path_tables(w)
+        nh[~self.valid] = -1
+        hops[~self.valid] = -1
+        return nh, hops
 
     # -------------------------------------------------------------------- export
     def to_networkx(self) -> nx.DiGraph:

@@ -70,6 +70,12 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
         unstick: in evaluation, take ``n_land`` random steps when navigation stalls (see
             goal mode above); ``False`` keeps following the plan (a failed hop is retried).
         goal_link: ``"reachable"`` or ``"nearest"`` (see goal mode above).
+        replan: in evaluation, a hop that failed is removed from this episode's copy of
+            the graph and the agent re-plans around it (Algorithm 3's "mark the edge failed
+            and re-plan", applied within the episode; the learner's graph is not touched).
+            Per-env tables are built only for envs with a failure, and only while the graph
+            has at most ``replan_max_landmarks`` slots.
+        replan_max_landmarks: see ``replan``.
         goal_steps: with ``unstick``, goal mode also unsticks after this many steps in a
             row, whatever the localisation does (a greedy policy next to the goal can turn
             back and forth while its localisation flickers, which counts as progress);
@@ -105,6 +111,8 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
         unstick: bool = True,
         goal_link: str = "reachable",
         goal_steps: int | None = None,
+        replan: bool = True,
+        replan_max_landmarks: int = 1024,
         generator: torch.Generator | None = None,
     ) -> None:
         super().__init__()
@@ -131,6 +139,9 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
         if goal_steps is not None and goal_steps < 1:
             raise ValueError(f"goal_steps={goal_steps} must be >= 1 or None")
         self.goal_steps = goal_steps
+        self.replan = replan
+        self.replan_max_landmarks = replan_max_landmarks
+        self._episode: dict | None = None  # eval: per-env banned hops and their tables
         self.generator = generator
         in_keys = [localizer.in_key, "is_init", *_STATE_KEYS, *localizer.state_spec().keys()]
         if mode == "eval":
@@ -158,6 +169,35 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
     def make_primer(self) -> TensorDictPrimer:
         """A ``TensorDictPrimer`` that carries this policy's per-env state in the env."""
         return TensorDictPrimer(self.state_spec(), default_value=0, expand_specs=True)
+
+    # ------------------------------------------------- per-episode re-planning
+    def _episode_tables(self, init: torch.Tensor, B: int) -> dict:
+        """Per-env planning tables for the current evaluation episodes (reset at is_init)."""
+        g = self.graph
+        ep = self._episode
+        stale = ep is None or ep["B"] != B or ep["version"] is not g.next_hop or not torch.equal(ep["base"], g.next_hop)
+        if stale:
+            C = g.capacity
+            ep = self._episode = {
+                "B": B, "version": g.next_hop, "base": g.next_hop.clone(),
+                "banned": torch.zeros(B, C, C, dtype=torch.bool),
+                "next_hop": g.next_hop.expand(B, C, C).clone(),
+                "hops": g.hops.expand(B, C, C).clone(),
+            }
+        elif init.any():
+            ep["banned"][init] = False
+            ep["next_hop"][init] = g.next_hop
+            ep["hops"][init] = g.hops
+        return ep
+
+    def _ban(self, ep: dict, edges: torch.Tensor, envs: torch.Tensor) -> None:
+        for (i, j), b in zip(edges.tolist(), envs.tolist()):
+            if i < 0 or j < 0:
+                continue
+            ep["banned"][b, i, j] = True
+            nh, hops = self.graph.planning_tables(ep["banned"][b])
+            ep["next_hop"][b] = nh
+            ep["hops"][b] = hops
 
     # --------------------------------------------------------------- forward
     def _get(self, td: TensorDictBase, key: str, B: int, fill: int) -> torch.Tensor:
@@ -189,6 +229,20 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
         expl = self._get(td, "sfl_explore_left", B, 0)
         has_graph = bool(g.valid.any())
         ev = self.mode == "eval"
+        ep = self._episode_tables(init, B) if ev and self.replan and g.capacity <= self.replan_max_landmarks else None
+        rows = torch.arange(B)
+
+        def next_hop(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+            return g.next_hop[a, b] if ep is None else ep["next_hop"][rows, a, b]
+
+        def hops_of(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+            return g.hops[a, b] if ep is None else ep["hops"][rows, a, b]
+
+        def reachable(src: torch.Tensor) -> torch.Tensor:
+            if ep is None:
+                return g.reachable(src)
+            r = ep["hops"][rows, src.clamp_min(0)] >= 0
+            return r & (src >= 0).unsqueeze(1) & g.valid.unsqueeze(0)
 
         if ev:
             goal_sf = td.get("sfl_goal_sf", None)
@@ -203,7 +257,7 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
         if ev and has_graph and plan.any():
             s = masked_sfs(goal_sf, g.sf, g.valid)  # (B, C) SFS of each env's goal
             if self.goal_link == "reachable":
-                reach = g.reachable(cur)
+                reach = reachable(cur)
                 s = torch.where(reach.any(1, keepdim=True), s.masked_fill(~reach, float("-inf")), s)
             goal_lm = torch.where(plan, s.argmax(dim=1), goal_lm)
         if ev:
@@ -215,9 +269,9 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
             elif ev:
                 tgt = goal_lm
             else:
-                tgt = sample_frontier(g.visits, g.reachable(cur), generator=self.generator)
+                tgt = sample_frontier(g.visits, reachable(cur), generator=self.generator)
             hops = torch.where(
-                (cur >= 0) & (tgt >= 0), g.hops[cur.clamp_min(0), tgt.clamp_min(0)], torch.full_like(cur, -1)
+                (cur >= 0) & (tgt >= 0), hops_of(cur.clamp_min(0), tgt.clamp_min(0)), torch.full_like(cur, -1)
             )
             new_budget = (self.n_land * hops.clamp_min(1)).clamp_max(self.n_front)
             target = torch.where(plan, tgt, target)
@@ -237,9 +291,9 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
         tgt_ok = target >= 0
         tc = target.clamp_min(0)
         on = (cur >= 0) & tgt_ok
-        nh_cur = torch.where(on, g.next_hop[cur.clamp_min(0), tc], torch.full_like(cur, -1))
-        h_cur = torch.where(on, g.hops[cur.clamp_min(0), tc], torch.full_like(cur, -1))
-        h_wp = torch.where((waypoint >= 0) & tgt_ok, g.hops[waypoint.clamp_min(0), tc], torch.full_like(cur, -1))
+        nh_cur = torch.where(on, next_hop(cur.clamp_min(0), tc), torch.full_like(cur, -1))
+        h_cur = torch.where(on, hops_of(cur.clamp_min(0), tc), torch.full_like(cur, -1))
+        h_wp = torch.where((waypoint >= 0) & tgt_ok, hops_of(waypoint.clamp_min(0), tc), torch.full_like(cur, -1))
         arrived = lm & tgt_ok & (cur == target) & localized
         fresh = lm & (waypoint < 0)
         reached = lm & localized & (waypoint >= 0) & ((cur == waypoint) | ((h_cur >= 0) & (h_cur < h_wp)))
@@ -289,6 +343,9 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
         coin = torch.rand(B, generator=self.generator) < self.epsilon
         action = torch.where(explore | coin, rand, greedy)
         expl = torch.where(explore, expl - 1, expl)
+
+        if ep is not None and failed.any():
+            self._ban(ep, failed_edge[failed], failed.nonzero().squeeze(1))
 
         td.set("action", action)
         td.set("exploring", explore)
