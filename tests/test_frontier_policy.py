@@ -376,11 +376,14 @@ def test_eval_replans_around_a_hop_that_failed_in_this_episode():
     # between cells 1 and 2 makes it fail. The episode's copy of the graph drops it and the
     # next plan goes 0 -> 1 -> 2 -> 3; the learner's graph keeps the shortcut, and a new
     # episode starts without the ban.
-    policy, g, _ = _setup(mode="eval", n_land=3, goal_link="nearest")
+    policy, g, _ = _setup(mode="eval", n_land=3, goal_link="nearest", replan=True, unstick=False)
     g.counts[0, 2] = 50.0
     g.rebuild()
     assert g.next_hop[0, 3] == 2
     log = _run(policy, 0, 6, walls=frozenset({(1, 2)}), goal=9)
+    # without unstick the agent keeps planning: right after the failure it heads for 1
+    fail_t = next(t for t, r in enumerate(log) if (r["failed_edge"] >= 0).all())
+    assert int(log[fail_t + 1]["sfl_waypoint"]) == 1 and int(log[fail_t + 1]["sfl_hop_from"]) == 0
     failed = [r["failed_edge"].tolist() for r in log if (r["failed_edge"] >= 0).all()]
     assert failed[0] == [0, 2]
     ep = policy._episode
@@ -390,9 +393,30 @@ def test_eval_replans_around_a_hop_that_failed_in_this_episode():
     # a new episode (is_init) plans with the full graph again
     log2 = _run(policy, 0, 1, goal=9)
     assert not ep["banned"].any() and int(log2[0]["sfl_waypoint"]) == 2
-    # replan=False keeps following the graph's own tables
-    policy2, g2, _ = _setup(mode="eval", n_land=3, goal_link="nearest", replan=False)
+    # replan=False (the default) keeps following the graph's own tables: the shortcut again
+    policy2, g2, _ = _setup(mode="eval", n_land=3, goal_link="nearest", unstick=False)
     g2.counts[0, 2] = 50.0
     g2.rebuild()
-    _run(policy2, 0, 6, walls=frozenset({(1, 2)}), goal=9)
+    log3 = _run(policy2, 0, 6, walls=frozenset({(1, 2)}), goal=9)
     assert policy2._episode is None
+    assert int(log3[fail_t + 1]["sfl_waypoint"]) == 2
+
+
+def test_held_waypoint_is_rederived_when_the_graph_changes():
+    # training: heading 0 -> 1 (bound for 3); the learner then cuts 0 -> 1 and adds a
+    # shortcut 0 -> 2. The held waypoint 1 is no longer the next hop of the hop's start, so
+    # the policy re-derives it from the new tables instead of chasing a removed edge.
+    policy, g, _ = _setup(n_land=8, n_front=40)
+    keys = list(policy.state_spec().keys())
+    td = TensorDict({"cell": torch.tensor([[0]]), "is_init": torch.ones(1, 1, dtype=torch.bool)}, [1])
+    out = policy(td)
+    assert int(out["sfl_waypoint"][0]) == 1 and int(out["sfl_target"][0]) == 3
+    g.counts[0, 1] = 0.0
+    g.counts[0, 2] = 50.0
+    g.rebuild()
+    assert g.next_hop[0, 3] == 2
+    td = out.select(*keys).clone()
+    td["cell"] = torch.tensor([[1]])  # still localised at landmark 0
+    td["is_init"] = torch.zeros(1, 1, dtype=torch.bool)
+    out = policy(td)
+    assert int(out["sfl_waypoint"][0]) == 2 and not (out["failed_edge"] >= 0).all()

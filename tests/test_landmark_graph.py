@@ -481,3 +481,20 @@ def test_similarity_top_k_filter_drops_transitions_between_dissimilar_landmarks(
     g.counts.copy_(counts)
     g.rebuild()
     assert not g.adjacency[0, 3] and g.adjacency[0, 1] and g.adjacency[3, 2]
+
+
+def test_planning_tables_with_a_ban_are_the_rebuilt_tables_minus_that_edge():
+    g = _graph(4, capacity=4)
+    chain = torch.tensor([[0, 5, 0, 0], [5, 0, 5, 0], [0, 5, 0, 5], [0, 0, 5, 0]], dtype=torch.float32)
+    g.counts.copy_(chain)
+    g.counts[0, 2] = 9.0  # a shortcut 0 -> 2
+    g.rebuild()
+    nh, hops = g.planning_tables()
+    assert torch.equal(nh, g.next_hop) and torch.equal(hops, g.hops) and g.next_hop[0, 3] == 2
+    g.counts[0, 1] += 100.0  # counts keep growing after the rebuild: the tables must not move
+    nh, _ = g.planning_tables()
+    assert torch.equal(nh, g.next_hop)
+    banned = torch.zeros(4, 4, dtype=torch.bool)
+    banned[0, 2] = True
+    nh_b, hops_b = g.planning_tables(banned)
+    assert nh_b[0, 3] == 1 and hops_b[0, 3] == 3 and g.next_hop[0, 3] == 2

@@ -298,6 +298,9 @@ class LandmarkGraph(nn.Module):
             self.hops[:, i].fill_(-1)
             self.next_hop[i, i] = i
             self.hops[i, i] = 0
+            if getattr(self, "_weights", None) is not None:
+                self._weights[i] = float("inf")
+                self._weights[:, i] = float("inf")
             self.order[i] = self.next_order
             self.next_order += 1
             slots.append(i)
@@ -435,17 +438,22 @@ class LandmarkGraph(nn.Module):
             similarity_top_k=self.sfs_top_k,
         )
         self.adjacency.copy_(adj)
+        self._weights = edge_weights(counts, adj, failures=self.failures, failure_penalty=self.failure_penalty)
         nh, hops = self.planning_tables()
         self.next_hop.copy_(nh)
         self.hops.copy_(hops)
         self.failures.mul_(self.failure_decay)
 
     def planning_tables(self, banned: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-        """Next-hop and hop-count tables over the current edges, without the ``banned``
-        ``(C, C)`` edges (an evaluation episode's failed hops; ``None``: the graph's tables)."""
-        counts = self.counts + self.counts.T if self.symmetric else self.counts
-        adj = self.adjacency if banned is None else self.adjacency & ~banned
-        w = edge_weights(counts, adj, failures=self.failures, failure_penalty=self.failure_penalty)
+        """Next-hop and hop-count tables over the edge weights of the last :meth:`rebuild`,
+        without the ``banned`` ``(C, C)`` edges (an evaluation episode's failed hops;
+        ``None``: the graph's own tables)."""
+        w = getattr(self, "_weights", None)
+        if w is None or w.shape != self.adjacency.shape:  # e.g. loaded from a checkpoint
+            counts = self.counts + self.counts.T if self.symmetric else self.counts
+            w = edge_weights(counts, self.adjacency, failures=self.failures, failure_penalty=self.failure_penalty)
+        if banned is not None:
+            w = w.masked_fill(banned, float("inf"))
         nh, hops, _ = shortest_path_tables(w)
         nh[~self.valid] = -1
         hops[~self.valid] = -1

@@ -73,8 +73,8 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
         replan: in evaluation, a hop that failed is removed from this episode's copy of
             the graph and the agent re-plans around it (Algorithm 3's "mark the edge failed
             and re-plan", applied within the episode; the learner's graph is not touched).
-            Per-env tables are built only for envs with a failure, and only while the graph
-            has at most ``replan_max_landmarks`` slots.
+            Off by default: it lowered FourRoom success (docs/results.md). Keeps ``(B, C, C)``
+            tables, so only while the graph has at most ``replan_max_landmarks`` slots.
         replan_max_landmarks: see ``replan``.
         goal_steps: with ``unstick``, goal mode also unsticks after this many steps in a
             row, whatever the localisation does (a greedy policy next to the goal can turn
@@ -111,7 +111,7 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
         unstick: bool = True,
         goal_link: str = "reachable",
         goal_steps: int | None = None,
-        replan: bool = True,
+        replan: bool = False,
         replan_max_landmarks: int = 1024,
         generator: torch.Generator | None = None,
     ) -> None:
@@ -295,7 +295,11 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
         h_cur = torch.where(on, hops_of(cur.clamp_min(0), tc), torch.full_like(cur, -1))
         h_wp = torch.where((waypoint >= 0) & tgt_ok, hops_of(waypoint.clamp_min(0), tc), torch.full_like(cur, -1))
         arrived = lm & tgt_ok & (cur == target) & localized
-        fresh = lm & (waypoint < 0)
+        # a waypoint that is no longer the next hop of its hop's start (the learner rebuilt
+        # the graph, or this episode banned the hop) is re-derived like a fresh plan
+        held = lm & (waypoint >= 0) & (hop_from >= 0) & tgt_ok
+        stale = held & (next_hop(hop_from.clamp_min(0), tc) != waypoint)
+        fresh = lm & ((waypoint < 0) | stale)
         reached = lm & localized & (waypoint >= 0) & ((cur == waypoint) | ((h_cur >= 0) & (h_cur < h_wp)))
         advance = fresh | reached
         hop_from = torch.where(advance, cur, hop_from)
