@@ -96,3 +96,26 @@ def test_training_improves_features_and_successor_features(trained):
     assert batch.numel() > 500
     before, after = _bellman_residual(untrained, batch), _bellman_residual(trainer.sf_model, batch)
     assert after < 0.95 * before, (before, after)
+
+
+def test_checkpoint_with_other_buffer_sizes_is_refused_with_the_fix(tmp_path):
+    import functools
+
+    from torchrl_sfl.agents.sfl import SFLConfig, SFLTrainer, build_sfl_modules
+    from torchrl_sfl.envs import MiniGridGoalEnv
+    from torchrl_sfl.modules import MiniGridEncoder
+
+    env_fn = functools.partial(MiniGridGoalEnv, layout="fourroom")
+
+    def trainer(ckpt, **kw):
+        cfg = SFLConfig.preset("minigrid-fourroom", total_frames=256, num_envs=2, frames_per_batch=128, **kw)
+        m, g, p, _ = build_sfl_modules(cfg, encoder=MiniGridEncoder(grid_size=9), obs_shape=(9, 9, 3), num_actions=4)
+        return SFLTrainer(cfg, env_fn=env_fn, sf_model=m, graph=g, policy=p, progress=False, checkpoint_path=ckpt)
+
+    ckpt = tmp_path / "checkpoint.pt"
+    trainer(None).save(ckpt)
+    with pytest.raises(ValueError, match=r"max_landmarks=20 \(this config: 10\).*--set max_landmarks=20"):
+        trainer(ckpt, max_landmarks=10)
+    with pytest.raises(ValueError, match="sf_output_scale"):
+        trainer(ckpt, sf_output_scale=1.0)
+    assert trainer(ckpt).frames == 0  # the same settings load

@@ -556,11 +556,29 @@ class SFLTrainer:
             sd["feature_optim"] = self.feature_optim.state_dict()
         return sd
 
+    def _check_compatible(self, sd: dict, path) -> None:
+        """Refuse a checkpoint whose buffers or SF scale do not fit this config, naming the fix."""
+        saved = sd.get("config", {})
+        now = dataclasses.asdict(self.config)
+        problems = []
+        for name in ("max_landmarks", "candidate_capacity", "feature_dim", "sf_output_scale"):
+            default = SFLConfig.__dataclass_fields__[name].default
+            old = saved.get(name, 256 if name == "candidate_capacity" else default)
+            if old != now[name]:
+                problems.append(f"{name}={old!r} (this config: {now[name]!r})")
+        if problems:
+            sets = " ".join(f"--set {p.split(' ')[0]}" for p in problems)
+            raise ValueError(
+                f"checkpoint {path} was trained with {', '.join(problems)}; load it with the same "
+                f"settings (e.g. {sets}) or start a fresh run (--fresh, or another --out)"
+            )
+
     def save(self, path: str | os.PathLike) -> None:
         atomic_save(self.state_dict(), path)
 
     def load(self, path: str | os.PathLike) -> None:
         sd = torch.load(path, weights_only=False)
+        self._check_compatible(sd, path)
         self.frames = sd["frames"]
         self.updates = sd["updates"]
         self._last.update(sd["last"])

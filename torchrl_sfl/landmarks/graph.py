@@ -320,10 +320,10 @@ class LandmarkGraph(nn.Module):
         self.cand_seen += n
 
     def add_candidates(self, sf_fn: Callable[[torch.Tensor], torch.Tensor]) -> int:
-        """Re-check buffered candidates, newest first, against the current landmarks
-        (including ones added in this call) and add up to ``n_cand`` that are still below
-        ``delta_add``. Newest first: the latest candidates come from the latest exploration
-        at the frontier.
+        """Re-check buffered candidates against the current landmarks (including ones added
+        in this call) and add up to ``n_cand`` that are still below ``delta_add``, trying
+        them newest first (``candidate_order="newest"``: the latest candidates come from the
+        latest exploration at the frontier) or least similar first (``"novel"``).
 
         ``sf_fn`` maps observations to normalised state SFs with the current network.
         Returns the number of landmarks added; the candidate buffer is emptied.
