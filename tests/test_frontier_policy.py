@@ -221,7 +221,7 @@ def test_eval_with_unreachable_goal_landmark_heads_for_the_goal_directly():
 
 
 def test_eval_links_the_goal_to_the_most_similar_reachable_landmark():
-    policy, g, model = _setup(mode="eval")  # goal_link="reachable" (default)
+    policy, g, model = _setup(mode="eval", goal_link="reachable")
     g.counts[2, 3] = 0  # landmark 3, the goal's nearest, is unreachable from landmark 0
     g.rebuild()
     log = _run(policy, 0, 12, goal=9)

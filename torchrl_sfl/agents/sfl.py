@@ -99,7 +99,7 @@ class SFLConfig:
     eps_train: float = 0.1
     eps_eval: float = 0.05
     eval_unstick: bool = True  # ours: random steps when evaluation navigation stalls
-    eval_goal_link: str = "reachable"  # ours; "nearest" joins the goal to its most similar landmark (code)
+    eval_goal_link: str = "nearest"  # the code: the goal joins its most similar landmark; "reachable" is ours
     n_cand: int = 1
     n_add: int = 3_000
     n_update: int = 1_000
@@ -181,6 +181,7 @@ class SFLConfig:
 _MINIGRID = dict(
     frames_per_update=8, target_update=50, sf_output_scale="horizon", feature_train_frames=60_000,
     replace="redundant", candidate_order="novel", candidate_capacity=4096, eval_goal_steps=16,
+    eval_goal_link="reachable",
     total_frames=120_000,
 )
 # ViZDoom, tables 5/6 left column, W=8 median SFS (D.1) and median edge threshold (D.2).

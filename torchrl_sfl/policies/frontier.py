@@ -44,9 +44,9 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
       ``"exploring"`` and are the only ones that train the successor features.
     * **goal mode** (evaluation, ``mode="eval"``): the goal observation ``goal_key`` is
       linked to a landmark (``goal_link``), the agent plans there through the graph and then
-      heads for the goal's own SF. ``goal_link="nearest"`` takes the landmark with the
-      highest SFS to the goal, like the authors' code, which joins the goal to that
-      landmark; ``"reachable"`` (default) takes the most similar landmark *among those
+      heads for the goal's own SF. ``goal_link="nearest"`` (default) takes the landmark
+      with the highest SFS to the goal, like the authors' code, which joins the goal to that
+      landmark; ``"reachable"`` (ours, the MiniGrid presets) takes the most similar landmark *among those
       reachable from the agent's landmark* whenever it plans, so that a goal whose nearest
       landmark is new and not yet connected (no transitions recorded) still gets a path to
       its neighbourhood instead of none. Evaluation does not explore, except that a navigation
@@ -109,7 +109,7 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
         epsilon: float = 0.1,
         goal_key: str = "goal_pixels",
         unstick: bool = True,
-        goal_link: str = "reachable",
+        goal_link: str = "nearest",
         goal_steps: int | None = None,
         replan: bool = False,
         replan_max_landmarks: int = 1024,
