@@ -498,3 +498,14 @@ def test_planning_tables_with_a_ban_are_the_rebuilt_tables_minus_that_edge():
     banned[0, 2] = True
     nh_b, hops_b = g.planning_tables(banned)
     assert nh_b[0, 3] == 1 and hops_b[0, 3] == 3 and g.next_hop[0, 3] == 2
+
+
+def test_min_prob_filter_drops_rare_transitions():
+    counts = torch.tensor([[0, 90, 7, 3], [50, 0, 50, 0], [0, 10, 0, 10], [0, 0, 1, 0]], dtype=torch.float32)
+    valid = torch.ones(4, dtype=torch.bool)
+    adj = filter_edges(counts, valid, threshold=1.0, min_prob=0.05)
+    # row 0: 90/100 kept, 7/100 kept, 3/100 dropped; row 3: its only transition (1 <= threshold) is gone anyway
+    assert adj.nonzero().tolist() == [[0, 1], [0, 2], [1, 0], [1, 2], [2, 1], [2, 3]]
+    assert torch.equal(filter_edges(counts, valid, threshold=1.0, min_prob=0.0), counts > 1.0)
+    with pytest.raises(ValueError, match="edge_min_prob"):
+        LandmarkGraph(capacity=2, obs_shape=(1,), sf_dim=2, edge_min_prob=1.0)

@@ -115,6 +115,7 @@ class SFLConfig:
     candidate_order: str = "newest"  # "novel" is ours: farthest-point choice among buffered candidates
     candidate_capacity: int = 256  # candidates kept between additions (ring buffer)
     sfs_top_k: int | None = None  # ours: edges only to a landmark's k most SFS-similar landmarks
+    edge_min_prob: float = 0.0  # ours: edges need this share of their source's transitions
     eval_replan: bool = False  # ours: avoid a failed hop for the rest of an evaluation episode (hurt: docs/results.md)
     eval_goal_steps: int | None = None  # ours: unstick after this many goal-mode steps (None: 2 n_land w/o progress)
     edges_from_random_steps: bool = True  # the authors' code
@@ -273,6 +274,7 @@ def build_sfl_modules(
         candidate_order=config.candidate_order,
         candidate_capacity=config.candidate_capacity,
         sfs_top_k=config.sfs_top_k,
+        edge_min_prob=config.edge_min_prob,
     )
 
     def policy(mode: str, eps: float) -> FrontierExplorationPolicy:

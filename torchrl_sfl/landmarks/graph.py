@@ -57,6 +57,7 @@ def filter_edges(
     max_failures: float = 1.0,
     similarity: torch.Tensor | None = None,
     similarity_top_k: int | None = None,
+    min_prob: float = 0.0,
 ) -> torch.Tensor:
     """Boolean adjacency ``i -> j`` from transition counts and the paper's filters.
 
@@ -68,6 +69,10 @@ def filter_edges(
     * ``temporal_window``: keep only edges with ``|order[i] - order[j]| < temporal_window``
       where ``order`` is the landmarks' insertion order (fixed spawn, supplement D.3);
     * ``failures``: drop edges whose (decayed) failure count is ``>= max_failures``;
+    * ``min_prob`` (ours): keep ``i -> j`` only if ``N_ij / sum_k N_ik >= min_prob``, the
+      empirical probability of moving on to ``j`` from ``i`` (a rare transition between
+      two landmarks that are not neighbours is cheaper, as one edge of weight ``-log p``,
+      than the real path of several hops);
     * ``similarity_top_k`` (ours): keep ``i -> j`` only if ``j`` is among the ``k`` landmarks
       most similar to ``i`` by ``similarity`` (the landmarks' SFS matrix). Transitions
       between far-apart landmarks are counted when an intermediate state is localised to
@@ -83,6 +88,9 @@ def filter_edges(
         adj &= gap < temporal_window
     if failures is not None:
         adj &= failures < max_failures
+    if min_prob > 0:
+        c = counts.float() * valid.unsqueeze(0) * valid.unsqueeze(1) * ~eye
+        adj &= c >= min_prob * c.sum(dim=1, keepdim=True)
     if similarity_top_k is not None and similarity_top_k < L - 1:
         if similarity is None:
             raise ValueError("similarity_top_k needs the landmarks' similarity matrix")
@@ -145,6 +153,8 @@ class LandmarkGraph(nn.Module):
             candidate least similar to every landmark, re-evaluated after each addition,
             i.e. farthest-point selection in SFS; with one addition per ``N_add`` steps it
             spends the landmark budget on the least-covered place seen in that window).
+        edge_min_prob: keep an edge ``i -> j`` only if at least this fraction of the
+            transitions out of ``i`` go to ``j`` (ours, see :func:`filter_edges`; 0 disables).
         sfs_top_k: keep an edge ``i -> j`` only if ``j`` is among the ``k`` landmarks with
             the highest SFS to ``i`` (ours, see :func:`filter_edges`; ``None`` disables).
         replace: which landmark a new one replaces when the graph is full:
@@ -183,6 +193,7 @@ class LandmarkGraph(nn.Module):
         replace: str = "least_visited",
         candidate_order: str = "newest",
         sfs_top_k: int | None = None,
+        edge_min_prob: float = 0.0,
     ) -> None:
         super().__init__()
         if candidate_order not in ("newest", "novel"):
@@ -191,6 +202,9 @@ class LandmarkGraph(nn.Module):
         if sfs_top_k is not None and sfs_top_k < 1:
             raise ValueError(f"sfs_top_k={sfs_top_k} must be >= 1 or None")
         self.sfs_top_k = sfs_top_k
+        if not 0.0 <= edge_min_prob < 1.0:
+            raise ValueError(f"edge_min_prob={edge_min_prob} must be in [0, 1)")
+        self.edge_min_prob = edge_min_prob
         if replace not in ("least_visited", "redundant"):
             raise ValueError(f"replace={replace!r}: use 'least_visited' or 'redundant'")
         self.replace = replace
@@ -436,6 +450,7 @@ class LandmarkGraph(nn.Module):
             max_failures=self.max_failures,
             similarity=self.sf @ self.sf.T if self.sfs_top_k is not None else None,
             similarity_top_k=self.sfs_top_k,
+            min_prob=self.edge_min_prob,
         )
         self.adjacency.copy_(adj)
         self._weights = edge_weights(counts, adj, failures=self.failures, failure_penalty=self.failure_penalty)
