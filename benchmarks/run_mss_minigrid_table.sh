@@ -1,6 +1,6 @@
 #!/bin/bash
 # MSS on the MiniGrid protocol at the SFL rows' budget: 120K env steps per run, no time cap,
-# seeds 0..4 (ENVS, default FourRoom only). Two lanes run side by side on the 2-core dev box
+# seeds 0..4 (ENVS, default FourRoom only). Two lanes (seeds 0 2 and 1 3 4) run side by side on the 2-core dev box
 # (each with one torch thread, each writing its own JSON); the lanes' runs are then merged
 # and the MSS rows of docs/results.md rewritten from them. Rerunning resumes.
 set -euo pipefail
@@ -8,8 +8,8 @@ cd "$(dirname "$0")/.."
 ENVS=${ENVS:-fourroom}
 OUT=${OUT:-runs/mss_v2}
 mkdir -p "$OUT"
-python benchmarks/mss_minigrid.py --envs $ENVS --seeds 0 2 4 --steps 120000 --time-budget 1e9 --resume --out "$OUT/lane_a.json" &
-python benchmarks/mss_minigrid.py --envs $ENVS --seeds 1 3 --steps 120000 --time-budget 1e9 --resume --out "$OUT/lane_b.json"
+python benchmarks/mss_minigrid.py --envs $ENVS --seeds 0 2 --steps 120000 --time-budget 1e9 --resume --out "$OUT/lane_a.json" &
+python benchmarks/mss_minigrid.py --envs $ENVS --seeds 1 3 4 --steps 120000 --time-budget 1e9 --resume --out "$OUT/lane_b.json"
 wait
 python - "$OUT" <<'PY'
 import json, sys
