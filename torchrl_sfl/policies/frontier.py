@@ -175,11 +175,11 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
         """Per-env planning tables for the current evaluation episodes (reset at is_init)."""
         g = self.graph
         ep = self._episode
-        stale = ep is None or ep["B"] != B or ep["version"] is not g.next_hop or not torch.equal(ep["base"], g.next_hop)
+        stale = ep is None or ep["B"] != B or not torch.equal(ep["base"], g.next_hop)
         if stale:
             C = g.capacity
             ep = self._episode = {
-                "B": B, "version": g.next_hop, "base": g.next_hop.clone(),
+                "B": B, "base": g.next_hop.clone(),
                 "banned": torch.zeros(B, C, C, dtype=torch.bool),
                 "next_hop": g.next_hop.expand(B, C, C).clone(),
                 "hops": g.hops.expand(B, C, C).clone(),
