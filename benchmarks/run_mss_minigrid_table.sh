@@ -1,15 +1,25 @@
 #!/bin/bash
-# MSS on the MiniGrid protocol at the SFL rows' budget: 120K env steps per run, no time cap,
-# seeds 0..4 (ENVS, default FourRoom only). Two lanes (seeds 0 2 and 1 3 4) run side by side on the 2-core dev box
-# (each with one torch thread, each writing its own JSON); the lanes' runs are then merged
-# and the MSS rows of docs/results.md rewritten from them. Rerunning resumes.
+# MSS on the MiniGrid protocol at the SFL rows' budgets: 120K env steps per FourRoom run and
+# 60K per MultiRoom run (the SFL presets' total_frames), no time cap, seeds 0..4. ENVS picks
+# the layouts (default: all four). Two lanes (seeds 0 2 and 1 3 4) run side by side on the
+# 2-core dev box (each with one torch thread, each writing its own JSON); the lanes' runs are
+# then merged and the MSS rows of docs/results.md rewritten from every run under OUT.
+# Rerunning resumes (finished runs are skipped).
 set -euo pipefail
 cd "$(dirname "$0")/.."
-ENVS=${ENVS:-fourroom}
+ENVS=${ENVS:-fourroom multiroom3 multiroom2 multiroom4}
 OUT=${OUT:-runs/mss_v2}
 mkdir -p "$OUT"
-python benchmarks/mss_minigrid.py --envs $ENVS --seeds 0 2 --steps 120000 --time-budget 1e9 --resume --out "$OUT/lane_a.json" &
-python benchmarks/mss_minigrid.py --envs $ENVS --seeds 1 3 4 --steps 120000 --time-budget 1e9 --resume --out "$OUT/lane_b.json"
+steps_for() { case "$1" in fourroom) echo 120000 ;; *) echo 60000 ;; esac; }
+lane() {  # lane <json> <seeds...>: every env of ENVS in order, at its budget
+  local out=$1; shift
+  for env in $ENVS; do
+    python benchmarks/mss_minigrid.py --envs "$env" --seeds "$@" --steps "$(steps_for "$env")" \
+      --time-budget 1e9 --resume --out "$out"
+  done
+}
+lane "$OUT/lane_a.json" 0 2 &
+lane "$OUT/lane_b.json" 1 3 4
 wait
 python - "$OUT" <<'PY'
 import json, sys

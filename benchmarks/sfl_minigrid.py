@@ -32,7 +32,8 @@ COLUMNS = ["fourroom", "multiroom-2", "multiroom-3", "multiroom-4"]
 HEADERS = {"fourroom": "FourRoom", "multiroom-2": "MultiRoom-2", "multiroom-3": "MultiRoom-3", "multiroom-4": "MultiRoom-4"}
 
 
-def run_one(layout: str, seed: int, out: Path, frames: int | None, extra: list[str], reevaluate: bool = False) -> dict:
+def run_one(layout: str, seed: int, out: Path, frames: int | None, extra: list[str], reevaluate: bool = False,
+            rebuild_graph: bool = False) -> dict:
     res_file = out / "result.json"
     if res_file.exists() and not reevaluate:
         return json.loads(res_file.read_text())
@@ -45,6 +46,8 @@ def run_one(layout: str, seed: int, out: Path, frames: int | None, extra: list[s
         argv += ["--frames", str(frames)]
     for item in extra:
         argv += ["--set", item]
+    if rebuild_graph:
+        argv.append("--rebuild-graph")
     return example.main(argv)
 
 
@@ -95,6 +98,8 @@ def main(argv=None) -> None:
     p.add_argument("--write", action="store_true", help="update docs/results.md")
     p.add_argument("--command", default=None, help="the command to cite in docs (default: this one)")
     p.add_argument("--label", default="SFL (ours)", help="the table row's method name")
+    p.add_argument("--rebuild-graph", action="store_true",
+                   help="with --reevaluate: form the edges again under this command's --set filters first")
     p.add_argument("--reevaluate", action="store_true",
                    help="evaluate finished runs again from their checkpoints (after an evaluation-only change); "
                         "training figures are kept")
@@ -104,7 +109,8 @@ def main(argv=None) -> None:
     out = Path(args.out)
     for layout in args.layouts:
         for seed in args.seeds:
-            r = run_one(layout, seed, out / layout / f"seed{seed}", args.frames, args.set, args.reevaluate)
+            r = run_one(layout, seed, out / layout / f"seed{seed}", args.frames, args.set, args.reevaluate,
+                        args.rebuild_graph)
             results.setdefault(layout, []).append(r)
             print(f"{layout} seed {seed}: success {r['success']:.2f} in {r['train_wall_s']:.0f} s", flush=True)
     # keep the other columns' finished runs in the row too

@@ -29,7 +29,7 @@ import functools
 import numpy as np
 import torch
 
-from torchrl_sfl.agents.sfl import SFLConfig, SFLTrainer, build_sfl_modules
+from torchrl_sfl.agents.sfl import SFLConfig, SFLTrainer, build_sfl_modules, parse_overrides
 from torchrl_sfl.envs import MiniGridGoalEnv
 from torchrl_sfl.modules import MiniGridEncoder
 
@@ -58,9 +58,14 @@ def main(argv=None) -> None:
     p.add_argument("--seed", type=int, default=0, help="evaluation seed of the traced episodes")
     p.add_argument("--num-rooms", type=int, default=None,
                    help="MultiRoom checkpoints (25x25): rooms of the layout; its layout seed is the run's seed")
+    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                   help="override the checkpoint's config (evaluation and edge settings)")
+    p.add_argument("--rebuild-graph", action="store_true",
+                   help="form the edges again from the stored counts (under --set filters) first, "
+                        "as examples/sfl_minigrid.py --rebuild-graph does")
     args = p.parse_args(argv)
     sd = torch.load(args.checkpoint, weights_only=False)
-    cfg = SFLConfig(**{**sd["config"], "sf_hidden": tuple(sd["config"]["sf_hidden"])})
+    cfg = SFLConfig(**{**sd["config"], "sf_hidden": tuple(sd["config"]["sf_hidden"]), **parse_overrides(args.set)})
     obs_shape = tuple(sd["graph"]["obs"].shape[1:])
     fourroom = obs_shape[0] == 9
     if fourroom:
@@ -75,6 +80,8 @@ def main(argv=None) -> None:
     )
     SFLTrainer(cfg, env_fn=env_fn, sf_model=sf_model, graph=graph, policy=policy, progress=False,
                checkpoint_path=args.checkpoint)
+    if args.rebuild_graph:
+        graph.rebuild()
     env = env_fn()
     goal_obs = env.reset()["goal_pixels"]
     idx = graph.valid.nonzero().squeeze(1).tolist()

@@ -42,6 +42,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--out", default="runs/sfl_minigrid")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--fresh", action="store_true", help="ignore an existing checkpoint")
+    p.add_argument("--rebuild-graph", action="store_true",
+                   help="form the graph's edges again with this run's config before the final evaluation "
+                        "(evaluate a trained checkpoint under other edge filters, e.g. --set edge_min_prob=0.05)")
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                    help="override an SFLConfig field, e.g. --set frames_per_update=8 (repeatable)")
     return p.parse_args(argv)
@@ -104,6 +107,8 @@ def main(argv=None) -> dict:
     train_time = time.perf_counter() - t0
 
     # --- final evaluation (the paper's protocol) and a success table
+    if args.rebuild_graph:
+        graph.rebuild()  # edges from the stored counts under the current filters
     res = evaluator.run(eval_policy, seed=args.seed)
     table = aggregate([res])
     print(table.to_markdown())

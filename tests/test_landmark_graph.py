@@ -509,3 +509,25 @@ def test_min_prob_filter_drops_rare_transitions():
     assert torch.equal(filter_edges(counts, valid, threshold=1.0, min_prob=0.0), counts > 1.0)
     with pytest.raises(ValueError, match="edge_min_prob"):
         LandmarkGraph(capacity=2, obs_shape=(1,), sf_dim=2, edge_min_prob=1.0)
+
+
+def test_edge_filters_combined_with_any_keep_frequent_or_similar_edges():
+    # 0 -> 1 frequent and similar, 0 -> 2 rare but similar (a real edge into a rarely
+    # visited place), 0 -> 3 frequent but dissimilar (a doorway), 0 -> 4 rare and
+    # dissimilar (aliasing): "any" drops only the last, "all" keeps only the first
+    counts = torch.zeros(5, 5)
+    counts[0, 1:] = torch.tensor([60.0, 3.0, 34.0, 3.0])
+    sim = torch.eye(5)
+    sim[0, 1:] = torch.tensor([0.9, 0.8, 0.1, 0.0])
+    valid = torch.ones(5, dtype=torch.bool)
+    kw = dict(threshold=1.0, similarity=sim, similarity_top_k=2, min_prob=0.05)
+    assert filter_edges(counts, valid, combine="any", **kw)[0].nonzero().flatten().tolist() == [1, 2, 3]
+    assert filter_edges(counts, valid, combine="all", **kw)[0].nonzero().flatten().tolist() == [1]
+    assert torch.equal(filter_edges(counts, valid, **kw), filter_edges(counts, valid, combine="all", **kw))
+    # a single filter is the same under either rule
+    one = dict(threshold=1.0, min_prob=0.05)
+    assert torch.equal(filter_edges(counts, valid, combine="any", **one), filter_edges(counts, valid, **one))
+    with pytest.raises(ValueError, match="combine"):
+        filter_edges(counts, valid, combine="either", **kw)
+    with pytest.raises(ValueError, match="edge_filter_combine"):
+        LandmarkGraph(capacity=2, obs_shape=(1,), sf_dim=2, edge_filter_combine="or")

@@ -116,6 +116,7 @@ class SFLConfig:
     candidate_capacity: int = 256  # candidates kept between additions (ring buffer)
     sfs_top_k: int | None = None  # ours: edges only to a landmark's k most SFS-similar landmarks
     edge_min_prob: float = 0.0  # ours: edges need this share of their source's transitions
+    edge_filter_combine: str = "all"  # ours: "any" keeps an edge passing edge_min_prob OR sfs_top_k
     eval_replan: bool = False  # ours: avoid a failed hop for the rest of an evaluation episode (hurt: docs/results.md)
     eval_goal_steps: int | None = None  # ours: unstick after this many goal-mode steps (None: 2 n_land w/o progress)
     edges_from_random_steps: bool = True  # the authors' code
@@ -153,6 +154,8 @@ class SFLConfig:
                 raise ValueError(
                     f"SFLConfig.{name}={getattr(self, name)!r} is invalid; expected {hints.get(name, 'a positive value')}"
                 )
+        if self.edge_filter_combine not in ("all", "any"):
+            raise ValueError(f"SFLConfig.edge_filter_combine={self.edge_filter_combine!r}: use 'all' or 'any'")
         if self.delta_edge != "median" and (isinstance(self.delta_edge, str) or self.delta_edge < 0):
             raise ValueError(f"SFLConfig.delta_edge={self.delta_edge!r}: use a number >= 0 or 'median'")
 
@@ -275,6 +278,7 @@ def build_sfl_modules(
         candidate_capacity=config.candidate_capacity,
         sfs_top_k=config.sfs_top_k,
         edge_min_prob=config.edge_min_prob,
+        edge_filter_combine=config.edge_filter_combine,
     )
 
     def policy(mode: str, eps: float) -> FrontierExplorationPolicy:

@@ -58,6 +58,7 @@ def filter_edges(
     similarity: torch.Tensor | None = None,
     similarity_top_k: int | None = None,
     min_prob: float = 0.0,
+    combine: str = "all",
 ) -> torch.Tensor:
     """Boolean adjacency ``i -> j`` from transition counts and the paper's filters.
 
@@ -77,7 +78,16 @@ def filter_edges(
       most similar to ``i`` by ``similarity`` (the landmarks' SFS matrix). Transitions
       between far-apart landmarks are counted when an intermediate state is localised to
       the wrong landmark (feature aliasing); such landmark pairs have low SFS.
+    * ``combine`` (ours) says how the two filters above act together when both are on:
+      ``"all"`` keeps an edge that passes both, ``"any"`` one that passes either. With
+      ``"any"`` an edge needs *evidence* (a frequent transition) or *proximity* (a
+      similar landmark): an aliasing edge is rare and joins dissimilar landmarks, while a
+      rarely taken real edge (into a room seldom visited) joins neighbours, and a
+      frequently taken real edge (through a doorway) may join landmarks that are not
+      among each other's most similar.
     """
+    if combine not in ("all", "any"):
+        raise ValueError(f"combine={combine!r}: use 'all' or 'any'")
     L = counts.shape[0]
     eye = torch.eye(L, dtype=torch.bool, device=counts.device)
     adj = (counts > threshold) & valid.unsqueeze(0) & valid.unsqueeze(1) & ~eye
@@ -88,16 +98,20 @@ def filter_edges(
         adj &= gap < temporal_window
     if failures is not None:
         adj &= failures < max_failures
+    keep = []  # the optional filters of ours, combined by `combine`
     if min_prob > 0:
         c = counts.float() * valid.unsqueeze(0) * valid.unsqueeze(1) * ~eye
-        adj &= c >= min_prob * c.sum(dim=1, keepdim=True)
+        keep.append(c >= min_prob * c.sum(dim=1, keepdim=True))
     if similarity_top_k is not None and similarity_top_k < L - 1:
         if similarity is None:
             raise ValueError("similarity_top_k needs the landmarks' similarity matrix")
         sim = similarity.float().masked_fill(eye | ~valid.unsqueeze(0) | ~valid.unsqueeze(1), float("-inf"))
         near = torch.zeros_like(adj)
         near.scatter_(1, sim.topk(similarity_top_k, dim=1).indices, True)
-        adj &= near
+        keep.append(near)
+    if keep:
+        both = torch.stack(keep)
+        adj &= both.all(0) if combine == "all" else both.any(0)
     if top_k is not None and top_k < L:
         masked = torch.where(adj, counts.float(), torch.full_like(counts.float(), -1.0))
         kth = masked.topk(top_k, dim=1).indices
@@ -157,6 +171,8 @@ class LandmarkGraph(nn.Module):
             transitions out of ``i`` go to ``j`` (ours, see :func:`filter_edges`; 0 disables).
         sfs_top_k: keep an edge ``i -> j`` only if ``j`` is among the ``k`` landmarks with
             the highest SFS to ``i`` (ours, see :func:`filter_edges`; ``None`` disables).
+        edge_filter_combine: ``"all"`` (an edge must pass both ``edge_min_prob`` and
+            ``sfs_top_k``) or ``"any"`` (either is enough; see :func:`filter_edges`).
         replace: which landmark a new one replaces when the graph is full:
             ``"least_visited"`` (the authors' code) or ``"redundant"`` (ours: the landmark
             with the highest SFS to another landmark, so that frontier landmarks, which are
@@ -194,8 +210,12 @@ class LandmarkGraph(nn.Module):
         candidate_order: str = "newest",
         sfs_top_k: int | None = None,
         edge_min_prob: float = 0.0,
+        edge_filter_combine: str = "all",
     ) -> None:
         super().__init__()
+        if edge_filter_combine not in ("all", "any"):
+            raise ValueError(f"edge_filter_combine={edge_filter_combine!r}: use 'all' or 'any'")
+        self.edge_filter_combine = edge_filter_combine
         if candidate_order not in ("newest", "novel"):
             raise ValueError(f"candidate_order={candidate_order!r}: use 'newest' or 'novel'")
         self.candidate_order = candidate_order
@@ -451,6 +471,7 @@ class LandmarkGraph(nn.Module):
             similarity=self.sf @ self.sf.T if self.sfs_top_k is not None else None,
             similarity_top_k=self.sfs_top_k,
             min_prob=self.edge_min_prob,
+            combine=self.edge_filter_combine,
         )
         self.adjacency.copy_(adj)
         self._weights = edge_weights(counts, adj, failures=self.failures, failure_penalty=self.failure_penalty)
