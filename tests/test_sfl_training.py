@@ -14,16 +14,16 @@ from torchrl_sfl.modules import MiniGridEncoder
 from torchrl_sfl.objectives.contrastive import TimeContrastiveLoss
 
 
-def _bellman_residual(model, batch) -> float:
+def _bellman_residual(model, batch, gamma: float) -> float:
     """Mean |psi(s, a) - (phi(s) + gamma mean_a' psi(s', a'))| on random-policy steps,
-    each model against itself (gamma 0.99, the preset's)."""
+    each model against itself (gamma: the preset's)."""
     obs, nxt, act = batch["pixels"], batch["next", "pixels"], batch["action"].long()
     with torch.no_grad():
         model.eval()
         phi = model.features(obs)
         psi = model(obs).gather(1, act.view(-1, 1, 1).expand(-1, 1, phi.shape[-1])).squeeze(1)
         boot = model(nxt).mean(dim=1)
-    return float((psi - (phi + 0.99 * boot)).abs().mean())
+    return float((psi - (phi + gamma * boot)).abs().mean())
 
 
 @pytest.fixture(scope="module")
@@ -83,18 +83,19 @@ def test_training_improves_features_and_successor_features(trained):
             out = loss(sample)
         tcl[name] = (out["loss_tcl"].item(), out["tcl_accuracy"].item())
     # time-contrastive features: the triplet loss on the same 2048 replay triplets falls
-    # (seed 0: 1.45 -> 0.84) and the ranking accuracy rises
+    # (seed 0: 1.30 -> 0.54) and the ranking accuracy rises
     assert tcl["after"][0] < 0.75 * tcl["before"][0], tcl
     assert tcl["after"][1] > tcl["before"][1], tcl
-    # successor features: the logged TD error falls over training (seed 0: ~0.5 -> ~0.2) ...
+    # successor features: the logged TD error falls over training (seed 0: ~1.25 -> ~0.40) ...
     td = [h["sf_td_error"] for h in history if "sf_td_error" in h]
     assert sum(td[-3:]) / 3 < 0.7 * sum(td[:3]) / 3, td
     # ... and the Bellman residual of psi on random-policy replay transitions, each model
-    # against itself, is lower than the untrained model's (seed 0: 1.08 -> 0.96)
+    # against itself, is lower than the untrained model's (seed 0: 4.75 -> 0.91)
     batch = sample.reshape(-1)
     batch = batch[batch["exploring"]]
     assert batch.numel() > 500
-    before, after = _bellman_residual(untrained, batch), _bellman_residual(trainer.sf_model, batch)
+    gamma = trainer.config.gamma
+    before, after = _bellman_residual(untrained, batch, gamma), _bellman_residual(trainer.sf_model, batch, gamma)
     assert after < 0.95 * before, (before, after)
 
 

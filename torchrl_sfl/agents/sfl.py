@@ -197,7 +197,10 @@ _VIZDOOM = dict(
     window=8, symmetric_counts=True, sf_ignore_terminal=False, total_frames=2_000_000,
 )
 PRESETS: dict[str, dict] = {
-    "minigrid-fourroom": dict(_MINIGRID, max_landmarks=20),  # paper: 10 (docs/results.md compares)
+    # paper: 10 landmarks and gamma 0.99 (docs/results.md compares); gamma 0.95 (the paper's
+    # ViZDoom value) makes the SF local to a room or two: more SFS contrast between places and
+    # a shorter horizon for TD to fit (FourRoom, 5 seeds: 90.6 % against 58.6 % at 0.99)
+    "minigrid-fourroom": dict(_MINIGRID, max_landmarks=20, gamma=0.95),
     # MultiRoom's 25x25 grids make each update ~4x dearer than FourRoom's on this CPU (about 100
     # env steps/s per run at one update per 8 steps with two runs sharing the 2 cores): one
     # update per 16 steps and 60K env steps keep a run near 5 minutes (CPU budget, not the paper);
