@@ -174,9 +174,19 @@ def write_results(runs: list[dict], path: Path, command: str, threads: int) -> s
         "",
     ])
     text = path.read_text() if path.exists() else "# Results\n\n"
+    # the "MSS (ours)" row of the MiniGrid table at the top, from the same runs
+    main_cells = [c.replace("+-", "±").rstrip("%") if c != "not run" else c for c in cells]
+    text = "\n".join(
+        "| MSS (ours) | " + " | ".join(main_cells) + " |" if ln.startswith("| MSS (ours) |") else ln
+        for ln in text.split("\n")
+    )
     if SECTION in text:
         start = text.index(SECTION)
         nxt = text.find("\n## ", start + len(SECTION))
+        old = text[start:] if nxt < 0 else text[start:nxt + 1]
+        reading = old.find("\n**Reading")  # the hand-written reading below the table is kept
+        if reading >= 0:
+            block = block + "\n" + old[reading + 1:].rstrip("\n") + "\n"
         text = text[:start] + block + ("" if nxt < 0 else text[nxt + 1:])
     else:
         text = text.rstrip("\n") + "\n\n" + block
