@@ -99,11 +99,15 @@ def main(argv=None) -> None:
     p.add_argument("--command", default=None, help="the command to cite in docs (default: this one)")
     p.add_argument("--label", default="SFL (ours)", help="the table row's method name")
     p.add_argument("--rebuild-graph", action="store_true",
-                   help="with --reevaluate: form the edges again under this command's --set filters first")
+                   help="with --reevaluate: form the edges again under this command's --set filters first "
+                        "(this alone changes the edges, see examples/sfl_minigrid.py --rebuild-graph)")
     p.add_argument("--reevaluate", action="store_true",
                    help="evaluate finished runs again from their checkpoints (after an evaluation-only change); "
                         "training figures are kept")
     args = p.parse_args(argv)
+    if args.rebuild_graph and not args.reevaluate:
+        # finished runs would return their stored result untouched, new ones be rebuilt after training
+        p.error("--rebuild-graph needs --reevaluate")
     command = args.command or "python benchmarks/sfl_minigrid.py " + " ".join(argv if argv is not None else sys.argv[1:])
     results: dict[str, list[dict]] = {}
     out = Path(args.out)

@@ -62,7 +62,8 @@ def main(argv=None) -> None:
                    help="override the checkpoint's config (evaluation and edge settings)")
     p.add_argument("--rebuild-graph", action="store_true",
                    help="form the edges again from the stored counts (under --set filters) first, "
-                        "as examples/sfl_minigrid.py --rebuild-graph does")
+                        "as examples/sfl_minigrid.py --rebuild-graph does (this alone changes the edges: "
+                        "it re-applies the failure filter to the failures recorded since the last rebuild)")
     args = p.parse_args(argv)
     sd = torch.load(args.checkpoint, weights_only=False)
     cfg = SFLConfig(**{**sd["config"], "sf_hidden": tuple(sd["config"]["sf_hidden"]), **parse_overrides(args.set)})
@@ -71,7 +72,8 @@ def main(argv=None) -> None:
     if fourroom:
         env_fn = functools.partial(MiniGridGoalEnv, layout="fourroom")
     elif args.num_rooms:
-        env_fn = functools.partial(MiniGridGoalEnv, layout="multiroom", num_rooms=args.num_rooms, layout_seed=cfg.seed)
+        env_fn = functools.partial(MiniGridGoalEnv, layout="multiroom", num_rooms=args.num_rooms,
+                                   layout_seed=sd["config"]["seed"])  # the run's layout, whatever --set says
     else:
         raise SystemExit(f"a {obs_shape} grid: FourRoom is 9x9; for MultiRoom pass --num-rooms")
     room = fourroom_room if fourroom else (lambda x, y: -1)

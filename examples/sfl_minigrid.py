@@ -44,7 +44,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--fresh", action="store_true", help="ignore an existing checkpoint")
     p.add_argument("--rebuild-graph", action="store_true",
                    help="form the graph's edges again with this run's config before the final evaluation "
-                        "(evaluate a trained checkpoint under other edge filters, e.g. --set edge_min_prob=0.05)")
+                        "(evaluate a trained checkpoint under other edge filters, e.g. --set edge_min_prob=0.05). "
+                        "The rebuild also re-applies the failure filter to the failures recorded since the last "
+                        "training rebuild, so it changes the edges even with no --set: compare against a "
+                        "--rebuild-graph run of the unchanged config")
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                    help="override an SFLConfig field, e.g. --set frames_per_update=8 (repeatable)")
     return p.parse_args(argv)
@@ -123,6 +126,8 @@ def main(argv=None) -> dict:
         "landmarks": int(graph.num_landmarks),
         "edges": int(graph.adjacency.sum()),
     }
+    if args.rebuild_graph:
+        result["rebuilt_graph"] = True  # evaluated on a graph formed again after training
     prev = out / "result.json"
     if trainer.frames == frames_before and prev.exists():
         # nothing left to train (a finished run evaluated again): keep the training figures

@@ -527,6 +527,10 @@ def test_edge_filters_combined_with_any_keep_frequent_or_similar_edges():
     # a single filter is the same under either rule
     one = dict(threshold=1.0, min_prob=0.05)
     assert torch.equal(filter_edges(counts, valid, combine="any", **one), filter_edges(counts, valid, **one))
+    # k >= L - 1: every landmark passes the SFS filter, so under "any" nothing is dropped
+    wide = dict(kw, similarity_top_k=4)
+    assert torch.equal(filter_edges(counts, valid, combine="any", **wide), filter_edges(counts, valid, threshold=1.0))
+    assert torch.equal(filter_edges(counts, valid, combine="all", **wide), filter_edges(counts, valid, **one))
     with pytest.raises(ValueError, match="combine"):
         filter_edges(counts, valid, combine="either", **kw)
     with pytest.raises(ValueError, match="edge_filter_combine"):

@@ -119,4 +119,12 @@ def test_checkpoint_with_other_buffer_sizes_is_refused_with_the_fix(tmp_path):
         trainer(ckpt, max_landmarks=10)
     with pytest.raises(ValueError, match="sf_output_scale"):
         trainer(ckpt, sf_output_scale=1.0)
+    # another discount is another SF (and, with sf_output_scale="horizon", another output scale)
+    with pytest.raises(ValueError, match=r"gamma=0.95 \(this config: 0.99\).*--set gamma=0.95"):
+        trainer(ckpt, gamma=0.99)
     assert trainer(ckpt).frames == 0  # the same settings load
+    # a checkpoint from before edge_filter_combine existed still loads
+    sd = torch.load(ckpt, weights_only=False)
+    del sd["config"]["edge_filter_combine"]
+    torch.save(sd, ckpt)
+    assert trainer(ckpt).frames == 0

@@ -181,7 +181,7 @@ class SFLConfig:
 # reached late, aliased with the others), full graphs replacing their most redundant landmark
 # rather than the least visited one (which was always the newest frontier one), candidates
 # chosen farthest-point first from a larger buffer, a goal-mode step limit in evaluation and
-# 20 landmarks in FourRoom instead of 10.
+# 20 landmarks in FourRoom instead of 10 (with, in FourRoom only, gamma 0.95: PRESETS).
 _MINIGRID = dict(
     frames_per_update=8, target_update=50, sf_output_scale="horizon", feature_train_frames=60_000,
     replace="redundant", candidate_order="novel", candidate_capacity=4096, eval_goal_steps=16,
@@ -567,11 +567,14 @@ class SFLTrainer:
         return sd
 
     def _check_compatible(self, sd: dict, path) -> None:
-        """Refuse a checkpoint whose buffers or SF scale do not fit this config, naming the fix."""
+        """Refuse a checkpoint whose buffers, SF scale or discount do not fit this config,
+        naming the fix. ``gamma`` is the SF's definition: a resumed run would otherwise go on
+        training another target, and ``sf_output_scale="horizon"`` (``1 / (1 - gamma)``)
+        would rescale the loaded network's output."""
         saved = sd.get("config", {})
         now = dataclasses.asdict(self.config)
         problems = []
-        for name in ("max_landmarks", "candidate_capacity", "feature_dim", "sf_output_scale"):
+        for name in ("max_landmarks", "candidate_capacity", "feature_dim", "sf_output_scale", "gamma"):
             default = SFLConfig.__dataclass_fields__[name].default
             old = saved.get(name, 256 if name == "candidate_capacity" else default)
             if old != now[name]:

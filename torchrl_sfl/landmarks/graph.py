@@ -102,12 +102,15 @@ def filter_edges(
     if min_prob > 0:
         c = counts.float() * valid.unsqueeze(0) * valid.unsqueeze(1) * ~eye
         keep.append(c >= min_prob * c.sum(dim=1, keepdim=True))
-    if similarity_top_k is not None and similarity_top_k < L - 1:
-        if similarity is None:
-            raise ValueError("similarity_top_k needs the landmarks' similarity matrix")
-        sim = similarity.float().masked_fill(eye | ~valid.unsqueeze(0) | ~valid.unsqueeze(1), float("-inf"))
-        near = torch.zeros_like(adj)
-        near.scatter_(1, sim.topk(similarity_top_k, dim=1).indices, True)
+    if similarity_top_k is not None:
+        if similarity_top_k >= L - 1:  # every other landmark is among its k most similar:
+            near = torch.ones_like(adj)  # all pass (with combine="any", min_prob then drops none)
+        else:
+            if similarity is None:
+                raise ValueError("similarity_top_k needs the landmarks' similarity matrix")
+            sim = similarity.float().masked_fill(eye | ~valid.unsqueeze(0) | ~valid.unsqueeze(1), float("-inf"))
+            near = torch.zeros_like(adj)
+            near.scatter_(1, sim.topk(similarity_top_k, dim=1).indices, True)
         keep.append(near)
     if keep:
         both = torch.stack(keep)
@@ -449,7 +452,16 @@ class LandmarkGraph(nn.Module):
                 self.failures.view(-1).index_add_(0, fe[:, 0] * C + fe[:, 1], torch.ones(fe.shape[0]))
 
     def rebuild(self) -> None:
-        """Form edges from counts and filters, then recompute the planning tables."""
+        """Form edges from counts and filters, recompute the planning tables, then decay the
+        failure counts (``failures *= failure_decay``).
+
+        The failure filter reads the counts as they are *before* this call's decay: the
+        failures recorded since the previous rebuild plus the older ones, already decayed by
+        it. A rebuild outside the training schedule (e.g. of a loaded checkpoint before an
+        evaluation) therefore changes the edges even under an unchanged config: it applies
+        the failures recorded after the last scheduled rebuild, and restores the edges that
+        rebuild cut for failures whose decayed count is now below ``max_failures``.
+        """
         counts = self.counts
         if self.symmetric:
             counts = counts + counts.T
