@@ -7,7 +7,7 @@
 # resumes. The last call writes the table row.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-OUT=${OUT:-runs/bench_v3}
+OUT=${OUT:-runs/bench_v4}
 mkdir -p "$OUT"
 lane() {
   for L in fourroom multiroom-3 multiroom-2 multiroom-4; do

@@ -181,11 +181,15 @@ class SFLConfig:
 # reached late, aliased with the others), full graphs replacing their most redundant landmark
 # rather than the least visited one (which was always the newest frontier one), candidates
 # chosen farthest-point first from a larger buffer, a goal-mode step limit in evaluation and
-# 20 landmarks in FourRoom instead of 10 (with, in FourRoom only, gamma 0.95: PRESETS).
+# 20 landmarks in FourRoom instead of 10, and gamma 0.95.
 _MINIGRID = dict(
     frames_per_update=8, target_update=50, sf_output_scale="horizon", feature_train_frames=60_000,
     replace="redundant", candidate_order="novel", candidate_capacity=4096, eval_goal_steps=16,
     eval_goal_link="reachable",
+    # gamma 0.95 (the paper's ViZDoom value) instead of 0.99: the SF of a room or two, not of
+    # the whole map, so places contrast more in SFS and TD fits a 20-step horizon (5 seeds,
+    # FourRoom 58.6 -> 90.6 %, MultiRoom-3 6.2 -> 15.0 %; docs/results.md)
+    gamma=0.95,
     total_frames=120_000,
 )
 # ViZDoom, tables 5/6 left column, W=8 median SFS (D.1) and median edge threshold (D.2).
@@ -197,10 +201,7 @@ _VIZDOOM = dict(
     window=8, symmetric_counts=True, sf_ignore_terminal=False, total_frames=2_000_000,
 )
 PRESETS: dict[str, dict] = {
-    # paper: 10 landmarks and gamma 0.99 (docs/results.md compares); gamma 0.95 (the paper's
-    # ViZDoom value) makes the SF local to a room or two: more SFS contrast between places and
-    # a shorter horizon for TD to fit (FourRoom, 5 seeds: 90.6 % against 58.6 % at 0.99)
-    "minigrid-fourroom": dict(_MINIGRID, max_landmarks=20, gamma=0.95),
+    "minigrid-fourroom": dict(_MINIGRID, max_landmarks=20),  # paper: 10 (docs/results.md compares)
     # MultiRoom's 25x25 grids make each update ~4x dearer than FourRoom's on this CPU (about 100
     # env steps/s per run at one update per 8 steps with two runs sharing the 2 cores): one
     # update per 16 steps and 60K env steps keep a run near 5 minutes (CPU budget, not the paper);
