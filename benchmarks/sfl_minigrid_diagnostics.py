@@ -1,9 +1,10 @@
 """Diagnose a trained SFL MiniGrid agent from its checkpoint, against ground truth.
 
-Prints where the landmarks are (the agent cell of each stored landmark observation), their
-visits, which landmark the goal observation localises to, the fraction of free cells whose
-localised landmark lies in the same room as the cell (FourRoom only), and the SFS of every
-cell (agent facing +x) to the goal:
+Prints where the landmarks are (the agent cell and heading of each stored landmark
+observation, and in MultiRoom which doors are open in it), their visits, which landmark the
+goal observation localises to, the fraction of free cells whose localised landmark lies in
+the same room as the cell (FourRoom only), and the SFS of every cell (agent facing +x) to
+the goal:
 
     python benchmarks/sfl_minigrid_diagnostics.py runs/bench_sfl_minigrid/fourroom/seed0/checkpoint.pt
 
@@ -87,10 +88,16 @@ def main(argv=None) -> None:
     env = env_fn()
     goal_obs = env.reset()["goal_pixels"]
     idx = graph.valid.nonzero().squeeze(1).tolist()
+    env_doors = list(getattr(env, "door_positions", ()) or ())  # MultiRoom: o(pen) / c(losed) / a(gent) per door
     cells = {i: agent_cell(graph.obs[i]) for i in idx}
     print(f"frames {sd['frames']}, landmarks {len(idx)}, edges {int(graph.adjacency.sum())}")
     for i in idx:
-        print(f"  landmark {i}: cell {cells[i]} room {room(*cells[i])} visits {int(graph.visits[i])}")
+        o = graph.obs[i]
+        x, y = cells[i]
+        doors = "".join("a" if (dx, dy) == (x, y) else "o" if int(o[dx, dy, 2]) == 0 else "c"
+                        for dx, dy in env_doors)  # a: the agent stands in that doorway
+        print(f"  landmark {i}: cell {cells[i]} heading {int(o[x, y, 2])} room {room(*cells[i])} "
+              f"visits {int(graph.visits[i])}" + (f" doors {doors}" if env_doors else ""))
     gsf = sf_model.state_sf(goal_obs[None])
     g_lm = int(graph.localize(gsf)[1])
     gx, gy = env.default_goal_pos
