@@ -18,7 +18,7 @@ from SF-learning quality.
 
 With ``--trace N`` it also runs N evaluation episodes (the benchmark's protocol) and prints,
 per episode, whether it succeeded and the sequence of (mode, localised landmark, waypoint)
-changes with the agent's cell, so that a failure can be attributed to planning (wrong goal
+changes with the agent's cell (landmarks as ``#slot(cell)``), so that a failure can be attributed to planning (wrong goal
 landmark, no path), traversal (a hop that is never reached) or the final goal approach.
 """
 
@@ -243,8 +243,8 @@ def trace(args, cfg, env_fn, sf_model, graph, cells) -> None:
             wp = int(step["sfl_waypoint"])
             key = (mode, lm, wp)
             if key != last:
-                wpc = cells.get(wp, "-") if mode == "L" else ("goal" if mode == "G" else "-")
-                events.append(f"t{t}{cell}{mode} at {cells.get(lm, '?')}->{wpc}")
+                wpc = f"#{wp}{cells.get(wp, '-')}" if mode == "L" else ("goal" if mode == "G" else "-")
+                events.append(f"t{t}{cell}{mode} at #{lm}{cells.get(lm, '?')}->{wpc}")  # #slot(cell)
                 last = key
         print(f"episode {b}: {'SUCCESS' if succ[b].any() else 'fail'} in {done_at + 1} steps; goal landmark "
               f"{cells.get(int(ro[b, 0]['sfl_goal_landmark']), '?')}")
