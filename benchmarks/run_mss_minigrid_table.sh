@@ -19,13 +19,18 @@ lane() {  # lane <json> <seeds...>: every env of ENVS in order, at its budget
   done
 }
 lane "$OUT/lane_a.json" 0 2 &
+lane_a=$!
 lane "$OUT/lane_b.json" 1 3 4
-wait
+wait "$lane_a"  # fail here if lane A failed (a bare `wait` returns 0)
 python - "$OUT" <<'PY'
 import json, sys
 from pathlib import Path
 out = Path(sys.argv[1])
-runs = [r for f in ("lane_a.json", "lane_b.json") if (out / f).exists() for r in json.loads((out / f).read_text())]
+# every lane file, including extra lanes run by hand (docs/results.md: lane_c.json)
+runs = [r for f in sorted(out.glob("lane_*.json")) for r in json.loads(f.read_text())]
+dup = {(r["env"], r["seed"]) for r in runs if sum((q["env"], q["seed"]) == (r["env"], r["seed"]) for q in runs) > 1}
+if dup:
+    raise SystemExit(f"runs in more than one lane file: {sorted(dup)}; keep one of each")
 (out / "all.json").write_text(json.dumps(sorted(runs, key=lambda r: (r["env"], r["seed"])), indent=1))
 PY
 python benchmarks/mss_minigrid.py --report-only --out "$OUT/all.json" --write-results docs/results.md \
