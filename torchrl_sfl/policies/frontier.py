@@ -46,10 +46,10 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
       linked to a landmark (``goal_link``), the agent plans there through the graph and then
       heads for the goal's own SF. ``goal_link="nearest"`` (default) takes the landmark
       with the highest SFS to the goal, like the authors' code, which joins the goal to that
-      landmark; ``"reachable"`` (ours, the MiniGrid presets) takes the most similar landmark *among those
-      reachable from the agent's landmark* whenever it plans, so that a goal whose nearest
-      landmark is new and not yet connected (no transitions recorded) still gets a path to
-      its neighbourhood instead of none. Evaluation does not explore, except that a navigation
+      landmark; ``"reachable"`` (ours, the MiniGrid presets) takes the most similar
+      landmark *among those reachable from the agent's landmark* whenever it plans, so that
+      a goal whose nearest landmark is new and not yet connected (no transitions recorded)
+      still gets a path to its neighbourhood instead of none. Evaluation does not explore, except that a navigation
       policy stuck for ``n_land`` steps on one hop (``2 n_land`` in goal mode, counted while
       the localised landmark does not change) takes ``n_land`` random steps and re-plans:
       the greedy SF policy can otherwise pick a no-op (turning in place, toggling with no
