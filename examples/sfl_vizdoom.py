@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from tensordict import TensorDict
-from torchrl.envs import CatFrames, Compose, InitTracker, TransformedEnv
+from torchrl.envs import CatFrames, Compose, InitTracker, SerialEnv, TransformedEnv
 from torchrl.record.loggers import CSVLogger
 
 from torchrl_sfl.agents.sfl import SFLConfig, SFLTrainer, build_sfl_modules, parse_overrides
@@ -70,6 +70,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--seed", type=int, default=0, help="first seed")
     p.add_argument("--pairs", type=int, default=50, help="start-goal pairs per difficulty (paper 50)")
     p.add_argument("--num-envs", type=int, default=8)
+    p.add_argument("--eval-envs", type=int, default=8,
+                   help="envs evaluating start-goal pairs side by side (1: one episode at a time)")
     p.add_argument("--threads", type=int, default=1, help="torch threads of the learner")
     p.add_argument("--random-baseline", action="store_true",
                    help="also evaluate uniform random actions on the same tasks (same env, budgets)")
@@ -225,10 +227,14 @@ def run_seed(args, seed: int, env_kwargs: dict, tasks, encoder_preset: str, pres
     train_time = time.perf_counter() - t0
 
     # --- evaluation: one episode per start-goal pair, eval-mode policy (goal = 4x goal frame)
-    eval_env = TransformedEnv(make_env(seed=10_000 + seed, **{**env_kwargs, "random_start": False}),
+    # (batched: each of the eval envs runs its own start-goal pair of the same budget)
+    eval_fn = functools.partial(make_env, seed=10_000 + seed, **{**env_kwargs, "random_start": False})
+    n_eval = args.eval_envs
+    eval_env = TransformedEnv(SerialEnv(n_eval, eval_fn) if n_eval > 1 else eval_fn(),
                               Compose(InitTracker(), eval_policy.make_primer()))
     t1 = time.perf_counter()
-    evaluator = Evaluator(eval_env, tasks, episodes_per_task=1)
+    evaluator = Evaluator(eval_env, tasks, episodes_per_task=1, pack_tasks=n_eval > 1,
+                          start_key=ViZDoomGoalEnv.start_key, goal_key=ViZDoomGoalEnv.goal_key)
     res = evaluator.run(eval_policy, seed=seed)
     eval_time = time.perf_counter() - t1
     random_success = None

@@ -118,6 +118,32 @@ def test_evaluator_batched_serial_env_matches_single_env():
     benv.close()
 
 
+def test_evaluator_pack_tasks_runs_different_tasks_per_env_exactly():
+    # three budget-3 tasks with different starts and outcomes, one budget-2 task: packed into
+    # batches of 2 envs (the budget-3 group needs a padded second batch), the result must equal
+    # the one-env evaluator task by task, and the pad episode must not be counted.
+    tasks = [
+        Task(start=[3, 7, 0], goal=[6, 7], budget=3, difficulty="reach"),  # 3 forwards: success
+        Task(start=[3, 7, 2], goal=[6, 7], budget=3, difficulty="wrong_way"),
+        Task(start=[3, 7, 0], goal=[6, 7], budget=2, difficulty="short"),
+        Task(start=[4, 7, 0], goal=[6, 7], budget=3, difficulty="near"),  # 2 forwards
+    ]
+    single = Evaluator(MiniGridGoalEnv(layout="fourroom"), tasks, episodes_per_task=1).run(
+        _constant_policy(2), seed=0
+    )
+    assert single.success == [[True], [False], [False], [True]]
+    benv = SerialEnv(2, partial(MiniGridGoalEnv, layout="fourroom"))
+    packed = Evaluator(benv, tasks, episodes_per_task=1, pack_tasks=True).run(_constant_policy(2), seed=0)
+    assert packed.success == single.success
+    assert packed.steps == [[3], [None], [None], [2]]
+    # episodes_per_task > 1 fills each task's row with its own episodes only
+    twice = Evaluator(benv, tasks, episodes_per_task=2, pack_tasks=True).run(_constant_policy(2), seed=0)
+    assert twice.success == [[True] * 2, [False] * 2, [False] * 2, [True] * 2]
+    benv.close()
+    with pytest.raises(ValueError, match="pack_tasks=True needs a batched env"):
+        Evaluator(MiniGridGoalEnv(layout="fourroom"), tasks, pack_tasks=True)
+
+
 def test_evaluator_batched_counts_only_first_episode_per_env():
     # goal two forwards away; the env is not auto-reset, so after success the agent keeps
     # walking; the evaluator must stop counting at the first done of each env.

@@ -227,6 +227,34 @@ def test_sfl_vizdoom_agent_runs_end_to_end_on_tiny_maze(tmp_path, monkeypatch):
     assert len(res.success[0]) == 1 and isinstance(res.success[0][0], bool)
 
 
+def test_packed_evaluation_gives_each_vizdoom_env_its_own_pair(tmp_path, monkeypatch):
+    # the example evaluates start-goal pairs side by side (SerialEnv, pack_tasks=True): every env
+    # must get its own start and goal. With the no-op action, a pair succeeds after one step iff
+    # its goal is at its start; a mix-up of starts or goals across envs would change the result.
+    pytest.importorskip("vizdoom")
+    monkeypatch.chdir(tmp_path)
+    ex = _example()
+    from torchrl.envs import SerialEnv
+
+    from torchrl_sfl.envs.vizdoom import ViZDoomGoalEnv
+    from torchrl_sfl.evaluation import Evaluator, Task
+
+    kw = dict(grayscale=True, downsample=2, maze_kwargs=dict(rows=3, cols=3, seed=1), max_steps=100)
+    a, b = (48.0, 48.0, 0.0), (240.0, 240.0, 0.0)
+    tasks = [Task(start=a, goal=a, budget=1), Task(start=b, goal=a, budget=1),
+             Task(start=b, goal=b, budget=1), Task(start=a, goal=b, budget=1), Task(start=b, goal=b, budget=1)]
+
+    def noop(td):
+        td.set("action", torch.zeros(td.batch_size, dtype=torch.int64))
+        return td
+
+    env = SerialEnv(2, functools.partial(ex.make_env, seed=0, **kw))
+    res = Evaluator(env, tasks, pack_tasks=True, start_key=ViZDoomGoalEnv.start_key,
+                    goal_key=ViZDoomGoalEnv.goal_key).run(noop, seed=0)
+    env.close()
+    assert res.success == [[True], [False], [True], [False], [True]]
+
+
 def test_fixed_start_env_resets_to_train_start(tmp_path, monkeypatch):
     pytest.importorskip("vizdoom")
     monkeypatch.chdir(tmp_path)

@@ -299,6 +299,9 @@ class Evaluator:
     keys) runs ``batch_size`` episodes of a task at once; each env's episode counts until
     its first done. ``ParallelEnv`` only forwards reset keys present in its specs, so it is
     refused otherwise (a silent fallback to the default start/goal would corrupt the table).
+    With ``pack_tasks=True`` the batch holds episodes of *different* tasks of one budget
+    (each env its own start and goal), so protocols with one episode per task (ViZDoom's
+    50 pairs per level) also fill the batch; the policy must keep its goal per env.
 
     Args:
         env: a TorchRL env with the reset keys and a boolean ``success`` output.
@@ -307,6 +310,9 @@ class Evaluator:
             100 episodes of one fixed task).
         start_key, goal_key: override the reset keys found on the env class.
         success_key: the output key marking success (default ``"success"``).
+        pack_tasks: batch episodes of different tasks that share a budget (batched envs
+            only; tasks are grouped by budget in their listed order, the last batch of a
+            group is padded with repeats whose episodes are discarded).
 
     Example:
         >>> from torchrl.envs.utils import RandomPolicy
@@ -328,6 +334,7 @@ class Evaluator:
         start_key: str | None = None,
         goal_key: str | None = None,
         success_key: str = "success",
+        pack_tasks: bool = False,
     ) -> None:
         tasks = tuple(tasks)
         if not tasks:
@@ -365,26 +372,34 @@ class Evaluator:
         self.start_key = start_key
         self.goal_key = goal_key
         self.success_key = success_key
+        if pack_tasks and not len(env.batch_size):
+            raise ValueError("pack_tasks=True needs a batched env (SerialEnv/ParallelEnv); this env is unbatched")
+        self.pack_tasks = bool(pack_tasks)
 
     @property
     def num_envs(self) -> int:
         """Episodes run at once (1 for an unbatched env)."""
         return int(self.env.batch_size[0]) if len(self.env.batch_size) else 1
 
-    def _reset_td(self, task: Task) -> TensorDictBase:
+    def _reset_td(self, task: Task | Sequence[Task]) -> TensorDictBase:
         bs = self.env.batch_size
-        start = torch.as_tensor(task.start)
-        goal = torch.as_tensor(task.goal)
-        if len(bs):
-            start = start.expand(*bs, *start.shape).clone()
-            goal = goal.expand(*bs, *goal.shape).clone()
+        if isinstance(task, Task):
+            start = torch.as_tensor(task.start)
+            goal = torch.as_tensor(task.goal)
+            if len(bs):
+                start = start.expand(*bs, *start.shape).clone()
+                goal = goal.expand(*bs, *goal.shape).clone()
+        else:  # one task per env (pack_tasks)
+            start = torch.stack([torch.as_tensor(t.start) for t in task])
+            goal = torch.stack([torch.as_tensor(t.goal) for t in task])
         return TensorDict({self.start_key: start, self.goal_key: goal}, batch_size=bs, device=self.env.device)
 
-    def _episodes(self, task: Task, policy) -> tuple[list[bool], list[int | None]]:
+    def _episodes(self, task: Task | Sequence[Task], policy) -> tuple[list[bool], list[int | None]]:
         td = self.env.reset(self._reset_td(task))
         batched = len(self.env.batch_size) > 0
+        budget = task.budget if isinstance(task, Task) else task[0].budget
         rollout = self.env.rollout(
-            max_steps=task.budget,
+            max_steps=budget,
             policy=policy,
             auto_reset=False,
             tensordict=td,
@@ -432,6 +447,8 @@ class Evaluator:
             self.env.set_seed(seed)
             ctx = set_exploration_type(exploration_type) if exploration_type is not None else _null()
             with ctx, torch.no_grad():
+                if self.pack_tasks:
+                    return self._run_packed(policy, seed)
                 for task in self.tasks:
                     ok_t: list[bool] = []
                     st_t: list[int | None] = []
@@ -442,6 +459,23 @@ class Evaluator:
                         st_t += st[:keep]
                     success.append(ok_t)
                     steps.append(st_t)
+        return EvalResult(seed=seed, tasks=self.tasks, success=success, steps=steps)
+
+    def _run_packed(self, policy, seed: int) -> EvalResult:
+        n = self.num_envs
+        success: list[list[bool]] = [[] for _ in self.tasks]
+        steps: list[list[int | None]] = [[] for _ in self.tasks]
+        by_budget: dict[int, list[int]] = {}
+        for i, t in enumerate(self.tasks):
+            by_budget.setdefault(t.budget, []).extend([i] * self.episodes_per_task)
+        for episodes in by_budget.values():
+            for b in range(0, len(episodes), n):
+                chunk = episodes[b : b + n]
+                padded = chunk + [chunk[-1]] * (n - len(chunk))
+                ok, st = self._episodes([self.tasks[i] for i in padded], policy)
+                for i, o, s_ in zip(chunk, ok, st):
+                    success[i].append(o)
+                    steps[i].append(s_)
         return EvalResult(seed=seed, tasks=self.tasks, success=success, steps=steps)
 
 
