@@ -185,6 +185,8 @@ def main(argv=None) -> None:
     p.add_argument("--write", action="store_true", help="rewrite our section of docs/results.md")
     p.add_argument("--plot", action="store_true", help="draw each run's final graph to docs/images/")
     p.add_argument("--tag", default="", help="suffix of the run folders (<experiment>@<tag>), e.g. 300k")
+    p.add_argument("--resume", action="store_true",
+                   help="continue (or only re-evaluate) runs from their checkpoints instead of starting fresh")
     p.add_argument("--extra", nargs=argparse.REMAINDER, default=[], help="more example flags")
     args = p.parse_args(argv)
     directory = Path(args.dir)
@@ -192,8 +194,8 @@ def main(argv=None) -> None:
     for name in args.runs:
         out = directory / (f"{name}@{args.tag}" if args.tag else name)
         argv_ex = experiment_args(name, out) + ["--out", str(out), "--seeds", str(args.seeds),
-                                                 "--pairs", str(args.pairs), "--no-progress", "--fresh",
-                                                 "--random-baseline"]
+                                                 "--pairs", str(args.pairs), "--no-progress",
+                                                 "--random-baseline"] + ([] if args.resume else ["--fresh"])
         if args.frames is not None:
             argv_ex += ["--frames", str(args.frames)]
         argv_ex += args.extra

@@ -35,7 +35,7 @@ from tensordict import TensorDict
 from torchrl.envs import CatFrames, Compose, InitTracker, SerialEnv, TransformedEnv
 from torchrl.record.loggers import CSVLogger
 
-from torchrl_sfl.agents.sfl import SFLConfig, SFLTrainer, build_sfl_modules, parse_overrides
+from torchrl_sfl.agents.sfl import SFLConfig, SFLTrainer, atomic_save, build_sfl_modules, parse_overrides
 from torchrl_sfl.envs.tasks import (
     FIXED_SPAWN_BUDGETS,
     RANDOM_SPAWN_BUDGETS,
@@ -136,7 +136,8 @@ def fixed_start_ring_pairs(geometry, start, *, n_per_level: int, seed: int = 0, 
 class PoseDiagnosticsTrainer(SFLTrainer):
     """SFLTrainer that also remembers the true pose of every landmark (from the candidate
     step it was taken from) and the poses of localised steps. The agent never sees poses;
-    they only measure coverage and localisation error afterwards."""
+    they only measure coverage and localisation error afterwards. They are saved beside each
+    checkpoint (``<name>_poses.pt``) so that a resumed run keeps them."""
 
     def __init__(self, *args, **kwargs) -> None:
         super().__init__(*args, **kwargs)
@@ -147,6 +148,24 @@ class PoseDiagnosticsTrainer(SFLTrainer):
         self._loc_err: collections.deque = collections.deque(maxlen=20_000)
         g = torch.Generator().manual_seed(12345)
         self._hash_w = torch.randint(1, 2**20, (int(np.prod(self.graph.obs_shape)),), generator=g)
+        poses = self._poses_path()
+        if poses is not None and self.checkpoint_path.exists() and poses.exists():
+            sd = torch.load(poses, weights_only=False)
+            if sd["frames"] == self.frames:  # written with this checkpoint
+                self.landmark_pose, self._order_seen = sd["landmark_pose"], sd["order_seen"]
+                self._cand_pose = collections.OrderedDict(sd["cand_pose"])
+                self._loc_err.extend(sd["loc_err"])
+
+    def _poses_path(self) -> Path | None:
+        p = self.checkpoint_path
+        return None if p is None else p.with_name(p.stem + "_poses.pt")
+
+    def save(self, path) -> None:
+        super().save(path)
+        if Path(path) == self.checkpoint_path:
+            atomic_save({"frames": self.frames, "landmark_pose": self.landmark_pose, "order_seen": self._order_seen,
+                         "cand_pose": list(self._cand_pose.items()), "loc_err": list(self._loc_err)},
+                        self._poses_path())
 
     def _hash(self, obs: torch.Tensor) -> list[int]:
         return (obs.flatten(1).long() * self._hash_w).sum(1).tolist()
@@ -197,7 +216,9 @@ class PoseDiagnosticsTrainer(SFLTrainer):
 # ------------------------------------------------------------------------------------ main
 def run_seed(args, seed: int, env_kwargs: dict, tasks, encoder_preset: str, preset: str, geometry) -> dict:
     torch.manual_seed(seed)
-    overrides = dict(seed=seed, num_envs=args.num_envs, frames_per_batch=16 * args.num_envs)
+    # a killed run resumes from the last checkpoint (written atomically every 100K env steps)
+    overrides = dict(seed=seed, num_envs=args.num_envs, frames_per_batch=16 * args.num_envs,
+                     checkpoint_interval=100_000)
     if args.frames is not None:
         overrides["total_frames"] = args.frames
     overrides.update(parse_overrides(args.set))
@@ -216,15 +237,24 @@ def run_seed(args, seed: int, env_kwargs: dict, tasks, encoder_preset: str, pres
     env_fn = functools.partial(make_env, seed=seed, **env_kwargs)
     out = Path(args.out) / f"seed{seed}"
     ckpt = out / "checkpoint.pt"
-    if args.fresh and ckpt.exists():
-        ckpt.unlink()
+    stats_path = out / "train_stats.json"  # training time and speed, summed over resumed segments
+    if args.fresh:
+        for f in (ckpt, ckpt.with_name(ckpt.stem + "_poses.pt"), stats_path):
+            f.unlink(missing_ok=True)
+    prior = json.loads(stats_path.read_text()) if ckpt.exists() and stats_path.exists() else {}
     trainer = PoseDiagnosticsTrainer(
         config, env_fn=env_fn, sf_model=sf_model, graph=graph, policy=train_policy,
         logger=CSVLogger(exp_name="log", log_dir=str(out)), checkpoint_path=ckpt, progress=not args.no_progress,
     )
     t0 = time.perf_counter()
     history = trainer.train()
-    train_time = time.perf_counter() - t0
+    train_time = prior.get("train_wall_s", 0.0) + time.perf_counter() - t0
+    fps = (prior.get("fps", []) + [h["fps"] for h in history])[-5:] or [float("nan")]
+    last = {k: v for k, v in history[-1].items() if isinstance(v, (int, float))} if history else prior.get("last", {})
+    out.mkdir(parents=True, exist_ok=True)
+    tmp = stats_path.with_suffix(".tmp")  # (a segment killed before its end is not counted)
+    tmp.write_text(json.dumps({"train_wall_s": train_time, "fps": fps, "env_steps": trainer.frames, "last": last}))
+    tmp.replace(stats_path)
 
     # --- evaluation: one episode per start-goal pair, eval-mode policy (goal = 4x goal frame)
     # (batched: each of the eval envs runs its own start-goal pair of the same budget)
@@ -241,7 +271,6 @@ def run_seed(args, seed: int, env_kwargs: dict, tasks, encoder_preset: str, pres
     if args.random_baseline:  # policy=None: uniform random actions from the action spec
         random_success = evaluator.run(None, seed=seed).difficulty_success_rates()
     eval_env.close()
-    fps = [h["fps"] for h in history[-5:]] if history else [float("nan")]
     result = {
         "seed": seed,
         "preset": preset,
@@ -255,7 +284,7 @@ def run_seed(args, seed: int, env_kwargs: dict, tasks, encoder_preset: str, pres
         "landmarks": int(graph.num_landmarks),
         "edges": int(graph.adjacency.sum()),
         **trainer.diagnostics(geometry),
-        "last": {k: v for k, v in (history[-1] if history else {}).items() if isinstance(v, (int, float))},
+        "last": last,
     }
     # the final graph with true landmark positions, for plots (torchrl_sfl.plotting.maps)
     slots = graph.valid.nonzero().squeeze(1)
