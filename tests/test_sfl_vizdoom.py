@@ -255,6 +255,28 @@ def test_packed_evaluation_gives_each_vizdoom_env_its_own_pair(tmp_path, monkeyp
     assert res.success == [[True], [False], [True], [False], [True]]
 
 
+def test_example_resumes_a_finished_run_with_its_training_stats(tmp_path, monkeypatch):
+    # a second call on the same --out loads the finished checkpoint, trains no further and
+    # reports the first call's training time, speed and pose diagnostics (not NaN / zero)
+    pytest.importorskip("vizdoom")
+    monkeypatch.chdir(tmp_path)
+    ex = _example()
+    argv = ["--maze", "3x3", "--maze-seed", "1", "--frames", "256", "--pairs", "1", "--num-envs", "2",
+            "--eval-envs", "2", "--out", str(tmp_path / "run"), "--no-progress",
+            "--set", "init_random_frames=64", "--set", "n_add=64", "--set", "n_update=64",
+            "--set", "n_form_edges=64", "--set", "frames_per_update=32", "--set", "replay_size=512"]
+    first = ex.main(argv)["runs"][0]
+    seed_dir = tmp_path / "run" / "seed0"
+    assert (seed_dir / "checkpoint.pt").exists() and (seed_dir / "checkpoint_poses.pt").exists()
+    assert first["env_steps"] == 256 and first["train_wall_s"] > 0 and first["landmarks_with_pose"] >= 1
+    second = ex.main(argv)["runs"][0]
+    for key in ("env_steps", "train_wall_s", "train_fps", "landmarks", "landmarks_with_pose", "coverage_r96",
+                "loc_err_median", "last"):
+        assert second[key] == first[key], key
+    third = ex.main(argv + ["--fresh"])["runs"][0]  # --fresh starts over: a new training segment
+    assert third["env_steps"] == 256 and third["train_wall_s"] != first["train_wall_s"]
+
+
 def test_fixed_start_env_resets_to_train_start(tmp_path, monkeypatch):
     pytest.importorskip("vizdoom")
     monkeypatch.chdir(tmp_path)
