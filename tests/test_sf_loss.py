@@ -308,6 +308,41 @@ def test_time_contrastive_loss_value(squared):
         TimeContrastiveLoss(enc)(td[0])
 
 
+def test_time_contrastive_cross_slice_negatives_exact():
+    # slice b holds "places" 100*b + t: the cross negative of triplet i is the negative drawn for
+    # triplet i + k (the next slice, wrapping), so it is far away; the loss averages both hinges.
+    B, T, k, margin, scale = 3, 20, 4, 2.0, 0.1
+    obs = (torch.arange(T).view(1, T, 1) + 100 * torch.arange(B).view(B, 1, 1)).float()
+    td = TensorDict({"pixels": obs}, [B, T])
+    loss = TimeContrastiveLoss(_TimeEncoder(scale), margin=margin, triplets_per_slice=k, cross_negatives=True,
+                               generator=torch.Generator().manual_seed(5))
+    out = loss(td)
+    a, p, n = sample_triplet_indices(T, B * k, generator=torch.Generator().manual_seed(5))
+    rows = torch.arange(B).repeat_interleave(k)
+    va, vp, vn = (100 * rows + a).float(), (100 * rows + p).float(), (100 * rows + n).float()
+    vx = vn.roll(-k)
+    d_ap, d_an, d_ax = scale * (va - vp).abs(), scale * (va - vn).abs(), scale * (va - vx).abs()
+    expected = 0.5 * (torch.relu(margin + d_ap - d_an).mean() + torch.relu(margin + d_ap - d_ax).mean())
+    torch.testing.assert_close(out["loss_tcl"].detach(), expected)
+    assert out["tcl_cross_accuracy"].item() == 1.0 and (vx // 100 != va // 100).all()
+    # a scripted encoder that aliases the slices (f ignores 100*b): in-slice order is still learned,
+    # but every cross negative is as close as an in-slice one, so only the cross term sees it
+    alias = TimeContrastiveLoss(_AliasEncoder(), margin=margin, triplets_per_slice=k, cross_negatives=True,
+                                generator=torch.Generator().manual_seed(5))(td)
+    plain = TimeContrastiveLoss(_AliasEncoder(), margin=margin, triplets_per_slice=k,
+                                generator=torch.Generator().manual_seed(5))(td)
+    assert alias["loss_tcl"].item() > plain["loss_tcl"].item() and alias["tcl_cross_accuracy"].item() < 1.0
+    with pytest.raises(ValueError, match="cross_negatives=True needs >= 2 slices"):
+        TimeContrastiveLoss(_TimeEncoder(1.0), cross_negatives=True)(td[:1])
+
+
+class _AliasEncoder(nn.Module):
+    """f(o) = time within the slice: places of different slices look alike."""
+
+    def forward(self, obs):
+        return obs.float() % 100
+
+
 def test_output_scale_reparametrises_the_sf_head():
     from torchrl_sfl.agents.sfl import SFLConfig, build_sfl_modules
     from torchrl_sfl.modules import MiniGridEncoder

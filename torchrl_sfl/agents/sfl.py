@@ -85,6 +85,7 @@ class SFLConfig:
     feature_lr: float = 5e-4
     tcl_margin: float = 2.0
     tcl_triplets_per_slice: int | None = None  # anchors per replay slice (None: slice_len)
+    tcl_cross_negatives: bool = False  # also a negative from another slice (ours; TimeContrastiveLoss)
     train_features: bool = True
     feature_train_frames: int | None = None  # freeze the encoder after this many frames
     feature_pretrain_frames: int | None = None  # once, at this many frames: a features-only phase
@@ -363,7 +364,9 @@ class SFLTrainer:
         self.sf_optim = torch.optim.Adam(sf_model.sf_net.parameters(), lr=c.lr)
         self.tcl_loss = None
         if c.train_features:
-            self.tcl_loss = TimeContrastiveLoss(sf_model.encoder, margin=c.tcl_margin, triplets_per_slice=c.tcl_triplets_per_slice or c.slice_len)
+            self.tcl_loss = TimeContrastiveLoss(sf_model.encoder, margin=c.tcl_margin,
+                                                triplets_per_slice=c.tcl_triplets_per_slice or c.slice_len,
+                                                cross_negatives=c.tcl_cross_negatives)
             self.tcl_loss.set_keys(observation=obs_key)
             self.feature_optim = torch.optim.Adam(sf_model.encoder.parameters(), lr=c.feature_lr)
         self.replay = TensorDictReplayBuffer(

@@ -62,6 +62,13 @@ class TimeContrastiveLoss(LossModule):
         pos_radius, neg_min, neg_max: the time windows (2, 10, 15).
         triplets_per_slice: anchors drawn per slice.
         squared: use squared distances.
+        cross_negatives: also use a negative from *another* slice of the batch (our
+            addition, not the paper's: a second hinge term, averaged with the first). The
+            in-slice negatives are only 10-15 steps away, so nothing pushes apart distant
+            places that look alike; frames of other slices (other envs, other times) are
+            mostly far away, as in the reachability negatives of SPTM (Savinov et al.,
+            2018). Reuses the batch's encoded negatives (no extra encoder pass); needs
+            ``B >= 2`` slices.
 
     Keys (``set_keys``): ``observation`` ("pixels") of slices ``[B, T]`` with
     ``T > neg_min``.
@@ -95,6 +102,7 @@ class TimeContrastiveLoss(LossModule):
         neg_max: int = 15,
         triplets_per_slice: int = 8,
         squared: bool = False,
+        cross_negatives: bool = False,
         generator: torch.Generator | None = None,
     ) -> None:
         if not 0 < pos_radius < neg_min <= neg_max:
@@ -109,6 +117,7 @@ class TimeContrastiveLoss(LossModule):
         self.neg_max = neg_max
         self.triplets_per_slice = triplets_per_slice
         self.squared = squared
+        self.cross_negatives = bool(cross_negatives)
         self.generator = generator
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
@@ -121,6 +130,8 @@ class TimeContrastiveLoss(LossModule):
             )
         obs = tensordict.get(self.tensor_keys.observation)
         B, T = tensordict.shape
+        if self.cross_negatives and B < 2:
+            raise ValueError(f"cross_negatives=True needs >= 2 slices per batch; got B={B}")
         k = self.triplets_per_slice
         a, p, n = sample_triplet_indices(
             T, B * k, pos_radius=self.pos_radius, neg_min=self.neg_min, neg_max=self.neg_max, generator=self.generator
@@ -134,4 +145,12 @@ class TimeContrastiveLoss(LossModule):
         if self.squared:
             d_ap, d_an = d_ap**2, d_an**2
         loss = torch.relu(self.margin + d_ap - d_an).mean()
-        return TensorDict({"loss_tcl": loss, "tcl_accuracy": (d_ap < d_an).float().mean().detach()}, [])
+        out = {"tcl_accuracy": (d_ap < d_an).float().mean().detach()}
+        if self.cross_negatives:
+            # triplet i takes the negative of triplet i + k: the same draw, one slice further
+            d_ax = (f[:, 0] - f[:, 2].roll(-k, dims=0)).norm(dim=-1)
+            if self.squared:
+                d_ax = d_ax**2
+            loss = 0.5 * (loss + torch.relu(self.margin + d_ap - d_ax).mean())
+            out["tcl_cross_accuracy"] = (d_ap < d_ax).float().mean().detach()
+        return TensorDict({"loss_tcl": loss, **out}, [])
