@@ -12,8 +12,9 @@ Experiments (``--runs``; each runs the example with its own ``--out`` below ``--
   :func:`torchrl_sfl.envs.retexture.retexture_wad` (seed 0, 5 variants), random spawn.
 * ``test6-random``: Test-6 (``office2`` MAP05), random spawn.
 
-``--write`` (re)writes the ``## SFL on ViZDoom`` section of docs/results.md from every
-``summary.json`` found below ``--dir`` (so runs made in separate jobs accumulate).
+``--write`` (re)writes the ``## SFL on ViZDoom`` section of docs/results.md (or ``--section``)
+from every ``summary.json`` found below ``--dir`` (so runs made in separate jobs accumulate).
+``--resume`` keeps existing checkpoints: finished runs are only evaluated again.
 
 Usage (heavy: wrap in the lock; about 10 min per 100K env steps + evaluation):
     flock /tmp/heavy.lock python benchmarks/sfl_vizdoom.py --runs test1-fixed --frames 150000 --dir runs/sfl_vizdoom_bench --write
@@ -82,7 +83,7 @@ def _cell(v) -> str:
 
 def render(directory: Path) -> str:
     """The results section from every ``summary.json`` below ``directory``."""
-    rows, diag = [], []
+    rows, diag, commands = [], [], []
     for f in sorted(directory.glob("*/summary.json")):
         s = json.loads(f.read_text())
         exp, _, tag = f.parent.name.partition("@")
@@ -98,6 +99,9 @@ def render(directory: Path) -> str:
             mean = {lv: sum(r[lv] for r in rnd) / len(rnd) for lv in levels}
             rnd_cells = " / ".join(_cell(mean[lv]) for lv in levels)
         label = NAMES.get(exp, exp) + (f" [{tag}]" if tag else "")
+        if "command" in s:  # paths relative to the repository, as a user would type them
+            cmd = s["command"].replace(f"{ROOT.parent}/", "../").replace(f"{ROOT}/", "")
+            commands.append(f"- {label}: `{cmd}`")
         rows.append(
             f"| {label} | {'/'.join(lv.capitalize() for lv in levels)} | **{cells}** | {rnd_cells} | {ref} | "
             f"{steps} | {wall} | {', '.join(map(str, s['seeds']))} | {s['preset']}, encoder {s['encoder']} | "
@@ -107,13 +111,13 @@ def render(directory: Path) -> str:
             diag.append(
                 f"| {label} | {r['seed']} | {r['landmarks']} | {r['edges']} | "
                 f"{100 * r['coverage_r96']:.0f}% | {r['loc_err_median']:.0f} | {100 * r['loc_within_r96']:.0f}% | "
-                f"{r['train_fps']:.0f} |"
+                f"{r['train_fps']:.0f} | {r.get('eval_wall_s', float('nan')) / 60:.1f} min |"
             )
     lines = [
         "Success rate (%) per difficulty, one episode per start-goal pair (50 pairs per level, pair seed 0), "
         "success = within 63 map units of the goal within the budget; our numbers in bold beside the paper's "
         "(SFL: 2M env steps, 5 seeds, SPTM's pretrained ResNet-18 features). Ours: features learned in-project "
-        "from scratch (TCL), the CPU preset, far fewer env steps, 1 seed. Command: "
+        "from scratch (TCL), the CPU preset, far fewer env steps (column 'env steps'), 1 seed. Command: "
         "`flock /tmp/heavy.lock python benchmarks/sfl_vizdoom.py --runs <experiment> --frames <N> --dir "
         "runs/sfl_vizdoom_bench --write` (= `python examples/sfl_vizdoom.py` with the map flags of "
         "`benchmarks/sfl_vizdoom.py:experiment_args`); 2-core CPU dev box, shared with other jobs.",
@@ -123,13 +127,16 @@ def render(directory: Path) -> str:
         "|---|---|---|---|---|---|---|---|---|---|",
         *rows,
         "",
+        *(["Each row's run (the example's own command line, as the benchmark called it):", "", *commands, ""]
+          if commands else []),
         "Ground-truth diagnostics of the final landmark graph (the agent never sees poses): coverage = "
         "fraction of free 16-unit cells within 96 map units (Euclidean) of a landmark's true pose; "
         "localisation error = distance between a localised training step's true position and its "
         "landmark's (median over the last 20K localised steps) and the fraction within 96 units.",
         "",
-        "| map, protocol | seed | landmarks | edges | coverage | loc. error (units) | loc. within 96 | train steps/s |",
-        "|---|---|---|---|---|---|---|---|",
+        "| map, protocol | seed | landmarks | edges | coverage | loc. error (units) | loc. within 96 | train steps/s "
+        "| SFL eval wall |",
+        "|---|---|---|---|---|---|---|---|---|",
         *diag,
     ]
     return "\n".join(lines)
@@ -183,6 +190,8 @@ def main(argv=None) -> None:
     p.add_argument("--pairs", type=int, default=50)
     p.add_argument("--dir", default="runs/sfl_vizdoom_bench")
     p.add_argument("--write", action="store_true", help="rewrite our section of docs/results.md")
+    p.add_argument("--section", default=SECTION,
+                   help=f"the docs/results.md section that --write replaces (default {SECTION!r})")
     p.add_argument("--plot", action="store_true", help="draw each run's final graph to docs/images/")
     p.add_argument("--tag", default="", help="suffix of the run folders (<experiment>@<tag>), e.g. 300k")
     p.add_argument("--resume", action="store_true",
@@ -209,7 +218,7 @@ def main(argv=None) -> None:
     if args.write:
         from torchrl_sfl.evaluation.report import replace_section
 
-        replace_section(ROOT / "docs" / "results.md", SECTION, body)
+        replace_section(ROOT / "docs" / "results.md", args.section, body)
 
 
 if __name__ == "__main__":

@@ -26,6 +26,7 @@ import collections
 import functools
 import json
 import math
+import sys
 import time
 from pathlib import Path
 
@@ -346,6 +347,7 @@ def main(argv=None) -> dict:
     print(f"\n{name}, {args.protocol} spawn, preset {preset}, encoder {encoder_preset}")
     print(table.to_markdown())
     summary = {
+        "command": "python examples/sfl_vizdoom.py " + " ".join(sys.argv[1:] if argv is None else argv),
         "map": name, "protocol": args.protocol, "preset": preset, "encoder": encoder_preset,
         "seeds": table.seeds, "success_mean": table.mean, "success_se": table.se,
         "env_steps": [r["result"]["env_steps"] for r in runs],
