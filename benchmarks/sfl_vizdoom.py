@@ -90,7 +90,7 @@ def render(directory: Path) -> str:
         levels = [lv for lv in LEVELS if lv in s["success_mean"]]
         cells = " / ".join(_cell(s["success_mean"][lv]) for lv in levels)
         steps = ", ".join(f"{n // 1000}K" for n in s["env_steps"])
-        wall = ", ".join(f"{w / 60:.0f} min" for w in s["train_wall_s"])
+        wall = ", ".join("–" if w is None else f"{w / 60:.0f} min" for w in s["train_wall_s"])
         paper = PAPER.get(exp, {})
         ref = "; ".join(f"{k} {'/'.join(map(str, v))}" for k, v in paper.items()) or "–"
         rnd = [r.get("random_actions_success") for r in s["runs"]]
@@ -100,7 +100,7 @@ def render(directory: Path) -> str:
             rnd_cells = " / ".join(_cell(mean[lv]) for lv in levels)
         label = NAMES.get(exp, exp) + (f" [{tag}]" if tag else "")
         if "command" in s:  # paths relative to the repository, as a user would type them
-            cmd = s["command"].replace(f"{ROOT.parent}/", "../").replace(f"{ROOT}/", "")
+            cmd = s["command"].replace(f"{ROOT}/", "").replace(f"{ROOT.parent}/", "../")
             commands.append(f"- {label}: `{cmd}`")
         rows.append(
             f"| {label} | {'/'.join(lv.capitalize() for lv in levels)} | **{cells}** | {rnd_cells} | {ref} | "

@@ -26,6 +26,7 @@ import collections
 import functools
 import json
 import math
+import shlex
 import sys
 import time
 from pathlib import Path
@@ -36,7 +37,7 @@ from tensordict import TensorDict
 from torchrl.envs import CatFrames, Compose, InitTracker, SerialEnv, TransformedEnv
 from torchrl.record.loggers import CSVLogger
 
-from torchrl_sfl.agents.sfl import SFLConfig, SFLTrainer, atomic_save, build_sfl_modules, parse_overrides
+from torchrl_sfl.agents.sfl import SFLConfig, SFLTrainer, build_sfl_modules, parse_overrides
 from torchrl_sfl.envs.tasks import (
     FIXED_SPAWN_BUDGETS,
     RANDOM_SPAWN_BUDGETS,
@@ -137,8 +138,8 @@ def fixed_start_ring_pairs(geometry, start, *, n_per_level: int, seed: int = 0, 
 class PoseDiagnosticsTrainer(SFLTrainer):
     """SFLTrainer that also remembers the true pose of every landmark (from the candidate
     step it was taken from) and the poses of localised steps. The agent never sees poses;
-    they only measure coverage and localisation error afterwards. They are saved beside each
-    checkpoint (``<name>_poses.pt``) so that a resumed run keeps them."""
+    they only measure coverage and localisation error afterwards. They are saved in every
+    checkpoint (``extra_state_dict``), so that a resumed run keeps them."""
 
     def __init__(self, *args, **kwargs) -> None:
         super().__init__(*args, **kwargs)
@@ -149,24 +150,19 @@ class PoseDiagnosticsTrainer(SFLTrainer):
         self._loc_err: collections.deque = collections.deque(maxlen=20_000)
         g = torch.Generator().manual_seed(12345)
         self._hash_w = torch.randint(1, 2**20, (int(np.prod(self.graph.obs_shape)),), generator=g)
-        poses = self._poses_path()
-        if poses is not None and self.checkpoint_path.exists() and poses.exists():
-            sd = torch.load(poses, weights_only=False)
-            if sd["frames"] == self.frames:  # written with this checkpoint
-                self.landmark_pose, self._order_seen = sd["landmark_pose"], sd["order_seen"]
-                self._cand_pose = collections.OrderedDict(sd["cand_pose"])
-                self._loc_err.extend(sd["loc_err"])
+        if getattr(self, "_pending_poses", None):  # restored from the resumed checkpoint
+            sd = self._pending_poses
+            self.landmark_pose, self._order_seen = sd["landmark_pose"], sd["order_seen"]
+            self._cand_pose = collections.OrderedDict(sd["cand_pose"])
+            self._loc_err.extend(sd["loc_err"])
 
-    def _poses_path(self) -> Path | None:
-        p = self.checkpoint_path
-        return None if p is None else p.with_name(p.stem + "_poses.pt")
+    def extra_state_dict(self) -> dict:
+        return {"poses": {"landmark_pose": self.landmark_pose, "order_seen": self._order_seen,
+                          "cand_pose": list(self._cand_pose.items()), "loc_err": list(self._loc_err)}}
 
-    def save(self, path) -> None:
-        super().save(path)
-        if Path(path) == self.checkpoint_path:
-            atomic_save({"frames": self.frames, "landmark_pose": self.landmark_pose, "order_seen": self._order_seen,
-                         "cand_pose": list(self._cand_pose.items()), "loc_err": list(self._loc_err)},
-                        self._poses_path())
+    def load_extra_state(self, state: dict) -> None:
+        # runs inside SFLTrainer.__init__, before this class's attributes exist: keep it
+        self._pending_poses = state.get("poses")
 
     def _hash(self, obs: torch.Tensor) -> list[int]:
         return (obs.flatten(1).long() * self._hash_w).sum(1).tolist()
@@ -204,7 +200,7 @@ class PoseDiagnosticsTrainer(SFLTrainer):
         cells = np.argwhere(grid.free)
         xy = torch.as_tensor(np.stack([grid.cell_to_world(c) for c in cells]), dtype=torch.float32)
         lp = self.landmark_pose[ok]
-        cov = float((torch.cdist(xy, lp).min(1).values <= radius).float().mean()) if lp.numel() else 0.0
+        cov = float((torch.cdist(xy, lp).min(1).values <= radius).float().mean()) if lp.numel() else float("nan")
         err = torch.tensor(list(self._loc_err)) if self._loc_err else torch.tensor([float("nan")])
         return {
             "landmarks_with_pose": int(ok.sum()),
@@ -238,24 +234,22 @@ def run_seed(args, seed: int, env_kwargs: dict, tasks, encoder_preset: str, pres
     env_fn = functools.partial(make_env, seed=seed, **env_kwargs)
     out = Path(args.out) / f"seed{seed}"
     ckpt = out / "checkpoint.pt"
-    stats_path = out / "train_stats.json"  # training time and speed, summed over resumed segments
     if args.fresh:
-        for f in (ckpt, ckpt.with_name(ckpt.stem + "_poses.pt"), stats_path):
-            f.unlink(missing_ok=True)
-    prior = json.loads(stats_path.read_text()) if ckpt.exists() and stats_path.exists() else {}
+        ckpt.unlink(missing_ok=True)
     trainer = PoseDiagnosticsTrainer(
         config, env_fn=env_fn, sf_model=sf_model, graph=graph, policy=train_policy,
         logger=CSVLogger(exp_name="log", log_dir=str(out)), checkpoint_path=ckpt, progress=not args.no_progress,
     )
-    t0 = time.perf_counter()
-    history = trainer.train()
-    train_time = prior.get("train_wall_s", 0.0) + time.perf_counter() - t0
-    fps = (prior.get("fps", []) + [h["fps"] for h in history])[-5:] or [float("nan")]
-    last = {k: v for k, v in history[-1].items() if isinstance(v, (int, float))} if history else prior.get("last", {})
-    out.mkdir(parents=True, exist_ok=True)
-    tmp = stats_path.with_suffix(".tmp")  # (a segment killed before its end is not counted)
-    tmp.write_text(json.dumps({"train_wall_s": train_time, "fps": fps, "env_steps": trainer.frames, "last": last}))
-    tmp.replace(stats_path)
+    trainer.train()
+    # training time summed over resumed segments (the checkpoint keeps it); NaN for a checkpoint
+    # that did not record it, unless an earlier result.json of the same run did
+    train_time = trainer.train_time
+    prev = out / "result.json"
+    if not math.isfinite(train_time) and prev.exists():
+        old = json.loads(prev.read_text())
+        if old.get("env_steps") == trainer.frames:
+            train_time = old["train_wall_s"]
+    train_fps = trainer.frames / train_time if train_time and math.isfinite(train_time) else float("nan")
 
     # --- evaluation: one episode per start-goal pair, eval-mode policy (goal = 4x goal frame)
     # (batched: each of the eval envs runs its own start-goal pair of the same budget)
@@ -279,13 +273,13 @@ def run_seed(args, seed: int, env_kwargs: dict, tasks, encoder_preset: str, pres
         "success": res.difficulty_success_rates(),
         "random_actions_success": random_success,
         "env_steps": trainer.frames,
-        "train_wall_s": round(train_time, 1),
+        "train_wall_s": round(train_time, 1) if math.isfinite(train_time) else None,
         "eval_wall_s": round(eval_time, 1),
-        "train_fps": sum(fps) / len(fps),
+        "train_fps": train_fps,
         "landmarks": int(graph.num_landmarks),
         "edges": int(graph.adjacency.sum()),
         **trainer.diagnostics(geometry),
-        "last": last,
+        "last": dict(trainer.last_row),
     }
     # the final graph with true landmark positions, for plots (torchrl_sfl.plotting.maps)
     slots = graph.valid.nonzero().squeeze(1)
@@ -347,7 +341,7 @@ def main(argv=None) -> dict:
     print(f"\n{name}, {args.protocol} spawn, preset {preset}, encoder {encoder_preset}")
     print(table.to_markdown())
     summary = {
-        "command": "python examples/sfl_vizdoom.py " + " ".join(sys.argv[1:] if argv is None else argv),
+        "command": "python examples/sfl_vizdoom.py " + shlex.join(sys.argv[1:] if argv is None else argv),
         "map": name, "protocol": args.protocol, "preset": preset, "encoder": encoder_preset,
         "seeds": table.seeds, "success_mean": table.mean, "success_se": table.se,
         "env_steps": [r["result"]["env_steps"] for r in runs],

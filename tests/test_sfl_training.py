@@ -128,3 +128,36 @@ def test_checkpoint_with_other_buffer_sizes_is_refused_with_the_fix(tmp_path):
     del sd["config"]["edge_filter_combine"]
     torch.save(sd, ckpt)
     assert trainer(ckpt).frames == 0
+
+
+def test_killed_run_resumes_from_its_last_checkpoint_with_its_training_time(tmp_path):
+    # a run killed between checkpoints resumes from the last one: frames, training time and
+    # the last logged row come back, and the resumed run finishes the budget
+    env_fn = functools.partial(MiniGridGoalEnv, layout="fourroom")
+
+    class Killed(Exception):
+        pass
+
+    def kill_at_512(trainer):
+        raise Killed  # the eval hook runs before that batch's checkpoint: the last one is at 256
+
+    def trainer(ckpt, eval_fn=None):
+        cfg = SFLConfig.preset("minigrid-fourroom", total_frames=768, num_envs=2, frames_per_batch=128,
+                               init_random_frames=128, frames_per_update=128, checkpoint_interval=256, eval_interval=512,
+                               seed=0)
+        m, g, p, _ = build_sfl_modules(cfg, encoder=MiniGridEncoder(grid_size=9), obs_shape=(9, 9, 3), num_actions=4)
+        return SFLTrainer(cfg, env_fn=env_fn, sf_model=m, graph=g, policy=p, progress=False,
+                          checkpoint_path=ckpt, eval_fn=eval_fn)
+
+    ckpt = tmp_path / "checkpoint.pt"
+    first = trainer(ckpt, eval_fn=kill_at_512)
+    with pytest.raises(Killed):
+        first.train()
+    saved = torch.load(ckpt, weights_only=False)
+    assert saved["frames"] == 256 and saved["train_time"] > 0 and saved["last_row"]["frames"] == 256
+    resumed = trainer(ckpt)
+    assert resumed.frames == 256 and resumed.train_time == saved["train_time"]
+    assert resumed.last_row == saved["last_row"]
+    resumed.train()
+    assert resumed.frames == 768 and resumed.train_time > saved["train_time"]
+    assert torch.load(ckpt, weights_only=False)["frames"] == 768

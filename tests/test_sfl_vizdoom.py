@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import functools
 import importlib.util
+import math
 from pathlib import Path
 
 import pytest
@@ -267,12 +268,20 @@ def test_example_resumes_a_finished_run_with_its_training_stats(tmp_path, monkey
             "--set", "n_form_edges=64", "--set", "frames_per_update=32", "--set", "replay_size=512"]
     first = ex.main(argv)["runs"][0]
     seed_dir = tmp_path / "run" / "seed0"
-    assert (seed_dir / "checkpoint.pt").exists() and (seed_dir / "checkpoint_poses.pt").exists()
+    (seed_dir / "result.json").unlink()  # the checkpoint alone must carry the training figures
+    assert (seed_dir / "checkpoint.pt").exists()
     assert first["env_steps"] == 256 and first["train_wall_s"] > 0 and first["landmarks_with_pose"] >= 1
     second = ex.main(argv)["runs"][0]
     for key in ("env_steps", "train_wall_s", "train_fps", "landmarks", "landmarks_with_pose", "coverage_r96",
                 "loc_err_median", "last"):
         assert second[key] == first[key], key
+    # a checkpoint that did not record its training time (older code) reports it unknown, not ~0 s
+    sd = torch.load(seed_dir / "checkpoint.pt", weights_only=False)
+    del sd["train_time"]
+    torch.save(sd, seed_dir / "checkpoint.pt")
+    (seed_dir / "result.json").unlink()
+    unknown = ex.main(argv)["runs"][0]
+    assert unknown["train_wall_s"] is None and math.isnan(unknown["train_fps"])
     third = ex.main(argv + ["--fresh"])["runs"][0]  # --fresh starts over: a new training segment
     assert third["env_steps"] == 256 and third["train_wall_s"] != first["train_wall_s"]
 

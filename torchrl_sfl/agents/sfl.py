@@ -378,6 +378,11 @@ class SFLTrainer:
         self.updates = 0
         self._last = {"add": 0, "update": 0, "edges": 0, "eval": 0, "ckpt": 0}
         self.history: list[dict] = []
+        self.last_row: dict = {}  # the scalars of the last logged row (kept in checkpoints)
+        #: seconds spent in :meth:`train`, summed over resumed segments and saved with every
+        #: checkpoint; NaN after loading a checkpoint that did not record it
+        self.train_time = 0.0
+        self._segment_t0: float | None = None
         if self.checkpoint_path is not None and self.checkpoint_path.exists():
             self.load(self.checkpoint_path)
 
@@ -493,7 +498,7 @@ class SFLTrainer:
             from tqdm.auto import tqdm
 
             bar = tqdm(total=c.total_frames, initial=self.frames, desc="SFL", unit="f")
-        t0 = time.perf_counter()
+        t0 = self._segment_t0 = time.perf_counter()
         frames0 = self.frames
         keep = [self.obs_key, "action", "exploring", ("next", self.obs_key), ("next", "terminated"), ("collector", "traj_ids")]
         # A new collector numbers trajectories from 0 again: shift its ids past the ones already
@@ -539,6 +544,8 @@ class SFLTrainer:
             collector.shutdown()
             if bar is not None:
                 bar.close()
+            self.train_time += time.perf_counter() - t0
+            self._segment_t0 = None
         self.wall_time = time.perf_counter() - t0
         if self.checkpoint_path:
             self.save(self.checkpoint_path)
@@ -546,6 +553,7 @@ class SFLTrainer:
 
     def _log(self, row: dict) -> None:
         self.history.append(row)
+        self.last_row = {k: v for k, v in row.items() if isinstance(v, (int, float))}
         if self.logger is not None:
             for k, v in row.items():
                 if k != "frames" and isinstance(v, (int, float)) and math.isfinite(v):
@@ -565,6 +573,9 @@ class SFLTrainer:
             "replay": self.replay.state_dict(),
             "generator": self.generator.get_state(),
             "config": dataclasses.asdict(self.config),
+            "train_time": self.train_time + (time.perf_counter() - self._segment_t0 if self._segment_t0 else 0.0),
+            "last_row": dict(self.last_row),
+            "extra": self.extra_state_dict(),
         }
         if self.tcl_loss is not None:
             sd["feature_optim"] = self.feature_optim.state_dict()
@@ -609,3 +620,18 @@ class SFLTrainer:
         self.generator.set_state(sd["generator"])
         if self.tcl_loss is not None and "feature_optim" in sd:
             self.feature_optim.load_state_dict(sd["feature_optim"])
+        self.train_time = float(sd.get("train_time", float("nan")))
+        self.last_row = dict(sd.get("last_row", {}))
+        self.load_extra_state(sd.get("extra", {}))
+
+    def extra_state_dict(self) -> dict:
+        """Extra state a subclass saves in every checkpoint (default: none).
+
+        :meth:`load_extra_state` gets it back; it runs inside ``__init__`` when a checkpoint
+        is resumed, so a subclass whose own attributes are set after ``super().__init__``
+        should keep the state and apply it there.
+        """
+        return {}
+
+    def load_extra_state(self, state: dict) -> None:
+        """Counterpart of :meth:`extra_state_dict` (default: ignore)."""
