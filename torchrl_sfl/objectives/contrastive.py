@@ -66,9 +66,11 @@ class TimeContrastiveLoss(LossModule):
             addition, not the paper's: a second hinge term, averaged with the first). The
             in-slice negatives are only 10-15 steps away, so nothing pushes apart distant
             places that look alike; frames of other slices (other envs, other times) are
-            mostly far away, as in the reachability negatives of SPTM (Savinov et al.,
-            2018). Reuses the batch's encoded negatives (no extra encoder pass); needs
-            ``B >= 2`` slices.
+            often far away, as in the reachability negatives of SPTM (Savinov et al.,
+            2018). Not always: the replay sampler may draw two slices of one trajectory,
+            and under a fixed spawn early frames of all envs are near the start, so some
+            cross negatives are close places. Reuses the batch's encoded negatives (no
+            extra encoder pass); needs ``B >= 2`` slices.
 
     Keys (``set_keys``): ``observation`` ("pixels") of slices ``[B, T]`` with
     ``T > neg_min``.
