@@ -120,7 +120,8 @@ def render(directory: Path) -> str:
         "from scratch (TCL), the CPU preset, far fewer env steps (column 'env steps'), 1 seed. Command: "
         "`flock /tmp/heavy.lock python benchmarks/sfl_vizdoom.py --runs <experiment> --frames <N> --dir "
         "runs/sfl_vizdoom_bench --write` (= `python examples/sfl_vizdoom.py` with the map flags of "
-        "`benchmarks/sfl_vizdoom.py:experiment_args`); 2-core CPU dev box, shared with other jobs.",
+        "`benchmarks/sfl_vizdoom.py:experiment_args`; each row's exact command is listed below the table); "
+        "2-core CPU dev box, shared with other jobs (the train wall and steps/s columns include that).",
         "",
         "| map, protocol | levels | ours (bold) | random actions, same tasks | paper | env steps | train wall | "
         "training seeds | preset | finished (UTC) |",
