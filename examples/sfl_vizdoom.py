@@ -211,7 +211,9 @@ class PoseDiagnosticsTrainer(SFLTrainer):
 
 
 # ------------------------------------------------------------------------------------ main
-def run_seed(args, seed: int, env_kwargs: dict, tasks, encoder_preset: str, preset: str, geometry) -> dict:
+def build_agent(args, seed: int, env_kwargs: dict, encoder_preset: str, preset: str):
+    """The trainer (resuming ``<out>/seed<seed>/checkpoint.pt`` if there is one) and the
+    eval-mode policy of one seed."""
     torch.manual_seed(seed)
     # a killed run resumes from the last checkpoint (written atomically every 100K env steps)
     overrides = dict(seed=seed, num_envs=args.num_envs, frames_per_batch=16 * args.num_envs,
@@ -240,6 +242,21 @@ def run_seed(args, seed: int, env_kwargs: dict, tasks, encoder_preset: str, pres
         config, env_fn=env_fn, sf_model=sf_model, graph=graph, policy=train_policy,
         logger=CSVLogger(exp_name="log", log_dir=str(out)), checkpoint_path=ckpt, progress=not args.no_progress,
     )
+    return trainer, eval_policy
+
+
+def make_eval_env(args, seed: int, env_kwargs: dict, eval_policy) -> TransformedEnv:
+    """``--eval-envs`` envs side by side (each runs its own start-goal pair), with the eval
+    policy's state primer."""
+    eval_fn = functools.partial(make_env, seed=10_000 + seed, **{**env_kwargs, "random_start": False})
+    n_eval = args.eval_envs
+    return TransformedEnv(SerialEnv(n_eval, eval_fn) if n_eval > 1 else eval_fn(),
+                          Compose(InitTracker(), eval_policy.make_primer()))
+
+
+def run_seed(args, seed: int, env_kwargs: dict, tasks, encoder_preset: str, preset: str, geometry) -> dict:
+    trainer, eval_policy = build_agent(args, seed, env_kwargs, encoder_preset, preset)
+    graph, out = trainer.graph, trainer.checkpoint_path.parent
     trainer.train()
     # training time summed over resumed segments (the checkpoint keeps it); NaN for a checkpoint
     # that did not record it, unless an earlier result.json of the same run did
@@ -253,12 +270,9 @@ def run_seed(args, seed: int, env_kwargs: dict, tasks, encoder_preset: str, pres
 
     # --- evaluation: one episode per start-goal pair, eval-mode policy (goal = 4x goal frame)
     # (batched: each of the eval envs runs its own start-goal pair of the same budget)
-    eval_fn = functools.partial(make_env, seed=10_000 + seed, **{**env_kwargs, "random_start": False})
-    n_eval = args.eval_envs
-    eval_env = TransformedEnv(SerialEnv(n_eval, eval_fn) if n_eval > 1 else eval_fn(),
-                              Compose(InitTracker(), eval_policy.make_primer()))
+    eval_env = make_eval_env(args, seed, env_kwargs, eval_policy)
     t1 = time.perf_counter()
-    evaluator = Evaluator(eval_env, tasks, episodes_per_task=1, pack_tasks=n_eval > 1,
+    evaluator = Evaluator(eval_env, tasks, episodes_per_task=1, pack_tasks=args.eval_envs > 1,
                           start_key=ViZDoomGoalEnv.start_key, goal_key=ViZDoomGoalEnv.goal_key)
     res = evaluator.run(eval_policy, seed=seed)
     eval_time = time.perf_counter() - t1
@@ -294,9 +308,9 @@ def run_seed(args, seed: int, env_kwargs: dict, tasks, encoder_preset: str, pres
     return {"result": result, "eval": res}
 
 
-def main(argv=None) -> dict:
-    args = parse_args(argv)
-    torch.set_num_threads(args.threads)
+def protocol(args):
+    """Env settings, evaluation tasks, map geometry, map name, SFL preset and encoder preset
+    of the map and protocol that ``args`` select."""
     preset = args.preset or f"vizdoom-cpu-{args.protocol}"
     encoder_preset = args.encoder or ("cpu" if preset.startswith("vizdoom-cpu") else "paper")
     enc_cfg = VIZDOOM_ENCODER_PRESETS[encoder_preset]
@@ -334,7 +348,13 @@ def main(argv=None) -> dict:
             pairs = fixed_start_ring_pairs(geometry, start, n_per_level=args.pairs, seed=0)
             budgets = RANDOM_SPAWN_BUDGETS
     tasks = pairs_to_tasks(pairs, budgets)
+    return env_kwargs, tasks, geometry, name, preset, encoder_preset
 
+
+def main(argv=None) -> dict:
+    args = parse_args(argv)
+    torch.set_num_threads(args.threads)
+    env_kwargs, tasks, geometry, name, preset, encoder_preset = protocol(args)
     runs = [run_seed(args, s, env_kwargs, tasks, encoder_preset, preset, geometry)
             for s in range(args.seed, args.seed + args.seeds)]
     table = aggregate([r["eval"] for r in runs])
