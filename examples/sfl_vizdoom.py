@@ -150,8 +150,12 @@ class PoseDiagnosticsTrainer(SFLTrainer):
         self._loc_err: collections.deque = collections.deque(maxlen=20_000)
         g = torch.Generator().manual_seed(12345)
         self._hash_w = torch.randint(1, 2**20, (int(np.prod(self.graph.obs_shape)),), generator=g)
-        if getattr(self, "_pending_poses", None):  # restored from the resumed checkpoint
-            sd = self._pending_poses
+        sd = getattr(self, "_pending_poses", None)  # restored from the resumed checkpoint
+        side = None if self.checkpoint_path is None else self.checkpoint_path.with_name("checkpoint_poses.pt")
+        if sd is None and side is not None and side.exists():  # runs of 2026-12-15 kept them beside it
+            old = torch.load(side, weights_only=False)
+            sd = old if old.get("frames") == self.frames else None
+        if sd:
             self.landmark_pose, self._order_seen = sd["landmark_pose"], sd["order_seen"]
             self._cand_pose = collections.OrderedDict(sd["cand_pose"])
             self._loc_err.extend(sd["loc_err"])

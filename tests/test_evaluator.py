@@ -136,6 +136,14 @@ def test_evaluator_pack_tasks_runs_different_tasks_per_env_exactly():
     packed = Evaluator(benv, tasks, episodes_per_task=1, pack_tasks=True).run(_constant_policy(2), seed=0)
     assert packed.success == single.success
     assert packed.steps == [[3], [None], [None], [2]]
+    # the callback sees each batch's tasks, its rollout and the mask of in-episode steps
+    seen = []
+    Evaluator(benv, tasks, pack_tasks=True).run(
+        _constant_policy(2), seed=0,
+        callback=lambda ts, ro, m: seen.append(([t and t.difficulty for t in ts], ro.shape, m.sum(1).tolist())),
+    )
+    assert [x[0] for x in seen] == [["reach", "wrong_way"], ["near", None], ["short", None]]
+    assert seen[0][1][0] == 2 and seen[0][2] == [3, 3] and seen[1][2] == [2, 2]  # 'near' ends at step 2
     # episodes_per_task > 1 fills each task's row with its own episodes only
     twice = Evaluator(benv, tasks, episodes_per_task=2, pack_tasks=True).run(_constant_policy(2), seed=0)
     assert twice.success == [[True] * 2, [False] * 2, [False] * 2, [True] * 2]

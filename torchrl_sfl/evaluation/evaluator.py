@@ -394,7 +394,7 @@ class Evaluator:
             goal = torch.stack([torch.as_tensor(t.goal) for t in task])
         return TensorDict({self.start_key: start, self.goal_key: goal}, batch_size=bs, device=self.env.device)
 
-    def _episodes(self, task: Task | Sequence[Task], policy) -> tuple[list[bool], list[int | None]]:
+    def _episodes(self, task: Task | Sequence[Task], policy, callback=None) -> tuple[list[bool], list[int | None]]:
         td = self.env.reset(self._reset_td(task))
         batched = len(self.env.batch_size) > 0
         budget = task.budget if isinstance(task, Task) else task[0].budget
@@ -415,7 +415,11 @@ class Evaluator:
         succ = succ & ~after_done
         ok = succ.any(-1)
         first = torch.argmax(succ.int(), dim=-1) + 1
+        if callback is not None:
+            tasks = [task] * (len(ok) if batched else 1) if isinstance(task, Task) else list(task)
+            callback(tasks, rollout if batched else rollout.unsqueeze(0), ~after_done)
         return ok.tolist(), [int(f) if o else None for o, f in zip(ok.tolist(), first.tolist())]
+
 
     def run(
         self,
@@ -423,6 +427,7 @@ class Evaluator:
         *,
         seed: int,
         exploration_type: ExplorationType | None = None,
+        callback: Callable[[list[Task], TensorDictBase, torch.Tensor], None] | None = None,
     ) -> EvalResult:
         """Evaluate ``policy`` on every task; ``episodes_per_task`` episodes each.
 
@@ -434,6 +439,10 @@ class Evaluator:
                 actions from the env's action spec.
             seed: evaluation seed.
             exploration_type: if given, the rollout runs under ``set_exploration_type``.
+            callback: called after every rollout with its tasks (one per env; ``None``
+                for a padding env of ``pack_tasks``), the rollout ``[n_envs, T]`` and a mask
+                ``[n_envs, T]`` of the steps that belong to each env's episode (diagnostics,
+                e.g. true poses).
 
         Returns:
             the per-episode successes and steps-to-success.
@@ -448,12 +457,12 @@ class Evaluator:
             ctx = set_exploration_type(exploration_type) if exploration_type is not None else _null()
             with ctx, torch.no_grad():
                 if self.pack_tasks:
-                    return self._run_packed(policy, seed)
+                    return self._run_packed(policy, seed, callback)
                 for task in self.tasks:
                     ok_t: list[bool] = []
                     st_t: list[int | None] = []
                     while len(ok_t) < self.episodes_per_task:
-                        ok, st = self._episodes(task, policy)
+                        ok, st = self._episodes(task, policy, callback)
                         keep = self.episodes_per_task - len(ok_t)
                         ok_t += ok[:keep]
                         st_t += st[:keep]
@@ -461,7 +470,7 @@ class Evaluator:
                     steps.append(st_t)
         return EvalResult(seed=seed, tasks=self.tasks, success=success, steps=steps)
 
-    def _run_packed(self, policy, seed: int) -> EvalResult:
+    def _run_packed(self, policy, seed: int, callback=None) -> EvalResult:
         n = self.num_envs
         success: list[list[bool]] = [[] for _ in self.tasks]
         steps: list[list[int | None]] = [[] for _ in self.tasks]
@@ -471,8 +480,10 @@ class Evaluator:
         for episodes in by_budget.values():
             for b in range(0, len(episodes), n):
                 chunk = episodes[b : b + n]
-                padded = chunk + [chunk[-1]] * (n - len(chunk))
-                ok, st = self._episodes([self.tasks[i] for i in padded], policy)
+                batch = [self.tasks[i] for i in chunk]
+                pad = n - len(chunk)  # padding envs repeat the last task; the callback sees None
+                cb = None if callback is None else (lambda _, ro, m, ts=batch + [None] * pad: callback(ts, ro, m))
+                ok, st = self._episodes(batch + [batch[-1]] * pad, policy, cb)
                 for i, o, s_ in zip(chunk, ok, st):
                     success[i].append(o)
                     steps[i].append(s_)

@@ -1,0 +1,152 @@
+"""Where does SFL's ViZDoom evaluation go wrong? Ground-truth diagnostics of the evaluation
+episodes of a finished run of ``examples/sfl_vizdoom.py``.
+
+The run is rebuilt from its ``summary.json`` (the example's own command line, without
+``--fresh``) and its checkpoint, without training; the evaluation is run again with a
+callback that records, per episode, the true poses of the agent, the landmark it is
+localised to, the landmark the goal is linked to and the policy's mode. Per level it prints:
+
+* ``goal link err``: distance between the goal and the true position of the landmark the
+  goal is linked to (the plan's last landmark), median and fraction within 96 units;
+* ``start loc err``: the same for the start and the landmark of the first step;
+* ``loc err``: over all localised evaluation steps, distance of the agent to its landmark;
+* ``near goal lm``: fraction of episodes in which the agent came within 96 units of the goal
+  landmark's true position (the graph part of the plan worked), and ``success``;
+* ``goal mode``: fraction of steps spent heading for the goal's own SF.
+
+Usage (a finished run; about as long as its evaluation):
+    python benchmarks/sfl_vizdoom_diagnostics.py runs/sfl_vizdoom_bench/test1-fixed@500k --seed 0
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import shlex
+from collections import defaultdict
+from pathlib import Path
+
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+R = 96.0  # the ground-truth diagnostics' radius (map units)
+
+
+def _example():
+    spec = importlib.util.spec_from_file_location("sfl_vizdoom_example", ROOT / "examples" / "sfl_vizdoom.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def run_args(run_dir: Path) -> list[str]:
+    """The example's argv of a run, from its ``summary.json``, never with ``--fresh``."""
+    summary = run_dir / "summary.json"
+    if not summary.exists():
+        raise FileNotFoundError(f"{summary} not found: pass the --out folder of a finished examples/sfl_vizdoom.py run")
+    cmd = json.loads(summary.read_text()).get("command")
+    if not cmd:
+        raise ValueError(f"{summary} has no 'command' (made by older code); rerun the example to record it")
+    argv = shlex.split(cmd)[2:]  # drop "python examples/sfl_vizdoom.py"
+    return [a for a in argv if a != "--fresh"]
+
+
+def diagnose(run_dir: Path, seed: int) -> dict:
+    from torchrl_sfl.envs.vizdoom import ViZDoomGoalEnv
+    from torchrl_sfl.evaluation import Evaluator
+    from torchrl_sfl.policies.frontier import GOAL
+
+    ex = _example()
+    args = ex.parse_args(run_args(run_dir) + ["--no-progress"])
+    env_kwargs, tasks, _, name, preset, encoder_preset = ex.protocol(args)
+    trainer, eval_policy = ex.build_agent(args, seed, env_kwargs, encoder_preset, preset)
+    if not trainer.checkpoint_path.exists() or trainer.frames < trainer.config.total_frames - trainer.config.frames_per_batch:
+        raise ValueError(f"{trainer.checkpoint_path}: not a finished run ({trainer.frames} env steps)")
+    lm_xy = trainer.landmark_pose  # (C, 2) true positions of the landmarks (NaN: unknown)
+    rows: dict[str, dict[str, list]] = defaultdict(lambda: defaultdict(list))
+
+    def record(batch_tasks, rollout, mask):
+        pose = rollout.get("pose")[..., :2]  # (n, T, 2) true position at each step
+        lm = rollout.get("landmark")
+        loc = rollout.get("localized").reshape(lm.shape) & (lm >= 0) & mask
+        goal_lm = rollout.get("sfl_goal_landmark")[:, 0]
+        mode = rollout.get("sfl_mode")
+        for i, t in enumerate(batch_tasks):
+            if t is None:  # a padding env of the last batch
+                continue
+            r = rows[t.difficulty]
+            goal = torch.as_tensor(t.goal[:2], dtype=torch.float32)
+            start = torch.as_tensor(t.start[:2], dtype=torch.float32)
+            g_xy = lm_xy[goal_lm[i]] if goal_lm[i] >= 0 else torch.full((2,), float("nan"))
+            r["goal_link"].append(float((g_xy - goal).norm()))
+            s_xy = lm_xy[lm[i, 0]] if loc[i, 0] else torch.full((2,), float("nan"))
+            r["start_loc"].append(float((s_xy - start).norm()))
+            d = (pose[i][loc[i]] - lm_xy[lm[i][loc[i]]]).norm(dim=-1)
+            r["loc"].extend(d[torch.isfinite(d)].tolist())
+            steps = pose[i][mask[i]]
+            near = bool(((steps - g_xy).norm(dim=-1) <= R).any()) if torch.isfinite(g_xy).all() else False
+            r["near_goal_lm"].append(near)
+            r["success"].append(bool(rollout.get(("next", "success")).reshape(mask.shape)[i][mask[i]].any()))
+            r["goal_mode"].append(float((mode[i][mask[i]] == GOAL).float().mean()))
+
+    eval_env = ex.make_eval_env(args, seed, env_kwargs, eval_policy)
+    ev = Evaluator(eval_env, tasks, episodes_per_task=1, pack_tasks=args.eval_envs > 1,
+                   start_key=ViZDoomGoalEnv.start_key, goal_key=ViZDoomGoalEnv.goal_key)
+    ev.run(eval_policy, seed=seed, callback=record)
+    eval_env.close()
+
+    def med(v):
+        t = torch.tensor(v)
+        t = t[torch.isfinite(t)]
+        return float(t.median()) if t.numel() else float("nan")
+
+    def within(v):
+        t = torch.tensor(v)
+        return float((t <= R).float().mean()) if t.numel() else float("nan")
+
+    out = {"run": str(run_dir), "seed": seed, "map": name, "env_steps": trainer.frames,
+           "landmarks": int(trainer.graph.num_landmarks), "levels": {}}
+    for level, r in rows.items():
+        out["levels"][level] = {
+            "episodes": len(r["success"]),
+            "goal_link_err_median": med(r["goal_link"]), "goal_link_within": within(r["goal_link"]),
+            "start_loc_err_median": med(r["start_loc"]), "start_loc_within": within(r["start_loc"]),
+            "loc_err_median": med(r["loc"]), "loc_within": within(r["loc"]),
+            "near_goal_landmark": sum(r["near_goal_lm"]) / len(r["near_goal_lm"]),
+            "success": sum(r["success"]) / len(r["success"]),
+            "goal_mode_frac": sum(r["goal_mode"]) / len(r["goal_mode"]),
+        }
+    return out
+
+
+def to_markdown(d: dict) -> str:
+    head = ("| level | episodes | goal link err (within 96) | start loc err (within 96) | eval loc err (within 96) "
+            "| near goal landmark | success | goal-mode steps |")
+    lines = [head, "|" + "---|" * 8]
+    for level, v in d["levels"].items():
+        lines.append(
+            f"| {level} | {v['episodes']} | {v['goal_link_err_median']:.0f} ({100 * v['goal_link_within']:.0f}%) | "
+            f"{v['start_loc_err_median']:.0f} ({100 * v['start_loc_within']:.0f}%) | "
+            f"{v['loc_err_median']:.0f} ({100 * v['loc_within']:.0f}%) | {100 * v['near_goal_landmark']:.0f}% | "
+            f"{100 * v['success']:.0f}% | {100 * v['goal_mode_frac']:.0f}% |"
+        )
+    return "\n".join(lines)
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("run_dir", help="the --out folder of a finished examples/sfl_vizdoom.py run")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", default=None, help="also write the figures to this JSON file")
+    args = p.parse_args(argv)
+    torch.set_num_threads(1)
+    d = diagnose(Path(args.run_dir), args.seed)
+    print(f"{d['map']} ({d['run']}, seed {d['seed']}, {d['env_steps']} env steps, {d['landmarks']} landmarks)")
+    print(to_markdown(d))
+    if args.json:
+        Path(args.json).write_text(json.dumps(d, indent=2))
+
+
+if __name__ == "__main__":
+    main()
