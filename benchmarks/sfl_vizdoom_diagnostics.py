@@ -14,6 +14,12 @@ localised to, the landmark the goal is linked to and the policy's mode. Per leve
   landmark's true position (the graph part of the plan worked), and ``success``;
 * ``goal mode``: fraction of steps spent heading for the goal's own SF.
 
+It also measures how well other ways of linking the goal would have done (the same median
+error and fraction within 96 units; the policy itself is not changed): ``features``, the
+landmark whose encoder features are most cosine-similar to the goal's; ``frame``, the
+landmark with one frame of its stack most similar to the goal frame (per-frame features);
+``oracle``, the landmark truly nearest the goal (the graph's coverage bound).
+
 Usage (a finished run; about as long as its evaluation):
     python benchmarks/sfl_vizdoom_diagnostics.py runs/sfl_vizdoom_bench/test1-fixed@500k --seed 0
 """
@@ -64,6 +70,13 @@ def diagnose(run_dir: Path, seed: int) -> dict:
     if not trainer.checkpoint_path.exists() or trainer.frames < trainer.config.total_frames - trainer.config.frames_per_batch:
         raise ValueError(f"{trainer.checkpoint_path}: not a finished run ({trainer.frames} env steps)")
     lm_xy = trainer.landmark_pose  # (C, 2) true positions of the landmarks (NaN: unknown)
+    g = trainer.graph
+    model = trainer.sf_model
+    k = model.encoder.frame_stack
+    with torch.no_grad():
+        lm_feat = torch.nn.functional.normalize(model.features(g.obs), dim=-1)  # (C, D)
+        lm_frames = torch.nn.functional.normalize(lm_feat.reshape(len(g.obs), k, -1), dim=-1)  # (C, k, D/k)
+    usable = g.valid & torch.isfinite(lm_xy).all(1)
     rows: dict[str, dict[str, list]] = defaultdict(lambda: defaultdict(list))
 
     def record(batch_tasks, rollout, mask):
@@ -72,6 +85,11 @@ def diagnose(run_dir: Path, seed: int) -> dict:
         loc = rollout.get("localized").reshape(lm.shape) & (lm >= 0) & mask
         goal_lm = rollout.get("sfl_goal_landmark")[:, 0]
         mode = rollout.get("sfl_mode")
+        with torch.no_grad():
+            gf = torch.nn.functional.normalize(model.features(rollout.get("goal_pixels")[:, 0]), dim=-1)
+        by_feat = (gf @ lm_feat.T).masked_fill(~g.valid, float("-inf")).argmax(1)
+        gfr = torch.nn.functional.normalize(gf.reshape(len(gf), k, -1)[:, -1], dim=-1)  # the goal frame's block
+        by_frame = torch.einsum("bd,cjd->bcj", gfr, lm_frames).amax(-1).masked_fill(~g.valid, float("-inf")).argmax(1)
         for i, t in enumerate(batch_tasks):
             if t is None:  # a padding env of the last batch
                 continue
@@ -80,6 +98,9 @@ def diagnose(run_dir: Path, seed: int) -> dict:
             start = torch.as_tensor(t.start[:2], dtype=torch.float32)
             g_xy = lm_xy[goal_lm[i]] if goal_lm[i] >= 0 else torch.full((2,), float("nan"))
             r["goal_link"].append(float((g_xy - goal).norm()))
+            r["link_features"].append(float((lm_xy[by_feat[i]] - goal).norm()))
+            r["link_frame"].append(float((lm_xy[by_frame[i]] - goal).norm()))
+            r["link_oracle"].append(float((lm_xy[usable] - goal).norm(dim=-1).min()))
             s_xy = lm_xy[lm[i, 0]] if loc[i, 0] else torch.full((2,), float("nan"))
             r["start_loc"].append(float((s_xy - start).norm()))
             d = (pose[i][loc[i]] - lm_xy[lm[i][loc[i]]]).norm(dim=-1)
@@ -113,6 +134,8 @@ def diagnose(run_dir: Path, seed: int) -> dict:
             "goal_link_err_median": med(r["goal_link"]), "goal_link_within": within(r["goal_link"]),
             "start_loc_err_median": med(r["start_loc"]), "start_loc_within": within(r["start_loc"]),
             "loc_err_median": med(r["loc"]), "loc_within": within(r["loc"]),
+            **{f"link_{m}_err_median": med(r[f"link_{m}"]) for m in ("features", "frame", "oracle")},
+            **{f"link_{m}_within": within(r[f"link_{m}"]) for m in ("features", "frame", "oracle")},
             "near_goal_landmark": sum(r["near_goal_lm"]) / len(r["near_goal_lm"]),
             "success": sum(r["success"]) / len(r["success"]),
             "goal_mode_frac": sum(r["goal_mode"]) / len(r["goal_mode"]),
@@ -131,6 +154,13 @@ def to_markdown(d: dict) -> str:
             f"{v['loc_err_median']:.0f} ({100 * v['loc_within']:.0f}%) | {100 * v['near_goal_landmark']:.0f}% | "
             f"{100 * v['success']:.0f}% | {100 * v['goal_mode_frac']:.0f}% |"
         )
+    lines += ["", "| level | goal link: policy (SFS) | by features | by one frame | oracle (nearest landmark) |",
+              "|---|---|---|---|---|"]
+    for level, v in d["levels"].items():
+        cells = [f"{v['goal_link_err_median']:.0f} ({100 * v['goal_link_within']:.0f}%)"] + [
+            f"{v[f'link_{m}_err_median']:.0f} ({100 * v[f'link_{m}_within']:.0f}%)" for m in ("features", "frame", "oracle")
+        ]
+        lines.append(f"| {level} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
