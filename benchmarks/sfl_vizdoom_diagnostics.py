@@ -20,8 +20,9 @@ landmark whose encoder features are most cosine-similar to the goal's; ``frame``
 landmark with one frame of its stack most similar to the goal frame (per-frame features);
 ``oracle``, the landmark truly nearest the goal (the graph's coverage bound).
 
-Usage (a finished run; about as long as its evaluation):
-    python benchmarks/sfl_vizdoom_diagnostics.py runs/sfl_vizdoom_bench/test1-fixed@500k --seed 0
+Usage (a finished run; about as long as its evaluation), then one table over several runs:
+    python benchmarks/sfl_vizdoom_diagnostics.py runs/sfl_vizdoom_bench/test1-fixed@500k --seed 0 --json runs/diag/test1.json
+    python benchmarks/sfl_vizdoom_diagnostics.py --combine runs/diag/*.json
 """
 
 from __future__ import annotations
@@ -164,12 +165,37 @@ def to_markdown(d: dict) -> str:
     return "\n".join(lines)
 
 
+def combined_markdown(files: list[Path]) -> str:
+    """One table over several runs' ``--json`` outputs (for docs/results.md)."""
+    lines = ["| run | seed | level | goal link err, policy | by features | oracle | eval loc err | near goal landmark "
+             "| success |", "|" + "---|" * 9]
+    for f in files:
+        d = json.loads(Path(f).read_text())
+        run = Path(d["run"]).name
+        for level, v in d["levels"].items():
+            def c(m):
+                return f"{v[m + '_err_median']:.0f} ({100 * v[m + '_within']:.0f}%)"
+            lines.append(
+                f"| {run} | {d['seed']} | {level} | {c('goal_link')} | {c('link_features')} | {c('link_oracle')} | "
+                f"{v['loc_err_median']:.0f} ({100 * v['loc_within']:.0f}%) | {100 * v['near_goal_landmark']:.0f}% | "
+                f"{100 * v['success']:.0f}% |"
+            )
+    return "\n".join(lines)
+
+
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("run_dir", help="the --out folder of a finished examples/sfl_vizdoom.py run")
+    p.add_argument("run_dir", nargs="?", help="the --out folder of a finished examples/sfl_vizdoom.py run")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", default=None, help="also write the figures to this JSON file")
+    p.add_argument("--combine", nargs="+", default=None, metavar="JSON",
+                   help="only print one table over these --json outputs")
     args = p.parse_args(argv)
+    if args.combine:
+        print(combined_markdown(args.combine))
+        return
+    if args.run_dir is None:
+        p.error("give a run folder (or --combine JSON ...)")
     torch.set_num_threads(1)
     d = diagnose(Path(args.run_dir), args.seed)
     print(f"{d['map']} ({d['run']}, seed {d['seed']}, {d['env_steps']} env steps, {d['landmarks']} landmarks)")
