@@ -573,7 +573,7 @@ class SFLTrainer:
             "replay": self.replay.state_dict(),
             "generator": self.generator.get_state(),
             "config": dataclasses.asdict(self.config),
-            "train_time": self.train_time + (time.perf_counter() - self._segment_t0 if self._segment_t0 else 0.0),
+            "train_time": self.train_time + (0.0 if self._segment_t0 is None else time.perf_counter() - self._segment_t0),
             "last_row": dict(self.last_row),
             "extra": self.extra_state_dict(),
         }
