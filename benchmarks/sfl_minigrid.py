@@ -16,6 +16,7 @@ import argparse
 import datetime
 import json
 import platform
+import shlex
 import sys
 from pathlib import Path
 
@@ -108,7 +109,7 @@ def main(argv=None) -> None:
     if args.rebuild_graph and not args.reevaluate:
         # finished runs would return their stored result untouched, new ones be rebuilt after training
         p.error("--rebuild-graph needs --reevaluate")
-    command = args.command or "python benchmarks/sfl_minigrid.py " + " ".join(argv if argv is not None else sys.argv[1:])
+    command = args.command or "python benchmarks/sfl_minigrid.py " + shlex.join(argv if argv is not None else sys.argv[1:])
     results: dict[str, list[dict]] = {}
     out = Path(args.out)
     for layout in args.layouts:
