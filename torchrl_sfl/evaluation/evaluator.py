@@ -394,7 +394,9 @@ class Evaluator:
             goal = torch.stack([torch.as_tensor(t.goal) for t in task])
         return TensorDict({self.start_key: start, self.goal_key: goal}, batch_size=bs, device=self.env.device)
 
-    def _episodes(self, task: Task | Sequence[Task], policy, callback=None) -> tuple[list[bool], list[int | None]]:
+    def _episodes(
+        self, task: Task | Sequence[Task], policy, callback=None, shown: list | None = None
+    ) -> tuple[list[bool], list[int | None]]:
         td = self.env.reset(self._reset_td(task))
         batched = len(self.env.batch_size) > 0
         budget = task.budget if isinstance(task, Task) else task[0].budget
@@ -416,8 +418,9 @@ class Evaluator:
         ok = succ.any(-1)
         first = torch.argmax(succ.int(), dim=-1) + 1
         if callback is not None:
-            tasks = [task] * (len(ok) if batched else 1) if isinstance(task, Task) else list(task)
-            callback(tasks, rollout if batched else rollout.unsqueeze(0), ~after_done)
+            if shown is None:  # the tasks the callback is told (pack_tasks: None for padding)
+                shown = [task] * (len(ok) if batched else 1) if isinstance(task, Task) else list(task)
+            callback(shown, rollout if batched else rollout.unsqueeze(0), ~after_done)
         return ok.tolist(), [int(f) if o else None for o, f in zip(ok.tolist(), first.tolist())]
 
 
@@ -482,8 +485,7 @@ class Evaluator:
                 chunk = episodes[b : b + n]
                 batch = [self.tasks[i] for i in chunk]
                 pad = n - len(chunk)  # padding envs repeat the last task; the callback sees None
-                cb = None if callback is None else (lambda _, ro, m, ts=batch + [None] * pad: callback(ts, ro, m))
-                ok, st = self._episodes(batch + [batch[-1]] * pad, policy, cb)
+                ok, st = self._episodes(batch + [batch[-1]] * pad, policy, callback, shown=batch + [None] * pad)
                 for i, o, s_ in zip(chunk, ok, st):
                     success[i].append(o)
                     steps[i].append(s_)
