@@ -420,3 +420,37 @@ def test_held_waypoint_is_rederived_when_the_graph_changes():
     td["is_init"] = torch.zeros(1, 1, dtype=torch.bool)
     out = policy(td)
     assert int(out["sfl_waypoint"][0]) == 2 and not (out["failed_edge"] >= 0).all()
+
+
+def test_skip_sfs_aims_past_sfs_close_landmarks_and_holds_that_waypoint():
+    # landmark 1 is SFS-closer to landmark 0 than landmark 2 is; a threshold between the two
+    # makes the first waypoint bound for 3 landmark 2 instead of 1, and it is held (not
+    # re-derived as stale) while the agent walks; a threshold above every SFS is Algorithm 3
+    _, g, _ = _setup()
+    s01, s02 = float(g.sf[0] @ g.sf[1]), float(g.sf[0] @ g.sf[2])
+    assert s01 > s02
+    thr = (s01 + s02) / 2
+    policy, g, _ = _setup(n_land=8, n_front=40, skip_sfs=thr)
+    log = _run(policy, 0, 3)
+    assert int(log[0]["sfl_target"]) == 3
+    assert [int(r["sfl_waypoint"]) for r in log] == [2, 2, 2]
+    assert [int(r["sfl_hop_from"]) for r in log] == [0, 0, 0]
+    assert [r["cell"] for r in log] == [0, 1, 2]  # the greedy SF policy walks right
+    plain, _, _ = _setup(n_land=8, n_front=40, skip_sfs=1.0)
+    assert int(_run(plain, 0, 1)[0]["sfl_waypoint"]) == 1
+
+
+def test_skip_sfs_never_skips_the_target_and_reports_the_first_edge_on_failure():
+    # target landmark 1 (frontier): it is SFS-close to 0, but it is the target, so it stays
+    # the waypoint
+    policy, g, _ = _setup(visits=(1e6, 1.0, 1e6, 1e6), skip_sfs=-1.0, n_land=3)
+    assert int(_run(policy, 0, 1)[0]["sfl_waypoint"]) == 1
+    # bound for 3 with every landmark skipped: the waypoint is 3 itself; a wall between
+    # cells 1 and 2 makes the hop fail, and the failure names the path's first edge 0 -> 1
+    policy, g, _ = _setup(skip_sfs=-1.0, n_land=3)
+    log = _run(policy, 0, 6, walls=frozenset({(1, 2)}))
+    assert int(log[0]["sfl_waypoint"]) == 3
+    failed = [r["failed_edge"].tolist() for r in log if (r["failed_edge"] >= 0).all()]
+    assert failed and failed[0][0] == 0 and failed[0][1] == 1
+    with pytest.raises(ValueError, match="skip_sfs"):
+        _setup(skip_sfs=1.5)

@@ -120,6 +120,7 @@ class SFLConfig:
     edge_filter_combine: str = "all"  # ours: "any" keeps an edge passing edge_min_prob OR sfs_top_k
     eval_replan: bool = False  # ours: avoid a failed hop for the rest of an evaluation episode (hurt: docs/results.md)
     eval_goal_steps: int | None = None  # ours: unstick after this many goal-mode steps (None: 2 n_land w/o progress)
+    eval_skip_sfs: float | None = None  # ours: skip path landmarks this SFS-close to the agent's (FrontierExplorationPolicy)
     edges_from_random_steps: bool = True  # the authors' code
     # --- loop
     num_envs: int = 8
@@ -289,7 +290,7 @@ def build_sfl_modules(
     def policy(mode: str, eps: float) -> FrontierExplorationPolicy:
         extra = (
             {"unstick": config.eval_unstick, "goal_link": config.eval_goal_link, "goal_steps": config.eval_goal_steps,
-             "replan": config.eval_replan}
+             "replan": config.eval_replan, "skip_sfs": config.eval_skip_sfs}
             if mode == "eval" else {}
         )
         loc = LandmarkGraphTransform(

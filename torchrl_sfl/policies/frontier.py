@@ -76,6 +76,13 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
             Off by default: it lowered FourRoom success (docs/results.md). Keeps ``(B, C, C)``
             tables, so only while the graph has at most ``replan_max_landmarks`` slots.
         replan_max_landmarks: see ``replan``.
+        skip_sfs: ours, off by default. When the waypoint advances, skip path landmarks whose
+            SFS to the agent's landmark is at least this value and aim at the first one
+            below it (never past the target). A waypoint that is nearly indistinguishable
+            from where the agent is in SF space gives the greedy policy no signal: in
+            MultiRoom the path often hops to the *same cell with a door open*, which only a
+            detour to the door makes. The failure of a hop is still reported for the first
+            edge of the path. ``None`` follows the path one landmark at a time (Algorithm 3).
         goal_steps: with ``unstick``, goal mode also unsticks after this many steps in a
             row, whatever the localisation does (a greedy policy next to the goal can turn
             back and forth while its localisation flickers, which counts as progress);
@@ -113,6 +120,7 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
         goal_steps: int | None = None,
         replan: bool = False,
         replan_max_landmarks: int = 1024,
+        skip_sfs: float | None = None,
         generator: torch.Generator | None = None,
     ) -> None:
         super().__init__()
@@ -140,6 +148,9 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
             raise ValueError(f"goal_steps={goal_steps} must be >= 1 or None")
         self.goal_steps = goal_steps
         self.replan = replan
+        if skip_sfs is not None and not -1.0 <= skip_sfs <= 1.0:
+            raise ValueError(f"skip_sfs={skip_sfs} is an SFS (cosine) threshold: use a value in [-1, 1] or None")
+        self.skip_sfs = skip_sfs
         self.replan_max_landmarks = replan_max_landmarks
         self._episode: dict | None = None  # eval: per-env banned hops and their tables
         self.generator = generator
@@ -291,14 +302,29 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
         tgt_ok = target >= 0
         tc = target.clamp_min(0)
         on = (cur >= 0) & tgt_ok
-        nh_cur = torch.where(on, next_hop(cur.clamp_min(0), tc), torch.full_like(cur, -1))
+
+        def aim(src: torch.Tensor, ok: torch.Tensor) -> torch.Tensor:
+            # the waypoint for a hop starting at landmark src: its next hop to the target,
+            # or with skip_sfs the first path landmark that is not SFS-close to src
+            nh = torch.where(ok, next_hop(src.clamp_min(0), tc), torch.full_like(src, -1))
+            if self.skip_sfs is None:
+                return nh
+            base = g.sf[src.clamp_min(0)]
+            for _ in range(g.capacity):  # a path has fewer hops than slots
+                skip = ok & (nh >= 0) & (nh != target) & ((g.sf[nh.clamp_min(0)] * base).sum(-1) >= self.skip_sfs)
+                if not skip.any():
+                    break
+                nh = torch.where(skip, next_hop(nh.clamp_min(0), tc), nh)
+            return nh
+
+        nh_cur = aim(cur, on)
         h_cur = torch.where(on, hops_of(cur.clamp_min(0), tc), torch.full_like(cur, -1))
         h_wp = torch.where((waypoint >= 0) & tgt_ok, hops_of(waypoint.clamp_min(0), tc), torch.full_like(cur, -1))
         arrived = lm & tgt_ok & (cur == target) & localized
         # a waypoint that is no longer the next hop of its hop's start (the learner rebuilt
         # the graph, or this episode banned the hop) is re-derived like a fresh plan
         held = lm & (waypoint >= 0) & (hop_from >= 0) & tgt_ok
-        stale = held & (next_hop(hop_from.clamp_min(0), tc) != waypoint)
+        stale = held & (aim(hop_from, held) != waypoint)
         fresh = lm & ((waypoint < 0) | stale)
         reached = lm & localized & (waypoint >= 0) & ((cur == waypoint) | ((h_cur >= 0) & (h_cur < h_wp)))
         advance = fresh | reached
@@ -313,7 +339,8 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
         failed = lm & ~arrived & ~stuck & (hop >= self.n_land)  # n_land steps without reaching the hop
         failed_edge = torch.full((B, 2), -1, dtype=torch.long)
         failed_edge[failed, 0] = hop_from[failed]
-        failed_edge[failed, 1] = nh[failed]
+        first = nh if self.skip_sfs is None else next_hop(hop_from.clamp_min(0), tc)
+        failed_edge[failed, 1] = first[failed]
         budget = torch.where(lm, budget - 1, budget)
         if ev:
             # Evaluation never explores for its own sake, but a navigation policy that stops
