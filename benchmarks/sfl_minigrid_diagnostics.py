@@ -9,11 +9,13 @@ the goal:
     python benchmarks/sfl_minigrid_diagnostics.py runs/bench_sfl_minigrid/fourroom/seed0/checkpoint.pt
 
 With ``--nav`` it measures the SF navigation policy against ground truth: over all pairs
-of states (cell, heading) at most 10 steps apart, the fraction where the greedy action
+of states (cell, heading; in MultiRoom also every open/closed combination of the doors) at
+most 10 steps apart, the fraction where the greedy action
 ``argmax_a <psi(s,a)/|psi(s,a)|, psi_hat(target)>`` shortens the true shortest path, for the
 learned SF, for the exact SF of the *learned features* (closed form ``(I - gamma P)^-1 Phi``
 of the uniform random policy) and for the exact SF of one-hot state features; plus the
-relative error of the learned SF against its closed form. This separates feature quality
+relative error of the learned SF against its closed form, and the score of a uniform
+random action as the floor. This separates feature quality
 from SF-learning quality.
 
 With ``--trace N`` it also runs N evaluation episodes (the benchmark's protocol) and prints,
@@ -29,6 +31,8 @@ import functools
 
 import numpy as np
 import torch
+
+from tensordict import TensorDict
 
 from torchrl_sfl.agents.sfl import SFLConfig, SFLTrainer, build_sfl_modules, parse_overrides
 from torchrl_sfl.envs import MiniGridGoalEnv
@@ -103,8 +107,10 @@ def main(argv=None) -> None:
     gx, gy = env.default_goal_pos
     print(f"goal {env.default_goal_pos} (room {room(gx, gy)}) localises to landmark {g_lm} at "
           f"{cells[g_lm]} (room {room(*cells[g_lm])})")
-    if not fourroom:  # MultiRoom: landmarks, goal, edges and traces only
+    if not fourroom:  # MultiRoom: landmarks, goal, edges, navigation and traces
         print_edges(graph, idx, cells)
+        if args.nav:
+            navigation_quality(env, sf_model, cfg.gamma)
         if args.trace:
             trace(args, cfg, env_fn, sf_model, graph, cells)
         return
@@ -131,23 +137,40 @@ def main(argv=None) -> None:
 
 
 def navigation_quality(env, sf_model, gamma: float, max_dist: int = 10) -> dict:
-    """Greedy SF navigation against BFS distances on the (cell, heading) state space."""
+    """Greedy SF navigation against BFS distances on the (cell, heading, door states) state
+    space (FourRoom has no doors: (cell, heading)). MultiRoom states include every open/closed
+    combination of the doors and the doorways (with that door open); the env's internal state
+    is set directly, since no reset can open a door."""
+    import itertools
     from collections import deque
 
-    def pose(o):
-        x, y = agent_cell(o)
-        return x, y, int(o[x, y, 2])
+    doors = tuple(getattr(env, "door_positions", ()) or ())
+    base = env.static_encoding(doors_open=False).numpy()
 
-    states = [(x, y, d) for x, y in env.free_cells() for d in range(4)]
+    def set_state(s) -> None:
+        x, y, d, open_ = s
+        env.reset()
+        env._x, env._y, env._dir = x, y, d
+        if doors:
+            env._door_open = dict(zip(doors, open_))
+            env._enc = base.copy()
+            for (dx, dy), o in zip(doors, open_):
+                env._enc[dx, dy, 2] = 0 if o else 1
+
+    cells = list(env.free_cells())
+    states = []
+    for open_ in itertools.product((False, True), repeat=len(doors)):
+        here = cells + [c for c, o in zip(doors, open_) if o]  # a doorway needs its door open
+        states += [(x, y, d, open_) for x, y in here for d in range(4)]
     index = {s: i for i, s in enumerate(states)}
     obs, succ = [], {}
     for s in states:
-        goal = [1, 1] if s[:2] != (1, 1) else [2, 1]  # any other cell: the goal is not drawn
-        obs.append(env.reset(env.reset_tensordict(start=list(s), goal=goal))["pixels"])
+        set_state(s)
+        obs.append(env._obs())
         for a in range(env.num_actions):
-            td = env.reset(env.reset_tensordict(start=list(s), goal=goal))
-            td["action"] = torch.tensor(a)
-            succ[s, a] = pose(env.step(td)["next", "pixels"])
+            set_state(s)
+            env._step(TensorDict({"action": torch.tensor(a)}, []))
+            succ[s, a] = (env._x, env._y, env._dir, tuple(env._door_open[c] for c in doors))
     N, A = len(states), env.num_actions
     P = np.zeros((A, N, N))
     for (s, a), n in succ.items():
@@ -178,6 +201,13 @@ def navigation_quality(env, sf_model, gamma: float, max_dist: int = 10) -> dict:
         mask = (d > 0) & (d <= max_dist)
         return float(((d_next < d) & (d_next >= 0))[mask].mean())
 
+    def random_score() -> float:  # a uniform random action, averaged over the actions
+        d = dist.T
+        mask = (d > 0) & (d <= max_dist)
+        hits = [((dn < d) & (dn >= 0))[mask].mean() for dn in (dist[nxt[:, a][None, :], np.arange(N)[:, None]]
+                                                            for a in range(A))]
+        return float(np.mean(hits))
+
     M = np.linalg.inv(np.eye(N) - gamma * P.mean(0))
     sr = np.eye(N)[:, None] + gamma * np.einsum("asj,jk->sak", P, M)  # exact SR, one-hot features
     with torch.no_grad():
@@ -190,11 +220,13 @@ def navigation_quality(env, sf_model, gamma: float, max_dist: int = 10) -> dict:
         "learned_sf": score(used),
         "exact_sf_of_learned_features": score(exact),
         "exact_sf_one_hot": score(sr),
+        "random_action": random_score(),
         "learned_sf_relative_error": float(np.linalg.norm(learned - exact) / np.linalg.norm(exact)),
     }
     print(f"greedy SF action shortens the true path (pairs <= {max_dist} steps apart): learned SF "
           f"{out['learned_sf']:.2f}, exact SF of the learned features {out['exact_sf_of_learned_features']:.2f}, "
-          f"exact SF of one-hot states {out['exact_sf_one_hot']:.2f}; learned SF relative error "
+          f"exact SF of one-hot states {out['exact_sf_one_hot']:.2f}, a random action {out['random_action']:.2f}; "
+          f"learned SF relative error "
           f"{out['learned_sf_relative_error']:.2f}")
     return out
 
