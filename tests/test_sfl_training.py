@@ -161,3 +161,25 @@ def test_killed_run_resumes_from_its_last_checkpoint_with_its_training_time(tmp_
     resumed.train()
     assert resumed.frames == 768 and resumed.train_time > saved["train_time"]
     assert torch.load(ckpt, weights_only=False)["frames"] == 768
+
+
+def test_feature_update_every_k_th_sf_step():
+    # 7 SF steps with feature_update_every=3: feature (TCL) steps on SF steps 0, 3 and 6 only;
+    # every step's figures still carry the latest TCL ones; the encoder moves only on them
+    cfg = SFLConfig.preset("minigrid-fourroom", total_frames=256, num_envs=4, frames_per_batch=64,
+                           init_random_frames=10**9, batch_size=64, slice_len=16, seed=0, feature_update_every=3)
+    sf_model, graph, policy, _ = build_sfl_modules(cfg, encoder=MiniGridEncoder(grid_size=9), obs_shape=(9, 9, 3),
+                                                   num_actions=4)
+    trainer = SFLTrainer(cfg, env_fn=functools.partial(MiniGridGoalEnv, layout="fourroom"), sf_model=sf_model,
+                         graph=graph, policy=policy, progress=False)
+    trainer.train()  # collects 256 frames into the replay; no learning before init_random_frames
+    assert trainer.updates == 0
+    stepped = []
+    for _ in range(7):
+        before = [p.detach().clone() for p in sf_model.encoder.parameters()]
+        out = trainer.learn()
+        stepped.append(any(not torch.equal(b, p) for b, p in zip(before, sf_model.encoder.parameters())))
+        assert "loss_tcl" in out and "loss_sf" in out
+    assert stepped == [True, False, False, True, False, False, True]
+    with pytest.raises(ValueError, match="feature_update_every"):
+        SFLConfig(feature_update_every=0)

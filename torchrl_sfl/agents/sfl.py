@@ -88,6 +88,7 @@ class SFLConfig:
     tcl_cross_negatives: bool = False  # also a negative from another slice (ours; TimeContrastiveLoss)
     train_features: bool = True
     feature_train_frames: int | None = None  # freeze the encoder after this many frames
+    feature_update_every: int = 1  # ours: a feature (TCL) step on every k-th SF step (TCL costs ~10 SF steps)
     feature_pretrain_frames: int | None = None  # once, at this many frames: a features-only phase
     feature_pretrain_updates: int = 0  # TCL-only steps of that phase (landmark SFs refreshed after)
     # --- landmark graph, planner, navigation (table 6, C.5, D)
@@ -144,6 +145,8 @@ class SFLConfig:
             "max_landmarks": self.max_landmarks >= 1,
             "lr": self.lr > 0,
             "window": self.window >= 1,
+            "frames_per_update": self.frames_per_update >= 1,
+            "feature_update_every": self.feature_update_every >= 1,
         }
         hints = {
             "frames_per_batch": f"a positive multiple of num_envs={self.num_envs}",
@@ -377,6 +380,7 @@ class SFLTrainer:
         )
         self.frames = 0
         self.updates = 0
+        self._tcl_stats: dict = {}
         self._last = {"add": 0, "update": 0, "edges": 0, "eval": 0, "ckpt": 0}
         self.history: list[dict] = []
         self.last_row: dict = {}  # the scalars of the last logged row (kept in checkpoints)
@@ -464,11 +468,13 @@ class SFLTrainer:
         sample = self.replay.sample().reshape(-1, c.slice_len)
         out = {}
         if self.tcl_loss is not None and (c.feature_train_frames is None or self.frames < c.feature_train_frames):
-            tl = self.tcl_loss(sample)
-            self.feature_optim.zero_grad()
-            tl["loss_tcl"].backward()
-            self.feature_optim.step()
-            out.update({k: float(v.detach()) for k, v in tl.items()})
+            if self.updates % c.feature_update_every == 0:
+                tl = self.tcl_loss(sample)
+                self.feature_optim.zero_grad()
+                tl["loss_tcl"].backward()
+                self.feature_optim.step()
+                self._tcl_stats = {k: float(v.detach()) for k, v in tl.items()}
+            out.update(self._tcl_stats)  # the latest feature step's figures
         sl = self.sf_loss(sample)
         self.sf_optim.zero_grad()
         sl["loss_sf"].backward()
