@@ -15,7 +15,8 @@ lane() {
   done
 }
 lane 0 2 4 &
+a=$!
 lane 1 3
-wait
+wait "$a"  # a failed lane A fails the script (a bare wait would ignore it)
 python benchmarks/sfl_minigrid.py --layouts fourroom multiroom-2 multiroom-3 multiroom-4 --seeds 0 1 2 3 4 \
   --out "$OUT" --write --command "bash benchmarks/run_sfl_minigrid_table.sh"

@@ -207,12 +207,12 @@ _VIZDOOM = dict(
 )
 PRESETS: dict[str, dict] = {
     "minigrid-fourroom": dict(_MINIGRID, max_landmarks=20),  # paper: 10 (docs/results.md compares)
-    # MultiRoom's 25x25 grids make each update ~4x dearer than FourRoom's on this CPU (about 100
-    # env steps/s per run at one update per 8 steps with two runs sharing the 2 cores): one
-    # update per 16 steps and 60K env steps keep a run near 5 minutes (CPU budget, not the paper);
-    # N_add and the encoder's training period are halved with the budget so that the 30-landmark
-    # graph can fill (one addition per N_add) and the encoder still freezes halfway.
-    "minigrid-multiroom": dict(_MINIGRID, max_landmarks=30, frames_per_update=16, total_frames=60_000,
+    # MultiRoom: 60K env steps (CPU budget, not the paper), N_add and the encoder's training
+    # period halved with the budget so that the 30-landmark graph can fill (one addition per
+    # N_add) and the encoder still freezes halfway; one SF and feature update per 4 env steps
+    # (MultiRoom-3, 5 seeds: 15.0 % at one per 16 steps, 43.0 % at one per 4; the 25x25 grids
+    # make an update ~4x dearer than FourRoom's, so a run trains ~8 minutes on this CPU).
+    "minigrid-multiroom": dict(_MINIGRID, max_landmarks=30, frames_per_update=4, total_frames=60_000,
                                n_add=1_500, feature_train_frames=30_000),
     # fixed spawn: temporal edge filter; random spawn: top-5 filter and a larger graph (D.3)
     "vizdoom-fixed": dict(_VIZDOOM, max_landmarks=2500, temporal_filter=True),
