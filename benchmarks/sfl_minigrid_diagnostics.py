@@ -145,6 +145,9 @@ def navigation_quality(env, sf_model, gamma: float, max_dist: int = 10) -> dict:
     from collections import deque
 
     doors = tuple(getattr(env, "door_positions", ()) or ())
+    if len(doors) > 4:  # 2^doors door combinations and a dense (A, N, N) transition array
+        raise SystemExit(f"--nav enumerates every door combination: {len(doors)} doors are too many "
+                         "(at most 4, i.e. MultiRoom with up to 5 rooms)")
     base = env.static_encoding(doors_open=False).numpy()
 
     def set_state(s) -> None:

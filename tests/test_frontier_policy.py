@@ -423,34 +423,47 @@ def test_held_waypoint_is_rederived_when_the_graph_changes():
 
 
 def test_skip_sfs_aims_past_sfs_close_landmarks_and_holds_that_waypoint():
-    # landmark 1 is SFS-closer to landmark 0 than landmark 2 is; a threshold between the two
-    # makes the first waypoint bound for 3 landmark 2 instead of 1, and it is held (not
-    # re-derived as stale) while the agent walks; a threshold above every SFS is Algorithm 3
+    # evaluation bound for the goal (cell 9, landmark 3): landmark 1 is SFS-closer to
+    # landmark 0 than landmark 2 is; a threshold between the two makes the first waypoint 2
+    # instead of 1, and it is held (not re-derived as stale) while the agent walks there
     _, g, _ = _setup()
     s01, s02 = float(g.sf[0] @ g.sf[1]), float(g.sf[0] @ g.sf[2])
     assert s01 > s02
     thr = (s01 + s02) / 2
-    policy, g, _ = _setup(n_land=8, n_front=40, skip_sfs=thr)
-    log = _run(policy, 0, 3)
+    policy, g, _ = _setup(mode="eval", goal_link="nearest", n_land=8, skip_sfs=thr)
+    log = _run(policy, 0, 3, goal=9)
     assert int(log[0]["sfl_target"]) == 3
     assert [int(r["sfl_waypoint"]) for r in log] == [2, 2, 2]
     assert [int(r["sfl_hop_from"]) for r in log] == [0, 0, 0]
     assert [r["cell"] for r in log] == [0, 1, 2]  # the greedy SF policy walks right
-    plain, _, _ = _setup(n_land=8, n_front=40, skip_sfs=1.0)
-    assert int(_run(plain, 0, 1)[0]["sfl_waypoint"]) == 1
+    plain, _, _ = _setup(mode="eval", goal_link="nearest", n_land=8)
+    assert int(_run(plain, 0, 1, goal=9)[0]["sfl_waypoint"]) == 1
 
 
-def test_skip_sfs_never_skips_the_target_and_reports_the_first_edge_on_failure():
-    # target landmark 1 (frontier): it is SFS-close to 0, but it is the target, so it stays
-    # the waypoint
-    policy, g, _ = _setup(visits=(1e6, 1.0, 1e6, 1e6), skip_sfs=-1.0, n_land=3)
-    assert int(_run(policy, 0, 1)[0]["sfl_waypoint"]) == 1
-    # bound for 3 with every landmark skipped: the waypoint is 3 itself; a wall between
-    # cells 1 and 2 makes the hop fail, and the failure names the path's first edge 0 -> 1
-    policy, g, _ = _setup(skip_sfs=-1.0, n_land=3)
-    log = _run(policy, 0, 6, walls=frozenset({(1, 2)}))
+@pytest.mark.parametrize("n_land", [2, 3])
+def test_skip_sfs_hop_gets_n_land_steps_per_edge_and_reports_the_first_edge(n_land):
+    # every landmark skipped: the waypoint is the goal landmark 3 itself, three edges away.
+    # A wall between cells 1 and 2 keeps the agent at landmark 0; the hop fails after
+    # 3 n_land steps (not n_land), and the failure names the path's first edge 0 -> 1
+    policy, g, _ = _setup(mode="eval", goal_link="nearest", skip_sfs=-1.0, n_land=n_land, unstick=True)
+    log = _run(policy, 0, 3 * n_land + 2, walls=frozenset({(1, 2)}), goal=9)
     assert int(log[0]["sfl_waypoint"]) == 3
-    failed = [r["failed_edge"].tolist() for r in log if (r["failed_edge"] >= 0).all()]
-    assert failed and failed[0][0] == 0 and failed[0][1] == 1
+    failed = [(t, r["failed_edge"].tolist()) for t, r in enumerate(log) if (r["failed_edge"] >= 0).all()]
+    assert failed[0] == (3 * n_land, [0, 1])
+    assert int(log[3 * n_land]["sfl_mode"]) == EXPLORE  # evaluation unsticks after the failure
+
+
+def test_skip_sfs_is_validated_and_reaches_only_the_eval_policy():
     with pytest.raises(ValueError, match="skip_sfs"):
-        _setup(skip_sfs=1.5)
+        _setup(mode="eval", skip_sfs=1.5)
+    with pytest.raises(ValueError, match="evaluation option"):
+        _setup(mode="train", skip_sfs=0.9)
+    from torchrl_sfl.agents.sfl import SFLConfig, build_sfl_modules
+    from torchrl_sfl.modules import MiniGridEncoder
+
+    cfg = SFLConfig.preset("minigrid-fourroom", eval_skip_sfs=0.97)
+    _, _, train_policy, eval_policy = build_sfl_modules(cfg, encoder=MiniGridEncoder(grid_size=9),
+                                                        obs_shape=(9, 9, 3), num_actions=4)
+    assert eval_policy.skip_sfs == 0.97 and train_policy.skip_sfs is None
+    with pytest.raises(ValueError, match="eval_skip_sfs"):
+        SFLConfig(eval_skip_sfs=2.0)

@@ -174,12 +174,14 @@ def test_feature_update_every_k_th_sf_step():
                          graph=graph, policy=policy, progress=False)
     trainer.train()  # collects 256 frames into the replay; no learning before init_random_frames
     assert trainer.updates == 0
-    stepped = []
+    stepped, outs = [], []
     for _ in range(7):
         before = [p.detach().clone() for p in sf_model.encoder.parameters()]
-        out = trainer.learn()
+        outs.append(trainer.learn())
         stepped.append(any(not torch.equal(b, p) for b, p in zip(before, sf_model.encoder.parameters())))
-        assert "loss_tcl" in out and "loss_sf" in out
     assert stepped == [True, False, False, True, False, False, True]
+    assert all("loss_sf" in o for o in outs)
+    assert [o["loss_tcl"] for o in outs[:3]] == [outs[0]["loss_tcl"]] * 3  # the latest TCL figures
+    assert outs[3]["loss_tcl"] != outs[0]["loss_tcl"]
     with pytest.raises(ValueError, match="feature_update_every"):
         SFLConfig(feature_update_every=0)

@@ -159,6 +159,8 @@ class SFLConfig:
                 raise ValueError(
                     f"SFLConfig.{name}={getattr(self, name)!r} is invalid; expected {hints.get(name, 'a positive value')}"
                 )
+        if self.eval_skip_sfs is not None and not -1.0 <= self.eval_skip_sfs <= 1.0:
+            raise ValueError(f"SFLConfig.eval_skip_sfs={self.eval_skip_sfs!r}: an SFS threshold in [-1, 1], or None")
         if self.edge_filter_combine not in ("all", "any"):
             raise ValueError(f"SFLConfig.edge_filter_combine={self.edge_filter_combine!r}: use 'all' or 'any'")
         if self.delta_edge != "median" and (isinstance(self.delta_edge, str) or self.delta_edge < 0):

@@ -76,13 +76,14 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
             Off by default: it lowered FourRoom success (docs/results.md). Keeps ``(B, C, C)``
             tables, so only while the graph has at most ``replan_max_landmarks`` slots.
         replan_max_landmarks: see ``replan``.
-        skip_sfs: ours, off by default. When the waypoint advances, skip path landmarks whose
-            SFS to the agent's landmark is at least this value and aim at the first one
-            below it (never past the target). A waypoint that is nearly indistinguishable
-            from where the agent is in SF space gives the greedy policy no signal: in
-            MultiRoom the path often hops to the *same cell with a door open*, which only a
-            detour to the door makes. The failure of a hop is still reported for the first
-            edge of the path. ``None`` follows the path one landmark at a time (Algorithm 3).
+        skip_sfs: ours, evaluation only, off by default. When the waypoint advances, skip
+            path landmarks whose SFS to the agent's landmark is at least this value and aim
+            at the first one below it (never past the target). A waypoint that is nearly
+            indistinguishable from where the agent is in SF space gives the greedy policy no
+            signal: in MultiRoom the path often hops to the *same cell with a door open*,
+            which only a detour to the door makes. Such a hop gets ``n_land`` steps per edge
+            it spans before it fails, and its failure is reported for the path's first
+            edge. ``None`` follows the path one landmark at a time (Algorithm 3).
         goal_steps: with ``unstick``, goal mode also unsticks after this many steps in a
             row, whatever the localisation does (a greedy policy next to the goal can turn
             back and forth while its localisation flickers, which counts as progress);
@@ -150,6 +151,11 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
         self.replan = replan
         if skip_sfs is not None and not -1.0 <= skip_sfs <= 1.0:
             raise ValueError(f"skip_sfs={skip_sfs} is an SFS (cosine) threshold: use a value in [-1, 1] or None")
+        if skip_sfs is not None and mode != "eval":
+            raise ValueError(
+                "skip_sfs is an evaluation option (mode='eval'): in training, a failed skipping hop "
+                "would report its first edge as failed although the agent may have passed it"
+            )
         self.skip_sfs = skip_sfs
         self.replan_max_landmarks = replan_max_landmarks
         self._episode: dict | None = None  # eval: per-env banned hops and their tables
@@ -336,7 +342,12 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
         progress = torch.where(gm, cur != prev_cur, advance)
         hop = torch.where((lm | gm) & ~progress, hop + 1, torch.zeros_like(hop))
         goal_t = self._get(td, "sfl_goal_steps", B, 0) if ev else None
-        failed = lm & ~arrived & ~stuck & (hop >= self.n_land)  # n_land steps without reaching the hop
+        limit = self.n_land
+        if self.skip_sfs is not None:  # a skipping hop spans several edges: n_land steps per edge
+            span = torch.where(nh >= 0, hops_of(hop_from.clamp_min(0), tc) - hops_of(nh.clamp_min(0), tc),
+                               torch.ones_like(nh))
+            limit = self.n_land * span.clamp_min(1)
+        failed = lm & ~arrived & ~stuck & (hop >= limit)  # n_land steps (per edge) without reaching the hop
         failed_edge = torch.full((B, 2), -1, dtype=torch.long)
         failed_edge[failed, 0] = hop_from[failed]
         first = nh if self.skip_sfs is None else next_hop(hop_from.clamp_min(0), tc)
