@@ -88,7 +88,7 @@ class SFLConfig:
     tcl_cross_negatives: bool = False  # also a negative from another slice (ours; TimeContrastiveLoss)
     train_features: bool = True
     feature_train_frames: int | None = None  # freeze the encoder after this many frames
-    feature_update_every: int = 1  # ours: a feature (TCL) step on every k-th SF step (TCL costs ~10 SF steps)
+    feature_update_every: int = 1  # ours: a feature (TCL) step on every k-th SF step (the dearer step)
     feature_pretrain_frames: int | None = None  # once, at this many frames: a features-only phase
     feature_pretrain_updates: int = 0  # TCL-only steps of that phase (landmark SFs refreshed after)
     # --- landmark graph, planner, navigation (table 6, C.5, D)
