@@ -31,7 +31,6 @@ import functools
 
 import numpy as np
 import torch
-
 from tensordict import TensorDict
 
 from torchrl_sfl.agents.sfl import SFLConfig, SFLTrainer, build_sfl_modules, parse_overrides
