@@ -2,7 +2,7 @@
 
 Prints where the landmarks are (the agent cell and heading of each stored landmark
 observation, and in MultiRoom which doors are open in it), their visits, which landmark the
-goal observation localises to, the fraction of free cells whose localised landmark lies in
+goal observation localises to and whether the graph connects the start's landmark to it, the fraction of free cells whose localised landmark lies in
 the same room as the cell (FourRoom only), and the SFS of every cell (agent facing +x) to
 the goal:
 
@@ -106,6 +106,11 @@ def main(argv=None) -> None:
     gx, gy = env.default_goal_pos
     print(f"goal {env.default_goal_pos} (room {room(gx, gy)}) localises to landmark {g_lm} at "
           f"{cells[g_lm]} (room {room(*cells[g_lm])})")
+    s_lm = int(graph.localize(sf_model.state_sf(env.reset()["pixels"][None]))[1])
+    reach = graph.reachable(torch.tensor([s_lm]))[0]
+    print(f"start {env.default_start_pose} localises to landmark {s_lm} at {cells[s_lm]}; the goal's landmark is "
+          f"{'reachable' if bool(reach[g_lm]) else 'NOT reachable'} from it in the graph "
+          f"({int(reach.sum())} of {len(idx)} landmarks are)")
     if not fourroom:  # MultiRoom: landmarks, goal, edges, navigation and traces
         print_edges(graph, idx, cells)
         if args.nav:
