@@ -2,9 +2,9 @@
 
 Prints where the landmarks are (the agent cell and heading of each stored landmark
 observation, and in MultiRoom which doors are open in it), their visits, which landmark the
-goal observation localises to and whether the graph connects the start's landmark to it, the fraction of free cells whose localised landmark lies in
-the same room as the cell (FourRoom only), and the SFS of every cell (agent facing +x) to
-the goal:
+goal observation localises to and whether the graph connects the start's landmark to it,
+the fraction of free cells whose localised landmark lies in the same room as the cell
+(FourRoom only), and the SFS of every cell (agent facing +x) to the goal:
 
     python benchmarks/sfl_minigrid_diagnostics.py runs/bench_sfl_minigrid/fourroom/seed0/checkpoint.pt
 
