@@ -212,8 +212,8 @@ PRESETS: dict[str, dict] = {
     # MultiRoom: 60K env steps (CPU budget, not the paper), N_add and the encoder's training
     # period halved with the budget so that the 30-landmark graph can fill (one addition per
     # N_add) and the encoder still freezes halfway; one SF and feature update per 4 env steps
-    # (MultiRoom-3 seeds 0-4: 15.0 % at one per 16 steps, 43.0 % at one per 4; 25.4 % over seeds 0-14; the 25x25 grids
-    # make an update ~4x dearer than FourRoom's, so a run trains ~8 minutes on this CPU).
+    # (MultiRoom-3 seeds 0-4: 15.0 % at one per 16 steps, 43.0 % at one per 4; 25.4 % over
+    # seeds 0-14; a run trains ~8 minutes on this CPU, two at a time).
     "minigrid-multiroom": dict(_MINIGRID, max_landmarks=30, frames_per_update=4, total_frames=60_000,
                                n_add=1_500, feature_train_frames=30_000),
     # fixed spawn: temporal edge filter; random spawn: top-5 filter and a larger graph (D.3)
