@@ -282,8 +282,11 @@ def test_example_resumes_a_finished_run_with_its_training_stats(tmp_path, monkey
     (seed_dir / "result.json").unlink()
     unknown = ex.main(argv)["runs"][0]
     assert unknown["train_wall_s"] is None and math.isnan(unknown["train_fps"])
-    third = ex.main(argv + ["--fresh"])["runs"][0]  # --fresh starts over: a new training segment
-    assert third["env_steps"] == 256 and third["train_wall_s"] != first["train_wall_s"]
+    # --fresh starts over: a new training segment with a measured time. Resuming the checkpoint
+    # above instead would report the time unknown (None); comparing wall times with the first
+    # run's is no test, since two runs of this size can take the same rounded time
+    third = ex.main(argv + ["--fresh"])["runs"][0]
+    assert third["env_steps"] == 256 and third["train_wall_s"] is not None and third["train_wall_s"] > 0
 
 
 def test_fixed_start_env_resets_to_train_start(tmp_path, monkeypatch):
