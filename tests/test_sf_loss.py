@@ -308,6 +308,37 @@ def test_time_contrastive_loss_value(squared):
         TimeContrastiveLoss(enc)(td[0])
 
 
+@pytest.mark.parametrize("k", [2, 16])
+def test_time_contrastive_encodes_each_frame_once(k):
+    # the loss encodes every distinct frame of the batch once; its value and its gradient
+    # must equal encoding anchors, positives and negatives separately (the textbook form)
+    from torchrl_sfl.modules import MiniGridEncoder
+
+    torch.manual_seed(0)
+    B, T = 4, 16
+    enc = MiniGridEncoder(grid_size=9)
+    obs = torch.randint(0, 11, (B, T, 9, 9, 3), dtype=torch.uint8)
+    td = TensorDict({"pixels": obs}, [B, T])
+    calls = []
+    hook = enc.register_forward_hook(lambda m, i, o: calls.append(i[0].shape[0]))
+    loss = TimeContrastiveLoss(enc, triplets_per_slice=k, generator=torch.Generator().manual_seed(7))
+    out = loss(td)
+    out["loss_tcl"].backward()
+    hook.remove()
+    got = [p.grad.clone() for p in enc.parameters()]
+    enc.zero_grad()
+    a, p, n = sample_triplet_indices(T, B * k, generator=torch.Generator().manual_seed(7))
+    rows = torch.arange(B).repeat_interleave(k)
+    fa, fp, fn = (enc(obs[rows, i]) for i in (a, p, n))
+    ref = torch.relu(2.0 + (fa - fp).norm(dim=-1) - (fa - fn).norm(dim=-1)).mean()
+    ref.backward()
+    torch.testing.assert_close(out["loss_tcl"].detach(), ref.detach())
+    for g, p_ in zip(got, enc.parameters()):
+        torch.testing.assert_close(g, p_.grad, rtol=1e-4, atol=1e-6)
+    distinct = (rows.unsqueeze(1) * T + torch.stack([a, p, n], 1)).unique().numel()
+    assert calls == [distinct] and distinct <= min(B * T, 3 * B * k)
+
+
 def test_time_contrastive_cross_slice_negatives_exact():
     # slice b holds "places" 100*b + t: the cross negative of triplet i is the negative drawn for
     # triplet i + k (the next slice, wrapping), so it is far away; the loss averages both hinges.

@@ -140,8 +140,13 @@ class TimeContrastiveLoss(LossModule):
         )
         rows = torch.arange(B).repeat_interleave(k)
         idx = torch.stack([a, p, n], dim=1)  # (B*k, 3)
-        frames = obs[rows.unsqueeze(1).expand(-1, 3), idx]  # (B*k, 3, ...)
-        f = self.encoder(frames.flatten(0, 1)).reshape(B * k, 3, -1)
+        # Encode each distinct frame once (a slice of T frames serves up to 3k triplet slots):
+        # the same loss and gradient as encoding anchors, positives and negatives separately,
+        # at a third of the encoder cost when 3k >= T (the MiniGrid presets: k = T = 16).
+        flat = rows.unsqueeze(1) * T + idx  # (B*k, 3) into the flattened slices
+        uniq, inverse = torch.unique(flat, return_inverse=True)
+        emb = self.encoder(obs.flatten(0, 1)[uniq])
+        f = emb[inverse]  # (B*k, 3, d)
         d_ap = (f[:, 0] - f[:, 1]).norm(dim=-1)
         d_an = (f[:, 0] - f[:, 2]).norm(dim=-1)
         if self.squared:
