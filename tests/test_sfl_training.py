@@ -8,7 +8,7 @@ import functools
 import pytest
 import torch
 
-from torchrl_sfl.agents.sfl import SFLConfig, SFLTrainer, build_sfl_modules
+from torchrl_sfl.agents.sfl import SFLConfig, SFLTrainer, build_sfl_modules, parse_overrides
 from torchrl_sfl.envs import MiniGridGoalEnv
 from torchrl_sfl.modules import MiniGridEncoder
 from torchrl_sfl.objectives.contrastive import TimeContrastiveLoss
@@ -185,3 +185,14 @@ def test_feature_update_every_k_th_sf_step():
     assert outs[3]["loss_tcl"] != outs[0]["loss_tcl"]
     with pytest.raises(ValueError, match="feature_update_every"):
         SFLConfig(feature_update_every=0)
+
+
+def test_boolean_overrides_parse_and_misspelt_flags_are_refused():
+    # `--set edges_from_random_steps=false` must mean False (a string "false" is truthy)
+    assert parse_overrides(["edges_from_random_steps=false", "sf_center=True", "n_add=5"]) == {
+        "edges_from_random_steps": False, "sf_center": True, "n_add": 5}
+    assert SFLConfig.preset("minigrid-multiroom", **parse_overrides(["edges_from_random_steps=FALSE"])).edges_from_random_steps is False
+    with pytest.raises(ValueError, match=r"edges_from_random_steps='no' must be True or False.*--set edges_from_random_steps=False"):
+        SFLConfig(edges_from_random_steps="no")
+    with pytest.raises(ValueError, match="sf_center=1 must be True or False"):
+        SFLConfig(sf_center=1)

@@ -39,14 +39,17 @@ def parse_overrides(items: Sequence[str]) -> dict:
     Values are read as Python literals where possible, else kept as strings.
 
     Example:
-        >>> parse_overrides(["n_add=4000", "delta_edge=median", "top_k=None"])
-        {'n_add': 4000, 'delta_edge': 'median', 'top_k': None}
+        >>> parse_overrides(["n_add=4000", "delta_edge=median", "top_k=None", "sf_center=false"])
+        {'n_add': 4000, 'delta_edge': 'median', 'top_k': None, 'sf_center': False}
     """
     out = {}
     for item in items:
         if "=" not in item:
             raise ValueError(f"--set {item!r}: expected FIELD=VALUE, e.g. --set n_add=4000")
         k, v = item.split("=", 1)
+        if v.lower() in ("true", "false"):  # shell habit: a string "false" would be truthy
+            out[k] = v.lower() == "true"
+            continue
         try:
             out[k] = ast.literal_eval(v)
         except (ValueError, SyntaxError):
@@ -154,6 +157,12 @@ class SFLConfig:
             "batch_size": f"a multiple of slice_len={self.slice_len}",
             "slice_len": f"> max(n_steps={self.n_steps}, 10) so that time-contrastive negatives exist",
         }
+        for f in dataclasses.fields(self):  # a flag given a string or a number is a typo, not a choice
+            if f.type in (bool, "bool") and not isinstance(getattr(self, f.name), bool):
+                raise ValueError(
+                    f"SFLConfig.{f.name}={getattr(self, f.name)!r} must be True or False "
+                    f"(on the command line: --set {f.name}=False)"
+                )
         for name, ok in checks.items():
             if not ok:
                 raise ValueError(
