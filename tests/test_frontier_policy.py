@@ -467,3 +467,25 @@ def test_skip_sfs_is_validated_and_reaches_only_the_eval_policy():
     assert eval_policy.skip_sfs == 0.97 and train_policy.skip_sfs is None
     with pytest.raises(ValueError, match="eval_skip_sfs"):
         SFLConfig(eval_skip_sfs=2.0)
+
+
+@pytest.mark.parametrize("plan_from_connected", [False, True])
+def test_plan_from_connected_skips_an_isolated_newest_landmark(plan_from_connected):
+    # a landmark added after the last rebuild (cell 1, slot 4) has no edges; the start (cell 1)
+    # localises to it, so only it is "reachable" and the agent heads for the goal's SF at once.
+    # plan_from_connected plans from the most similar landmark with an edge (landmark 0) instead.
+    policy, g, model = _setup(mode="eval", goal_link="reachable", plan_from_connected=plan_from_connected)
+    g.add(torch.tensor([[1]]), model.state_sf(torch.tensor([1])))
+    g.rebuild()
+    assert not g.adjacency[4].any() and not g.adjacency[:, 4].any()
+    assert int(g.localize(model.state_sf(torch.tensor([1])))[1][0]) == 4
+    log = _run(policy, 1, 12, goal=9)
+    assert int(log[0]["landmark"]) == 4  # the localisation itself is unchanged
+    if plan_from_connected:
+        assert log[0]["sfl_goal_landmark"] == 3 and log[0]["sfl_target"] == 3 and log[0]["sfl_mode"] == LANDMARK
+        assert log[0]["sfl_waypoint"] == 1  # the path 0 -> 1 -> 2 -> 3
+        assert [r["cell"] for r in log][-1] == 9
+    else:
+        assert log[0]["sfl_goal_landmark"] == 4 and log[0]["sfl_mode"] == GOAL
+    with pytest.raises(ValueError, match="plan_from_connected is an evaluation option"):
+        _setup(mode="train", plan_from_connected=True)

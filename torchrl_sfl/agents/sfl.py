@@ -125,6 +125,7 @@ class SFLConfig:
     eval_replan: bool = False  # ours: avoid a failed hop for the rest of an evaluation episode (hurt: docs/results.md)
     eval_goal_steps: int | None = None  # ours: unstick after this many goal-mode steps (None: 2 n_land w/o progress)
     eval_skip_sfs: float | None = None  # ours: skip path landmarks this SFS-close to the agent's (FrontierExplorationPolicy)
+    eval_plan_from_connected: bool = False  # ours: plan from the nearest landmark with an edge (FrontierExplorationPolicy)
     edges_from_random_steps: bool = True  # the authors' code
     # --- loop
     num_envs: int = 8
@@ -304,7 +305,8 @@ def build_sfl_modules(
     def policy(mode: str, eps: float) -> FrontierExplorationPolicy:
         extra = (
             {"unstick": config.eval_unstick, "goal_link": config.eval_goal_link, "goal_steps": config.eval_goal_steps,
-             "replan": config.eval_replan, "skip_sfs": config.eval_skip_sfs}
+             "replan": config.eval_replan, "skip_sfs": config.eval_skip_sfs,
+             "plan_from_connected": config.eval_plan_from_connected}
             if mode == "eval" else {}
         )
         loc = LandmarkGraphTransform(

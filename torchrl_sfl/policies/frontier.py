@@ -84,6 +84,12 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
             which only a detour to the door makes. Such a hop gets ``n_land`` steps per edge
             it spans before it fails, and its failure is reported for the path's first
             edge. ``None`` follows the path one landmark at a time (Algorithm 3).
+        plan_from_connected: ours, evaluation only, off by default. When the agent localises
+            at a landmark with no outgoing edge (typically one added in the last landmark
+            addition before the evaluation, which has recorded no transitions yet), plan and
+            follow paths from the most SFS-similar landmark that has one instead. Otherwise
+            the only landmark "reachable" from such a landmark is itself, and the agent heads
+            straight for the goal's SF however far it is.
         goal_steps: with ``unstick``, goal mode also unsticks after this many steps in a
             row, whatever the localisation does (a greedy policy next to the goal can turn
             back and forth while its localisation flickers, which counts as progress);
@@ -122,6 +128,7 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
         replan: bool = False,
         replan_max_landmarks: int = 1024,
         skip_sfs: float | None = None,
+        plan_from_connected: bool = False,
         generator: torch.Generator | None = None,
     ) -> None:
         super().__init__()
@@ -157,6 +164,9 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
                 "would report its first edge as failed although the agent may have passed it"
             )
         self.skip_sfs = skip_sfs
+        if plan_from_connected and mode != "eval":
+            raise ValueError("plan_from_connected is an evaluation option (mode='eval')")
+        self.plan_from_connected = bool(plan_from_connected)
         self.replan_max_landmarks = replan_max_landmarks
         self._episode: dict | None = None  # eval: per-env banned hops and their tables
         self.generator = generator
@@ -216,6 +226,19 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
             ep["next_hop"][b] = nh
             ep["hops"][b] = hops
 
+    def _connected_landmark(self, td: TensorDictBase, cur: torch.Tensor) -> torch.Tensor:
+        """``cur``, or where ``cur`` has no outgoing edge, the landmark with an outgoing edge
+        whose SF is most similar to the agent's state SF (see ``plan_from_connected``)."""
+        g = self.graph
+        has_out = g.adjacency.any(dim=1) & g.valid
+        if not bool(has_out.any()):
+            return cur
+        isolated = (cur >= 0) & ~has_out[cur.clamp_min(0)]
+        if not bool(isolated.any()):
+            return cur
+        s = masked_sfs(td.get("state_sf").reshape(cur.shape[0], -1), g.sf, has_out)
+        return torch.where(isolated, s.argmax(dim=1), cur)
+
     # --------------------------------------------------------------- forward
     def _get(self, td: TensorDictBase, key: str, B: int, fill: int) -> torch.Tensor:
         v = td.get(key, None)
@@ -236,6 +259,8 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
         self.localizer(td)
         cur = td.get("landmark_last")
         localized = td.get("localized")
+        if self.plan_from_connected and self.mode == "eval":
+            cur = self._connected_landmark(td, cur)
         is_init = td.get("is_init", None)
         init = torch.ones(B, dtype=torch.bool) if is_init is None else is_init.reshape(B)
         mode = self._get(td, "sfl_mode", B, LANDMARK)
