@@ -489,3 +489,35 @@ def test_plan_from_connected_skips_an_isolated_newest_landmark(plan_from_connect
         assert log[0]["sfl_goal_landmark"] == 4 and log[0]["sfl_mode"] == GOAL
     with pytest.raises(ValueError, match="plan_from_connected is an evaluation option"):
         _setup(mode="train", plan_from_connected=True)
+
+
+def test_plan_from_connected_still_arrives_at_a_dead_end_target():
+    # landmark 4 (cell 8) is entered from 3 but has no edge out: the goal's landmark. The agent
+    # localised there plans from elsewhere, but it has arrived: goal mode, no failed edge
+    policy, g, model = _setup(mode="eval", goal_link="nearest", plan_from_connected=True, n_land=3)
+    g.add(torch.tensor([[8]]), model.state_sf(torch.tensor([8])))
+    g.counts[3, 4] = 5
+    g.rebuild()
+    assert g.adjacency[3, 4] and not g.adjacency[4].any()
+    log = _run(policy, 0, 14, goal=8)
+    assert log[0]["sfl_goal_landmark"] == 4 and log[0]["sfl_target"] == 4
+    modes = [int(r["sfl_mode"]) for r in log]
+    k = modes.index(GOAL)
+    assert int(log[k]["landmark"]) == 4  # localised at the target (cell 7 already is)
+    assert modes[k:k + 5] == [GOAL] * 5 and [r["cell"] for r in log[k + 1:k + 5]] == [8] * 4
+    assert all((r["failed_edge"] == -1).all() for r in log)
+
+
+def test_plan_from_connected_keeps_the_goal_mode_stall_rule():
+    # start on an edgeless landmark (cell 1), a wall between cells 1 and 2, the goal at cell 2
+    # and its own landmark: goal mode stalls and unsticks after 2 n_land steps without a landmark
+    # change, as without the option (the substitute landmark must not count as progress)
+    for pfc in (False, True):
+        policy, g, model = _setup(mode="eval", goal_link="nearest", plan_from_connected=pfc, n_land=3)
+        g.add(torch.tensor([[1]]), model.state_sf(torch.tensor([1])))
+        g.add(torch.tensor([[2]]), model.state_sf(torch.tensor([2])))
+        g.rebuild()
+        log = _run(policy, 1, 12, goal=2, walls=frozenset({(1, 2)}))
+        modes = [int(r["sfl_mode"]) for r in log]
+        assert EXPLORE in modes, pfc
+        assert modes.index(EXPLORE) <= 2 * 3 + 2, (pfc, modes)

@@ -47,6 +47,7 @@ def parse_overrides(items: Sequence[str]) -> dict:
         if "=" not in item:
             raise ValueError(f"--set {item!r}: expected FIELD=VALUE, e.g. --set n_add=4000")
         k, v = item.split("=", 1)
+        k, v = k.strip(), v.strip()
         if v.lower() in ("true", "false"):  # shell habit: a string "false" would be truthy
             out[k] = v.lower() == "true"
             continue

@@ -141,11 +141,14 @@ class TimeContrastiveLoss(LossModule):
         rows = torch.arange(B).repeat_interleave(k)
         idx = torch.stack([a, p, n], dim=1)  # (B*k, 3)
         # Encode each distinct frame once (a slice of T frames serves up to 3k triplet slots):
-        # the same loss and gradient as encoding anchors, positives and negatives separately,
-        # at a third of the encoder cost when 3k >= T (the MiniGrid presets: k = T = 16).
+        # for an encoder that treats samples independently (no BatchNorm in training mode, no
+        # dropout) the same loss and gradient as encoding anchors, positives and negatives
+        # separately, at a third of the encoder cost when 3k >= T (MiniGrid: k = T = 16).
+        # A BatchNorm encoder sees each frame once in its batch statistics instead of as
+        # often as it is drawn.
         flat = rows.unsqueeze(1) * T + idx  # (B*k, 3) into the flattened slices
         uniq, inverse = torch.unique(flat, return_inverse=True)
-        emb = self.encoder(obs.flatten(0, 1)[uniq])
+        emb = self.encoder(obs.flatten(0, 1)[uniq]).flatten(1)
         f = emb[inverse]  # (B*k, 3, d)
         d_ap = (f[:, 0] - f[:, 1]).norm(dim=-1)
         d_an = (f[:, 0] - f[:, 2]).norm(dim=-1)

@@ -257,10 +257,10 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
         B = td.shape[0]
         g = self.graph
         self.localizer(td)
-        cur = td.get("landmark_last")
+        loc = td.get("landmark_last")  # where the agent is localised
         localized = td.get("localized")
-        if self.plan_from_connected and self.mode == "eval":
-            cur = self._connected_landmark(td, cur)
+        # where it plans from: the same, except with plan_from_connected at an edgeless landmark
+        cur = self._connected_landmark(td, loc) if self.plan_from_connected else loc
         is_init = td.get("is_init", None)
         init = torch.ones(B, dtype=torch.bool) if is_init is None else is_init.reshape(B)
         mode = self._get(td, "sfl_mode", B, LANDMARK)
@@ -351,20 +351,22 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
         nh_cur = aim(cur, on)
         h_cur = torch.where(on, hops_of(cur.clamp_min(0), tc), torch.full_like(cur, -1))
         h_wp = torch.where((waypoint >= 0) & tgt_ok, hops_of(waypoint.clamp_min(0), tc), torch.full_like(cur, -1))
-        arrived = lm & tgt_ok & (cur == target) & localized
+        arrived = lm & tgt_ok & ((cur == target) | (loc == target)) & localized
         # a waypoint that is no longer the next hop of its hop's start (the learner rebuilt
         # the graph, or this episode banned the hop) is re-derived like a fresh plan
         held = lm & (waypoint >= 0) & (hop_from >= 0) & tgt_ok
         stale = held & (aim(hop_from, held) != waypoint)
         fresh = lm & ((waypoint < 0) | stale)
-        reached = lm & localized & (waypoint >= 0) & ((cur == waypoint) | ((h_cur >= 0) & (h_cur < h_wp)))
+        reached = lm & localized & (waypoint >= 0) & (
+            (cur == waypoint) | (loc == waypoint) | ((h_cur >= 0) & (h_cur < h_wp))
+        )
         advance = fresh | reached
         hop_from = torch.where(advance, cur, hop_from)
         nh = torch.where(advance, nh_cur, waypoint)
         stuck = lm & ~arrived & (nh < 0)
         # progress: a new hop began (landmark mode) or the landmark changed (goal mode)
         prev_cur = td.get("landmark_from").reshape(B)
-        progress = torch.where(gm, cur != prev_cur, advance)
+        progress = torch.where(gm, loc != prev_cur, advance)
         hop = torch.where((lm | gm) & ~progress, hop + 1, torch.zeros_like(hop))
         goal_t = self._get(td, "sfl_goal_steps", B, 0) if ev else None
         limit = self.n_land
