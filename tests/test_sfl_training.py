@@ -196,3 +196,31 @@ def test_boolean_overrides_parse_and_misspelt_flags_are_refused():
         SFLConfig(edges_from_random_steps="no")
     with pytest.raises(ValueError, match="sf_center=1 must be True or False"):
         SFLConfig(sf_center=1)
+
+
+@pytest.mark.parametrize("random_only", [True, False])
+def test_update_graph_counts_transitions_of_random_steps_or_of_all_steps(random_only):
+    # one env, 5 steps localised at landmarks 0 1 2 1 0; only the actions at steps 1 and 2 are
+    # random. Random-only counts 1->2 (the random action at step 1 led to step 2) and 2->1; all
+    # steps count 0->1, 1->2, 2->1 and 1->0.
+    from tensordict import TensorDict
+
+    cfg = SFLConfig.preset("minigrid-fourroom", total_frames=64, num_envs=1, frames_per_batch=16,
+                           edges_from_random_steps=random_only, n_add=10**9, n_update=10**9, n_form_edges=10**9)
+    sf_model, graph, policy, _ = build_sfl_modules(cfg, encoder=MiniGridEncoder(grid_size=9), obs_shape=(9, 9, 3),
+                                                   num_actions=4)
+    trainer = SFLTrainer(cfg, env_fn=functools.partial(MiniGridGoalEnv, layout="fourroom"), sf_model=sf_model,
+                         graph=graph, policy=policy, progress=False)
+    graph.add(torch.zeros(3, 9, 9, 3, dtype=torch.uint8), torch.eye(3, graph.sf_dim))
+    lm = torch.tensor([[0, 1, 2, 1, 0]])
+    batch = TensorDict({
+        "landmark": lm, "localized": torch.ones(1, 5, dtype=torch.bool),
+        "landmark_from": torch.tensor([[-1, 0, 1, 2, 1]]),
+        "exploring": torch.tensor([[False, True, True, False, False]]),
+        "failed_edge": torch.full((1, 5, 2), -1), "landmark_sfs": torch.ones(1, 5),
+        "pixels": torch.zeros(1, 5, 9, 9, 3, dtype=torch.uint8),
+    }, [1, 5])
+    trainer.update_graph(batch)
+    got = {(i, j): int(graph.counts[i, j]) for i, j in graph.counts.nonzero().tolist()}
+    assert got == ({(1, 2): 1, (2, 1): 1} if random_only else {(0, 1): 1, (1, 2): 1, (2, 1): 1, (1, 0): 1})
+    assert graph.visits[:3].tolist() == [2.0, 2.0, 1.0]
