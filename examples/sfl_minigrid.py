@@ -78,6 +78,9 @@ def main(argv=None) -> dict:
         overrides["total_frames"] = args.frames
     overrides.update(parse_overrides(args.set))
     config = SFLConfig.preset(preset, **overrides)
+    # training is reward-free: with train_terminate_on_goal=False its episodes run on over the
+    # goal cell (evaluation always ends there)
+    train_env_fn = functools.partial(env_fn, terminate_on_goal=config.train_terminate_on_goal)
 
     # --- networks, landmark graph, frontier-exploration policy (train) and its eval twin
     encoder = MiniGridEncoder(grid_size=obs_shape[0], feature_dim=config.feature_dim)
@@ -101,7 +104,7 @@ def main(argv=None) -> dict:
         ckpt.unlink()
     logger = CSVLogger(exp_name="log", log_dir=str(out))
     trainer = SFLTrainer(
-        config, env_fn=env_fn, sf_model=sf_model, graph=graph, policy=train_policy,
+        config, env_fn=train_env_fn, sf_model=sf_model, graph=graph, policy=train_policy,
         eval_fn=evaluate, logger=logger, checkpoint_path=ckpt, progress=not args.no_progress,
     )
     frames_before = trainer.frames

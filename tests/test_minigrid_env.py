@@ -307,3 +307,27 @@ def test_helpers():
     for x, y in env.door_positions:
         assert enc_open[x, y, 0] == 4 and enc_open[x, y, 2] == 0
     assert (env.static_encoding()[..., 0] != 10).all()  # no agent in the static grid
+
+
+def test_terminate_on_goal_false_runs_on_over_the_goal():
+    # FourRoom: start (5, 7) facing +x, goal (6, 7): forward reaches it, a turn and forward leave it
+    for terminate in (True, False):
+        env = MiniGridGoalEnv(layout="fourroom", terminate_on_goal=terminate, max_steps=4)
+        td = env.reset(env.reset_tensordict(start=[5, 7, 0], goal=[6, 7]))
+        td["action"] = torch.tensor(2)
+        out = env.step(td)["next"]
+        assert bool(out["success"]) and float(out["reward"]) == 1.0
+        assert bool(out["terminated"]) is terminate and bool(out["done"]) is terminate
+        if terminate:
+            continue
+        assert out["agent_pos"].tolist() == [6, 7] and bool(out["pixels"].eq(td["goal_pixels"]).all())
+        dones, pos = [], []
+        for a in (1, 1, 2):  # turn twice (face -x), step back off the goal; the 4th step truncates
+            td = out.clone()
+            td["action"] = torch.tensor(a)
+            out = env.step(td)["next"]
+            dones.append((bool(out["terminated"]), bool(out["truncated"])))
+            pos.append(out["agent_pos"].tolist())
+        assert pos == [[6, 7], [6, 7], [5, 7]] and dones == [(False, False), (False, False), (False, True)]
+    with pytest.raises(ValueError, match="terminate_on_goal"):
+        MiniGridGoalEnv(layout="fourroom", terminate_on_goal="no")

@@ -80,6 +80,7 @@ class SFLConfig:
     grad_clip: float = 1.0
     delta_clip: float = 1.0
     sf_ignore_terminal: bool = True  # ours: goal termination is a task artefact, not dynamics
+    train_terminate_on_goal: bool = True  # False (ours): training episodes run on over the goal (the example's env)
     sf_random_steps_only: bool = True  # the paper; False (n_steps=1 only) trains on all steps
     sf_output_scale: float | str = 1.0  # ours: "horizon" = 1 / (1 - gamma) (SuccessorFeatureNetwork)
     sf_center: bool = False  # ours: SFS/navigation on psi minus the replay's mean state SF

@@ -178,8 +178,9 @@ class MiniGridGoalEnv(EnvBase):
       cell facing ``goal_dir`` (default 0, i.e. +x). A goal-conditioned policy cannot choose
       its final heading, and success ignores it, so the goal image uses one fixed direction
       as the authors' code did. The tensor is shared by all steps of an episode: read only.
-    * ``"success"`` and ``"terminated"``: the agent stands on the goal cell. ``"truncated"``:
-      the step limit was reached without success. ``"reward"``: 1.0 on success, else 0.
+    * ``"success"`` and ``"terminated"``: the agent stands on the goal cell (with
+      ``terminate_on_goal=False`` ``"terminated"`` stays False). ``"truncated"``:
+      the step limit was reached without termination. ``"reward"``: 1.0 on success, else 0.
     * ``"agent_pos"`` (int64 ``(2,)``, ``[x, y]``) and ``"agent_dir"`` (int64 ``()``):
       ground truth **for metrics and plots only**; an agent must not read them.
 
@@ -205,6 +206,11 @@ class MiniGridGoalEnv(EnvBase):
         goal_dir: heading drawn for the agent in ``"goal_pixels"`` (0..3).
         max_steps: episode limit; ``None`` takes 100 (FourRoom) or 40 x ``num_rooms``.
         random_start: sample the start pose at each reset unless one is given.
+        terminate_on_goal: end the episode when the agent steps on the goal (minigrid's
+            rule, the default). ``False`` (for reward-free training) reports ``"success"``
+            and the reward there but lets the episode run on to the step limit, so that the
+            goal cell, whose observation is the evaluation's goal image, is visited and
+            seen like any other state.
         device: torch device of the outputs (``None``: CPU tensors).
 
     Example:
@@ -239,6 +245,7 @@ class MiniGridGoalEnv(EnvBase):
         goal_dir: int = 0,
         max_steps: int | None = None,
         random_start: bool = False,
+        terminate_on_goal: bool = True,
         device: torch.device | str | None = None,
     ) -> None:
         if layout not in LAYOUTS:
@@ -278,6 +285,9 @@ class MiniGridGoalEnv(EnvBase):
         self.max_steps = int(max_steps)
         self.goal_dir = int(goal_dir)
         self.random_start = bool(random_start)
+        if not isinstance(terminate_on_goal, bool):
+            raise ValueError(f"terminate_on_goal={terminate_on_goal!r} must be True or False")
+        self.terminate_on_goal = terminate_on_goal
         self._grid = grid
         self.width, self.height = grid.width, grid.height
         self._layout_start = tuple(layout_start)
@@ -572,7 +582,8 @@ class MiniGridGoalEnv(EnvBase):
             self._door_open = dict(self._door_init)
         return self._output(False, False, False)
 
-    def _output(self, success: bool, truncated: bool, reward: bool) -> TensorDict:
+    def _output(self, success: bool, truncated: bool, reward: bool, terminated: bool | None = None) -> TensorDict:
+        terminated = success if terminated is None else terminated
         # numpy scalars -> torch.from_numpy is ~3x cheaper than torch.tensor for tiny values
         source = {
             "pixels": self._obs(),
@@ -580,8 +591,8 @@ class MiniGridGoalEnv(EnvBase):
             "agent_pos": torch.from_numpy(np.array((self._x, self._y), dtype=np.int64)),
             "agent_dir": torch.from_numpy(np.array(self._dir, dtype=np.int64)),
             "success": torch.from_numpy(np.array((success,))),
-            "done": torch.from_numpy(np.array((success or truncated,))),
-            "terminated": torch.from_numpy(np.array((success,))),
+            "done": torch.from_numpy(np.array((terminated or truncated,))),
+            "terminated": torch.from_numpy(np.array((terminated,))),
             "truncated": torch.from_numpy(np.array((truncated,))),
             # "no pending request" (see the class docs): also an output so that batched
             # envs return it from reset and step_mdp carries it.
@@ -624,5 +635,6 @@ class MiniGridGoalEnv(EnvBase):
             raise ValueError(f"action={a} is out of range; allowed 0..{self.num_actions - 1}")
         self._t += 1
         success = (self._x, self._y) == self._goal
-        truncated = (not success) and self._t >= self.max_steps
-        return self._output(success, truncated, True)
+        terminated = success and self.terminate_on_goal
+        truncated = (not terminated) and self._t >= self.max_steps
+        return self._output(success, truncated, True, terminated)
