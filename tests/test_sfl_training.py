@@ -191,8 +191,8 @@ def test_boolean_overrides_parse_and_misspelt_flags_are_refused():
     # `--set edges_from_random_steps=false` must mean False (a string "false" is truthy)
     assert parse_overrides(["edges_from_random_steps=false", "sf_center=True", "n_add=5"]) == {
         "edges_from_random_steps": False, "sf_center": True, "n_add": 5}
-    assert SFLConfig.preset("minigrid-multiroom", **parse_overrides(["edges_from_random_steps=TRUE"])).edges_from_random_steps is True
-    assert SFLConfig.preset("minigrid-fourroom", **parse_overrides(["edges_from_random_steps=FALSE"])).edges_from_random_steps is False
+    assert SFLConfig.preset("minigrid-multiroom", **parse_overrides(["edges_from_random_steps=FALSE"])).edges_from_random_steps is False
+    assert SFLConfig.preset("minigrid-multiroom", **parse_overrides(["sf_center=TRUE"])).sf_center is True
     with pytest.raises(ValueError, match=r"edges_from_random_steps='no' must be True or False.*--set edges_from_random_steps=False"):
         SFLConfig(edges_from_random_steps="no")
     with pytest.raises(ValueError, match="sf_center=1 must be True or False"):

@@ -225,12 +225,12 @@ PRESETS: dict[str, dict] = {
     # period halved with the budget so that the 30-landmark graph can fill (one addition per
     # N_add) and the encoder still freezes halfway; one SF and feature update per 4 env steps
     # (MultiRoom-3 seeds 0-4: 15.0 % at one per 16 steps, 43.0 % at one per 4; 25.4 % over
-    # seeds 0-14; a run trains ~10 minutes on this CPU, two at a time). Landmark transitions
-    # of every step count for edges, not only those of random steps (ours): the goal's
-    # landmark was unreachable from the start's in 5 of 15 MultiRoom-3 seeds, 2 of 15 with
-    # it (success 25.4 -> 30.2 % over seeds 0-14, within the noise; docs/results.md).
+    # seeds 0-14; a run trains 8-12 minutes on this CPU, two at a time). Edges from every
+    # step's transitions (edges_from_random_steps=False) were tried: MultiRoom-3 25.4 ->
+    # 30.2 % over seeds 0-14, MultiRoom-2 seeds 0, 1, 3 from 100, 48, 43 % to 5, 33, 5 %
+    # (false edges; docs/results.md), so the preset keeps the authors' random-step edges.
     "minigrid-multiroom": dict(_MINIGRID, max_landmarks=30, frames_per_update=4, total_frames=60_000,
-                               n_add=1_500, feature_train_frames=30_000, edges_from_random_steps=False),
+                               n_add=1_500, feature_train_frames=30_000),
     # fixed spawn: temporal edge filter; random spawn: top-5 filter and a larger graph (D.3)
     "vizdoom-fixed": dict(_VIZDOOM, max_landmarks=2500, temporal_filter=True),
     "vizdoom-random": dict(_VIZDOOM, max_landmarks=5000, top_k=5),
