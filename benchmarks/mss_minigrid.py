@@ -12,7 +12,8 @@ Run it under the shared lock (2-core machine, other jobs):
     flock /tmp/heavy.lock python benchmarks/mss_minigrid.py --envs fourroom --seeds 0 1 2 3 4
 
 Per-run results go to ``--out`` (JSON, appended run by run, so an interrupted benchmark
-keeps what it finished; ``--resume`` skips runs already there). ``--write-results`` puts the
+keeps what it finished; ``--resume`` skips runs already there, and refuses an ``--out`` whose
+runs had another ``--steps``, ``--time-budget`` or ``--eval-episodes``). ``--write-results`` puts the
 MSS row in docs/results.md (section ``## MSS (MiniGrid)``), from every run in ``--out``.
 """
 
@@ -20,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import subprocess
 import sys
@@ -119,6 +121,7 @@ def run_one(name: str, seed: int, *, steps: int, time_budget: float, episodes: i
         "train_s": round(train_s, 1), "eval_s": round(eval_s, 1),
         "landmarks": trainer.planner.n, "cells_visited": log.get("cells_visited"),
         "start": task.start, "goal": task.goal, "budget": task.budget, "episodes": episodes,
+        "max_steps": steps, "time_budget_s": time_budget,
         "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
         "command": "python benchmarks/mss_minigrid.py " + " ".join(sys.argv[1:]),
     }
@@ -194,6 +197,32 @@ def write_results(runs: list[dict], path: Path, command: str, threads: int) -> s
     return block
 
 
+def check_resume(runs: list[dict], out: Path, *, steps: int, time_budget: float,
+                 episodes: int) -> None:
+    """Refuse to resume into ``out`` when its runs were made with other settings.
+
+    ``--resume`` skips a finished (env, seed); a run of another step budget, time budget or
+    episode count would otherwise stand in the table beside the new ones unnoticed. Records
+    written before the settings were stored carry only ``episodes`` and are checked on that.
+    """
+    asked = {"max_steps": steps, "time_budget_s": time_budget, "episodes": episodes}
+    flags = {"max_steps": "--steps", "time_budget_s": "--time-budget", "episodes": "--eval-episodes"}
+    for r in runs:
+        for key, want in asked.items():
+            if key in r and float(r[key]) != float(want):
+                raise SystemExit(
+                    f"{out} holds {r['env']} seed {r['seed']} run with {flags[key]} {r[key]}, "
+                    f"but this command asks {flags[key]} {want}: pass the same {flags[key]} to "
+                    f"resume it, or write to another --out.")
+
+
+def write_json_atomic(path: Path, obj) -> None:
+    """Write JSON to a temporary file beside ``path``, then rename it over ``path``."""
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=1))
+    os.replace(tmp, path)
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description="MSS on the MiniGrid protocol")
     p.add_argument("--envs", nargs="+", default=list(ENVS), choices=ENVS)
@@ -213,6 +242,9 @@ def main() -> None:
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     runs = json.loads(out.read_text()) if (args.resume and out.exists()) else []
+    if args.resume and not args.report_only:
+        check_resume(runs, out, steps=args.steps, time_budget=args.time_budget,
+                     episodes=args.eval_episodes)
     done = {(r["env"], r["seed"]) for r in runs}
     if args.report_only:
         runs = json.loads(out.read_text())
@@ -223,7 +255,7 @@ def main() -> None:
             r = run_one(e, s, steps=args.steps, time_budget=args.time_budget,
                         episodes=args.eval_episodes)
             runs.append(r)
-            out.write_text(json.dumps(runs, indent=1))
+            write_json_atomic(out, runs)
             print(json.dumps(r), flush=True)
     if args.write_results:
         cmd = args.command or "python benchmarks/mss_minigrid.py " + " ".join(sys.argv[1:])

@@ -265,3 +265,34 @@ def test_policy_action_matches_plan_then_act_on_subgoal():
     assert (idx >= 0).any() and (idx < 0).any()
     assert torch.equal(out["mss_goal"], sub)
     assert torch.equal(out["action"], net(obs, sub).argmax(-1))
+
+
+# ----------------------------------------------------------------------------- benchmark resume
+def _load_mss_benchmark():
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "mss_minigrid.py"
+    spec = importlib.util.spec_from_file_location("mss_minigrid_benchmark", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_mss_benchmark_resume_refuses_runs_of_other_settings(tmp_path):
+    bench = _load_mss_benchmark()
+    out = tmp_path / "runs.json"
+    runs = [{"env": "fourroom", "seed": 0, "episodes": 100, "max_steps": 120000,
+             "time_budget_s": 1e9}]
+    bench.write_json_atomic(out, runs)
+    assert not (tmp_path / "runs.json.tmp").exists()
+    loaded = __import__("json").loads(out.read_text())
+    assert loaded == runs
+    # the same settings resume; an older record without the settings is checked on episodes only
+    bench.check_resume(loaded, out, steps=120000, time_budget=1e9, episodes=100)
+    bench.check_resume([{"env": "fourroom", "seed": 1, "episodes": 100}], out,
+                       steps=30000, time_budget=240.0, episodes=100)
+    with pytest.raises(SystemExit, match="--steps 120000.*asks --steps 60000"):
+        bench.check_resume(loaded, out, steps=60000, time_budget=1e9, episodes=100)
+    with pytest.raises(SystemExit, match="--eval-episodes"):
+        bench.check_resume(loaded, out, steps=120000, time_budget=1e9, episodes=10)
