@@ -2,7 +2,8 @@
 
 Each run trains with ``examples/sfl_minigrid.py`` (fixed start, goal given as an
 observation, 100 evaluation episodes) and stores ``result.json`` under
-``--out/<layout>/seed<k>``; finished runs are skipped, so a killed benchmark resumes. With
+``--out/<layout>/seed<k>``; finished runs are skipped, so a killed benchmark resumes (a
+finished run that trained under other ``--set`` overrides is refused, not reused). With
 ``--write`` the SFL row of the success table in ``docs/results.md`` is replaced, with mean
 +- standard error over seeds, env steps, wall time and training env steps/s.
 
@@ -33,11 +34,28 @@ COLUMNS = ["fourroom", "multiroom-2", "multiroom-3", "multiroom-4"]
 HEADERS = {"fourroom": "FourRoom", "multiroom-2": "MultiRoom-2", "multiroom-3": "MultiRoom-3", "multiroom-4": "MultiRoom-4"}
 
 
+def check_finished_run(done: dict, res_file: Path, extra: list[str]) -> None:
+    """Refuse to reuse a finished run that trained under other ``--set`` overrides.
+
+    A finished run is skipped, so without this check a benchmark rerun with a new ``--set``
+    into an old ``--out`` would report the old runs under the new command. Runs from before
+    the overrides were recorded (no ``train_set``) cannot be checked and are reused.
+    """
+    if "train_set" in done and sorted(done["train_set"]) != sorted(extra):
+        old = " ".join(f"--set {x}" for x in done["train_set"]) or "no --set"
+        new = " ".join(f"--set {x}" for x in extra) or "no --set"
+        raise SystemExit(
+            f"{res_file} was trained with {old}, but this command asks {new}: write to another "
+            f"--out, or pass --reevaluate for an evaluation-only change")
+
+
 def run_one(layout: str, seed: int, out: Path, frames: int | None, extra: list[str], reevaluate: bool = False,
             rebuild_graph: bool = False) -> dict:
     res_file = out / "result.json"
     if res_file.exists() and not reevaluate:
-        return json.loads(res_file.read_text())
+        done = json.loads(res_file.read_text())
+        check_finished_run(done, res_file, extra)
+        return done
     argv = ["--out", str(out), "--seed", str(seed), "--no-progress"]
     if layout.startswith("multiroom"):
         argv += ["--layout", "multiroom", "--num-rooms", layout.split("-")[1]]

@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import functools
 import json
+import os
 import time
 from pathlib import Path
 
@@ -131,14 +132,22 @@ def main(argv=None) -> dict:
     }
     if args.rebuild_graph:
         result["rebuilt_graph"] = True  # evaluated on a graph formed again after training
+    result["train_set"] = list(args.set)  # the overrides it trained under (benchmarks check them)
     prev = out / "result.json"
     if trainer.frames == frames_before and prev.exists():
         # nothing left to train (a finished run evaluated again): keep the training figures
         old = json.loads(prev.read_text())
         result.update(train_wall_s=old["train_wall_s"], train_fps=old["train_fps"],
-                      reevaluated_utc=time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()))
+                      reevaluated_utc=time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+                      eval_set=list(args.set))
+        if "train_set" in old:
+            result["train_set"] = old["train_set"]
+        else:
+            del result["train_set"]  # trained before the overrides were recorded: unknown
     out.mkdir(parents=True, exist_ok=True)
-    (out / "result.json").write_text(json.dumps(result, indent=2))
+    tmp = out / "result.json.tmp"
+    tmp.write_text(json.dumps(result, indent=2))
+    os.replace(tmp, out / "result.json")  # atomic: a killed run never leaves half a file
     print(json.dumps(result))
     eval_env.close()
     return result

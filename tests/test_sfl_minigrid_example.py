@@ -1,0 +1,54 @@
+"""The MiniGrid example end to end (a tiny run), and the benchmark's check on finished runs."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _load(name: str, path: Path):
+    spec = importlib.util.spec_from_file_location(name, path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.fixture(scope="module")
+def bench():
+    return _load("sfl_minigrid_benchmark", ROOT / "benchmarks" / "sfl_minigrid.py")
+
+
+def test_example_trains_evaluates_records_its_overrides_and_reevaluates(tmp_path, bench):
+    out = tmp_path / "run"
+    argv = ["--layout", "fourroom", "--frames", "512", "--eval-episodes", "4", "--num-envs", "2",
+            "--seed", "3", "--out", str(out), "--no-progress",
+            "--set", "train_terminate_on_goal=False"]
+    result = bench.example.main(argv)
+    assert result["layout"] == "fourroom" and result["seed"] == 3
+    assert 0.0 <= result["success"] <= 1.0
+    assert result["env_steps"] >= 512
+    assert result["landmarks"] >= 1
+    assert result["train_set"] == ["train_terminate_on_goal=False"]
+    on_disk = json.loads((out / "result.json").read_text())
+    assert on_disk == result
+    assert not (out / "result.json.tmp").exists()
+    assert (out / "checkpoint.pt").exists()
+
+    # the benchmark reuses it only under the same overrides
+    bench.check_finished_run(on_disk, out / "result.json", ["train_terminate_on_goal=False"])
+    with pytest.raises(SystemExit, match="train_terminate_on_goal=False.*asks no --set.*--reevaluate"):
+        bench.check_finished_run(on_disk, out / "result.json", [])
+    bench.check_finished_run({"success": 0.5}, out / "result.json", [])  # older record: unchecked
+
+    # the same command again: nothing left to train, evaluated again with the training figures kept
+    again = bench.example.main(argv[:-2] + ["--set", "eps_eval=0.0"])
+    assert again["env_steps"] == result["env_steps"]
+    assert again["train_wall_s"] == result["train_wall_s"]
+    assert again["train_set"] == ["train_terminate_on_goal=False"]
+    assert again["eval_set"] == ["eps_eval=0.0"]
+    assert "reevaluated_utc" in again
