@@ -49,6 +49,40 @@ def fourroom_room(x: int, y: int) -> int:
     return 1 if y < 5 else 3
 
 
+def multiroom_rooms(env: MiniGridGoalEnv) -> dict[tuple[int, int], int]:
+    """Room id of every free MultiRoom cell, -1 for doorways: the connected components of
+    the floor with the doors taken out, numbered along the chain from the start's room (0)
+    to the goal's. Ground truth read from the env, for the diagnostics only."""
+    doors = set(map(tuple, env.door_positions))
+    free = set(map(tuple, env.free_cells())) | set(doors)
+    sx, sy = env.default_start_pose[:2]
+    dist, frontier = {(sx, sy): 0}, [(sx, sy)]  # BFS over the floor with every door open
+    while frontier:
+        nxt = []
+        for x, y in frontier:
+            for c in ((x + 1, y), (x - 1, y), (x, y + 1), (x, y - 1)):
+                if c in free and c not in dist:
+                    dist[c] = dist[(x, y)] + 1
+                    nxt.append(c)
+        frontier = nxt
+    comp: dict[tuple[int, int], int] = {}
+    roots = []
+    for cell in sorted(free - doors, key=lambda c: dist.get(c, 10**9)):
+        if cell in comp:
+            continue
+        k = len(roots)
+        roots.append(cell)
+        comp[cell], stack = k, [cell]
+        while stack:
+            x, y = stack.pop()
+            for c in ((x + 1, y), (x - 1, y), (x, y + 1), (x, y - 1)):
+                if c in free and c not in doors and c not in comp:
+                    comp[c] = k
+                    stack.append(c)
+    comp.update({d: -1 for d in doors})
+    return comp
+
+
 def agent_cell(obs: torch.Tensor) -> tuple[int, int]:
     x, y = (obs[..., 0] == 10).nonzero()[0].tolist()
     return x, y
@@ -80,7 +114,11 @@ def main(argv=None) -> None:
                                    layout_seed=sd["config"]["seed"])  # the run's layout, whatever --set says
     else:
         raise SystemExit(f"a {obs_shape} grid: FourRoom is 9x9; for MultiRoom pass --num-rooms")
-    room = fourroom_room if fourroom else (lambda x, y: -1)
+    if fourroom:
+        room = fourroom_room
+    else:
+        rooms = multiroom_rooms(env_fn())
+        room = lambda x, y: rooms.get((x, y), -1)  # noqa: E731
     sf_model, graph, policy, _ = build_sfl_modules(
         cfg, encoder=MiniGridEncoder(grid_size=obs_shape[0]), obs_shape=obs_shape, num_actions=4
     )
@@ -112,6 +150,19 @@ def main(argv=None) -> None:
           f"{'reachable' if bool(reach[g_lm]) else 'NOT reachable'} from it in the graph "
           f"({int(reach.sum())} of {len(idx)} landmarks are)")
     if not fourroom:  # MultiRoom: landmarks, goal, edges, navigation and traces
+        per_room = [sum(room(*cells[i]) == r for i in idx) for r in range(max(rooms.values()) + 1)]
+        print(f"landmarks per room (start's room first, doorways not counted): {per_room}; "
+              f"goal's room {room(gx, gy)}")
+        same = total = 0
+        for x, y in env.free_cells():
+            r = room(x, y)
+            if r < 0 or (x, y) == (gx, gy):
+                continue
+            o = env.reset(env.reset_tensordict(start=[x, y, 0]))["pixels"]
+            total += 1
+            same += room(*cells[int(graph.localize(sf_model.state_sf(o[None]))[1])]) == r
+        print(f"cells (facing +x, doors closed) localised to a landmark in their own room: "
+              f"{same}/{total} = {same / max(total, 1):.2f}")
         print_edges(graph, idx, cells)
         if args.nav:
             navigation_quality(env, sf_model, cfg.gamma)
