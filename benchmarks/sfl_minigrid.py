@@ -23,6 +23,7 @@ from pathlib import Path
 
 import importlib.util
 
+from torchrl_sfl.agents.sfl import parse_overrides
 from torchrl_sfl.evaluation import mean_se
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -35,18 +36,22 @@ HEADERS = {"fourroom": "FourRoom", "multiroom-2": "MultiRoom-2", "multiroom-3": 
 
 
 def check_finished_run(done: dict, res_file: Path, extra: list[str]) -> None:
-    """Refuse to reuse a finished run that trained under other ``--set`` overrides.
+    """Refuse to reuse a finished run that did not run under the ``--set`` overrides ``extra``.
 
     A finished run is skipped, so without this check a benchmark rerun with a new ``--set``
-    into an old ``--out`` would report the old runs under the new command. Runs from before
-    the overrides were recorded (no ``train_set``) cannot be checked and are reused.
+    into an old ``--out`` would report the old runs under the new command. The overrides are
+    compared as parsed values, the last of a repeated field winning, as in the config. A run
+    re-evaluated (``eval_set``) must match on those overrides too, since its success came from
+    them. Runs from before the overrides were recorded (neither key) cannot be checked.
     """
-    if "train_set" in done and sorted(done["train_set"]) != sorted(extra):
-        old = " ".join(f"--set {x}" for x in done["train_set"]) or "no --set"
-        new = " ".join(f"--set {x}" for x in extra) or "no --set"
-        raise SystemExit(
-            f"{res_file} was trained with {old}, but this command asks {new}: write to another "
-            f"--out, or pass --reevaluate for an evaluation-only change")
+    want = parse_overrides(extra)
+    for key, what in (("train_set", "trained"), ("eval_set", "re-evaluated")):
+        if key in done and parse_overrides(done[key]) != want:
+            old = " ".join(f"--set {x}" for x in done[key]) or "no --set"
+            new = " ".join(f"--set {x}" for x in extra) or "no --set"
+            raise SystemExit(
+                f"{res_file} was {what} with {old}, but this command asks {new}: write to another "
+                f"--out, or pass --reevaluate for an evaluation-only change")
 
 
 def run_one(layout: str, seed: int, out: Path, frames: int | None, extra: list[str], reevaluate: bool = False,
@@ -143,6 +148,9 @@ def main(argv=None) -> None:
         done = sorted((out / col).glob("seed*/result.json"))
         if done:
             results[col] = [json.loads(f.read_text()) for f in done]
+            if args.write:  # the row credits them to this command
+                for f, r in zip(done, results[col]):
+                    check_finished_run(r, f, args.set)
     if args.write:
         write_row(results, command, ROOT / "docs" / "results.md", label=args.label)
 

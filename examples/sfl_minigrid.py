@@ -109,6 +109,20 @@ def main(argv=None) -> dict:
         eval_fn=evaluate, logger=logger, checkpoint_path=ckpt, progress=not args.no_progress,
     )
     frames_before = trainer.frames
+    # the --set overrides the run trains under: a resumed run must keep them
+    sets_file = out / "train_set.json"
+    if config.total_frames - trainer.frames >= config.frames_per_batch:  # something left to train
+        if trainer.frames > 0 and sets_file.exists():
+            before = json.loads(sets_file.read_text())
+            if parse_overrides(before) != parse_overrides(args.set):
+                shown = lambda sets: " ".join(f"--set {x}" for x in sets) or "no --set"  # noqa: E731
+                raise SystemExit(
+                    f"{ckpt} was trained with {shown(before)}, but this command asks "
+                    f"{shown(args.set)}: resume it with the same --set, or start over (--fresh, "
+                    f"or another --out)")
+        elif trainer.frames == 0:
+            out.mkdir(parents=True, exist_ok=True)
+            sets_file.write_text(json.dumps(list(args.set)))
     t0 = time.perf_counter()
     history = trainer.train()
     train_time = time.perf_counter() - t0
@@ -132,18 +146,17 @@ def main(argv=None) -> dict:
     }
     if args.rebuild_graph:
         result["rebuilt_graph"] = True  # evaluated on a graph formed again after training
-    result["train_set"] = list(args.set)  # the overrides it trained under (benchmarks check them)
     prev = out / "result.json"
-    if trainer.frames == frames_before and prev.exists():
+    old = json.loads(prev.read_text()) if prev.exists() else {}
+    if sets_file.exists():  # the overrides it trained under (the benchmark checks them)
+        result["train_set"] = json.loads(sets_file.read_text())
+    elif "train_set" in old:
+        result["train_set"] = old["train_set"]
+    if trainer.frames == frames_before and old:
         # nothing left to train (a finished run evaluated again): keep the training figures
-        old = json.loads(prev.read_text())
         result.update(train_wall_s=old["train_wall_s"], train_fps=old["train_fps"],
                       reevaluated_utc=time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
                       eval_set=list(args.set))
-        if "train_set" in old:
-            result["train_set"] = old["train_set"]
-        else:
-            del result["train_set"]  # trained before the overrides were recorded: unknown
     out.mkdir(parents=True, exist_ok=True)
     tmp = out / "result.json.tmp"
     tmp.write_text(json.dumps(result, indent=2))

@@ -294,5 +294,7 @@ def test_mss_benchmark_resume_refuses_runs_of_other_settings(tmp_path):
                        steps=30000, time_budget=240.0, episodes=100)
     with pytest.raises(SystemExit, match="--steps 120000.*asks --steps 60000"):
         bench.check_resume(loaded, out, steps=60000, time_budget=1e9, episodes=100)
+    with pytest.raises(SystemExit, match="--time-budget"):
+        bench.check_resume(loaded, out, steps=120000, time_budget=240.0, episodes=100)
     with pytest.raises(SystemExit, match="--eval-episodes"):
         bench.check_resume(loaded, out, steps=120000, time_budget=1e9, episodes=10)

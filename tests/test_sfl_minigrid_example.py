@@ -44,6 +44,15 @@ def test_example_trains_evaluates_records_its_overrides_and_reevaluates(tmp_path
     with pytest.raises(SystemExit, match="train_terminate_on_goal=False.*asks no --set.*--reevaluate"):
         bench.check_finished_run(on_disk, out / "result.json", [])
     bench.check_finished_run({"success": 0.5}, out / "result.json", [])  # older record: unchecked
+    # parsed, not spelt: the same value in another spelling passes, the last repeat wins
+    bench.check_finished_run(on_disk, out / "result.json", ["train_terminate_on_goal=false"])
+    bench.check_finished_run({"train_set": ["n_add=1", "n_add=2"]}, out / "result.json", ["n_add=2"])
+    with pytest.raises(SystemExit):
+        bench.check_finished_run({"train_set": ["n_add=1", "n_add=2"]}, out / "result.json",
+                                 ["n_add=2", "n_add=1"])
+    # a re-evaluated run stands for its evaluation overrides too
+    with pytest.raises(SystemExit, match="re-evaluated with --set eps_eval=0.0"):
+        bench.check_finished_run({"train_set": [], "eval_set": ["eps_eval=0.0"]}, out / "result.json", [])
 
     # the same command again: nothing left to train, evaluated again with the training figures kept
     again = bench.example.main(argv[:-2] + ["--set", "eps_eval=0.0"])
@@ -52,3 +61,8 @@ def test_example_trains_evaluates_records_its_overrides_and_reevaluates(tmp_path
     assert again["train_set"] == ["train_terminate_on_goal=False"]
     assert again["eval_set"] == ["eps_eval=0.0"]
     assert "reevaluated_utc" in again
+
+    # training on (more frames) under other overrides is refused with the fix
+    with pytest.raises(SystemExit, match="trained with --set train_terminate_on_goal=False.*--fresh"):
+        bench.example.main(["--layout", "fourroom", "--frames", "1024", "--eval-episodes", "4",
+                            "--num-envs", "2", "--seed", "3", "--out", str(out), "--no-progress"])
