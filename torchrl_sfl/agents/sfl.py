@@ -80,7 +80,7 @@ class SFLConfig:
     grad_clip: float = 1.0
     delta_clip: float = 1.0
     sf_ignore_terminal: bool = True  # ours: goal termination is a task artefact, not dynamics
-    train_terminate_on_goal: bool = True  # False (ours): training episodes run on over the goal (the example's env)
+    train_terminate_on_goal: bool = True  # False (ours; MultiRoom preset): training episodes run on over the goal (the example's env)
     sf_random_steps_only: bool = True  # the paper; False (n_steps=1 only) trains on all steps
     sf_output_scale: float | str = 1.0  # ours: "horizon" = 1 / (1 - gamma) (SuccessorFeatureNetwork)
     sf_center: bool = False  # ours: SFS/navigation on psi minus the replay's mean state SF
@@ -229,8 +229,11 @@ PRESETS: dict[str, dict] = {
     # step's transitions (edges_from_random_steps=False) were tried: MultiRoom-3 25.4 ->
     # 30.2 % over seeds 0-14, MultiRoom-2 seeds 0, 1, 3 from 100, 48, 43 % to 5, 33, 5 %
     # (false edges; docs/results.md), so the preset keeps the authors' random-step edges.
+    # Training episodes run on over the goal cell (train_terminate_on_goal=False), so the
+    # evaluation's goal observation is a state the features and landmarks see: MultiRoom-3
+    # 25.4 -> 46.8 % over seeds 0-14 (docs/results.md).
     "minigrid-multiroom": dict(_MINIGRID, max_landmarks=30, frames_per_update=4, total_frames=60_000,
-                               n_add=1_500, feature_train_frames=30_000),
+                               n_add=1_500, feature_train_frames=30_000, train_terminate_on_goal=False),
     # fixed spawn: temporal edge filter; random spawn: top-5 filter and a larger graph (D.3)
     "vizdoom-fixed": dict(_VIZDOOM, max_landmarks=2500, temporal_filter=True),
     "vizdoom-random": dict(_VIZDOOM, max_landmarks=5000, top_k=5),
