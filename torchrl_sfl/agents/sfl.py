@@ -124,7 +124,7 @@ class SFLConfig:
     sfs_top_k: int | None = None  # ours: edges only to a landmark's k most SFS-similar landmarks
     edge_min_prob: float = 0.0  # ours: edges need this share of their source's transitions
     edge_filter_combine: str = "all"  # ours: "any" keeps an edge passing edge_min_prob OR sfs_top_k
-    eval_replan: bool = False  # ours: avoid a failed hop for the rest of an evaluation episode (hurt: docs/results.md)
+    eval_replan: bool = False  # ours: avoid a failed hop for the rest of an evaluation episode (FourRoom: hurt; MultiRoom-3: mixed; docs/results.md)
     eval_goal_steps: int | None = None  # ours: unstick after this many goal-mode steps (None: 2 n_land w/o progress)
     eval_skip_sfs: float | None = None  # ours: skip path landmarks this SFS-close to the agent's (FrontierExplorationPolicy)
     eval_plan_from_connected: bool = False  # ours: plan from the nearest landmark with an edge (FrontierExplorationPolicy)
