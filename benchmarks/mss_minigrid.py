@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import platform
 import subprocess
 import sys
@@ -31,6 +30,7 @@ from pathlib import Path
 import torch
 
 from torchrl_sfl.agents.mss import MSS_PRESETS, MSSTrainer
+from torchrl_sfl.agents.sfl import atomic_write_text
 from torchrl_sfl.envs import MiniGridGoalEnv
 from torchrl_sfl.evaluation import Evaluator, Task, mean_se
 
@@ -216,13 +216,6 @@ def check_resume(runs: list[dict], out: Path, *, steps: int, time_budget: float,
                     f"resume it, or write to another --out.")
 
 
-def write_json_atomic(path: Path, obj) -> None:
-    """Write JSON to a temporary file beside ``path``, then rename it over ``path``."""
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=1))
-    os.replace(tmp, path)
-
-
 def main() -> None:
     p = argparse.ArgumentParser(description="MSS on the MiniGrid protocol")
     p.add_argument("--envs", nargs="+", default=list(ENVS), choices=ENVS)
@@ -255,7 +248,7 @@ def main() -> None:
             r = run_one(e, s, steps=args.steps, time_budget=args.time_budget,
                         episodes=args.eval_episodes)
             runs.append(r)
-            write_json_atomic(out, runs)
+            atomic_write_text(json.dumps(runs, indent=1), out)
             print(json.dumps(r), flush=True)
     if args.write_results:
         cmd = args.command or "python benchmarks/mss_minigrid.py " + " ".join(sys.argv[1:])

@@ -29,6 +29,7 @@ from __future__ import annotations
 import argparse
 import functools
 
+import networkx as nx
 import numpy as np
 import torch
 from tensordict import TensorDict
@@ -52,33 +53,15 @@ def fourroom_room(x: int, y: int) -> int:
 def multiroom_rooms(env: MiniGridGoalEnv) -> dict[tuple[int, int], int]:
     """Room id of every free MultiRoom cell, -1 for doorways: the connected components of
     the floor with the doors taken out, numbered along the chain from the start's room (0)
-    to the goal's. Ground truth read from the env, for the diagnostics only."""
+    to the goal's by their distance from the start. Ground truth read from the env, for the
+    diagnostics only."""
     doors = set(map(tuple, env.door_positions))
-    free = set(map(tuple, env.free_cells())) | set(doors)
-    sx, sy = env.default_start_pose[:2]
-    dist, frontier = {(sx, sy): 0}, [(sx, sy)]  # BFS over the floor with every door open
-    while frontier:
-        nxt = []
-        for x, y in frontier:
-            for c in ((x + 1, y), (x - 1, y), (x, y + 1), (x, y - 1)):
-                if c in free and c not in dist:
-                    dist[c] = dist[(x, y)] + 1
-                    nxt.append(c)
-        frontier = nxt
-    comp: dict[tuple[int, int], int] = {}
-    roots = []
-    for cell in sorted(free - doors, key=lambda c: dist.get(c, 10**9)):
-        if cell in comp:
-            continue
-        k = len(roots)
-        roots.append(cell)
-        comp[cell], stack = k, [cell]
-        while stack:
-            x, y = stack.pop()
-            for c in ((x + 1, y), (x - 1, y), (x, y + 1), (x, y - 1)):
-                if c in free and c not in doors and c not in comp:
-                    comp[c] = k
-                    stack.append(c)
+    floor = set(map(tuple, env.free_cells())) | doors
+    grid = nx.grid_2d_graph(*env.grid_shape).subgraph(floor)
+    dist = nx.single_source_shortest_path_length(grid, tuple(env.default_start_pose[:2]))
+    rooms = sorted(nx.connected_components(grid.subgraph(floor - doors)),
+                   key=lambda cells: min(dist.get(c, len(floor)) for c in cells))
+    comp = {c: k for k, cells in enumerate(rooms) for c in cells}
     comp.update({d: -1 for d in doors})
     return comp
 
@@ -155,8 +138,8 @@ def main(argv=None) -> None:
               f"goal's room {room(gx, gy)}")
         same = total = 0
         for x, y in env.free_cells():
-            r = room(x, y)
-            if r < 0 or (x, y) == (gx, gy):
+            r = room(x, y)  # free cells are never doorways
+            if (x, y) == (gx, gy):
                 continue
             o = env.reset(env.reset_tensordict(start=[x, y, 0]))["pixels"]
             total += 1

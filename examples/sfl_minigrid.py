@@ -17,7 +17,6 @@ from __future__ import annotations
 import argparse
 import functools
 import json
-import os
 import time
 from pathlib import Path
 
@@ -25,7 +24,7 @@ import torch
 from torchrl.envs import Compose, InitTracker, SerialEnv, TransformedEnv
 from torchrl.record.loggers import CSVLogger
 
-from torchrl_sfl.agents.sfl import SFLConfig, SFLTrainer, build_sfl_modules, parse_overrides
+from torchrl_sfl.agents.sfl import SFLConfig, SFLTrainer, atomic_write_text, build_sfl_modules, parse_overrides
 from torchrl_sfl.envs import MiniGridGoalEnv
 from torchrl_sfl.evaluation import Evaluator, Task, aggregate
 from torchrl_sfl.modules import MiniGridEncoder
@@ -158,9 +157,7 @@ def main(argv=None) -> dict:
                       reevaluated_utc=time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
                       eval_set=list(args.set))
     out.mkdir(parents=True, exist_ok=True)
-    tmp = out / "result.json.tmp"
-    tmp.write_text(json.dumps(result, indent=2))
-    os.replace(tmp, out / "result.json")  # atomic: a killed run never leaves half a file
+    atomic_write_text(json.dumps(result, indent=2), out / "result.json")  # a killed run leaves no half file
     print(json.dumps(result))
     eval_env.close()
     return result

@@ -284,7 +284,7 @@ def test_mss_benchmark_resume_refuses_runs_of_other_settings(tmp_path):
     out = tmp_path / "runs.json"
     runs = [{"env": "fourroom", "seed": 0, "episodes": 100, "max_steps": 120000,
              "time_budget_s": 1e9}]
-    bench.write_json_atomic(out, runs)
+    bench.atomic_write_text(__import__("json").dumps(runs), out)
     assert not (tmp_path / "runs.json.tmp").exists()
     loaded = __import__("json").loads(out.read_text())
     assert loaded == runs

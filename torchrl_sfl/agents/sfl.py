@@ -30,7 +30,7 @@ from torchrl_sfl.objectives.successor import SuccessorFeatureLoss
 from torchrl_sfl.policies.frontier import FrontierExplorationPolicy
 from torchrl_sfl.transforms.landmark import LandmarkGraphTransform
 
-__all__ = ["SFLConfig", "PRESETS", "SFLTrainer", "build_sfl_modules", "atomic_save", "parse_overrides"]
+__all__ = ["SFLConfig", "PRESETS", "SFLTrainer", "build_sfl_modules", "atomic_save", "atomic_write_text", "parse_overrides"]
 
 
 def parse_overrides(items: Sequence[str]) -> dict:
@@ -262,6 +262,15 @@ def atomic_save(obj, path: str | os.PathLike) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(path.suffix + ".tmp")
     torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def atomic_write_text(text: str, path: str | os.PathLike) -> None:
+    """:func:`atomic_save` for a text file (``result.json``, benchmark records)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(text)
     os.replace(tmp, path)
 
 
