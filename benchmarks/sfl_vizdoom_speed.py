@@ -58,9 +58,9 @@ def main(argv=None) -> dict:
     counts = {"learn": 0}
 
     class TimedTrainer(SFLTrainer):
-        def learn(self):
+        def learn(self, sample=None):
             t = time.perf_counter()
-            out = super().learn()
+            out = super().learn(sample)
             timers["learn"] += time.perf_counter() - t
             counts["learn"] += 1
             return out

@@ -411,3 +411,50 @@ def test_scaled_head_learns_the_ring_sr_faster():
             opt.step()
         errs[scale] = float((net(phi) - target).norm() / target.norm())
     assert errs[1.0 / (1.0 - gamma)] < 0.5 * errs[1.0], errs
+
+
+def test_precomputed_features_give_the_same_losses_and_gradients():
+    # the "features" keys are an alternative to encoding in the loss: the SF loss reads them
+    # detached (same loss, same SF gradient); the time-contrastive loss backpropagates
+    # through them into the encoder (same loss, same encoder gradient)
+    from torchrl_sfl.modules import MiniGridEncoder
+
+    torch.manual_seed(0)
+    B, T, A = 3, 16, 4
+    enc = MiniGridEncoder(grid_size=9)
+    model = SuccessorFeatureModel(enc, SuccessorFeatureNetwork(feature_dim=64, num_actions=A, hidden=(32,)))
+    obs = torch.randint(0, 11, (B, T + 1, 9, 9, 3), dtype=torch.uint8)
+    td = TensorDict({"pixels": obs[:, :T], "action": torch.randint(0, A, (B, T)),
+                     "exploring": torch.rand(B, T) < 0.7,
+                     "next": {"pixels": obs[:, 1:], "terminated": torch.zeros(B, T, 1, dtype=torch.bool)}}, [B, T])
+    sf_loss = SuccessorFeatureLoss(model, gamma=0.9)
+    ref = sf_loss(td)
+    ref["loss_sf"].backward()
+    ref_grads = [p.grad.clone() for p in model.sf_net.parameters()]
+    model.zero_grad()
+    phi = enc(obs.flatten(0, 1)).reshape(B, T + 1, -1)
+    with_f = td.clone(False)
+    with_f.set("features", phi[:, :T])
+    with_f.set(("next", "features"), phi[:, 1:])
+    calls = []
+    hook = enc.register_forward_hook(lambda m, i, o: calls.append(1))
+    got = sf_loss(with_f)
+    got["loss_sf"].backward()
+    torch.testing.assert_close(got["loss_sf"], ref["loss_sf"])
+    for g, p in zip(ref_grads, model.sf_net.parameters()):
+        torch.testing.assert_close(p.grad, g)
+    assert enc.head.weight.grad is None and calls == []  # detached, and no encoder pass
+
+    tcl = lambda: TimeContrastiveLoss(enc, generator=torch.Generator().manual_seed(5))  # noqa: E731
+    hook.remove()
+    ref_t = tcl()(td)
+    ref_t["loss_tcl"].backward()
+    ref_enc = [p.grad.clone() for p in enc.parameters()]
+    enc.zero_grad()
+    phi = enc(obs.flatten(0, 1)).reshape(B, T + 1, -1)
+    with_f.set("features", phi[:, :T])
+    got_t = tcl()(with_f)
+    got_t["loss_tcl"].backward()
+    torch.testing.assert_close(got_t["loss_tcl"], ref_t["loss_tcl"])
+    for g, p in zip(ref_enc, enc.parameters()):
+        torch.testing.assert_close(p.grad, g, rtol=1e-4, atol=1e-6)

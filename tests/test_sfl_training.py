@@ -225,3 +225,53 @@ def test_update_graph_counts_transitions_of_random_steps_or_of_all_steps(random_
     got = {(i, j): int(graph.counts[i, j]) for i, j in graph.counts.nonzero().tolist()}
     assert got == ({(1, 2): 1, (2, 1): 1} if random_only else {(0, 1): 1, (1, 2): 1, (2, 1): 1, (1, 0): 1})
     assert graph.visits[:3].tolist() == [2.0, 2.0, 1.0]
+
+
+def test_frozen_encoder_features_are_cached_exactly_and_rebuilt_on_resume(tmp_path):
+    # past feature_train_frames the encoder no longer changes: every replay entry's features
+    # are cached (built once, then extended with each batch), and the SF steps read them
+    # instead of encoding; a resumed run rebuilds the cache from its replay
+    cfg = SFLConfig.preset("minigrid-fourroom", total_frames=512, num_envs=4, frames_per_batch=64,
+                           init_random_frames=128, batch_size=64, slice_len=16, seed=0, frames_per_update=32,
+                           feature_train_frames=256, checkpoint_interval=10**9)
+
+    def make(ckpt=None):
+        sf_model, graph, policy, _ = build_sfl_modules(cfg, encoder=MiniGridEncoder(grid_size=9),
+                                                       obs_shape=(9, 9, 3), num_actions=4)
+        return SFLTrainer(cfg, env_fn=functools.partial(MiniGridGoalEnv, layout="fourroom"), sf_model=sf_model,
+                          graph=graph, policy=policy, progress=False, checkpoint_path=ckpt)
+
+    torch.manual_seed(0)
+    trainer = make()
+    assert not trainer.features_frozen()
+    trainer.train()
+    assert trainer.features_frozen() and trainer._feature_cache is not None
+    n = len(trainer.replay)
+    assert n == 512
+    data = trainer.replay.storage[:n]
+    with torch.no_grad():
+        enc = trainer.sf_model.encoder
+        torch.testing.assert_close(trainer._feature_cache[:n, 0], enc(data["pixels"]))
+        torch.testing.assert_close(trainer._feature_cache[:n, 1], enc(data["next", "pixels"]))
+    mb = trainer.sample(3)
+    assert mb.shape == (3, 4, 16)
+    with torch.no_grad():
+        torch.testing.assert_close(mb["features"], enc(mb["pixels"]))
+        torch.testing.assert_close(mb["next", "features"], enc(mb["next", "pixels"]))
+    calls = []
+    hook = enc.register_forward_hook(lambda m, i, o: calls.append(1))
+    out = trainer.learn(mb[0])
+    hook.remove()
+    assert calls == [] and "loss_sf" in out and "loss_tcl" not in out
+
+    ckpt = tmp_path / "ckpt.pt"
+    trainer.save(ckpt)
+    resumed = make(ckpt)
+    assert resumed._feature_cache is None and resumed.features_frozen()
+    resumed.config.total_frames = 576
+    resumed.train()
+    assert resumed.frames == 576
+    data = resumed.replay.storage[: len(resumed.replay)]
+    with torch.no_grad():
+        torch.testing.assert_close(resumed._feature_cache[: len(resumed.replay), 0],
+                                   resumed.sf_model.encoder(data["pixels"]))

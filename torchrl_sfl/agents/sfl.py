@@ -406,8 +406,10 @@ class SFLTrainer:
         self.replay = TensorDictReplayBuffer(
             storage=LazyTensorStorage(c.replay_size),
             sampler=SliceSampler(slice_len=c.slice_len, traj_key=("collector", "traj_ids"), strict_length=True),
-            batch_size=c.batch_size,
         )
+        #: phi(obs) and phi(next obs) of every replay entry, ``[replay_size, 2, d]``, kept once
+        #: the encoder is frozen (see :meth:`features_frozen`), so SF steps skip the encoder
+        self._feature_cache: torch.Tensor | None = None
         self.frames = 0
         self.updates = 0
         self._tcl_stats: dict = {}
@@ -473,6 +475,53 @@ class SFLTrainer:
             self._last["edges"] = f
             g.rebuild()
 
+    def features_frozen(self) -> bool:
+        """True once the encoder will not change again: no feature loss, or past
+        ``feature_train_frames`` with any feature pretraining phase done."""
+        c = self.config
+        if self.tcl_loss is None:
+            return True
+        if c.feature_train_frames is None or self.frames < c.feature_train_frames:
+            return False
+        return not (c.feature_pretrain_frames is not None and c.feature_pretrain_updates > 0
+                    and not self._last.get("pretrained"))
+
+    @torch.no_grad()
+    def _encode(self, obs: torch.Tensor, batch_size: int = 1024) -> torch.Tensor:
+        enc = self.sf_model.encoder
+        return torch.cat([enc(obs[i : i + batch_size]) for i in range(0, obs.shape[0], batch_size)])
+
+    def _build_feature_cache(self) -> None:
+        """Encode every replay entry once (the encoder is frozen from now on)."""
+        n = len(self.replay)
+        cache = torch.zeros(self.config.replay_size, 2, self.config.feature_dim)
+        if n:
+            data = self.replay.storage[:n]
+            cache[:n, 0] = self._encode(data.get(self.obs_key))
+            cache[:n, 1] = self._encode(data.get(("next", self.obs_key)))
+        self._feature_cache = cache
+
+    def add_to_replay(self, data: TensorDictBase) -> torch.Tensor:
+        """Extend the replay with flat transitions (and the feature cache, once built);
+        returns their storage indices. Extend the trainer's replay only through here."""
+        index = self.replay.extend(data)
+        if self._feature_cache is not None:
+            self._feature_cache[index, 0] = self._encode(data.get(self.obs_key))
+            self._feature_cache[index, 1] = self._encode(data.get(("next", self.obs_key)))
+        return index
+
+    def sample(self, num_batches: int = 1) -> TensorDictBase:
+        """``num_batches`` minibatches of trajectory slices in one sampler call, shape
+        ``[num_batches, batch_size // slice_len, slice_len]``; with the feature cache built,
+        they carry ``features`` and ``("next", "features")``."""
+        c = self.config
+        out = self.replay.sample(batch_size=num_batches * c.batch_size).reshape(num_batches, -1, c.slice_len)
+        if self._feature_cache is not None:
+            f = self._feature_cache[out.get("index").reshape(out.shape)]
+            out.set("features", f[..., 0, :])
+            out.set(("next", "features"), f[..., 1, :])
+        return out
+
     def pretrain_features(self, updates: int) -> dict:
         """A features-only phase: ``updates`` time-contrastive steps on replay slices, then the
         landmark SFs are recomputed with the new features. Run once by :meth:`train` when
@@ -483,7 +532,7 @@ class SFLTrainer:
             return out
         c = self.config
         for _ in range(updates):
-            tl = self.tcl_loss(self.replay.sample().reshape(-1, c.slice_len))
+            tl = self.tcl_loss(self.sample()[0])
             self.feature_optim.zero_grad()
             tl["loss_tcl"].backward()
             self.feature_optim.step()
@@ -492,13 +541,29 @@ class SFLTrainer:
             self.graph.refresh_sf(self._state_sf)
         return out
 
-    def learn(self) -> dict:
-        """One gradient step of the SF loss (and the time-contrastive feature loss)."""
+    def learn(self, sample: TensorDictBase | None = None) -> dict:
+        """One gradient step of the SF loss (and the time-contrastive feature loss).
+
+        Args:
+            sample: a minibatch of slices ``[B, T]`` (one of :meth:`sample`'s); drawn here
+                when omitted.
+        """
         c = self.config
-        sample = self.replay.sample().reshape(-1, c.slice_len)
+        if sample is None:
+            sample = self.sample()[0]
         out = {}
         if self.tcl_loss is not None and (c.feature_train_frames is None or self.frames < c.feature_train_frames):
             if self.updates % c.feature_update_every == 0:
+                B, T = sample.shape
+                if 3 * self.tcl_loss.triplets_per_slice >= T:
+                    # the triplets cover most frames of a slice: one encoder pass, with
+                    # gradient, serves both losses; the SF loss reads it detached (the
+                    # features from before this feature step)
+                    frames = torch.cat([sample.get(self.obs_key), sample.get(("next", self.obs_key))[:, -1:]], dim=1)
+                    phi = self.sf_model.encoder(frames.flatten(0, 1)).reshape(B, T + 1, -1)
+                    sample = sample.clone(False)
+                    sample.set("features", phi[:, :T])
+                    sample.set(("next", "features"), phi[:, 1:])
                 tl = self.tcl_loss(sample)
                 self.feature_optim.zero_grad()
                 tl["loss_tcl"].backward()
@@ -550,14 +615,18 @@ class SFLTrainer:
                 if traj_offset:
                     batch.set(("collector", "traj_ids"), batch.get(("collector", "traj_ids")) + traj_offset)
                 self.update_graph(batch)
-                self.replay.extend(batch.select(*keep).reshape(-1))
+                if self._feature_cache is None and self.features_frozen():
+                    self._build_feature_cache()
+                self.add_to_replay(batch.select(*keep).reshape(-1))
                 if (c.feature_pretrain_frames is not None and c.feature_pretrain_updates > 0
                         and self.frames >= c.feature_pretrain_frames and not self._last.get("pretrained")):
                     self._last["pretrained"] = 1
                     stats.update(self.pretrain_features(c.feature_pretrain_updates))
                 if self.frames >= c.init_random_frames and len(self.replay) > c.slice_len * 4:
-                    for _ in range(max(1, batch.numel() // c.frames_per_update)):
-                        stats = self.learn()
+                    n = max(1, batch.numel() // c.frames_per_update)
+                    minibatches = self.sample(n)  # one sampler call for the batch's n steps
+                    for i in range(n):
+                        stats = self.learn(minibatches[i])
                 collector.update_policy_weights_()
                 row = {
                     "frames": self.frames,
@@ -654,6 +723,7 @@ class SFLTrainer:
         self.sf_optim.load_state_dict(sd["sf_optim"])
         self.target_updater.counter = sd["target_counter"]
         self.replay.load_state_dict(sd["replay"])
+        self._feature_cache = None  # rebuilt from the loaded replay when training goes on
         self.generator.set_state(sd["generator"])
         if self.tcl_loss is not None and "feature_optim" in sd:
             self.feature_optim.load_state_dict(sd["feature_optim"])

@@ -73,7 +73,9 @@ class TimeContrastiveLoss(LossModule):
             extra encoder pass); needs ``B >= 2`` slices.
 
     Keys (``set_keys``): ``observation`` ("pixels") of slices ``[B, T]`` with
-    ``T > neg_min``.
+    ``T > neg_min``; optional ``features`` ("features", ``[B, T, d]``): the encoder's output
+    for those frames, computed by the caller *with* gradient (e.g. one encoder pass shared
+    with :class:`SuccessorFeatureLoss`); when present the encoder is not called.
 
     Example:
         >>> import torch
@@ -90,6 +92,7 @@ class TimeContrastiveLoss(LossModule):
         """Keys read by the loss."""
 
         observation: NestedKey = "pixels"
+        features: NestedKey = "features"
 
     tensor_keys: _AcceptedKeys
     default_keys = _AcceptedKeys
@@ -130,7 +133,6 @@ class TimeContrastiveLoss(LossModule):
             raise ValueError(
                 f"TimeContrastiveLoss expects slices [B, T]; got batch size {tuple(tensordict.batch_size)}"
             )
-        obs = tensordict.get(self.tensor_keys.observation)
         B, T = tensordict.shape
         if self.cross_negatives and B < 2:
             raise ValueError(f"cross_negatives=True needs >= 2 slices per batch; got B={B}")
@@ -147,9 +149,14 @@ class TimeContrastiveLoss(LossModule):
         # A BatchNorm encoder sees each frame once in its batch statistics instead of as
         # often as it is drawn.
         flat = rows.unsqueeze(1) * T + idx  # (B*k, 3) into the flattened slices
-        uniq, inverse = torch.unique(flat, return_inverse=True)
-        emb = self.encoder(obs.flatten(0, 1)[uniq]).flatten(1)
-        f = emb[inverse]  # (B*k, 3, d)
+        feats = tensordict.get(self.tensor_keys.features, None)
+        if feats is not None:  # the caller's encoder pass (with gradient)
+            f = feats.flatten(0, 1).flatten(1)[flat]
+        else:
+            uniq, inverse = torch.unique(flat, return_inverse=True)
+            obs = tensordict.get(self.tensor_keys.observation)
+            emb = self.encoder(obs.flatten(0, 1)[uniq]).flatten(1)
+            f = emb[inverse]  # (B*k, 3, d)
         d_ap = (f[:, 0] - f[:, 1]).norm(dim=-1)
         d_an = (f[:, 0] - f[:, 2]).norm(dim=-1)
         if self.squared:

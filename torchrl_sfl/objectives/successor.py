@@ -34,7 +34,9 @@ class SuccessorFeatureLoss(LossModule):
 
     The target network is a copy of the SF network's parameters (``convert_to_functional``),
     updated with ``torchrl.objectives.HardUpdate``. Features are computed by the model's
-    encoder without gradient (the encoder has its own loss).
+    encoder without gradient (the encoder has its own loss), unless the slices already carry
+    them under the ``features`` and ``next_features`` keys (e.g. cached while the encoder
+    is frozen, or shared with the feature loss's forward pass); those are used detached.
 
     Args:
         sf_model: a :class:`SuccessorFeatureModel`.
@@ -50,7 +52,9 @@ class SuccessorFeatureLoss(LossModule):
             ``psi(s, a)``; ``False`` uses them all (an option of ours, off by default).
 
     Keys (``set_keys``): ``observation`` ("pixels"), ``action``, ``exploring``,
-    ``terminated`` (read under ``"next"``), ``next_observation`` (("next", "pixels")).
+    ``terminated`` (read under ``"next"``), ``next_observation`` (("next", "pixels")), and
+    the optional precomputed ``features`` ("features", ``phi(s_t)``) and ``next_features``
+    (("next", "features"), ``phi(s_{t+1})``), both ``[B, T, d]``.
 
     Returns a TensorDict with ``loss_sf`` and the diagnostics ``sf_td_error`` (mean absolute
     TD error) and ``sf_valid_fraction``.
@@ -80,6 +84,8 @@ class SuccessorFeatureLoss(LossModule):
         action: NestedKey = "action"
         exploring: NestedKey = "exploring"
         terminated: NestedKey = ("next", "terminated")
+        features: NestedKey = "features"
+        next_features: NestedKey = ("next", "features")
 
     tensor_keys: _AcceptedKeys
     default_keys = _AcceptedKeys
@@ -129,11 +135,16 @@ class SuccessorFeatureLoss(LossModule):
         n = self.n_steps
         if T < n:
             raise ValueError(f"slices of length T={T} are too short for n_steps={n}")
-        obs = tensordict.get(keys.observation)
-        next_last = tensordict.get(keys.next_observation)[:, -1:]
-        frames = torch.cat([obs, next_last], dim=1)  # s_0 .. s_T
-        with torch.no_grad():
-            phi = self.encoder(frames.flatten(0, 1)).reshape(B, T + 1, -1)
+        feats = tensordict.get(keys.features, None)
+        next_feats = tensordict.get(keys.next_features, None)
+        if feats is not None and next_feats is not None:  # precomputed phi(s_0..s_T)
+            phi = torch.cat([feats, next_feats[:, -1:]], dim=1).detach()
+        else:
+            obs = tensordict.get(keys.observation)
+            next_last = tensordict.get(keys.next_observation)[:, -1:]
+            frames = torch.cat([obs, next_last], dim=1)  # s_0 .. s_T
+            with torch.no_grad():
+                phi = self.encoder(frames.flatten(0, 1)).reshape(B, T + 1, -1)
         # Successor states: s_{t+1} is obs[t+1] inside the slice, next_obs[T-1] at the end.
         action = tensordict.get(keys.action).reshape(B, T).long()
         exploring = tensordict.get(keys.exploring).reshape(B, T).bool()
