@@ -275,3 +275,16 @@ def test_frozen_encoder_features_are_cached_exactly_and_rebuilt_on_resume(tmp_pa
     with torch.no_grad():
         torch.testing.assert_close(resumed._feature_cache[: len(resumed.replay), 0],
                                    resumed.sf_model.encoder(data["pixels"]))
+
+
+def test_eval_n_land_sets_only_the_evaluation_policy():
+    cfg = SFLConfig.preset("minigrid-fourroom", eval_n_land=4)
+    _, _, train_policy, eval_policy = build_sfl_modules(cfg, encoder=MiniGridEncoder(grid_size=9),
+                                                        obs_shape=(9, 9, 3), num_actions=4)
+    assert (train_policy.n_land, eval_policy.n_land) == (8, 4)
+    _, _, _, default = build_sfl_modules(SFLConfig.preset("minigrid-fourroom"), encoder=MiniGridEncoder(grid_size=9),
+                                         obs_shape=(9, 9, 3), num_actions=4)
+    assert default.n_land == 8
+    for bad in (0, 2.5, True):
+        with pytest.raises(ValueError, match="eval_n_land"):
+            SFLConfig(eval_n_land=bad)

@@ -126,6 +126,7 @@ class SFLConfig:
     edge_filter_combine: str = "all"  # ours: "any" keeps an edge passing edge_min_prob OR sfs_top_k
     eval_replan: bool = False  # ours: avoid a failed hop for the rest of an evaluation episode (FourRoom: hurt; MultiRoom-3: mixed; docs/results.md)
     eval_goal_steps: int | None = None  # ours: unstick after this many goal-mode steps (None: 2 n_land w/o progress)
+    eval_n_land: int | None = None  # ours: n_land of the evaluation policy (steps per hop, unstick length); None: n_land
     eval_skip_sfs: float | None = None  # ours: skip path landmarks this SFS-close to the agent's (FrontierExplorationPolicy)
     eval_plan_from_connected: bool = False  # ours: plan from the nearest landmark with an edge (FrontierExplorationPolicy)
     edges_from_random_steps: bool = True  # the authors' code
@@ -171,6 +172,9 @@ class SFLConfig:
                 raise ValueError(
                     f"SFLConfig.{name}={getattr(self, name)!r} is invalid; expected {hints.get(name, 'a positive value')}"
                 )
+        if self.eval_n_land is not None and (isinstance(self.eval_n_land, bool) or not isinstance(self.eval_n_land, int)
+                                             or self.eval_n_land < 1):
+            raise ValueError(f"SFLConfig.eval_n_land={self.eval_n_land!r}: a positive number of steps, or None (n_land)")
         if self.eval_skip_sfs is not None and not -1.0 <= self.eval_skip_sfs <= 1.0:
             raise ValueError(f"SFLConfig.eval_skip_sfs={self.eval_skip_sfs!r}: an SFS threshold in [-1, 1], or None")
         if self.edge_filter_combine not in ("all", "any"):
@@ -333,7 +337,7 @@ def build_sfl_modules(
             loc,
             num_actions=num_actions,
             mode=mode,
-            n_land=config.n_land,
+            n_land=config.eval_n_land if mode == "eval" and config.eval_n_land is not None else config.n_land,
             n_front=config.n_front,
             n_explore=config.n_explore,
             epsilon=eps,
