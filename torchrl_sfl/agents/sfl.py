@@ -235,9 +235,12 @@ PRESETS: dict[str, dict] = {
     # (false edges; docs/results.md), so the preset keeps the authors' random-step edges.
     # Training episodes run on over the goal cell (train_terminate_on_goal=False), so the
     # evaluation's goal observation is a state the features and landmarks see: MultiRoom-3
-    # 25.4 -> 46.8 % over seeds 0-14 (docs/results.md).
+    # 25.4 -> 46.8 % over seeds 0-14 (docs/results.md). Evaluation gives up on a hop after 4
+    # steps instead of 8 (eval_n_land=4; re-evaluating the same checkpoints: MultiRoom-3 46.8
+    # -> 52.1 %, MultiRoom-2 79.6 -> 81.6 %, MultiRoom-4 1.6 -> 1.6 %; 2, 3, 16: docs/results.md).
     "minigrid-multiroom": dict(_MINIGRID, max_landmarks=30, frames_per_update=4, total_frames=60_000,
-                               n_add=1_500, feature_train_frames=30_000, train_terminate_on_goal=False),
+                               n_add=1_500, feature_train_frames=30_000, train_terminate_on_goal=False,
+                               eval_n_land=4),
     # fixed spawn: temporal edge filter; random spawn: top-5 filter and a larger graph (D.3)
     "vizdoom-fixed": dict(_VIZDOOM, max_landmarks=2500, temporal_filter=True),
     "vizdoom-random": dict(_VIZDOOM, max_landmarks=5000, top_k=5),
