@@ -521,3 +521,37 @@ def test_plan_from_connected_keeps_the_goal_mode_stall_rule():
         modes = [int(r["sfl_mode"]) for r in log]
         assert EXPLORE in modes, pfc
         assert modes.index(EXPLORE) <= 2 * 3 + 2, (pfc, modes)
+
+
+def test_avoid_loops_masks_an_action_already_taken_from_the_same_observation():
+    # a wall between cells 8 and 9 and the goal at 9: in goal mode at cell 8 the greedy action
+    # is RIGHT, into the wall, so the observation does not change. Without avoid_loops the
+    # policy repeats it for ever; with it, each return to cell 8 (same observation, same
+    # goal) masks the actions already taken there, so it tries STAY, then LEFT, and once all
+    # three are masked none is
+    walls = frozenset({(8, 9)})
+    plain, _, _ = _setup(mode="eval", n_land=50)
+    log = _run(plain, 0, 16, walls=walls, goal=9)
+    k = [int(r["sfl_mode"]) for r in log].index(GOAL)
+    assert all(r["cell"] == 8 and int(r["action"]) == RIGHT for r in log[k:])
+
+    policy, _, _ = _setup(mode="eval", n_land=50, avoid_loops=16)
+    spec = policy.state_spec()
+    assert spec["sfl_loop_keys"].shape == (16,) and spec["sfl_loop_actions"].shape == (16,)
+    log = _run(policy, 0, 16, walls=walls, goal=9)
+    assert [r["cell"] for r in log[:9]] == list(range(9))  # the way there is unchanged
+    at8 = [(int(r["action"]), r["cell"]) for r in log if int(r["sfl_mode"]) == GOAL]
+    acts = [a for a, c in at8 if c == 8]
+    assert acts[:3] == [RIGHT, STAY, LEFT], at8  # each action once, best first
+    # LEFT led to cell 7, from where RIGHT returns to 8: all three are masked there, so
+    # none is and the greedy RIGHT is taken again
+    assert (LEFT, 8) in at8 and any(c == 7 for _, c in at8)
+    assert acts[3] == RIGHT
+    # a new episode forgets: its first goal-mode action at cell 8 is RIGHT again
+    log2 = _run(policy, 8, 2, walls=walls, goal=9)
+    assert int(log2[0]["action"]) == RIGHT and int(log2[1]["action"]) == STAY
+
+    with pytest.raises(ValueError, match="avoid_loops"):
+        _setup(mode="train", avoid_loops=4)
+    with pytest.raises(ValueError, match="avoid_loops"):
+        _setup(mode="eval", avoid_loops=-1)

@@ -90,6 +90,15 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
             follow paths from the most SFS-similar landmark that has one instead. Otherwise
             the only landmark "reachable" from such a landmark is itself, and the agent heads
             straight for the goal's SF however far it is.
+        avoid_loops: ours, evaluation only, off (0) by default. A window of that many
+            navigation steps (landmark and goal mode) in which each env remembers which
+            action it took from which observation, for which waypoint. A greedy policy in a
+            deterministic env that is back at an observation and would take the same action
+            again is in a loop (in MiniGrid, most often "forward" into a wall, which leaves
+            the observation as it was); the remembered actions are masked, so it tries the
+            next best one. When every action is masked none is. Observations are compared
+            through a fixed random hash of their values (exact for the integer grids of
+            MiniGrid; continuous observations rarely repeat, so it seldom fires there).
         goal_steps: with ``unstick``, goal mode also unsticks after this many steps in a
             row, whatever the localisation does (a greedy policy next to the goal can turn
             back and forth while its localisation flickers, which counts as progress);
@@ -129,6 +138,7 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
         replan_max_landmarks: int = 1024,
         skip_sfs: float | None = None,
         plan_from_connected: bool = False,
+        avoid_loops: int = 0,
         generator: torch.Generator | None = None,
     ) -> None:
         super().__init__()
@@ -167,14 +177,19 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
         if plan_from_connected and mode != "eval":
             raise ValueError("plan_from_connected is an evaluation option (mode='eval')")
         self.plan_from_connected = bool(plan_from_connected)
+        if avoid_loops < 0 or (avoid_loops and mode != "eval"):
+            raise ValueError(f"avoid_loops={avoid_loops}: a window of >= 0 steps, and an evaluation option (mode='eval')")
+        self.avoid_loops = int(avoid_loops)
+        self._hash_weights: torch.Tensor | None = None
         self.replan_max_landmarks = replan_max_landmarks
         self._episode: dict | None = None  # eval: per-env banned hops and their tables
         self.generator = generator
         in_keys = [localizer.in_key, "is_init", *_STATE_KEYS, *localizer.state_spec().keys()]
         if mode == "eval":
             in_keys += [goal_key, "sfl_goal_sf", "sfl_goal_landmark", "sfl_goal_steps"]
-        self.in_keys = in_keys
-        self.out_keys = ["action", "exploring", "failed_edge", *_STATE_KEYS, "landmark", "localized"]
+        loop_keys = ["sfl_loop_keys", "sfl_loop_actions"] if self.avoid_loops else []
+        self.in_keys = in_keys + loop_keys
+        self.out_keys = ["action", "exploring", "failed_edge", *_STATE_KEYS, "landmark", "localized", *loop_keys]
 
     # ------------------------------------------------------------------ specs
     def state_spec(self, batch_shape: torch.Size = torch.Size([])) -> Composite:
@@ -191,7 +206,22 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
             spec["sfl_goal_sf"] = Unbounded(shape=(*batch_shape, self.graph.sf_dim))
             spec["sfl_goal_landmark"] = Bounded(-1, C - 1, shape=batch_shape, dtype=torch.long)
             spec["sfl_goal_steps"] = Bounded(0, big, shape=batch_shape, dtype=torch.long)
+        if self.avoid_loops:
+            K = self.avoid_loops
+            spec["sfl_loop_keys"] = Unbounded(shape=(*batch_shape, K), dtype=torch.int64)
+            spec["sfl_loop_actions"] = Bounded(0, self.num_actions, shape=(*batch_shape, K), dtype=torch.long)
         return spec
+
+    def _loop_key(self, obs: torch.Tensor, waypoint: torch.Tensor, mode: torch.Tensor) -> torch.Tensor:
+        """A fixed random int64 hash of each env's observation and what it heads for."""
+        flat = obs.reshape(obs.shape[0], -1)
+        if self._hash_weights is None or self._hash_weights.numel() != flat.shape[1]:
+            gen = torch.Generator().manual_seed(12345)
+            self._hash_weights = torch.randint(-(2**62), 2**62, (flat.shape[1],), generator=gen, dtype=torch.int64)
+        if flat.is_floating_point():  # hash the bits
+            flat = flat.double().contiguous().view(torch.int64)
+        h = (flat.to(torch.int64) * self._hash_weights).sum(dim=1)  # wraps around: a hash
+        return h * 1_000_003 + (waypoint + 2) * 3 + mode
 
     def make_primer(self) -> TensorDictPrimer:
         """A ``TensorDictPrimer`` that carries this policy's per-env state in the env."""
@@ -407,11 +437,29 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
             target_vec = torch.where((mode == GOAL).unsqueeze(1), goal_sf, target_vec)
         sf = td.get(self.localizer.sf_key)
         q = torch.einsum("bad,bd->ba", normalize(sf), target_vec)
+        if self.avoid_loops:
+            K = self.avoid_loops
+            hk, ha = td.get("sfl_loop_keys", None), td.get("sfl_loop_actions", None)
+            hk = torch.zeros(B, K, dtype=torch.int64) if hk is None else hk.reshape(B, K).clone()
+            ha = torch.zeros(B, K, dtype=torch.long) if ha is None else ha.reshape(B, K).clone()
+            hk[init], ha[init] = 0, 0  # a new episode remembers nothing
+            key = self._loop_key(td.get(self.localizer.in_key), waypoint, mode)
+            seen = (hk == key.unsqueeze(1)) & (ha > 0)  # (B, K): this observation, this waypoint
+            banned = (torch.nn.functional.one_hot((ha - 1).clamp_min(0), self.num_actions).bool()
+                      & seen.unsqueeze(-1)).any(dim=1)
+            banned &= ~banned.all(dim=1, keepdim=True)
+            q = q.masked_fill(banned, float("-inf"))
         greedy = q.argmax(dim=1)
         rand = torch.randint(0, self.num_actions, (B,), generator=self.generator)
         coin = torch.rand(B, generator=self.generator) < self.epsilon
         action = torch.where(explore | coin, rand, greedy)
         expl = torch.where(explore, expl - 1, expl)
+        if self.avoid_loops:
+            nav = (mode == LANDMARK) | (mode == GOAL)  # remember navigation steps only
+            hk = torch.where(nav.unsqueeze(1), torch.cat([hk[:, 1:], key.unsqueeze(1)], 1), hk)
+            ha = torch.where(nav.unsqueeze(1), torch.cat([ha[:, 1:], (action + 1).unsqueeze(1)], 1), ha)
+            td.set("sfl_loop_keys", hk)
+            td.set("sfl_loop_actions", ha)
 
         if ep is not None and failed.any():
             self._ban(ep, failed_edge[failed], failed.nonzero().squeeze(1))
