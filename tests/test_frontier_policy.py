@@ -552,6 +552,20 @@ def test_avoid_loops_masks_an_action_already_taken_from_the_same_observation():
     assert int(log2[0]["action"]) == RIGHT and int(log2[1]["action"]) == STAY
 
     with pytest.raises(ValueError, match="avoid_loops"):
-        _setup(mode="train", avoid_loops=4)
-    with pytest.raises(ValueError, match="avoid_loops"):
         _setup(mode="eval", avoid_loops=-1)
+
+
+def test_avoid_loops_in_training_reaches_a_frontier_behind_a_no_op():
+    # training policy, frontier = landmark 3 (cells 8-9) behind a wall between 7 and 8: at
+    # cell 7 (landmark 2) landmark mode keeps pressing RIGHT without avoid_loops; with it,
+    # the no-op is masked and the other actions are tried
+    walls = frozenset({(7, 8)})
+    for k in (0, 8):
+        policy, _, _ = _setup(mode="train", n_land=50, n_front=200, avoid_loops=k)
+        log = _run(policy, 0, 14, walls=walls)
+        at7 = [int(r["action"]) for r in log if r["cell"] == 7 and int(r["sfl_mode"]) == LANDMARK]
+        assert len(at7) >= 3, at7
+        if k == 0:
+            assert at7 == [RIGHT] * len(at7)
+        else:
+            assert at7[:3] == [RIGHT, STAY, LEFT], at7

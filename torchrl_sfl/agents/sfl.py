@@ -130,6 +130,7 @@ class SFLConfig:
     eval_skip_sfs: float | None = None  # ours: skip path landmarks this SFS-close to the agent's (FrontierExplorationPolicy)
     eval_plan_from_connected: bool = False  # ours: plan from the nearest landmark with an edge (FrontierExplorationPolicy)
     eval_avoid_loops: int = 0  # ours: mask an action already taken from the same observation within this many steps (FrontierExplorationPolicy)
+    train_avoid_loops: int = 0  # ours: the same for the training policy's landmark-following steps
     edges_from_random_steps: bool = True  # the authors' code
     # --- loop
     num_envs: int = 8
@@ -332,7 +333,7 @@ def build_sfl_modules(
             {"unstick": config.eval_unstick, "goal_link": config.eval_goal_link, "goal_steps": config.eval_goal_steps,
              "replan": config.eval_replan, "skip_sfs": config.eval_skip_sfs,
              "plan_from_connected": config.eval_plan_from_connected, "avoid_loops": config.eval_avoid_loops}
-            if mode == "eval" else {}
+            if mode == "eval" else {"avoid_loops": config.train_avoid_loops}
         )
         loc = LandmarkGraphTransform(
             graph, sf_model, in_key=obs_key, window=config.window, delta_local=config.delta_local

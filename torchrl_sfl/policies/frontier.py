@@ -90,7 +90,7 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
             follow paths from the most SFS-similar landmark that has one instead. Otherwise
             the only landmark "reachable" from such a landmark is itself, and the agent heads
             straight for the goal's SF however far it is.
-        avoid_loops: ours, evaluation only, off (0) by default. A window of that many
+        avoid_loops: ours, off (0) by default. A window of that many
             navigation steps (landmark and goal mode) in which each env remembers which
             action it took from which observation, for which waypoint. A greedy policy in a
             deterministic env that is back at an observation and would take the same action
@@ -177,8 +177,8 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
         if plan_from_connected and mode != "eval":
             raise ValueError("plan_from_connected is an evaluation option (mode='eval')")
         self.plan_from_connected = bool(plan_from_connected)
-        if avoid_loops < 0 or (avoid_loops and mode != "eval"):
-            raise ValueError(f"avoid_loops={avoid_loops}: a window of >= 0 steps, and an evaluation option (mode='eval')")
+        if avoid_loops < 0:
+            raise ValueError(f"avoid_loops={avoid_loops}: a window of >= 0 steps (0: off)")
         self.avoid_loops = int(avoid_loops)
         self._hash_weights: torch.Tensor | None = None
         self.replan_max_landmarks = replan_max_landmarks
