@@ -23,7 +23,7 @@ from pathlib import Path
 
 import importlib.util
 
-from torchrl_sfl.agents.sfl import parse_overrides
+from torchrl_sfl.agents.sfl import SFLConfig, parse_overrides
 from torchrl_sfl.evaluation import mean_se
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -35,18 +35,39 @@ COLUMNS = ["fourroom", "multiroom-2", "multiroom-3", "multiroom-4"]
 HEADERS = {"fourroom": "FourRoom", "multiroom-2": "MultiRoom-2", "multiroom-3": "MultiRoom-3", "multiroom-4": "MultiRoom-4"}
 
 
-def check_finished_run(done: dict, res_file: Path, extra: list[str]) -> None:
+def _preset_of(layout: str | None) -> str | None:
+    if layout is None:
+        return None
+    return "minigrid-multiroom" if layout.startswith("multiroom") else "minigrid-fourroom"
+
+
+def _resolved(overrides: dict, other: dict, preset: str | None) -> dict:
+    """The values of the fields named in either override set, under ``preset``."""
+    if preset is None:
+        return overrides
+    base = SFLConfig.preset(preset)
+    return {k: overrides.get(k, getattr(base, k, None)) for k in {*overrides, *other}}
+
+
+def check_finished_run(done: dict, res_file: Path, extra: list[str], layout: str | None = None) -> None:
     """Refuse to reuse a finished run that did not run under the ``--set`` overrides ``extra``.
 
     A finished run is skipped, so without this check a benchmark rerun with a new ``--set``
     into an old ``--out`` would report the old runs under the new command. The overrides are
-    compared as parsed values, the last of a repeated field winning, as in the config. A run
-    re-evaluated (``eval_set``) must match on those overrides too, since its success came from
-    them. Runs from before the overrides were recorded (neither key) cannot be checked.
+    compared as parsed values, the last of a repeated field winning, as in the config. With
+    ``layout``, an override is compared with the value of the layout's *current* preset: a run
+    trained with ``--set`` of a value the preset has since adopted matches a command without
+    it (a preset change after a run without ``--set`` is not seen). A run re-evaluated
+    (``eval_set``) must match on those overrides too, since its success came from them. Runs
+    from before the overrides were recorded (neither key) cannot be checked.
     """
-    want = parse_overrides(extra)
+    preset = _preset_of(layout)
+    asked = parse_overrides(extra)
     for key, what in (("train_set", "trained"), ("eval_set", "re-evaluated")):
-        if key in done and parse_overrides(done[key]) != want:
+        if key not in done:
+            continue
+        have = parse_overrides(done[key])
+        if _resolved(have, asked, preset) != _resolved(asked, have, preset):
             old = " ".join(f"--set {x}" for x in done[key]) or "no --set"
             new = " ".join(f"--set {x}" for x in extra) or "no --set"
             raise SystemExit(
@@ -59,7 +80,7 @@ def run_one(layout: str, seed: int, out: Path, frames: int | None, extra: list[s
     res_file = out / "result.json"
     if res_file.exists() and not reevaluate:
         done = json.loads(res_file.read_text())
-        check_finished_run(done, res_file, extra)
+        check_finished_run(done, res_file, extra, layout)
         return done
     argv = ["--out", str(out), "--seed", str(seed), "--no-progress"]
     if layout.startswith("multiroom"):
@@ -150,7 +171,7 @@ def main(argv=None) -> None:
             results[col] = [json.loads(f.read_text()) for f in done]
             if args.write:  # the row credits them to this command
                 for f, r in zip(done, results[col]):
-                    check_finished_run(r, f, args.set)
+                    check_finished_run(r, f, args.set, col)
     if args.write:
         write_row(results, command, ROOT / "docs" / "results.md", label=args.label)
 

@@ -50,6 +50,15 @@ def test_example_trains_evaluates_records_its_overrides_and_reevaluates(tmp_path
     with pytest.raises(SystemExit):
         bench.check_finished_run({"train_set": ["n_add=1", "n_add=2"]}, out / "result.json",
                                  ["n_add=2", "n_add=1"])
+    # with the layout, overrides are compared as the preset resolves them: the MultiRoom
+    # preset's value needs no --set, the FourRoom preset's other value does
+    mr = {"train_set": ["train_terminate_on_goal=False"]}
+    bench.check_finished_run(mr, out / "result.json", [], "multiroom-3")
+    bench.check_finished_run({"train_set": []}, out / "result.json", ["train_terminate_on_goal=False"], "multiroom-2")
+    with pytest.raises(SystemExit):
+        bench.check_finished_run(mr, out / "result.json", [], "fourroom")
+    with pytest.raises(SystemExit):
+        bench.check_finished_run(mr, out / "result.json", ["n_add=7"], "multiroom-3")
     # a re-evaluated run stands for its evaluation overrides too
     with pytest.raises(SystemExit, match="re-evaluated with --set eps_eval=0.0"):
         bench.check_finished_run({"train_set": [], "eval_set": ["eps_eval=0.0"]}, out / "result.json", [])
