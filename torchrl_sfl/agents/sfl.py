@@ -219,7 +219,7 @@ _MINIGRID = dict(
     # evaluation masks an action already taken from the same observation for the same waypoint
     # within 16 navigation steps (a greedy policy walking into a wall repeats a no-op forever):
     # re-evaluating the same checkpoints, FourRoom 67.2 -> 82.2 %, MultiRoom-2 81.6 -> 88.4 %,
-    # MultiRoom-3 52.1 -> 59.2 %, MultiRoom-4 1.6 -> 3.8 % (windows 8 and 32: docs/results.md)
+    # MultiRoom-3 52.1 -> 59.2 %, MultiRoom-4 1.6 -> 6.2 % (windows 8 and 32: docs/results.md)
     eval_avoid_loops=16,
 )
 # ViZDoom, tables 5/6 left column, W=8 median SFS (D.1) and median edge threshold (D.2).
