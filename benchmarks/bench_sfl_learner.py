@@ -73,16 +73,8 @@ def main(argv=None) -> dict:
         for _ in range(n):
             s = tr.replay.sample(batch_size=cfg.batch_size).reshape(-1, T)
             if train_features:
-                tl = tr.tcl_loss(s)
-                tr.feature_optim.zero_grad()
-                tl["loss_tcl"].backward()
-                tr.feature_optim.step()
-            sl = tr.sf_loss(s)
-            tr.sf_optim.zero_grad()
-            sl["loss_sf"].backward()
-            torch.nn.utils.clip_grad_norm_(tr.sf_model.sf_net.parameters(), cfg.grad_clip)
-            tr.sf_optim.step()
-            tr.target_updater.step()
+                tr.feature_step(s)  # no features key: the loss encodes its frames
+            tr.sf_step(s)
 
     def trainer(train_features: bool) -> None:
         mb = tr.sample(n)

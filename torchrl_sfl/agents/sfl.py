@@ -578,21 +578,31 @@ class SFLTrainer:
                     sample = sample.clone(False)
                     sample.set("features", phi[:, :T])
                     sample.set(("next", "features"), phi[:, 1:])
-                tl = self.tcl_loss(sample)
-                self.feature_optim.zero_grad()
-                tl["loss_tcl"].backward()
-                self.feature_optim.step()
-                self._tcl_stats = {k: float(v.detach()) for k, v in tl.items()}
+                self._tcl_stats = self.feature_step(sample)
             out.update(self._tcl_stats)  # the latest feature step's figures
+        out.update(self.sf_step(sample))
+        self.updates += 1
+        return out
+
+    def feature_step(self, sample: TensorDictBase) -> dict:
+        """One optimiser step of the time-contrastive loss on ``sample`` (its ``features``
+        if present, else the loss encodes the frames)."""
+        tl = self.tcl_loss(sample)
+        self.feature_optim.zero_grad()
+        tl["loss_tcl"].backward()
+        self.feature_optim.step()
+        return {k: float(v.detach()) for k, v in tl.items()}
+
+    def sf_step(self, sample: TensorDictBase) -> dict:
+        """One optimiser step of the SF loss on ``sample`` (its ``features`` if present,
+        else the loss encodes the frames), then the target-network counter."""
         sl = self.sf_loss(sample)
         self.sf_optim.zero_grad()
         sl["loss_sf"].backward()
-        torch.nn.utils.clip_grad_norm_(self.sf_model.sf_net.parameters(), c.grad_clip)
+        torch.nn.utils.clip_grad_norm_(self.sf_model.sf_net.parameters(), self.config.grad_clip)
         self.sf_optim.step()
         self.target_updater.step()
-        self.updates += 1
-        out.update({k: float(v.detach()) for k, v in sl.items()})
-        return out
+        return {k: float(v.detach()) for k, v in sl.items()}
 
     # ---------------------------------------------------------------- loop
     def train(self) -> list[dict]:
