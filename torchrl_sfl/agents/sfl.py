@@ -544,13 +544,8 @@ class SFLTrainer:
         out: dict = {}
         if self.tcl_loss is None:
             return out
-        c = self.config
         for _ in range(updates):
-            tl = self.tcl_loss(self.sample()[0])
-            self.feature_optim.zero_grad()
-            tl["loss_tcl"].backward()
-            self.feature_optim.step()
-            out = {f"pretrain_{k}": float(v.detach()) for k, v in tl.items()}
+            out = {f"pretrain_{k}": v for k, v in self.feature_step(self.sample()[0]).items()}
         if bool(self.graph.valid.any()):
             self.graph.refresh_sf(self._state_sf)
         return out
