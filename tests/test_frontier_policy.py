@@ -86,7 +86,7 @@ def _run(policy, start: int, steps: int, *, walls=frozenset(), goal=None, hook=N
         if hook is not None:
             hook(t, policy)
         out = policy(td)
-        row = {k: out[k][0].clone() for k in ("action", "exploring", "failed_edge", "landmark", *keys)}
+        row = {k: out[k][0].clone() for k in ("action", "exploring", "failed_edge", "traversed_edge", "landmark", *keys)}
         row["cell"] = cell
         log.append(row)
         cell = _step_cell(cell, int(out["action"][0]), walls)
@@ -153,6 +153,26 @@ def test_time_out_after_budget_steps():
     assert [bool(r["exploring"]) for r in log] == [False] * 5 + [True] * 2
     assert [r["cell"] for r in log[:6]] == list(range(6))
     assert all((r["failed_edge"] == -1).all() for r in log)  # a time-out is not a failed edge
+
+
+def test_hops_made_are_reported_as_traversed_edges():
+    policy, g, _ = _setup(n_land=4, n_front=40, n_explore=6)
+    log = _run(policy, 0, 9)
+    made = {t: r["traversed_edge"].tolist() for t, r in enumerate(log) if (r["traversed_edge"] >= 0).all()}
+    # localised at landmark 1 on cell 2, at 2 on cell 5, at the target 3 on cell 8
+    assert made == {2: [0, 1], 5: [1, 2], 8: [2, 3]}
+    assert all((r["traversed_edge"] == -1).all() for t, r in enumerate(log) if t not in made)
+    # the learner's graph counts them
+    g.record(landmark=torch.stack([r["landmark"] for r in log]), localized=torch.zeros(9, dtype=torch.bool),
+             traversed_edges=torch.stack([r["traversed_edge"] for r in log]))
+    assert g.successes[0, 1] == g.successes[1, 2] == g.successes[2, 3] == 1 and g.successes.sum() == 3
+
+
+def test_a_failed_hop_is_not_a_traversed_edge():
+    policy, g, _ = _setup(n_land=3, n_front=40, n_explore=6)
+    log = _run(policy, 0, 8, walls=frozenset({(1, 2)}))  # the wall keeps the agent off landmark 1
+    assert any((r["failed_edge"] >= 0).all() for r in log)
+    assert all((r["traversed_edge"] == -1).all() for r in log)
 
 
 @pytest.mark.parametrize("n_land", [2, 3, 5])

@@ -246,6 +246,50 @@ def test_failed_edge_is_removed_and_forgotten_after_decay():
     assert present == [False, False, True]  # 4 -> 1 -> 0.25
 
 
+def test_success_credit_keeps_a_traversed_edge_and_cuts_a_never_traversed_one():
+    # chain 0 <-> 1 <-> 2 plus a weak shortcut 0 <-> 2; both 0 -> 1 and 0 -> 2 fail twice,
+    # but 0 -> 1 was also traversed three times
+    N = [[0, 5, 2, 0], [5, 0, 5, 0], [2, 5, 0, 0], [0, 0, 0, 0]]
+    fails = torch.tensor([[0, 1], [0, 1], [0, 2], [0, 2], [-1, -1]])
+    made = torch.tensor([[0, 1], [0, 1], [0, 1], [-1, -1], [1, 1]])  # -1 rows and self-hops ignored
+
+    def run(credit: float) -> list[set]:
+        g = _graph(3, capacity=4, delta_edge=0, failure_decay=0.5, max_failures=1.0, success_credit=credit)
+        _record_counts(g, N)
+        g.record(landmark=torch.zeros(5, dtype=torch.long), localized=torch.zeros(5, dtype=torch.bool),
+                 failed_edges=fails, traversed_edges=made)
+        assert g.successes[0, 1] == 3 and g.successes.sum() == 3 and g.failures[0, 2] == 2
+        out = []
+        for _ in range(3):
+            g.rebuild()
+            out.append({e for e in ((0, 1), (0, 2)) if e in _edges(g)})
+        # successes decay with the failures: 3 -> 1.5 -> 0.75 -> 0.375
+        assert g.successes[0, 1].item() == pytest.approx(3 * 0.5**3)
+        return out
+
+    # without credit both are cut while their failures are >= 1 (2 -> 1 -> 0.5)
+    assert run(0.0) == [set(), set(), {(0, 1), (0, 2)}]
+    # with credit 1, 0 -> 1 (2 - 3 < 1) stays; 0 -> 2 is cut as before
+    assert run(1.0) == [{(0, 1)}, {(0, 1)}, {(0, 1), (0, 2)}]
+    # a landmark replacing slot 1 starts with no successes
+    g = _graph(3, capacity=3, success_credit=1.0)
+    g.record(landmark=torch.zeros(1, dtype=torch.long), localized=torch.zeros(1, dtype=torch.bool),
+             traversed_edges=torch.tensor([[0, 1]]))
+    g.visits.copy_(torch.tensor([5.0, 0.0, 5.0]))
+    assert g.add(torch.eye(3)[1:2], torch.eye(3)[1:2]).tolist() == [1]
+    assert g.successes.sum() == 0
+    with pytest.raises(ValueError, match="success_credit"):
+        _graph(2, success_credit=-1.0)
+
+
+def test_checkpoint_without_successes_loads():
+    g = _graph(3, capacity=4)
+    sd = {k: v for k, v in g.state_dict().items() if k != "successes"}  # written before they existed
+    g2 = _graph(0, capacity=4)
+    g2.load_state_dict(sd)
+    assert torch.equal(g2.successes, torch.zeros(4, 4)) and torch.equal(g2.valid, g.valid)
+
+
 def test_failure_penalty_reroutes_without_removing():
     # 0 -> 1 direct is the cheapest; with 1 failure and a penalty, 0 -> 2 -> 1 wins
     N = [[0, 5, 5], [0, 0, 0], [0, 5, 0]]

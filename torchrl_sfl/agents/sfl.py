@@ -118,6 +118,7 @@ class SFLConfig:
     symmetric_counts: bool = False
     max_failures: float = 1.0
     failure_decay: float = 0.25
+    success_credit: float = 0.0  # ours: a traversal offsets this many failures of its edge (LandmarkGraph)
     replace: str = "least_visited"  # the authors' code; "redundant" is ours (see LandmarkGraph)
     candidate_order: str = "newest"  # "novel" is ours: farthest-point choice among buffered candidates
     candidate_capacity: int = 256  # candidates kept between additions (ring buffer)
@@ -325,6 +326,7 @@ def build_sfl_modules(
         symmetric=config.symmetric_counts,
         max_failures=config.max_failures,
         failure_decay=config.failure_decay,
+        success_credit=config.success_credit,
         replace=config.replace,
         candidate_order=config.candidate_order,
         candidate_capacity=config.candidate_capacity,
@@ -464,6 +466,7 @@ class SFLTrainer:
             transition_from=batch.get("landmark_from"),
             transition_mask=mask,
             failed_edges=batch.get("failed_edge"),
+            traversed_edges=batch.get("traversed_edge", None),
         )
         # time-major, so that the ring buffer's newest candidates are the latest steps
         obs = batch.get(self.obs_key).transpose(0, 1).flatten(0, 1)

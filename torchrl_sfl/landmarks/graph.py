@@ -165,6 +165,14 @@ class LandmarkGraph(nn.Module):
         failure_penalty: weight added per failure to an edge that is kept.
         failure_decay: failure counts are multiplied by this at every rebuild (the authors'
             code: 0.25 per rebuild every 20K steps, i.e. failures fade after ~80K steps).
+            Traversal successes (``success_credit``) decay at the same rate.
+        success_credit: ours, 0 (off) by default. Each recorded traversal of an edge (the
+            navigation policy reached the hop's landmark, ``traversed_edges`` of
+            :meth:`record`) offsets this many of its failures in the failure filter: an edge
+            is cut while ``failures - success_credit * successes >= max_failures``. With a
+            slow ``failure_decay`` this keeps cut an edge that keeps failing and is never
+            traversed (a false edge from feature aliasing), without cutting an edge that the
+            policy also makes; with 0 a failure cuts any edge alike.
         candidate_order: which buffered candidates :meth:`add_candidates` tries first:
             ``"newest"`` (the latest exploration at the frontier) or ``"novel"`` (ours: the
             candidate least similar to every landmark, re-evaluated after each addition,
@@ -209,6 +217,7 @@ class LandmarkGraph(nn.Module):
         max_failures: float = 1.0,
         failure_penalty: float = 0.0,
         failure_decay: float = 0.25,
+        success_credit: float = 0.0,
         replace: str = "least_visited",
         candidate_order: str = "newest",
         sfs_top_k: int | None = None,
@@ -254,6 +263,9 @@ class LandmarkGraph(nn.Module):
         self.max_failures = max_failures
         self.failure_penalty = failure_penalty
         self.failure_decay = failure_decay
+        if success_credit < 0:
+            raise ValueError(f"success_credit={success_credit} must be >= 0 (0: failures alone decide)")
+        self.success_credit = float(success_credit)
         C = capacity
         self.register_buffer("obs", torch.zeros(C, *self.obs_shape, dtype=obs_dtype))
         self.register_buffer("sf", torch.zeros(C, sf_dim))
@@ -261,6 +273,7 @@ class LandmarkGraph(nn.Module):
         self.register_buffer("visits", torch.zeros(C))
         self.register_buffer("counts", torch.zeros(C, C))
         self.register_buffer("failures", torch.zeros(C, C))
+        self.register_buffer("successes", torch.zeros(C, C))
         self.register_buffer("order", torch.zeros(C, dtype=torch.long))
         self.register_buffer("adjacency", torch.zeros(C, C, dtype=torch.bool))
         self.register_buffer("next_hop", torch.full((C, C), -1, dtype=torch.long))
@@ -327,6 +340,8 @@ class LandmarkGraph(nn.Module):
             self.counts[:, i].zero_()
             self.failures[i].zero_()
             self.failures[:, i].zero_()
+            self.successes[i].zero_()
+            self.successes[:, i].zero_()
             self.adjacency[i].zero_()
             self.adjacency[:, i].zero_()
             self.next_hop[i].fill_(-1)
@@ -419,8 +434,9 @@ class LandmarkGraph(nn.Module):
         transition_from: torch.Tensor | None = None,
         transition_mask: torch.Tensor | None = None,
         failed_edges: torch.Tensor | None = None,
+        traversed_edges: torch.Tensor | None = None,
     ) -> None:
-        """Count visits, landmark transitions and traversal failures from collected steps.
+        """Count visits, landmark transitions and traversal outcomes from collected steps.
 
         Args:
             landmark: ``(N,)`` localised landmark of each step.
@@ -431,6 +447,8 @@ class LandmarkGraph(nn.Module):
                 (e.g. random-policy steps only).
             failed_edges: ``(N, 2)`` edges the navigation policy failed to traverse
                 (rows with -1 are ignored).
+            traversed_edges: ``(N, 2)`` edges the navigation policy traversed (it reached the
+                hop's landmark; rows with -1 are ignored); used with ``success_credit``.
         """
         landmark = landmark.reshape(-1)
         localized = localized.reshape(-1)
@@ -450,6 +468,12 @@ class LandmarkGraph(nn.Module):
             if fe.numel():
                 C = self.capacity
                 self.failures.view(-1).index_add_(0, fe[:, 0] * C + fe[:, 1], torch.ones(fe.shape[0]))
+        if traversed_edges is not None:
+            te = traversed_edges.reshape(-1, 2)
+            te = te[(te >= 0).all(dim=1) & (te[:, 0] != te[:, 1])]
+            if te.numel():
+                C = self.capacity
+                self.successes.view(-1).index_add_(0, te[:, 0] * C + te[:, 1], torch.ones(te.shape[0]))
 
     def rebuild(self) -> None:
         """Form edges from counts and filters, recompute the planning tables, then decay the
@@ -478,7 +502,7 @@ class LandmarkGraph(nn.Module):
             top_k=self.top_k,
             order=self.order,
             temporal_window=window,
-            failures=self.failures,
+            failures=self.failures - self.success_credit * self.successes if self.success_credit else self.failures,
             max_failures=self.max_failures,
             similarity=self.sf @ self.sf.T if self.sfs_top_k is not None else None,
             similarity_top_k=self.sfs_top_k,
@@ -491,6 +515,7 @@ class LandmarkGraph(nn.Module):
         self.next_hop.copy_(nh)
         self.hops.copy_(hops)
         self.failures.mul_(self.failure_decay)
+        self.successes.mul_(self.failure_decay)
 
     def planning_tables(self, banned: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """Next-hop and hop-count tables over the edge weights of the last :meth:`rebuild`,
@@ -507,6 +532,16 @@ class LandmarkGraph(nn.Module):
         hops[~self.valid] = -1
         return nh, hops
 
+    def _load_from_state_dict(self, state_dict, prefix, local_metadata, strict, missing_keys,
+                              unexpected_keys, error_msgs) -> None:
+        # checkpoints written before traversal successes were tracked have no such buffer:
+        # they load with none recorded (the filter is then what it was when they were made)
+        key = prefix + "successes"
+        if key not in state_dict and (prefix + "failures") in state_dict:
+            state_dict[key] = torch.zeros_like(state_dict[prefix + "failures"])
+        super()._load_from_state_dict(state_dict, prefix, local_metadata, strict, missing_keys,
+                                      unexpected_keys, error_msgs)
+
     # -------------------------------------------------------------------- export
     def to_networkx(self) -> nx.DiGraph:
         """The current graph as a ``networkx.DiGraph`` (nodes: slot ids with visits/order,
@@ -516,5 +551,6 @@ class LandmarkGraph(nn.Module):
             g.add_node(i, visits=float(self.visits[i]), order=int(self.order[i]))
         src, dst = self.adjacency.nonzero(as_tuple=True)
         for i, j in zip(src.tolist(), dst.tolist()):
-            g.add_edge(i, j, count=float(self.counts[i, j]), failures=float(self.failures[i, j]))
+            g.add_edge(i, j, count=float(self.counts[i, j]), failures=float(self.failures[i, j]),
+                       successes=float(self.successes[i, j]))
         return g

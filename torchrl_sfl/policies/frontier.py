@@ -39,7 +39,8 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
       localisation flickers.
       If the next landmark is not reached within ``n_land`` steps the edge is reported as
       failed (``"failed_edge"``, for the learner) and, in training, the agent starts
-      exploring where it is.
+      exploring where it is; a hop that is made is reported as ``"traversed_edge"``
+      (``(B, 2)``, -1 where none), which the graph's ``success_credit`` reads.
     * **explore mode**: ``n_explore`` uniform random actions; these steps are flagged
       ``"exploring"`` and are the only ones that train the successor features.
     * **goal mode** (evaluation, ``mode="eval"``): the goal observation ``goal_key`` is
@@ -189,7 +190,7 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
             in_keys += [goal_key, "sfl_goal_sf", "sfl_goal_landmark", "sfl_goal_steps"]
         loop_keys = ["sfl_loop_keys", "sfl_loop_actions"] if self.avoid_loops else []
         self.in_keys = in_keys + loop_keys
-        self.out_keys = ["action", "exploring", "failed_edge", *_STATE_KEYS, "landmark", "localized", *loop_keys]
+        self.out_keys = ["action", "exploring", "failed_edge", "traversed_edge", *_STATE_KEYS, "landmark", "localized", *loop_keys]
 
     # ------------------------------------------------------------------ specs
     def state_spec(self, batch_shape: torch.Size = torch.Size([])) -> Composite:
@@ -391,6 +392,12 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
             (cur == waypoint) | (loc == waypoint) | ((h_cur >= 0) & (h_cur < h_wp))
         )
         advance = fresh | reached
+        # a hop made: the agent localised at the waypoint it was heading for (for the learner's
+        # success_credit; skipping ahead to a closer landmark does not count)
+        made = reached & ~fresh & (hop_from >= 0) & ((cur == waypoint) | (loc == waypoint))
+        traversed_edge = torch.full((B, 2), -1, dtype=torch.long)
+        traversed_edge[made, 0] = hop_from[made]
+        traversed_edge[made, 1] = waypoint[made]
         hop_from = torch.where(advance, cur, hop_from)
         nh = torch.where(advance, nh_cur, waypoint)
         stuck = lm & ~arrived & (nh < 0)
@@ -467,6 +474,7 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
         td.set("action", action)
         td.set("exploring", explore)
         td.set("failed_edge", failed_edge)
+        td.set("traversed_edge", traversed_edge)
         if ev:
             td.set("sfl_goal_steps", torch.where(mode == GOAL, goal_t, torch.zeros_like(goal_t)))
         for k, v in zip(_STATE_KEYS, (mode, target, waypoint, hop_from, hop, budget.clamp_min(0), expl.clamp_min(0))):
