@@ -49,8 +49,21 @@ def _resolved(overrides: dict, other: dict, preset: str | None) -> dict:
     return {k: overrides.get(k, getattr(base, k, None)) for k in {*overrides, *other}}
 
 
-def check_finished_run(done: dict, res_file: Path, extra: list[str], layout: str | None = None) -> None:
-    """Refuse to reuse a finished run that did not run under the ``--set`` overrides ``extra``.
+def expected_env_steps(layout: str, frames: int | None, extra: list[str]) -> int:
+    """The env steps a run of ``layout`` trains under ``--frames frames`` and ``--set extra``:
+    the example's batches of ``16 * num_envs`` (8 envs) steps, as many as fit in total_frames."""
+    overrides = {"frames_per_batch": 16 * 8}
+    if frames is not None:
+        overrides["total_frames"] = frames
+    overrides.update(parse_overrides(extra))  # like the example: --set wins over --frames
+    cfg = SFLConfig.preset(_preset_of(layout), **overrides)
+    return cfg.total_frames // cfg.frames_per_batch * cfg.frames_per_batch
+
+
+def check_finished_run(done: dict, res_file: Path, extra: list[str], layout: str | None = None,
+                       frames: int | None = None) -> None:
+    """Refuse to reuse a finished run that did not run under the ``--set`` overrides ``extra``
+    (and, with ``layout``, for the env steps that ``--frames frames`` asks).
 
     A finished run is skipped, so without this check a benchmark rerun with a new ``--set``
     into an old ``--out`` would report the old runs under the new command. The overrides are
@@ -61,6 +74,13 @@ def check_finished_run(done: dict, res_file: Path, extra: list[str], layout: str
     (``eval_set``) must match on those overrides too, since its success came from them. Runs
     from before the overrides were recorded (neither key) cannot be checked.
     """
+    if layout is not None and "env_steps" in done:
+        want = expected_env_steps(layout, frames, extra)
+        if int(done["env_steps"]) != want:
+            asked = f"--frames {frames}" if frames is not None else "the preset's total_frames"
+            raise SystemExit(
+                f"{res_file} trained {done['env_steps']} env steps, but this command asks {want} "
+                f"({asked}): write to another --out, or ask for the same --frames")
     preset = _preset_of(layout)
     asked = parse_overrides(extra)
     for key, what in (("train_set", "trained"), ("eval_set", "re-evaluated")):
@@ -80,7 +100,7 @@ def run_one(layout: str, seed: int, out: Path, frames: int | None, extra: list[s
     res_file = out / "result.json"
     if res_file.exists() and not reevaluate:
         done = json.loads(res_file.read_text())
-        check_finished_run(done, res_file, extra, layout)
+        check_finished_run(done, res_file, extra, layout, frames)
         return done
     argv = ["--out", str(out), "--seed", str(seed), "--no-progress"]
     if layout.startswith("multiroom"):
@@ -171,7 +191,7 @@ def main(argv=None) -> None:
             results[col] = [json.loads(f.read_text()) for f in done]
             if args.write:  # the row credits them to this command
                 for f, r in zip(done, results[col]):
-                    check_finished_run(r, f, args.set, col)
+                    check_finished_run(r, f, args.set, col, args.frames)
     if args.write:
         write_row(results, command, ROOT / "docs" / "results.md", label=args.label)
 

@@ -59,6 +59,17 @@ def test_example_trains_evaluates_records_its_overrides_and_reevaluates(tmp_path
         bench.check_finished_run(mr, out / "result.json", [], "fourroom")
     with pytest.raises(SystemExit):
         bench.check_finished_run(mr, out / "result.json", ["n_add=7"], "multiroom-3")
+    # with the layout, the env steps must be the ones this command's --frames asks
+    steps = {"train_set": [], "env_steps": 59904}  # 468 batches of 128: the MultiRoom preset's 60K
+    bench.check_finished_run(steps, out / "result.json", [], "multiroom-3")
+    bench.check_finished_run(steps, out / "result.json", [], "multiroom-3", 60_000)
+    # --set total_frames wins over --frames, as in the example
+    cut = {"train_set": ["total_frames=4000"], "env_steps": 3968}
+    bench.check_finished_run(cut, out / "result.json", ["total_frames=4000"], "multiroom-3", 100_000)
+    with pytest.raises(SystemExit, match="trained 59904 env steps, but this command asks 99968 .--frames 100000"):
+        bench.check_finished_run(steps, out / "result.json", [], "multiroom-3", 100_000)
+    with pytest.raises(SystemExit, match="asks 119936 .the preset's total_frames"):
+        bench.check_finished_run(steps, out / "result.json", [], "fourroom")
     # a re-evaluated run stands for its evaluation overrides too
     with pytest.raises(SystemExit, match="re-evaluated with --set eps_eval=0.0"):
         bench.check_finished_run({"train_set": [], "eval_set": ["eps_eval=0.0"]}, out / "result.json", [])
