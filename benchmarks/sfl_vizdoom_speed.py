@@ -4,7 +4,8 @@ Runs ``SFLTrainer`` with the ``vizdoom-cpu-<protocol>`` preset (8 envs in a Seri
 grayscale stacks, collection with the frontier policy, TCL + SF updates, graph upkeep) on a
 generated maze, after a warm-up that fills the replay past ``init_random_frames`` so that every
 measured batch also learns. Timers wrap the policy forward (encoder + SF net + localisation +
-frontier logic, per step of the 8 envs), the learner steps (``learn``), the graph upkeep
+frontier logic, per step of the 8 envs), the learner steps (``learn``, with the replay
+``sample`` that the loop does once per collected batch), the graph upkeep
 (``update_graph``) and the replay ``extend``; "env + collector" is the rest of the loop
 (engine steps, CatFrames, SerialEnv and collector bookkeeping). A second measurement steps
 the same 8-env SerialEnv with random actions and no policy, for reference.
@@ -54,7 +55,7 @@ def main(argv=None) -> dict:
     env_kwargs = dict(grayscale=True, downsample=2, random_start=args.protocol == "random",
                       maze_kwargs=dict(rows=rows, cols=cols, seed=0))
     preset = f"vizdoom-cpu-{args.protocol}"
-    timers = {"policy": 0.0, "learn": 0.0, "graph": 0.0, "replay": 0.0}
+    timers = {"policy": 0.0, "learn": 0.0, "sample": 0.0, "graph": 0.0, "replay": 0.0}
     counts = {"learn": 0}
 
     class TimedTrainer(SFLTrainer):
@@ -63,6 +64,12 @@ def main(argv=None) -> dict:
             out = super().learn(sample)
             timers["learn"] += time.perf_counter() - t
             counts["learn"] += 1
+            return out
+
+        def sample(self, num_batches=1):  # one call per collected batch, for all its learner steps
+            t = time.perf_counter()
+            out = super().sample(num_batches)
+            timers["sample"] += time.perf_counter() - t
             return out
 
         def update_graph(self, batch):
@@ -135,7 +142,8 @@ def main(argv=None) -> dict:
         "wall_s": round(wall, 2),
         "env_steps_per_s": round(frames / wall, 1),
         "learner_steps": counts["learn"],
-        "ms_per_learner_step": round(timers["learn"] / max(counts["learn"], 1) * 1e3, 2),
+        # the replay sampling is part of a learner step's cost (done once per batch since c403807)
+        "ms_per_learner_step": round((timers["learn"] + timers["sample"]) / max(counts["learn"], 1) * 1e3, 2),
         "ms_per_policy_call_8_envs": round(timers["policy"] / (frames / 8) * 1e3, 3),
         "time_share_percent": breakdown,
         "landmarks": int(trainer.graph.num_landmarks),
