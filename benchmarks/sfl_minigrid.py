@@ -74,13 +74,6 @@ def check_finished_run(done: dict, res_file: Path, extra: list[str], layout: str
     (``eval_set``) must match on those overrides too, since its success came from them. Runs
     from before the overrides were recorded (neither key) cannot be checked.
     """
-    if layout is not None and "env_steps" in done:
-        want = expected_env_steps(layout, frames, extra)
-        if int(done["env_steps"]) != want:
-            asked = f"--frames {frames}" if frames is not None else "the preset's total_frames"
-            raise SystemExit(
-                f"{res_file} trained {done['env_steps']} env steps, but this command asks {want} "
-                f"({asked}): write to another --out, or ask for the same --frames")
     preset = _preset_of(layout)
     asked = parse_overrides(extra)
     for key, what in (("train_set", "trained"), ("eval_set", "re-evaluated")):
@@ -93,15 +86,36 @@ def check_finished_run(done: dict, res_file: Path, extra: list[str], layout: str
             raise SystemExit(
                 f"{res_file} was {what} with {old}, but this command asks {new}: write to another "
                 f"--out, or pass --reevaluate for an evaluation-only change")
+    check_env_steps(done, res_file, extra, layout, frames)
+
+
+def check_env_steps(done: dict, res_file: Path, extra: list[str], layout: str | None, frames: int | None) -> None:
+    """Refuse a finished run (also one to re-evaluate, which would otherwise train on to the
+    new length) whose env steps are not the ones this command asks."""
+    if layout is None or "env_steps" not in done:
+        return
+    want = expected_env_steps(layout, frames, extra)
+    if int(done["env_steps"]) != want:
+        if "total_frames" in parse_overrides(extra):
+            asked = f"--set total_frames={parse_overrides(extra)['total_frames']}"
+        elif frames is not None:
+            asked = f"--frames {frames}"
+        else:
+            asked = "the preset's total_frames"
+        raise SystemExit(
+            f"{res_file} trained {done['env_steps']} env steps, but this command asks {want} "
+            f"({asked}): write to another --out, or ask for the same length")
 
 
 def run_one(layout: str, seed: int, out: Path, frames: int | None, extra: list[str], reevaluate: bool = False,
             rebuild_graph: bool = False) -> dict:
     res_file = out / "result.json"
-    if res_file.exists() and not reevaluate:
+    if res_file.exists():
         done = json.loads(res_file.read_text())
-        check_finished_run(done, res_file, extra, layout, frames)
-        return done
+        if not reevaluate:
+            check_finished_run(done, res_file, extra, layout, frames)
+            return done
+        check_env_steps(done, res_file, extra, layout, frames)
     argv = ["--out", str(out), "--seed", str(seed), "--no-progress"]
     if layout.startswith("multiroom"):
         argv += ["--layout", "multiroom", "--num-rooms", layout.split("-")[1]]

@@ -168,6 +168,21 @@ def test_hops_made_are_reported_as_traversed_edges():
     assert g.successes[0, 1] == g.successes[1, 2] == g.successes[2, 3] == 1 and g.successes.sum() == 3
 
 
+def test_no_traversal_is_reported_for_a_hop_to_where_it_started():
+    # with a localisation threshold the agent is often not localised; a frontier plan can
+    # then target the landmark it was last localised at, whose next hop is itself, and
+    # walking back there is no hop made (no (t, t) report)
+    reports = []
+    for seed in range(10):
+        policy, g, _ = _setup(n_land=4, n_front=40, n_explore=3, epsilon=0.3, visits=(1.0, 1.0, 1.0, 1.0))
+        policy.localizer.delta_local = 0.95
+        policy.generator = torch.Generator().manual_seed(seed)
+        log = _run(policy, 4, 30)
+        reports += [r["traversed_edge"].tolist() for r in log if (r["traversed_edge"] >= 0).all()]
+    assert reports, "the scenario should make some hops"
+    assert all(i != j for i, j in reports), reports
+
+
 def test_a_failed_hop_is_not_a_traversed_edge():
     policy, g, _ = _setup(n_land=3, n_front=40, n_explore=6)
     log = _run(policy, 0, 8, walls=frozenset({(1, 2)}))  # the wall keeps the agent off landmark 1

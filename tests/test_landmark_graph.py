@@ -274,10 +274,10 @@ def test_success_credit_keeps_a_traversed_edge_and_cuts_a_never_traversed_one():
     # a landmark replacing slot 1 starts with no successes
     g = _graph(3, capacity=3, success_credit=1.0)
     g.record(landmark=torch.zeros(1, dtype=torch.long), localized=torch.zeros(1, dtype=torch.bool),
-             traversed_edges=torch.tensor([[0, 1]]))
+             traversed_edges=torch.tensor([[0, 1], [1, 2], [2, 0]]))
     g.visits.copy_(torch.tensor([5.0, 0.0, 5.0]))
     assert g.add(torch.eye(3)[1:2], torch.eye(3)[1:2]).tolist() == [1]
-    assert g.successes.sum() == 0
+    assert g.successes.sum() == 1 and g.successes[2, 0] == 1  # into and out of slot 1: gone
     with pytest.raises(ValueError, match="success_credit"):
         _graph(2, success_credit=-1.0)
 
@@ -286,6 +286,7 @@ def test_checkpoint_without_successes_loads():
     g = _graph(3, capacity=4)
     sd = {k: v for k, v in g.state_dict().items() if k != "successes"}  # written before they existed
     g2 = _graph(0, capacity=4)
+    g2.successes.fill_(3.0)
     g2.load_state_dict(sd)
     assert torch.equal(g2.successes, torch.zeros(4, 4)) and torch.equal(g2.valid, g.valid)
 

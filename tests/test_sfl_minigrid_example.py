@@ -70,6 +70,16 @@ def test_example_trains_evaluates_records_its_overrides_and_reevaluates(tmp_path
         bench.check_finished_run(steps, out / "result.json", [], "multiroom-3", 100_000)
     with pytest.raises(SystemExit, match="asks 119936 .the preset's total_frames"):
         bench.check_finished_run(steps, out / "result.json", [], "fourroom")
+    odd = {"train_set": ["total_frames=50000"], "env_steps": 40000}
+    with pytest.raises(SystemExit, match=r"asks 49920 \(--set total_frames=50000\)"):
+        bench.check_finished_run(odd, out / "result.json", ["total_frames=50000"], "multiroom-3")
+    # --reevaluate checks the length too (the example would otherwise train on to it), before
+    # any training or evaluation
+    fake = tmp_path / "fake" / "multiroom-3" / "seed0"
+    fake.mkdir(parents=True)
+    (fake / "result.json").write_text(json.dumps(steps))
+    with pytest.raises(SystemExit, match="trained 59904 env steps, but this command asks 119936"):
+        bench.run_one("multiroom-3", 0, fake, 120_000, [], reevaluate=True)
     # a re-evaluated run stands for its evaluation overrides too
     with pytest.raises(SystemExit, match="re-evaluated with --set eps_eval=0.0"):
         bench.check_finished_run({"train_set": [], "eval_set": ["eps_eval=0.0"]}, out / "result.json", [])

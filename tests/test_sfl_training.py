@@ -227,6 +227,32 @@ def test_update_graph_counts_transitions_of_random_steps_or_of_all_steps(random_
     assert graph.visits[:3].tolist() == [2.0, 2.0, 1.0]
 
 
+def test_update_graph_records_traversed_edges_and_the_config_sets_the_credit():
+    from tensordict import TensorDict
+
+    cfg = SFLConfig.preset("minigrid-fourroom", total_frames=64, num_envs=1, frames_per_batch=16,
+                           success_credit=2.0, n_add=10**9, n_update=10**9, n_form_edges=10**9)
+    sf_model, graph, policy, _ = build_sfl_modules(cfg, encoder=MiniGridEncoder(grid_size=9), obs_shape=(9, 9, 3),
+                                                   num_actions=4)
+    assert graph.success_credit == 2.0
+    trainer = SFLTrainer(cfg, env_fn=functools.partial(MiniGridGoalEnv, layout="fourroom"), sf_model=sf_model,
+                         graph=graph, policy=policy, progress=False)
+    graph.add(torch.zeros(3, 9, 9, 3, dtype=torch.uint8), torch.eye(3, graph.sf_dim))
+    made = torch.full((1, 4, 2), -1)
+    made[0, 1] = torch.tensor([0, 1])
+    made[0, 3] = torch.tensor([1, 2])
+    batch = TensorDict({
+        "landmark": torch.tensor([[0, 1, 1, 2]]), "localized": torch.ones(1, 4, dtype=torch.bool),
+        "landmark_from": torch.tensor([[-1, 0, 1, 1]]), "exploring": torch.zeros(1, 4, dtype=torch.bool),
+        "failed_edge": torch.full((1, 4, 2), -1), "traversed_edge": made, "landmark_sfs": torch.ones(1, 4),
+        "pixels": torch.zeros(1, 4, 9, 9, 3, dtype=torch.uint8),
+    }, [1, 4])
+    trainer.update_graph(batch)
+    got = {(i, j): float(graph.successes[i, j]) for i, j in graph.successes.nonzero().tolist()}
+    assert got == {(0, 1): 1.0, (1, 2): 1.0}
+    assert SFLConfig.preset("minigrid-multiroom").success_credit == 0.0  # off in the presets
+
+
 def test_frozen_encoder_features_are_cached_exactly_and_rebuilt_on_resume(tmp_path):
     # past feature_train_frames the encoder no longer changes: every replay entry's features
     # are cached (built once, then extended with each batch), and the SF steps read them

@@ -393,8 +393,11 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
         )
         advance = fresh | reached
         # a hop made: the agent localised at the waypoint it was heading for (for the learner's
-        # success_credit; skipping ahead to a closer landmark does not count)
-        made = reached & ~fresh & (hop_from >= 0) & ((cur == waypoint) | (loc == waypoint))
+        # success_credit; skipping ahead to a closer landmark does not count, nor does a
+        # "hop" to the landmark it started from, nor a skip_sfs hop, which spans several edges)
+        made = reached & ~fresh & (hop_from >= 0) & (hop_from != waypoint) & ((cur == waypoint) | (loc == waypoint))
+        if self.skip_sfs is not None:
+            made = torch.zeros_like(made)
         traversed_edge = torch.full((B, 2), -1, dtype=torch.long)
         traversed_edge[made, 0] = hop_from[made]
         traversed_edge[made, 1] = waypoint[made]
