@@ -96,3 +96,18 @@ def test_example_trains_evaluates_records_its_overrides_and_reevaluates(tmp_path
     with pytest.raises(SystemExit, match="trained with --set train_terminate_on_goal=False.*--fresh"):
         bench.example.main(["--layout", "fourroom", "--frames", "1024", "--eval-episodes", "4",
                             "--num-envs", "2", "--seed", "3", "--out", str(out), "--no-progress"])
+
+
+def test_diagnostics_failure_filter_stats_counts_cut_pairs_off_the_diagonal():
+    import torch
+
+    diag = _load("sfl_minigrid_diagnostics", ROOT / "benchmarks" / "sfl_minigrid_diagnostics.py")
+    counts = torch.tensor([[9.0, 5, 2, 0], [5, 0, 0, 1], [2, 0, 0, 0], [0, 1, 0, 0]])
+    failures = torch.tensor([[3.0, 1, 0, 0], [0, 0, 0, 0.5], [0, 0, 0, 0], [2, 0, 0, 0]])
+    successes = torch.tensor([[0.0, 0.5, 0, 0], [0, 0, 0, 0], [0, 0, 0, 0], [0, 0, 0, 0]])
+    adjacency = torch.tensor([[0, 0, 1, 0], [1, 0, 0, 0], [1, 0, 0, 0], [0, 0, 0, 0]], dtype=torch.bool)
+    # seen pairs: (0,1) (1,0) (0,2) (2,0) (1,3) (3,1); the self-loop (0,0) and the failure on
+    # (3,0), which has no transitions, do not count; cut: (0,1) with 5 transitions and a
+    # traversal, (1,3) with 1 transition and none
+    assert diag.failure_filter_stats(counts, failures, successes, adjacency) == {
+        "pairs": 6, "edges": 3, "cut": 2, "cut_transitions": 6.0, "cut_with_traversals": 1}
