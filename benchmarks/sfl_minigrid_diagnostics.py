@@ -67,11 +67,14 @@ def multiroom_rooms(env: MiniGridGoalEnv) -> dict[tuple[int, int], int]:
 
 
 def failure_filter_stats(counts: torch.Tensor, failures: torch.Tensor, successes: torch.Tensor,
-                         adjacency: torch.Tensor, *, eps: float = 1e-6) -> dict[str, float]:
+                         adjacency: torch.Tensor, valid: torch.Tensor | None = None, *,
+                         eps: float = 1e-6) -> dict[str, float]:
     """What the failure filter did to a graph: among the landmark pairs ``(i, j)``, ``i != j``,
     with recorded transitions, how many are edges, how many are not edges although they carry
     recorded (decayed) failures ("cut"), the transitions those cut pairs carried, and how many
-    cut pairs also carry recorded traversals (``successes``).
+    cut pairs also carry recorded traversals (``successes``); and the strongly connected
+    components of the directed graph over the ``valid`` landmarks (all if ``None``), as it
+    is and with the cut pairs put back.
 
     Example:
         >>> c = torch.tensor([[0., 5, 2], [5, 0, 0], [2, 0, 0]])
@@ -79,13 +82,22 @@ def failure_filter_stats(counts: torch.Tensor, failures: torch.Tensor, successes
         >>> s = torch.tensor([[0., 0.5, 0], [0, 0, 0], [0, 0, 0]])
         >>> a = torch.tensor([[0, 0, 1], [1, 0, 0], [1, 0, 0]], dtype=torch.bool)
         >>> failure_filter_stats(c, f, s, a)
-        {'pairs': 4, 'edges': 3, 'cut': 1, 'cut_transitions': 5.0, 'cut_with_traversals': 1}
+        {'pairs': 4, 'edges': 3, 'cut': 1, 'cut_transitions': 5.0, 'cut_with_traversals': 1, 'components': 2, 'components_uncut': 1}
     """
     off = ~torch.eye(counts.shape[0], dtype=torch.bool, device=counts.device)
     seen = (counts > 0) & off
     cut = seen & ~adjacency & (failures > eps)
+    nodes = range(counts.shape[0]) if valid is None else valid.nonzero().squeeze(1).tolist()
+
+    def components(edges: torch.Tensor) -> int:
+        g = nx.DiGraph()
+        g.add_nodes_from(nodes)
+        g.add_edges_from((i, j) for i, j in (edges & off).nonzero().tolist() if i in g and j in g)
+        return nx.number_strongly_connected_components(g)
+
     return {"pairs": int(seen.sum()), "edges": int((adjacency & off).sum()), "cut": int(cut.sum()),
-            "cut_transitions": float(counts[cut].sum()), "cut_with_traversals": int((cut & (successes > eps)).sum())}
+            "cut_transitions": float(counts[cut].sum()), "cut_with_traversals": int((cut & (successes > eps)).sum()),
+            "components": components(adjacency), "components_uncut": components(adjacency | cut)}
 
 
 def agent_cell(obs: torch.Tensor) -> tuple[int, int]:
@@ -137,10 +149,11 @@ def main(argv=None) -> None:
     env_doors = list(getattr(env, "door_positions", ()) or ())  # MultiRoom: o(pen) / c(losed) / a(gent) per door
     cells = {i: agent_cell(graph.obs[i]) for i in idx}
     print(f"frames {sd['frames']}, landmarks {len(idx)}, edges {int(graph.adjacency.sum())}")
-    ff = failure_filter_stats(graph.counts, graph.failures, graph.successes, graph.adjacency)
+    ff = failure_filter_stats(graph.counts, graph.failures, graph.successes, graph.adjacency, graph.valid)
     print(f"failure filter: {ff['pairs']} landmark pairs with transitions, {ff['edges']} edges; {ff['cut']} pairs "
           f"cut with recorded failures ({ff['cut_transitions']:.0f} transitions), {ff['cut_with_traversals']} of them "
-          f"also with recorded traversals")
+          f"also with recorded traversals; {ff['components']} strongly connected components "
+          f"({ff['components_uncut']} with the cut pairs put back)")
     for i in idx:
         o = graph.obs[i]
         x, y = cells[i]
