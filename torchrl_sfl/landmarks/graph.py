@@ -463,17 +463,19 @@ class LandmarkGraph(nn.Module):
             flat = src[m] * C + landmark[m]
             self.counts.view(-1).index_add_(0, flat, torch.ones(flat.numel()))
         if failed_edges is not None:
-            fe = failed_edges.reshape(-1, 2)
-            fe = fe[(fe >= 0).all(dim=1)]
-            if fe.numel():
-                C = self.capacity
-                self.failures.view(-1).index_add_(0, fe[:, 0] * C + fe[:, 1], torch.ones(fe.shape[0]))
+            self._count_edges(self.failures, failed_edges)
         if traversed_edges is not None:
-            te = traversed_edges.reshape(-1, 2)
-            te = te[(te >= 0).all(dim=1) & (te[:, 0] != te[:, 1])]
-            if te.numel():
-                C = self.capacity
-                self.successes.view(-1).index_add_(0, te[:, 0] * C + te[:, 1], torch.ones(te.shape[0]))
+            self._count_edges(self.successes, traversed_edges, skip_self=True)
+
+    def _count_edges(self, table: torch.Tensor, edges: torch.Tensor, *, skip_self: bool = False) -> None:
+        """Add one to ``table[i, j]`` per row ``(i, j)`` of ``edges`` (rows with -1 ignored)."""
+        e = edges.reshape(-1, 2)
+        keep = (e >= 0).all(dim=1)
+        if skip_self:
+            keep &= e[:, 0] != e[:, 1]
+        e = e[keep]
+        if e.numel():
+            table.view(-1).index_add_(0, e[:, 0] * self.capacity + e[:, 1], torch.ones(e.shape[0]))
 
     def rebuild(self) -> None:
         """Form edges from counts and filters, recompute the planning tables, then decay the

@@ -396,8 +396,7 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
         # success_credit; skipping ahead to a closer landmark does not count, nor does a
         # "hop" to the landmark it started from, nor a skip_sfs hop, which spans several edges)
         made = reached & ~fresh & (hop_from >= 0) & (hop_from != waypoint) & ((cur == waypoint) | (loc == waypoint))
-        if self.skip_sfs is not None:
-            made = torch.zeros_like(made)
+        made &= self.skip_sfs is None
         traversed_edge = torch.full((B, 2), -1, dtype=torch.long)
         traversed_edge[made, 0] = hop_from[made]
         traversed_edge[made, 1] = waypoint[made]
