@@ -60,15 +60,15 @@ def test_example_trains_evaluates_records_its_overrides_and_reevaluates(tmp_path
     with pytest.raises(SystemExit):
         bench.check_finished_run(mr, out / "result.json", ["n_add=7"], "multiroom-3")
     # with the layout, the env steps must be the ones this command's --frames asks
-    steps = {"train_set": [], "env_steps": 59904}  # 468 batches of 128: the MultiRoom preset's 60K
+    steps = {"train_set": [], "env_steps": 119936}  # 937 batches of 128: the MultiRoom preset's 120K
     bench.check_finished_run(steps, out / "result.json", [], "multiroom-3")
-    bench.check_finished_run(steps, out / "result.json", [], "multiroom-3", 60_000)
+    bench.check_finished_run(steps, out / "result.json", [], "multiroom-3", 120_000)
     # --set total_frames wins over --frames, as in the example
     cut = {"train_set": ["total_frames=4000"], "env_steps": 3968}
     bench.check_finished_run(cut, out / "result.json", ["total_frames=4000"], "multiroom-3", 100_000)
-    with pytest.raises(SystemExit, match="trained 59904 env steps, but this command asks 99968 .--frames 100000"):
+    with pytest.raises(SystemExit, match="trained 119936 env steps, but this command asks 99968 .--frames 100000"):
         bench.check_finished_run(steps, out / "result.json", [], "multiroom-3", 100_000)
-    with pytest.raises(SystemExit, match="asks 119936 .the preset's total_frames"):
+    with pytest.raises(SystemExit, match="asks 240000 .the preset's total_frames"):
         bench.check_finished_run(steps, out / "result.json", [], "fourroom")
     odd = {"train_set": ["total_frames=50000"], "env_steps": 40000}
     with pytest.raises(SystemExit, match=r"asks 49920 \(--set total_frames=50000\)"):
@@ -78,8 +78,8 @@ def test_example_trains_evaluates_records_its_overrides_and_reevaluates(tmp_path
     fake = tmp_path / "fake" / "multiroom-3" / "seed0"
     fake.mkdir(parents=True)
     (fake / "result.json").write_text(json.dumps(steps))
-    with pytest.raises(SystemExit, match="trained 59904 env steps, but this command asks 119936"):
-        bench.run_one("multiroom-3", 0, fake, 120_000, [], reevaluate=True)
+    with pytest.raises(SystemExit, match="trained 119936 env steps, but this command asks 59904"):
+        bench.run_one("multiroom-3", 0, fake, 60_000, [], reevaluate=True)
     # a re-evaluated run stands for its evaluation overrides too
     with pytest.raises(SystemExit, match="re-evaluated with --set eps_eval=0.0"):
         bench.check_finished_run({"train_set": [], "eval_set": ["eps_eval=0.0"]}, out / "result.json", [])

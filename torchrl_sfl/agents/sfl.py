@@ -202,8 +202,8 @@ class SFLConfig:
 # docs/results.md): one SF update per 8 env steps, a target update every 50 updates and an SF
 # head scaled by 1/(1-gamma) (within 120K env steps the paper's settings leave the SF of a
 # gamma=0.99 random walk far from converged: 56 % relative error against its closed form,
-# and a greedy SF policy no better than a coin flip), the encoder trained for 60K frames then
-# frozen (a moving feature map shifts the SF targets; freezing at 20K left the goal room,
+# and a greedy SF policy no better than a coin flip), the encoder trained for half the budget
+# then frozen (a moving feature map shifts the SF targets; freezing at 20K left the goal room,
 # reached late, aliased with the others), full graphs replacing their most redundant landmark
 # rather than the least visited one (which was always the newest frontier one), candidates
 # chosen farthest-point first from a larger buffer, a goal-mode step limit in evaluation and
@@ -232,12 +232,16 @@ _VIZDOOM = dict(
     window=8, symmetric_counts=True, sf_ignore_terminal=False, total_frames=2_000_000,
 )
 PRESETS: dict[str, dict] = {
-    "minigrid-fourroom": dict(_MINIGRID, max_landmarks=20),  # paper: 10 (docs/results.md compares)
-    # MultiRoom: 60K env steps (CPU budget, not the paper), N_add and the encoder's training
-    # period halved with the budget so that the 30-landmark graph can fill (one addition per
-    # N_add) and the encoder still freezes halfway; one SF and feature update per 4 env steps
-    # (MultiRoom-3 seeds 0-4: 15.0 % at one per 16 steps, 43.0 % at one per 4; 25.4 % over
-    # seeds 0-14; a run trains 8-12 minutes on this CPU, two at a time). Edges from every
+    # FourRoom: 20 landmarks (paper: 10; docs/results.md compares) and 240K env steps with
+    # the encoder frozen at 120K (seeds 0-9: 79.1 % at 120K / 60K, 96.5 % at 240K / 120K;
+    # a run trains about 5.5 minutes on this CPU, two at a time)
+    "minigrid-fourroom": dict(_MINIGRID, max_landmarks=20, total_frames=240_000, feature_train_frames=120_000),
+    # MultiRoom: 120K env steps (CPU budget, not the paper's; the table's N_add = 3K and the
+    # encoder frozen halfway, at 60K). At 60K env steps with N_add and the encoder's period
+    # halved, MultiRoom-3 reached 53.3 % pooled over 30 runs of seeds 0-14; at 120K 63.5 %
+    # over seeds 0-14 (docs/results.md, session 10); a run trains about 9.5 minutes on this
+    # CPU, two at a time. One SF and feature update per 4 env steps (at 60K, MultiRoom-3 seeds 0-4: 15.0 %
+    # at one per 16 steps, 43.0 % at one per 4; 25.4 % over seeds 0-14). Edges from every
     # step's transitions (edges_from_random_steps=False) were tried: MultiRoom-3 25.4 ->
     # 30.2 % over seeds 0-14, MultiRoom-2 seeds 0, 1, 3 from 100, 48, 43 % to 5, 33, 5 %
     # (false edges; docs/results.md), so the preset keeps the authors' random-step edges.
@@ -246,8 +250,7 @@ PRESETS: dict[str, dict] = {
     # 25.4 -> 46.8 % over seeds 0-14 (docs/results.md). Evaluation gives up on a hop after 4
     # steps instead of 8 (eval_n_land=4; re-evaluating the same checkpoints: MultiRoom-3 46.8
     # -> 52.1 %, MultiRoom-2 79.6 -> 81.6 %, MultiRoom-4 1.6 -> 1.6 %; 2, 3, 16: docs/results.md).
-    "minigrid-multiroom": dict(_MINIGRID, max_landmarks=30, frames_per_update=4, total_frames=60_000,
-                               n_add=1_500, feature_train_frames=30_000, train_terminate_on_goal=False,
+    "minigrid-multiroom": dict(_MINIGRID, max_landmarks=30, frames_per_update=4, train_terminate_on_goal=False,
                                eval_n_land=4),
     # fixed spawn: temporal edge filter; random spawn: top-5 filter and a larger graph (D.3)
     "vizdoom-fixed": dict(_VIZDOOM, max_landmarks=2500, temporal_filter=True),
