@@ -240,9 +240,9 @@ PRESETS: dict[str, dict] = {
     # encoder frozen halfway, at 60K). At 60K env steps with N_add and the encoder's period
     # halved, MultiRoom-3 reached 53.3 % pooled over 30 runs of seeds 0-14; at 120K 63.5 %
     # over seeds 0-14 (docs/results.md, session 10); a run trains about 9.5 minutes on this
-    # CPU, two at a time. One SF and feature update per 4 env steps (at 60K, MultiRoom-3 seeds 0-4: 15.0 %
-    # at one per 16 steps, 43.0 % at one per 4; 25.4 % over seeds 0-14). Edges from every
-    # step's transitions (edges_from_random_steps=False) were tried: MultiRoom-3 25.4 ->
+    # CPU, two at a time. One SF and feature update per 4 env steps (at 60K, MultiRoom-3
+    # seeds 0-4: 15.0 % at one per 16 steps, 43.0 % at one per 4; 25.4 % over seeds 0-14).
+    # Edges from every step's transitions (edges_from_random_steps=False) were tried: MultiRoom-3 25.4 ->
     # 30.2 % over seeds 0-14, MultiRoom-2 seeds 0, 1, 3 from 100, 48, 43 % to 5, 33, 5 %
     # (false edges; docs/results.md), so the preset keeps the authors' random-step edges.
     # Training episodes run on over the goal cell (train_terminate_on_goal=False), so the
