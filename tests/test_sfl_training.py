@@ -314,3 +314,18 @@ def test_eval_n_land_sets_only_the_evaluation_policy():
     for bad in (0, 2.5, True):
         with pytest.raises(ValueError, match="eval_n_land"):
             SFLConfig(eval_n_land=bad)
+
+
+def test_minigrid_presets_replan_in_evaluation_only():
+    # eval_replan is an evaluation setting: the MiniGrid presets turn it on for the evaluation
+    # policy, the training policy never bans hops (its failures go to the graph instead)
+    for name in ("minigrid-fourroom", "minigrid-multiroom"):
+        cfg = SFLConfig.preset(name)
+        assert cfg.eval_replan is True
+        _, _, train_policy, eval_policy = build_sfl_modules(cfg, encoder=MiniGridEncoder(grid_size=9),
+                                                            obs_shape=(9, 9, 3), num_actions=4)
+        assert (train_policy.replan, eval_policy.replan) == (False, True)
+    assert SFLConfig().eval_replan is False  # the generic default is the authors' evaluation
+    _, _, _, off = build_sfl_modules(SFLConfig.preset("minigrid-fourroom", eval_replan=False),
+                                     encoder=MiniGridEncoder(grid_size=9), obs_shape=(9, 9, 3), num_actions=4)
+    assert off.replan is False

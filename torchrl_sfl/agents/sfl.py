@@ -125,7 +125,7 @@ class SFLConfig:
     sfs_top_k: int | None = None  # ours: edges only to a landmark's k most SFS-similar landmarks
     edge_min_prob: float = 0.0  # ours: edges need this share of their source's transitions
     edge_filter_combine: str = "all"  # ours: "any" keeps an edge passing edge_min_prob OR sfs_top_k
-    eval_replan: bool = False  # ours: avoid a failed hop for the rest of an evaluation episode (FourRoom: hurt; MultiRoom-3: mixed; docs/results.md)
+    eval_replan: bool = False  # ours (MiniGrid presets: True): avoid a failed hop for the rest of an evaluation episode (docs/results.md)
     eval_goal_steps: int | None = None  # ours: unstick after this many goal-mode steps (None: 2 n_land w/o progress)
     eval_n_land: int | None = None  # ours: n_land of the evaluation policy (steps per hop, unstick length); None: n_land
     eval_skip_sfs: float | None = None  # ours: skip path landmarks this SFS-close to the agent's (FrontierExplorationPolicy)
@@ -222,6 +222,11 @@ _MINIGRID = dict(
     # re-evaluating the same checkpoints, FourRoom 67.2 -> 82.2 %, MultiRoom-2 81.6 -> 88.4 %,
     # MultiRoom-3 52.1 -> 59.2 %, MultiRoom-4 1.6 -> 6.2 % (windows 8 and 32: docs/results.md)
     eval_avoid_loops=16,
+    # evaluation drops a hop that failed for the rest of the episode and re-plans around it
+    # (Algorithm 3's re-planning, inside one episode): re-evaluating the same checkpoints,
+    # MultiRoom-3 seeds 0-14 63.5 -> 83.8 % (120K env steps) and 47.4 -> 64.9 % (60K), FourRoom
+    # seeds 0-9 96.5 -> 99.5 % (240K) and 79.1 -> 92.3 % (120K); docs/results.md, session 11
+    eval_replan=True,
 )
 # ViZDoom, tables 5/6 left column, W=8 median SFS (D.1) and median edge threshold (D.2).
 _VIZDOOM = dict(
