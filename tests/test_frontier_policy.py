@@ -437,6 +437,55 @@ def test_eval_replans_around_a_hop_that_failed_in_this_episode():
     assert int(log3[fail_t + 1]["sfl_waypoint"]) == 2
 
 
+def test_replan_cost_keeps_a_failed_hop_usable_when_no_other_path_exists():
+    # chain 0 <-> 1 <-> 2 <-> 3 plus a shortcut 0 -> 2. An episode that failed both ways into 2
+    # (0 -> 2 and 1 -> 2) has no path to 3 once failed hops are removed; with a finite cost per
+    # failure the planner still has one, and it takes the path with the fewest failures
+    _, g, _ = _setup()
+    g.counts[0, 2] = 50.0
+    g.rebuild()
+    both = torch.zeros(6, 6)
+    both[0, 2] = both[1, 2] = 1.0
+    nh, hops = g.planning_tables(both)  # ban_cost inf: removed
+    assert nh[0, 3] == -1 and hops[0, 3] == -1
+    nh, hops = g.planning_tables(both, ban_cost=100.0)
+    assert nh[0, 3] == 2 and hops[0, 3] == 2  # one failed hop either way: the shorter path
+    one = torch.zeros(6, 6)
+    one[0, 2] = 1.0
+    nh, _ = g.planning_tables(one, ban_cost=100.0)
+    assert nh[0, 3] == 1  # a path without failures beats the failed shortcut
+    twice = both.clone()
+    twice[0, 2] = 2.0
+    nh, _ = g.planning_tables(twice, ban_cost=100.0)
+    assert nh[0, 3] == 1  # two failures of the shortcut against one of 1 -> 2
+    nh, _ = g.planning_tables(both > 0)  # a boolean mask still bans
+    assert nh[0, 3] == -1
+    assert torch.equal(g.planning_tables(torch.zeros(6, 6), ban_cost=100.0)[0], g.next_hop)
+
+
+def test_eval_replan_cost_counts_failures_and_keeps_a_waypoint():
+    # a wall between cells 1 and 2 makes every way into landmark 2 fail. Removing failed hops
+    # leaves landmark 3 unreachable and the agent without a waypoint (goal mode); with a
+    # finite replan_cost it keeps a path (landmark mode) and the failures are counted
+    walls = frozenset({(1, 2)})
+    runs = {}
+    for cost in (float("inf"), 100.0):
+        policy, g, _ = _setup(mode="eval", n_land=3, goal_link="nearest", replan=True, unstick=False,
+                              replan_cost=cost)
+        g.counts[0, 2] = 50.0
+        g.rebuild()
+        runs[cost] = (policy, _run(policy, 0, 30, walls=walls, goal=9))
+    hard, log_hard = runs[float("inf")]
+    soft, log_soft = runs[100.0]
+    assert int((hard._episode["banned"] > 0).sum()) == 2  # 0 -> 2 and 1 -> 2, once each
+    assert int(log_hard[0]["sfl_mode"]) == LANDMARK and int(log_hard[-1]["sfl_mode"]) == GOAL  # no path left
+    assert int(log_soft[-1]["sfl_mode"]) == LANDMARK  # still following a path
+    assert int(log_soft[-1]["sfl_waypoint"]) >= 0
+    assert float(soft._episode["banned"].sum()) > 2  # failed hops are retried and counted again
+    with pytest.raises(ValueError, match="replan_cost"):
+        _setup(mode="eval", replan=True, replan_cost=0.0)
+
+
 def test_held_waypoint_is_rederived_when_the_graph_changes():
     # training: heading 0 -> 1 (bound for 3); the learner then cuts 0 -> 1 and adds a
     # shortcut 0 -> 2. The held waypoint 1 is no longer the next hop of the hop's start, so

@@ -126,6 +126,7 @@ class SFLConfig:
     edge_min_prob: float = 0.0  # ours: edges need this share of their source's transitions
     edge_filter_combine: str = "all"  # ours: "any" keeps an edge passing edge_min_prob OR sfs_top_k
     eval_replan: bool = False  # ours (MiniGrid presets: True): avoid a failed hop for the rest of an evaluation episode (docs/results.md)
+    eval_replan_cost: float | None = None  # ours: with eval_replan, weight added per failure instead of removing the hop (None: remove)
     eval_goal_steps: int | None = None  # ours: unstick after this many goal-mode steps (None: 2 n_land w/o progress)
     eval_n_land: int | None = None  # ours: n_land of the evaluation policy (steps per hop, unstick length); None: n_land
     eval_skip_sfs: float | None = None  # ours: skip path landmarks this SFS-close to the agent's (FrontierExplorationPolicy)
@@ -180,6 +181,11 @@ class SFLConfig:
             raise ValueError(f"SFLConfig.eval_n_land={self.eval_n_land!r}: a positive number of steps, or None (n_land)")
         if self.eval_skip_sfs is not None and not -1.0 <= self.eval_skip_sfs <= 1.0:
             raise ValueError(f"SFLConfig.eval_skip_sfs={self.eval_skip_sfs!r}: an SFS threshold in [-1, 1], or None")
+        if self.eval_replan_cost is not None and (isinstance(self.eval_replan_cost, bool)
+                                                  or not isinstance(self.eval_replan_cost, (int, float))
+                                                  or not self.eval_replan_cost > 0):
+            raise ValueError(f"SFLConfig.eval_replan_cost={self.eval_replan_cost!r}: a positive weight per failure, "
+                             "or None (remove a failed hop for the rest of the episode)")
         if self.edge_filter_combine not in ("all", "any"):
             raise ValueError(f"SFLConfig.edge_filter_combine={self.edge_filter_combine!r}: use 'all' or 'any'")
         if self.delta_edge != "median" and (isinstance(self.delta_edge, str) or self.delta_edge < 0):
@@ -347,6 +353,7 @@ def build_sfl_modules(
         extra = (
             {"unstick": config.eval_unstick, "goal_link": config.eval_goal_link, "goal_steps": config.eval_goal_steps,
              "replan": config.eval_replan, "skip_sfs": config.eval_skip_sfs,
+             "replan_cost": float("inf") if config.eval_replan_cost is None else float(config.eval_replan_cost),
              "plan_from_connected": config.eval_plan_from_connected, "avoid_loops": config.eval_avoid_loops}
             if mode == "eval" else {"avoid_loops": config.train_avoid_loops}
         )

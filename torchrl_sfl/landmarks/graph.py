@@ -12,6 +12,8 @@ The algorithmic steps are small pure functions (``edge_threshold``, ``filter_edg
 
 from __future__ import annotations
 
+import math
+
 from typing import Callable, Sequence
 
 import networkx as nx
@@ -519,16 +521,27 @@ class LandmarkGraph(nn.Module):
         self.failures.mul_(self.failure_decay)
         self.successes.mul_(self.failure_decay)
 
-    def planning_tables(self, banned: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-        """Next-hop and hop-count tables over the edge weights of the last :meth:`rebuild`,
-        without the ``banned`` ``(C, C)`` edges (an evaluation episode's failed hops;
-        ``None``: the graph's own tables)."""
+    def planning_tables(
+        self, banned: torch.Tensor | None = None, *, ban_cost: float = float("inf")
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Next-hop and hop-count tables over the edge weights of the last :meth:`rebuild`.
+
+        Args:
+            banned: ``(C, C)`` an evaluation episode's failed hops, as a mask or as failure
+                counts; ``None``: the graph's own tables.
+            ban_cost: ``inf`` removes the banned edges; a finite value adds
+                ``ban_cost * banned[i, j]`` to their weights instead (they stay usable when
+                no other path exists).
+        """
         w = getattr(self, "_weights", None)
         if w is None or w.shape != self.adjacency.shape:  # e.g. loaded from a checkpoint
             counts = self.counts + self.counts.T if self.symmetric else self.counts
             w = edge_weights(counts, self.adjacency, failures=self.failures, failure_penalty=self.failure_penalty)
         if banned is not None:
-            w = w.masked_fill(banned, float("inf"))
+            if math.isinf(ban_cost):
+                w = w.masked_fill(banned > 0, float("inf"))
+            else:
+                w = w + ban_cost * banned.to(w.dtype)  # off-edge weights stay inf
         nh, hops, _ = shortest_path_tables(w)
         nh[~self.valid] = -1
         hops[~self.valid] = -1

@@ -74,9 +74,17 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
         replan: in evaluation, a hop that failed is removed from this episode's copy of
             the graph and the agent re-plans around it (Algorithm 3's "mark the edge failed
             and re-plan", applied within the episode; the learner's graph is not touched).
-            Off by default: it lowered FourRoom success (docs/results.md). Keeps ``(B, C, C)``
-            tables, so only while the graph has at most ``replan_max_landmarks`` slots.
+            Off by default (the MiniGrid presets turn it on; docs/results.md). Keeps
+            ``(B, C, C)`` tables, so only while the graph has at most
+            ``replan_max_landmarks`` slots.
         replan_max_landmarks: see ``replan``.
+        replan_cost: with ``replan``, what a failure does to its edge for the rest of the
+            episode. ``inf`` (default) removes the edge; a finite value adds that much to the
+            edge's weight per failure in this episode, so the planner prefers paths with
+            fewer failed hops but still takes a failed edge when every path to the target
+            has one (removing it would leave no path, and the agent would head for the goal
+            with no waypoint). Weights are ``-log`` transition probabilities, so a cost well
+            above a path's length (e.g. 100) orders paths by their failures first.
         skip_sfs: ours, evaluation only, off by default. When the waypoint advances, skip
             path landmarks whose SFS to the agent's landmark is at least this value and aim
             at the first one below it (never past the target). A waypoint that is nearly
@@ -137,6 +145,7 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
         goal_steps: int | None = None,
         replan: bool = False,
         replan_max_landmarks: int = 1024,
+        replan_cost: float = float("inf"),
         skip_sfs: float | None = None,
         plan_from_connected: bool = False,
         avoid_loops: int = 0,
@@ -167,6 +176,9 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
             raise ValueError(f"goal_steps={goal_steps} must be >= 1 or None")
         self.goal_steps = goal_steps
         self.replan = replan
+        if not replan_cost > 0:
+            raise ValueError(f"replan_cost={replan_cost}: a positive weight per failure, or inf (remove the edge)")
+        self.replan_cost = float(replan_cost)
         if skip_sfs is not None and not -1.0 <= skip_sfs <= 1.0:
             raise ValueError(f"skip_sfs={skip_sfs} is an SFS (cosine) threshold: use a value in [-1, 1] or None")
         if skip_sfs is not None and mode != "eval":
@@ -238,12 +250,12 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
             C = g.capacity
             ep = self._episode = {
                 "B": B, "base": g.next_hop.clone(),
-                "banned": torch.zeros(B, C, C, dtype=torch.bool),
+                "banned": torch.zeros(B, C, C),  # this episode's failures per edge
                 "next_hop": g.next_hop.expand(B, C, C).clone(),
                 "hops": g.hops.expand(B, C, C).clone(),
             }
         elif init.any():
-            ep["banned"][init] = False
+            ep["banned"][init] = 0.0
             ep["next_hop"][init] = g.next_hop
             ep["hops"][init] = g.hops
         return ep
@@ -252,8 +264,8 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
         for (i, j), b in zip(edges.tolist(), envs.tolist()):
             if i < 0 or j < 0:
                 continue
-            ep["banned"][b, i, j] = True
-            nh, hops = self.graph.planning_tables(ep["banned"][b])
+            ep["banned"][b, i, j] += 1.0
+            nh, hops = self.graph.planning_tables(ep["banned"][b], ban_cost=self.replan_cost)
             ep["next_hop"][b] = nh
             ep["hops"][b] = hops
 
