@@ -460,6 +460,11 @@ def test_replan_cost_keeps_a_failed_hop_usable_when_no_other_path_exists():
     assert nh[0, 3] == 1  # two failures of the shortcut against one of 1 -> 2
     nh, _ = g.planning_tables(both > 0)  # a boolean mask still bans
     assert nh[0, 3] == -1
+    nh, hops = g.planning_tables(one, ban_cost=1e300)  # overflows to inf on the failed edge only
+    assert nh[0, 3] == 1 and hops[0, 3] == 3
+    for bad in (0.0, -1.0, float("nan")):
+        with pytest.raises(ValueError, match="ban_cost"):
+            g.planning_tables(one, ban_cost=bad)
     assert torch.equal(g.planning_tables(torch.zeros(6, 6), ban_cost=100.0)[0], g.next_hop)
 
 
@@ -482,8 +487,12 @@ def test_eval_replan_cost_counts_failures_and_keeps_a_waypoint():
     assert int(log_soft[-1]["sfl_mode"]) == LANDMARK  # still following a path
     assert int(log_soft[-1]["sfl_waypoint"]) >= 0
     assert float(soft._episode["banned"].sum()) > 2  # failed hops are retried and counted again
+    for bad in (dict(replan=True, replan_cost=0.0), dict(replan=True, replan_cost=None),
+                dict(replan=False, replan_cost=100.0)):
+        with pytest.raises(ValueError, match="replan_cost"):
+            _setup(mode="eval", **bad)
     with pytest.raises(ValueError, match="replan_cost"):
-        _setup(mode="eval", replan=True, replan_cost=0.0)
+        _setup(mode="train", replan=True, replan_cost=100.0)
 
 
 def test_held_waypoint_is_rederived_when_the_graph_changes():

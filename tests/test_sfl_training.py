@@ -329,3 +329,16 @@ def test_minigrid_presets_replan_in_evaluation_only():
     _, _, _, off = build_sfl_modules(SFLConfig.preset("minigrid-fourroom", eval_replan=False),
                                      encoder=MiniGridEncoder(grid_size=9), obs_shape=(9, 9, 3), num_actions=4)
     assert off.replan is False
+
+
+def test_eval_replan_cost_reaches_the_evaluation_policy_and_is_validated():
+    def eval_policy(cfg):
+        return build_sfl_modules(cfg, encoder=MiniGridEncoder(grid_size=9), obs_shape=(9, 9, 3), num_actions=4)[3]
+
+    assert eval_policy(SFLConfig.preset("minigrid-multiroom", eval_replan_cost=100)).replan_cost == 100.0
+    assert eval_policy(SFLConfig.preset("minigrid-multiroom")).replan_cost == float("inf")  # None: remove
+    for bad in (0, -1.0, True, "x"):
+        with pytest.raises(ValueError, match="eval_replan_cost"):
+            SFLConfig(eval_replan=True, eval_replan_cost=bad)
+    with pytest.raises(ValueError, match="eval_replan=True"):
+        SFLConfig(eval_replan_cost=100.0)  # would be ignored without re-planning

@@ -186,6 +186,9 @@ class SFLConfig:
                                                   or not self.eval_replan_cost > 0):
             raise ValueError(f"SFLConfig.eval_replan_cost={self.eval_replan_cost!r}: a positive weight per failure, "
                              "or None (remove a failed hop for the rest of the episode)")
+        if self.eval_replan_cost is not None and not self.eval_replan:
+            raise ValueError(f"SFLConfig.eval_replan_cost={self.eval_replan_cost!r} acts only with eval_replan=True "
+                             "(--set eval_replan=True), or leave it None")
         if self.edge_filter_combine not in ("all", "any"):
             raise ValueError(f"SFLConfig.edge_filter_combine={self.edge_filter_combine!r}: use 'all' or 'any'")
         if self.delta_edge != "median" and (isinstance(self.delta_edge, str) or self.delta_edge < 0):
@@ -231,7 +234,8 @@ _MINIGRID = dict(
     # evaluation drops a hop that failed for the rest of the episode and re-plans around it
     # (Algorithm 3's re-planning, inside one episode): re-evaluating the same checkpoints,
     # MultiRoom-3 seeds 0-14 63.5 -> 83.8 % (120K env steps) and 47.4 -> 64.9 % (60K), FourRoom
-    # seeds 0-9 96.5 -> 99.5 % (240K) and 79.1 -> 92.3 % (120K); docs/results.md, session 11
+    # seeds 0-9 96.5 -> 99.5 % (240K) and 79.1 -> 92.3 % (120K), MultiRoom-2 / -4 seeds 0-4
+    # 95.4 -> 100 % and 9.8 -> 18.6 %; docs/results.md, session 11
     eval_replan=True,
 )
 # ViZDoom, tables 5/6 left column, W=8 median SFS (D.1) and median edge threshold (D.2).

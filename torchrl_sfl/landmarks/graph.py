@@ -537,11 +537,14 @@ class LandmarkGraph(nn.Module):
         if w is None or w.shape != self.adjacency.shape:  # e.g. loaded from a checkpoint
             counts = self.counts + self.counts.T if self.symmetric else self.counts
             w = edge_weights(counts, self.adjacency, failures=self.failures, failure_penalty=self.failure_penalty)
+        if not ban_cost > 0:  # also NaN
+            raise ValueError(f"ban_cost={ban_cost}: a positive weight per failure, or inf (remove the edge)")
         if banned is not None:
+            hit = banned > 0
             if math.isinf(ban_cost):
-                w = w.masked_fill(banned > 0, float("inf"))
-            else:
-                w = w + ban_cost * banned.to(w.dtype)  # off-edge weights stay inf
+                w = w.masked_fill(hit, float("inf"))
+            else:  # only the failed edges change (a huge cost may overflow to inf there, never NaN elsewhere)
+                w = torch.where(hit, w + ban_cost * banned.to(w.dtype), w)
         nh, hops, _ = shortest_path_tables(w)
         nh[~self.valid] = -1
         hops[~self.valid] = -1

@@ -6,6 +6,8 @@ whose state lives in the tensordict.
 
 from __future__ import annotations
 
+import math
+
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
@@ -72,7 +74,7 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
             goal mode above); ``False`` keeps following the plan (a failed hop is retried).
         goal_link: ``"reachable"`` or ``"nearest"`` (see goal mode above).
         replan: in evaluation, a hop that failed is removed from this episode's copy of
-            the graph and the agent re-plans around it (Algorithm 3's "mark the edge failed
+            the graph (or penalised: see ``replan_cost``) and the agent re-plans around it (Algorithm 3's "mark the edge failed
             and re-plan", applied within the episode; the learner's graph is not touched).
             Off by default (the MiniGrid presets turn it on; docs/results.md). Keeps
             ``(B, C, C)`` tables, so only while the graph has at most
@@ -176,8 +178,10 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
             raise ValueError(f"goal_steps={goal_steps} must be >= 1 or None")
         self.goal_steps = goal_steps
         self.replan = replan
-        if not replan_cost > 0:
-            raise ValueError(f"replan_cost={replan_cost}: a positive weight per failure, or inf (remove the edge)")
+        if isinstance(replan_cost, bool) or not isinstance(replan_cost, (int, float)) or not replan_cost > 0:
+            raise ValueError(f"replan_cost={replan_cost!r}: a positive weight per failure, or inf (remove the edge)")
+        if not math.isinf(replan_cost) and not (replan and mode == "eval"):
+            raise ValueError(f"replan_cost={replan_cost} only acts with replan=True in mode='eval'")
         self.replan_cost = float(replan_cost)
         if skip_sfs is not None and not -1.0 <= skip_sfs <= 1.0:
             raise ValueError(f"skip_sfs={skip_sfs} is an SFS (cosine) threshold: use a value in [-1, 1] or None")
