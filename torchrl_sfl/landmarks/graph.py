@@ -13,7 +13,6 @@ The algorithmic steps are small pure functions (``edge_threshold``, ``filter_edg
 from __future__ import annotations
 
 import math
-
 from typing import Callable, Sequence
 
 import networkx as nx

@@ -74,8 +74,9 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
             goal mode above); ``False`` keeps following the plan (a failed hop is retried).
         goal_link: ``"reachable"`` or ``"nearest"`` (see goal mode above).
         replan: in evaluation, a hop that failed is removed from this episode's copy of
-            the graph (or penalised: see ``replan_cost``) and the agent re-plans around it (Algorithm 3's "mark the edge failed
-            and re-plan", applied within the episode; the learner's graph is not touched).
+            the graph (or penalised: see ``replan_cost``) and the agent re-plans around it
+            (Algorithm 3's "mark the edge failed and re-plan", applied within the episode;
+            the learner's graph is not touched).
             Off by default (the MiniGrid presets turn it on; docs/results.md). Keeps
             ``(B, C, C)`` tables, so only while the graph has at most
             ``replan_max_landmarks`` slots.
