@@ -33,7 +33,11 @@ import torch
 from minigrid.wrappers import FullyObsWrapper
 
 from torchrl_sfl.envs.minigrid import MiniGridGoalEnv
-from torchrl_sfl.evaluation.report import replace_section
+
+try:
+    from benchmarks.report import replace_section  # imported as a package (tests, python -m)
+except ModuleNotFoundError:  # run as a script: python benchmarks/<name>.py
+    from report import replace_section
 
 LAYOUTS = {
     "FourRoom": dict(layout="fourroom"),

@@ -23,7 +23,11 @@ from torchrl.envs.utils import RandomPolicy
 
 from torchrl_sfl.envs.minigrid import MiniGridGoalEnv
 from torchrl_sfl.evaluation import Evaluator, Task, aggregate
-from torchrl_sfl.evaluation.report import upsert_table_row
+
+try:
+    from benchmarks.report import upsert_table_row  # imported as a package (tests, python -m)
+except ModuleNotFoundError:  # run as a script: python benchmarks/<name>.py
+    from report import upsert_table_row
 
 COLUMNS = ("FourRoom", "MultiRoom-2", "MultiRoom-3", "MultiRoom-4")
 HEADER = "| method | " + " | ".join(COLUMNS) + " |"

@@ -1,7 +1,8 @@
 """SFL on the paper's MiniGrid protocol: FourRoom 9x9 and MultiRoom-2/3/4, several seeds.
 
-Each run trains with ``examples/sfl_minigrid.py`` (fixed start, goal given as an
-observation, 100 evaluation episodes) and stores ``result.json`` under
+Each run trains with ``examples/sfl_minigrid.py``, run as a subprocess (fixed start, goal
+given as an observation, 100 evaluation episodes; ``--eval-interval N`` also evaluates every N
+env steps, for learning curves in the run's ``log/``), which stores ``result.json`` under
 ``--out/<layout>/seed<k>``; finished runs are skipped, so a killed benchmark resumes (a
 finished run that trained under other ``--set`` overrides is refused, not reused). With
 ``--write`` the SFL row of the success table in ``docs/results.md`` is replaced, with mean
@@ -18,18 +19,15 @@ import datetime
 import json
 import platform
 import shlex
+import subprocess
 import sys
 from pathlib import Path
 
-import importlib.util
-
-from torchrl_sfl.agents.sfl import SFLConfig, parse_overrides
+from torchrl_sfl.agents import SFLConfig, parse_overrides
 from torchrl_sfl.evaluation import mean_se
 
 ROOT = Path(__file__).resolve().parents[1]
-_spec = importlib.util.spec_from_file_location("sfl_minigrid_example", ROOT / "examples" / "sfl_minigrid.py")
-example = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(example)
+EXAMPLE = ROOT / "examples" / "sfl_minigrid.py"
 
 COLUMNS = ["fourroom", "multiroom-2", "multiroom-3", "multiroom-4"]
 HEADERS = {"fourroom": "FourRoom", "multiroom-2": "MultiRoom-2", "multiroom-3": "MultiRoom-3", "multiroom-4": "MultiRoom-4"}
@@ -107,15 +105,9 @@ def check_env_steps(done: dict, res_file: Path, extra: list[str], layout: str | 
             f"({asked}): write to another --out, or ask for the same length")
 
 
-def run_one(layout: str, seed: int, out: Path, frames: int | None, extra: list[str], reevaluate: bool = False,
-            rebuild_graph: bool = False) -> dict:
-    res_file = out / "result.json"
-    if res_file.exists():
-        done = json.loads(res_file.read_text())
-        if not reevaluate:
-            check_finished_run(done, res_file, extra, layout, frames)
-            return done
-        check_env_steps(done, res_file, extra, layout, frames)
+def example_argv(layout: str, seed: int, out: Path, frames: int | None, extra: list[str],
+                 rebuild_graph: bool = False, eval_interval: int | None = None) -> list[str]:
+    """The command-line arguments of ``examples/sfl_minigrid.py`` for one run."""
     argv = ["--out", str(out), "--seed", str(seed), "--no-progress"]
     if layout.startswith("multiroom"):
         argv += ["--layout", "multiroom", "--num-rooms", layout.split("-")[1]]
@@ -123,11 +115,36 @@ def run_one(layout: str, seed: int, out: Path, frames: int | None, extra: list[s
         argv += ["--layout", layout]
     if frames is not None:
         argv += ["--frames", str(frames)]
+    if eval_interval is not None:
+        argv += ["--eval-interval", str(eval_interval)]
     for item in extra:
         argv += ["--set", item]
     if rebuild_graph:
         argv.append("--rebuild-graph")
-    return example.main(argv)
+    return argv
+
+
+def run_example(argv: list[str], out: Path) -> dict:
+    """Run ``examples/sfl_minigrid.py argv`` in a subprocess and return its ``result.json``.
+
+    The example's output (progress, its refusals) goes to this process's terminal; a failed
+    run stops the benchmark with the example's exit status."""
+    proc = subprocess.run([sys.executable, str(EXAMPLE), *argv])
+    if proc.returncode != 0:
+        raise SystemExit(f"examples/sfl_minigrid.py {shlex.join(argv)} failed (exit status {proc.returncode})")
+    return json.loads((out / "result.json").read_text())
+
+
+def run_one(layout: str, seed: int, out: Path, frames: int | None, extra: list[str], reevaluate: bool = False,
+            rebuild_graph: bool = False, eval_interval: int | None = None) -> dict:
+    res_file = out / "result.json"
+    if res_file.exists():
+        done = json.loads(res_file.read_text())
+        if not reevaluate:
+            check_finished_run(done, res_file, extra, layout, frames)
+            return done
+        check_env_steps(done, res_file, extra, layout, frames)
+    return run_example(example_argv(layout, seed, out, frames, extra, rebuild_graph, eval_interval), out)
 
 
 def write_row(results: dict[str, list[dict]], command: str, results_md: Path, label: str = "SFL (ours)") -> None:
@@ -172,6 +189,9 @@ def main(argv=None) -> None:
     p.add_argument("--layouts", nargs="+", default=["fourroom"], choices=COLUMNS)
     p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2, 3, 4])
     p.add_argument("--frames", type=int, default=None)
+    p.add_argument("--eval-interval", type=int, default=None, metavar="N",
+                   help="also evaluate every N env steps (the example's --eval-interval; learning curves "
+                        "in each run's log/); a finished run is reused as it is")
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE")
     p.add_argument("--out", default="runs/bench_sfl_minigrid")
     p.add_argument("--write", action="store_true", help="update docs/results.md")
@@ -193,7 +213,7 @@ def main(argv=None) -> None:
     for layout in args.layouts:
         for seed in args.seeds:
             r = run_one(layout, seed, out / layout / f"seed{seed}", args.frames, args.set, args.reevaluate,
-                        args.rebuild_graph)
+                        args.rebuild_graph, args.eval_interval)
             results.setdefault(layout, []).append(r)
             print(f"{layout} seed {seed}: success {r['success']:.2f} in {r['train_wall_s']:.0f} s", flush=True)
     # keep the other columns' finished runs in the row too

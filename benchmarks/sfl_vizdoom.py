@@ -217,7 +217,10 @@ def main(argv=None) -> None:
             print("wrote", path)
     print(body)
     if args.write:
-        from torchrl_sfl.evaluation.report import replace_section
+        try:
+            from benchmarks.report import replace_section  # imported as a package (tests, python -m)
+        except ModuleNotFoundError:  # run as a script: python benchmarks/sfl_vizdoom.py
+            from report import replace_section
 
         replace_section(ROOT / "docs" / "results.md", args.section, body)
 

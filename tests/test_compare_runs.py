@@ -2,16 +2,12 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 from pathlib import Path
 
 import pytest
 
-_spec = importlib.util.spec_from_file_location(
-    "compare_runs", Path(__file__).resolve().parents[1] / "benchmarks" / "compare_runs.py")
-compare_runs = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(compare_runs)
+import benchmarks.compare_runs as compare_runs
 
 
 def _runs(root: Path, success: dict[int, float]) -> Path:

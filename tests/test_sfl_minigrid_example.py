@@ -2,40 +2,39 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
 
+import benchmarks.sfl_minigrid as bench
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _load(name: str, path: Path):
-    spec = importlib.util.spec_from_file_location(name, path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+def _example(argv: list[str]) -> subprocess.CompletedProcess:
+    """``python examples/sfl_minigrid.py argv`` as a user runs it."""
+    return subprocess.run([sys.executable, str(ROOT / "examples" / "sfl_minigrid.py"), *argv],
+                          capture_output=True, text=True)
 
 
-@pytest.fixture(scope="module")
-def bench():
-    return _load("sfl_minigrid_benchmark", ROOT / "benchmarks" / "sfl_minigrid.py")
-
-
-def test_example_trains_evaluates_records_its_overrides_and_reevaluates(tmp_path, bench):
+def test_example_trains_evaluates_records_its_overrides_and_reevaluates(tmp_path):
     out = tmp_path / "run"
     argv = ["--layout", "fourroom", "--frames", "512", "--eval-episodes", "4", "--num-envs", "2",
             "--seed", "3", "--out", str(out), "--no-progress",
             "--set", "train_terminate_on_goal=False"]
-    result = bench.example.main(argv)
+    proc = _example(argv)
+    assert proc.returncode == 0, proc.stderr
+    result = json.loads((out / "result.json").read_text())
+    assert json.dumps(result) in proc.stdout  # and prints it
     assert result["layout"] == "fourroom" and result["seed"] == 3
     assert 0.0 <= result["success"] <= 1.0
     assert result["env_steps"] >= 512
     assert result["landmarks"] >= 1
     assert result["train_set"] == ["train_terminate_on_goal=False"]
-    on_disk = json.loads((out / "result.json").read_text())
-    assert on_disk == result
+    on_disk = result
     assert not (out / "result.json.tmp").exists()
     assert (out / "checkpoint.pt").exists()
 
@@ -85,7 +84,8 @@ def test_example_trains_evaluates_records_its_overrides_and_reevaluates(tmp_path
         bench.check_finished_run({"train_set": [], "eval_set": ["eps_eval=0.0"]}, out / "result.json", [])
 
     # the same command again: nothing left to train, evaluated again with the training figures kept
-    again = bench.example.main(argv[:-2] + ["--set", "eps_eval=0.0"])
+    # (through the benchmark, which runs the example and reads its result.json)
+    again = bench.run_example(argv[:-2] + ["--set", "eps_eval=0.0"], out)
     assert again["env_steps"] == result["env_steps"]
     assert again["train_wall_s"] == result["train_wall_s"]
     assert again["train_set"] == ["train_terminate_on_goal=False"]
@@ -93,15 +93,24 @@ def test_example_trains_evaluates_records_its_overrides_and_reevaluates(tmp_path
     assert "reevaluated_utc" in again
 
     # training on (more frames) under other overrides is refused with the fix
-    with pytest.raises(SystemExit, match="trained with --set train_terminate_on_goal=False.*--fresh"):
-        bench.example.main(["--layout", "fourroom", "--frames", "1024", "--eval-episodes", "4",
-                            "--num-envs", "2", "--seed", "3", "--out", str(out), "--no-progress"])
+    proc = _example(["--layout", "fourroom", "--frames", "1024", "--eval-episodes", "4",
+                     "--num-envs", "2", "--seed", "3", "--out", str(out), "--no-progress"])
+    assert proc.returncode != 0
+    assert "trained with --set train_terminate_on_goal=False" in proc.stderr and "--fresh" in proc.stderr
+
+
+def test_benchmark_passes_eval_interval_and_its_flags_to_the_example(tmp_path):
+    argv = bench.example_argv("multiroom-3", 2, tmp_path / "o", 4000, ["n_add=7"], eval_interval=1000)
+    assert argv == ["--out", str(tmp_path / "o"), "--seed", "2", "--no-progress", "--layout", "multiroom",
+                    "--num-rooms", "3", "--frames", "4000", "--eval-interval", "1000", "--set", "n_add=7"]
+    assert "--eval-interval" not in bench.example_argv("fourroom", 0, tmp_path, None, [])
 
 
 def test_diagnostics_failure_filter_stats_counts_cut_pairs_off_the_diagonal():
     import torch
 
-    diag = _load("sfl_minigrid_diagnostics", ROOT / "benchmarks" / "sfl_minigrid_diagnostics.py")
+    import benchmarks.sfl_minigrid_diagnostics as diag
+
     counts = torch.tensor([[9.0, 5, 2, 0], [5, 0, 0, 1], [2, 0, 0, 0], [0, 1, 0, 0]])
     failures = torch.tensor([[3.0, 1, 0, 0], [0, 0, 0, 0.5], [0, 0, 0, 0], [2, 0, 0, 0]])
     successes = torch.tensor([[0.0, 0.5, 0, 0], [0, 0, 0, 0], [0, 0, 0, 0], [0, 0, 0, 0]])

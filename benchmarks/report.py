@@ -1,4 +1,4 @@
-"""Writing results into shared markdown files without touching other people's parts.
+"""Writing tables into the markdown files of ``docs/`` without touching the other parts.
 
 ``docs/results.md`` and ``docs/benchmarks.md`` are shared: each contributor owns
 ``## <section>`` blocks, and a results table can hold rows written by different scripts.
