@@ -1,5 +1,5 @@
 """SFL on ViZDoom benchmark rows: run ``examples/sfl_vizdoom.py`` on the paper's maps and
-write a success table beside the published numbers.
+write a success table beside the published numbers (the example runs as a subprocess).
 
 Experiments (``--runs``; each runs the example with its own ``--out`` below ``--dir``):
 
@@ -17,15 +17,17 @@ from every ``summary.json`` found below ``--dir`` (so runs made in separate jobs
 ``--resume`` keeps existing checkpoints: finished runs are only evaluated again.
 
 Usage (heavy: wrap in the lock; about 10 min per 100K env steps + evaluation):
-    flock /tmp/heavy.lock python benchmarks/sfl_vizdoom.py --runs test1-fixed --frames 150000 --dir runs/sfl_vizdoom_bench --write
+    flock /tmp/heavy.lock python benchmarks/sfl_vizdoom.py --runs test1-fixed --frames 150000 \
+        --dir runs/sfl_vizdoom_bench --write
 """
 
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import json
 import math
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -47,13 +49,6 @@ NAMES = {
     "sgm-random": "SGM-Map (train maze, re-textured MAP05), random spawn",
     "test6-random": "Test-6 (office2 MAP05), random spawn",
 }
-
-
-def _example():
-    spec = importlib.util.spec_from_file_location("sfl_vizdoom_example", ROOT / "examples" / "sfl_vizdoom.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
 
 
 def experiment_args(name: str, out: Path) -> list[str]:
@@ -171,8 +166,8 @@ def plot_graphs(directory: Path, images: Path) -> list[Path]:
         index = {s_: i for i, s_ in enumerate(slots)}
         edges = [(index[i], index[j]) for i, j in r["graph"]["edges"] if i in index and j in index]
         ok = np.isfinite(pos).all(1)
-        ax = plot_map(geo, objects=False, title=f"{exp} seed {r['seed']}: {r['landmarks']} landmarks, {r['edges']} edges, "
-                                 f"{r['env_steps'] // 1000}K steps")
+        ax = plot_map(geo, objects=False, title=f"{exp} seed {r['seed']}: {r['landmarks']} landmarks, "
+                                                f"{r['edges']} edges, {r['env_steps'] // 1000}K steps")
         plot_landmark_graph(ax, np.where(ok[:, None], pos, np.nan),
                             np.array([e for e in edges if ok[e[0]] and ok[e[1]]]).reshape(-1, 2))
         out = images / f"sfl_vizdoom_{exp.replace('@', '_')}_seed{r['seed']}.png"
@@ -200,7 +195,6 @@ def main(argv=None) -> None:
     p.add_argument("--extra", nargs=argparse.REMAINDER, default=[], help="more example flags")
     args = p.parse_args(argv)
     directory = Path(args.dir)
-    ex = _example()
     for name in args.runs:
         out = directory / (f"{name}@{args.tag}" if args.tag else name)
         argv_ex = experiment_args(name, out) + ["--out", str(out), "--seeds", str(args.seeds),
@@ -210,7 +204,8 @@ def main(argv=None) -> None:
             argv_ex += ["--frames", str(args.frames)]
         argv_ex += args.extra
         print(f"[{time.strftime('%H:%M:%S')}] {name}: examples/sfl_vizdoom.py {' '.join(argv_ex)}", flush=True)
-        ex.main(argv_ex)
+        # the example as a user runs it; it writes <out>/summary.json, which render() reads
+        subprocess.run([sys.executable, str(ROOT / "examples" / "sfl_vizdoom.py"), *argv_ex], check=True)
     body = render(directory)
     if args.plot:
         for path in plot_graphs(directory, ROOT / "docs" / "images"):

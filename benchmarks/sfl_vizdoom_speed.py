@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import functools
-import importlib.util
 import json
 import platform
 import subprocess
@@ -28,13 +27,6 @@ from pathlib import Path
 import torch
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def _example():
-    spec = importlib.util.spec_from_file_location("sfl_vizdoom_example", ROOT / "examples" / "sfl_vizdoom.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
 
 
 def main(argv=None) -> dict:
@@ -48,8 +40,9 @@ def main(argv=None) -> dict:
     p.add_argument("--json", default=None, help="write the result here")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
-    ex = _example()
-    from torchrl_sfl.agents.sfl import SFLConfig, SFLTrainer, build_sfl_modules
+    from torchrl_sfl.agents import SFLConfig, SFLTrainer, build_sfl_modules
+    from torchrl_sfl.envs.vizdoom import make_vizdoom_env  # the example's env: 4-frame and goal stacks
+    from torchrl_sfl.modules.vizdoom_encoder import ViZDoomEncoder
 
     rows, cols = (int(v) for v in args.maze.split("x"))
     env_kwargs = dict(grayscale=True, downsample=2, random_start=args.protocol == "random",
@@ -78,7 +71,7 @@ def main(argv=None) -> dict:
             timers["graph"] += time.perf_counter() - t
 
     def run(total: int, warm: int):
-        encoder = ex.ViZDoomEncoder.preset("cpu")
+        encoder = ViZDoomEncoder.preset("cpu")
         cfg = SFLConfig.preset(preset, total_frames=warm, seed=args.seed, init_random_frames=min(2_000, warm))
         sf_model, graph, policy, _ = build_sfl_modules(cfg, encoder=encoder, obs_shape=encoder.obs_shape, num_actions=7)
         fwd = policy.forward
@@ -90,7 +83,8 @@ def main(argv=None) -> dict:
             return out
 
         policy.forward = timed_forward
-        trainer = TimedTrainer(cfg, env_fn=functools.partial(ex.make_env, seed=args.seed, **env_kwargs),
+        env_fn = functools.partial(make_vizdoom_env, init_tracker=False, seed=args.seed, **env_kwargs)
+        trainer = TimedTrainer(cfg, env_fn=env_fn,
                                sf_model=sf_model, graph=graph, policy=policy, progress=False)
         ext = trainer.replay.extend
 
@@ -121,7 +115,7 @@ def main(argv=None) -> dict:
     # reference: the same 8-env SerialEnv stepped with random actions, no policy
     from torchrl.envs import SerialEnv
 
-    env = SerialEnv(8, functools.partial(ex.make_env, seed=args.seed, **env_kwargs))
+    env = SerialEnv(8, functools.partial(make_vizdoom_env, init_tracker=False, seed=args.seed, **env_kwargs))
     env.set_seed(args.seed)
     td = env.reset()
     n = max(64, frames // 8 // 4)

@@ -22,7 +22,6 @@ scalars), ``checkpoint.pt`` (atomic; rerunning resumes), ``result.json``; and
 from __future__ import annotations
 
 import argparse
-import collections
 import functools
 import json
 import math
@@ -31,25 +30,23 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 import torch
-from tensordict import TensorDict
-from torchrl.envs import CatFrames, Compose, InitTracker, SerialEnv, TransformedEnv
+from torchrl.envs import Compose, InitTracker, SerialEnv, TransformedEnv
 from torchrl.record.loggers import CSVLogger
 
-from torchrl_sfl.agents.sfl import SFLConfig, SFLTrainer, build_sfl_modules, parse_overrides
+from torchrl_sfl.agents import SFLConfig, build_sfl_modules, parse_overrides
 from torchrl_sfl.envs.tasks import (
     FIXED_SPAWN_BUDGETS,
     RANDOM_SPAWN_BUDGETS,
-    RANDOM_SPAWN_RINGS,
     fixed_spawn_pairs,
+    fixed_start_ring_pairs,
     pairs_to_tasks,
     random_spawn_pairs,
 )
-from torchrl_sfl.envs.vizdoom import ACTION_NAMES, ViZDoomGoalEnv
+from torchrl_sfl.envs.vizdoom import ACTION_NAMES, ViZDoomGoalEnv, make_vizdoom_env
 from torchrl_sfl.evaluation import Evaluator, aggregate
+from torchrl_sfl.evaluation.pose_diagnostics import PoseDiagnosticsTrainer
 from torchrl_sfl.modules.vizdoom_encoder import VIZDOOM_ENCODER_PRESETS, ViZDoomEncoder
-from torchrl_sfl.transforms.frames import GoalFrameStack
 
 TEST1 = "deepmind_small"
 
@@ -86,132 +83,13 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 
 # ----------------------------------------------------------------------------- environment
-class StartPoseViZDoomEnv(ViZDoomGoalEnv):
-    """``ViZDoomGoalEnv`` whose resets without a ``"start_pose"`` start at ``train_start``.
+def make_env(*, frame_stack: int = 4, **kwargs) -> TransformedEnv:
+    """One env: 4-frame stack on ``pixels``, goal frame stacked 4 times (supplement C.1).
 
     The fixed-spawn protocol trains from the test start pose (Test-1: ``(128, -64, 0)``),
-    which is not the map's own player spawn; collectors reset without reset keys.
-    """
-
-    def __init__(self, *args, train_start=None, **kwargs) -> None:
-        super().__init__(*args, **kwargs)
-        self.train_start = None if train_start is None else torch.tensor(train_start, dtype=torch.float32)
-
-    def _reset(self, tensordict=None, **kwargs):
-        if self.train_start is not None and self._poses_from(tensordict, self.start_key) is None:
-            td = TensorDict({}, []) if tensordict is None else tensordict.clone(False)
-            td.set(self.start_key, self.train_start.clone())
-            tensordict = td
-        return super()._reset(tensordict, **kwargs)
-
-
-def make_env(*, frame_stack: int = 4, **kwargs) -> TransformedEnv:
-    """One env: 4-frame stack on ``pixels``, goal frame stacked 4 times (supplement C.1)."""
-    env = StartPoseViZDoomEnv(**kwargs)
-    return TransformedEnv(env, Compose(
-        CatFrames(N=frame_stack, dim=-3, in_keys=["pixels"], out_keys=["pixels"]),
-        GoalFrameStack(frame_stack, in_keys=["goal_pixels"], out_keys=["goal_pixels"]),
-    ))
-
-
-def fixed_start_ring_pairs(geometry, start, *, n_per_level: int, seed: int = 0, player_radius: float = 16.0):
-    """Fixed-spawn pairs on maps without published discs: goals binned by geodesic distance
-    from the fixed start in the random-spawn rings (0-200, 200-400, 400-600 units)."""
-    rng = np.random.default_rng(seed)
-    field = geometry.distance_field(start[:2], resolution=8.0, player_radius=player_radius)
-    grid = geometry.occupancy(8.0, player_radius)
-    out = {}
-    for lv, (lo, hi) in RANDOM_SPAWN_RINGS.items():
-        cells = np.argwhere((field >= lo) & (field < hi) & grid.free)
-        pairs = []
-        while cells.size and len(pairs) < n_per_level:
-            cx, cy = grid.cell_to_world(cells[rng.integers(len(cells))])
-            x, y = float(math.trunc(cx)), float(math.trunc(cy))
-            if geometry.is_free(x, y, player_radius):
-                pairs.append((tuple(start), (x, y, float(round(rng.uniform(0, 360), 3)))))
-        if pairs:
-            out[lv] = pairs
-    return out
-
-
-# ------------------------------------------------------------- ground-truth diagnostics
-class PoseDiagnosticsTrainer(SFLTrainer):
-    """SFLTrainer that also remembers the true pose of every landmark (from the candidate
-    step it was taken from) and the poses of localised steps. The agent never sees poses;
-    they only measure coverage and localisation error afterwards. They are saved in every
-    checkpoint (``extra_state_dict``), so that a resumed run keeps them."""
-
-    def __init__(self, *args, **kwargs) -> None:
-        super().__init__(*args, **kwargs)
-        C = self.graph.capacity
-        self.landmark_pose = torch.full((C, 2), float("nan"))
-        self._order_seen = torch.full((C,), -1, dtype=torch.long)
-        self._cand_pose: collections.OrderedDict = collections.OrderedDict()
-        self._loc_err: collections.deque = collections.deque(maxlen=20_000)
-        g = torch.Generator().manual_seed(12345)
-        self._hash_w = torch.randint(1, 2**20, (int(np.prod(self.graph.obs_shape)),), generator=g)
-        sd = getattr(self, "_pending_poses", None)  # restored from the resumed checkpoint
-        side = None if self.checkpoint_path is None else self.checkpoint_path.with_name("checkpoint_poses.pt")
-        if sd is None and side is not None and side.exists():  # runs of 2026-12-15 kept them beside it
-            old = torch.load(side, weights_only=False)
-            sd = old if old.get("frames") == self.frames else None
-        if sd:
-            self.landmark_pose, self._order_seen = sd["landmark_pose"], sd["order_seen"]
-            self._cand_pose = collections.OrderedDict(sd["cand_pose"])
-            self._loc_err.extend(sd["loc_err"])
-
-    def extra_state_dict(self) -> dict:
-        return {"poses": {"landmark_pose": self.landmark_pose, "order_seen": self._order_seen,
-                          "cand_pose": list(self._cand_pose.items()), "loc_err": list(self._loc_err)}}
-
-    def load_extra_state(self, state: dict) -> None:
-        # runs inside SFLTrainer.__init__, before this class's attributes exist: keep it
-        self._pending_poses = state.get("poses")
-
-    def _hash(self, obs: torch.Tensor) -> list[int]:
-        return (obs.flatten(1).long() * self._hash_w).sum(1).tolist()
-
-    def update_graph(self, batch) -> None:
-        c = self.config
-        obs = batch.get(self.obs_key).transpose(0, 1).flatten(0, 1)
-        pose = batch.get("pose").transpose(0, 1).flatten(0, 1)[:, :2]
-        cand = (batch.get("landmark_sfs") < c.delta_add).transpose(0, 1).flatten()
-        if not bool(self.graph.valid.any()):
-            cand[0] = True  # the first landmark is seeded from the first step
-        for h, p in zip(self._hash(obs[cand]), pose[cand]):
-            self._cand_pose[h] = p
-        while len(self._cand_pose) > 4 * self.graph.cand_obs.shape[0]:
-            self._cand_pose.popitem(last=False)
-        # localisation error of this batch against the landmark poses known so far
-        lm = batch.get("landmark").transpose(0, 1).flatten()
-        loc = batch.get("localized").transpose(0, 1).flatten() & (lm >= 0)
-        if loc.any():
-            d = (pose[loc] - self.landmark_pose[lm[loc]]).norm(dim=1)
-            self._loc_err.extend(d[torch.isfinite(d)].tolist())
-        super().update_graph(batch)
-        g = self.graph
-        new = g.valid & (g.order != self._order_seen)
-        for i in new.nonzero().squeeze(1).tolist():
-            p = self._cand_pose.get(self._hash(g.obs[i : i + 1])[0])
-            self.landmark_pose[i] = p if p is not None else float("nan")
-            self._order_seen[i] = g.order[i]
-
-    def diagnostics(self, geometry, radius: float = 96.0) -> dict:
-        """Landmark coverage (fraction of free 16-unit cells within ``radius`` map units of a
-        landmark) and localisation error (distance of a localised step to its landmark)."""
-        ok = self.graph.valid & torch.isfinite(self.landmark_pose).all(1)
-        grid = geometry.occupancy(16.0, 16.0)
-        cells = np.argwhere(grid.free)
-        xy = torch.as_tensor(np.stack([grid.cell_to_world(c) for c in cells]), dtype=torch.float32)
-        lp = self.landmark_pose[ok]
-        cov = float((torch.cdist(xy, lp).min(1).values <= radius).float().mean()) if lp.numel() else float("nan")
-        err = torch.tensor(list(self._loc_err)) if self._loc_err else torch.tensor([float("nan")])
-        return {
-            "landmarks_with_pose": int(ok.sum()),
-            f"coverage_r{int(radius)}": cov,
-            "loc_err_median": float(err.median()),
-            f"loc_within_r{int(radius)}": float((err <= radius).float().mean()),
-        }
+    which is not the map's own player spawn: ``default_start`` is where resets without a
+    ``"start_pose"`` (the collectors') start."""
+    return make_vizdoom_env(frame_stack=frame_stack, init_tracker=False, **kwargs)
 
 
 # ------------------------------------------------------------------------------------ main
@@ -236,7 +114,8 @@ def build_agent(args, seed: int, env_kwargs: dict, encoder_preset: str, preset: 
         config, encoder=encoder, obs_shape=encoder.obs_shape, num_actions=len(ACTION_NAMES)
     )
 
-    # --- training: 8 envs (SerialEnv), collector, replay, TCL + SF losses, graph upkeep
+    # --- training: 8 envs (SerialEnv), collector, replay, TCL + SF losses, graph upkeep; the
+    # trainer also records every landmark's true pose for the diagnostics (the agent never sees it)
     env_fn = functools.partial(make_env, seed=seed, **env_kwargs)
     out = Path(args.out) / f"seed{seed}"
     ckpt = out / "checkpoint.pt"
@@ -344,7 +223,7 @@ def protocol(args):
             start = (128.0, -64.0, 0.0)
         else:
             start = tuple(float(v) for v in spawn)
-        env_kwargs["train_start"] = start
+        env_kwargs["default_start"] = start  # training resets start here
         if TEST1 in name and args.start is None:
             pairs = fixed_spawn_pairs(geometry, n_per_level=args.pairs, seed=0)
             budgets = FIXED_SPAWN_BUDGETS

@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import functools
-import importlib.util
+import json
 import math
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -21,11 +23,19 @@ ROOT = Path(__file__).resolve().parents[1]
 SPTM = ROOT.parent / "shared" / "maps" / "sptm"
 
 
-def _example():
-    spec = importlib.util.spec_from_file_location("sfl_vizdoom_example", ROOT / "examples" / "sfl_vizdoom.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+def _example(argv: list[str]) -> dict:
+    """``python examples/sfl_vizdoom.py argv`` as a user runs it; its ``summary.json``."""
+    proc = subprocess.run([sys.executable, str(ROOT / "examples" / "sfl_vizdoom.py"), *argv],
+                          capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    return json.loads((Path(argv[argv.index("--out") + 1]) / "summary.json").read_text())
+
+
+def _stacked_env(**kwargs):
+    """The example's env: 4-frame stack, goal frame stacked 4 times, no InitTracker."""
+    from torchrl_sfl.envs.vizdoom import make_vizdoom_env
+
+    return make_vizdoom_env(init_tracker=False, **kwargs)
 
 
 # ------------------------------------------------------------------------------ encoder
@@ -181,11 +191,11 @@ def test_sfl_vizdoom_agent_runs_end_to_end_on_tiny_maze(tmp_path, monkeypatch):
     pytest.importorskip("vizdoom")
     monkeypatch.chdir(tmp_path)
     torch.set_num_threads(1)
-    ex = _example()
     from torchrl.envs import Compose, InitTracker, TransformedEnv
 
-    from torchrl_sfl.agents.sfl import SFLConfig, build_sfl_modules
+    from torchrl_sfl.agents import SFLConfig, build_sfl_modules
     from torchrl_sfl.evaluation import Evaluator, Task
+    from torchrl_sfl.evaluation.pose_diagnostics import PoseDiagnosticsTrainer
 
     enc = ViZDoomEncoder.preset("cpu")
     cfg = SFLConfig.preset(
@@ -197,9 +207,9 @@ def test_sfl_vizdoom_agent_runs_end_to_end_on_tiny_maze(tmp_path, monkeypatch):
         cfg, encoder=enc, obs_shape=enc.obs_shape, num_actions=7
     )
     env_kwargs = dict(grayscale=True, downsample=2, maze_kwargs=dict(rows=3, cols=3, seed=1),
-                      max_steps=100, train_start=(48.0, 48.0, 0.0))
-    trainer = ex.PoseDiagnosticsTrainer(
-        cfg, env_fn=functools.partial(ex.make_env, seed=0, **env_kwargs), sf_model=sf_model, graph=graph,
+                      max_steps=100, default_start=(48.0, 48.0, 0.0))
+    trainer = PoseDiagnosticsTrainer(
+        cfg, env_fn=functools.partial(_stacked_env, seed=0, **env_kwargs), sf_model=sf_model, graph=graph,
         policy=train_policy, progress=False, checkpoint_path=tmp_path / "ckpt.pt",
     )
     enc_before = [p.detach().clone() for p in enc.parameters()]
@@ -220,7 +230,7 @@ def test_sfl_vizdoom_agent_runs_end_to_end_on_tiny_maze(tmp_path, monkeypatch):
     diag = trainer.diagnostics(generate_maze(rows=3, cols=3, seed=1).geometry)
     assert 0.0 < diag["coverage_r96"] <= 1.0 and diag["landmarks_with_pose"] == int(graph.num_landmarks)
     # evaluation: one goal one cell away (48 units), the eval-mode policy within its budget
-    eval_env = TransformedEnv(ex.make_env(seed=1, **env_kwargs), Compose(InitTracker(), eval_policy.make_primer()))
+    eval_env = TransformedEnv(_stacked_env(seed=1, **env_kwargs), Compose(InitTracker(), eval_policy.make_primer()))
     res = Evaluator(eval_env, [Task(start=(48.0, 48.0, 0.0), goal=(144.0, 48.0, 0.0), budget=50)]).run(
         eval_policy, seed=0
     )
@@ -234,7 +244,6 @@ def test_packed_evaluation_gives_each_vizdoom_env_its_own_pair(tmp_path, monkeyp
     # its goal is at its start; a mix-up of starts or goals across envs would change the result.
     pytest.importorskip("vizdoom")
     monkeypatch.chdir(tmp_path)
-    ex = _example()
     from torchrl.envs import SerialEnv
 
     from torchrl_sfl.envs.vizdoom import ViZDoomGoalEnv
@@ -249,7 +258,7 @@ def test_packed_evaluation_gives_each_vizdoom_env_its_own_pair(tmp_path, monkeyp
         td.set("action", torch.zeros(td.batch_size, dtype=torch.int64))
         return td
 
-    env = SerialEnv(2, functools.partial(ex.make_env, seed=0, **kw))
+    env = SerialEnv(2, functools.partial(_stacked_env, seed=0, **kw))
     res = Evaluator(env, tasks, pack_tasks=True, start_key=ViZDoomGoalEnv.start_key,
                     goal_key=ViZDoomGoalEnv.goal_key).run(noop, seed=0)
     env.close()
@@ -261,17 +270,16 @@ def test_example_resumes_a_finished_run_with_its_training_stats(tmp_path, monkey
     # reports the first call's training time, speed and pose diagnostics (not NaN / zero)
     pytest.importorskip("vizdoom")
     monkeypatch.chdir(tmp_path)
-    ex = _example()
     argv = ["--maze", "3x3", "--maze-seed", "1", "--frames", "256", "--pairs", "1", "--num-envs", "2",
             "--eval-envs", "2", "--out", str(tmp_path / "run"), "--no-progress",
             "--set", "init_random_frames=64", "--set", "n_add=64", "--set", "n_update=64",
             "--set", "n_form_edges=64", "--set", "frames_per_update=32", "--set", "replay_size=512"]
-    first = ex.main(argv)["runs"][0]
+    first = _example(argv)["runs"][0]
     seed_dir = tmp_path / "run" / "seed0"
     (seed_dir / "result.json").unlink()  # the checkpoint alone must carry the training figures
     assert (seed_dir / "checkpoint.pt").exists()
     assert first["env_steps"] == 256 and first["train_wall_s"] > 0 and first["landmarks_with_pose"] >= 1
-    second = ex.main(argv)["runs"][0]
+    second = _example(argv)["runs"][0]
     for key in ("env_steps", "train_wall_s", "train_fps", "landmarks", "landmarks_with_pose", "coverage_r96",
                 "loc_err_median", "last"):
         assert second[key] == first[key], key
@@ -280,21 +288,20 @@ def test_example_resumes_a_finished_run_with_its_training_stats(tmp_path, monkey
     del sd["train_time"]
     torch.save(sd, seed_dir / "checkpoint.pt")
     (seed_dir / "result.json").unlink()
-    unknown = ex.main(argv)["runs"][0]
+    unknown = _example(argv)["runs"][0]
     assert unknown["train_wall_s"] is None and math.isnan(unknown["train_fps"])
     # --fresh starts over: a new training segment with a measured time. Resuming the checkpoint
     # above instead would report the time unknown (None); comparing wall times with the first
     # run's is no test, since two runs of this size can take the same rounded time
-    third = ex.main(argv + ["--fresh"])["runs"][0]
+    third = _example(argv + ["--fresh"])["runs"][0]
     assert third["env_steps"] == 256 and third["train_wall_s"] is not None and third["train_wall_s"] > 0
 
 
-def test_fixed_start_env_resets_to_train_start(tmp_path, monkeypatch):
+def test_fixed_start_env_resets_to_default_start(tmp_path, monkeypatch):
     pytest.importorskip("vizdoom")
     monkeypatch.chdir(tmp_path)
-    ex = _example()
-    env = ex.make_env(grayscale=True, downsample=2, maze_kwargs=dict(rows=3, cols=3, seed=1),
-                      train_start=(144.0, 48.0, 90.0))
+    env = _stacked_env(grayscale=True, downsample=2, maze_kwargs=dict(rows=3, cols=3, seed=1),
+                       default_start=(144.0, 48.0, 90.0))
     td = env.reset()
     assert td["pose"].tolist() == [144.0, 48.0, 90.0] and td["pixels"].shape == (4, 60, 80)
     # an explicit start still wins
@@ -318,12 +325,11 @@ def test_fixed_start_ring_pairs_lie_in_their_geodesic_rings():
     import numpy as np
 
     from torchrl_sfl.envs.mazes import generate_maze
-    from torchrl_sfl.envs.tasks import RANDOM_SPAWN_RINGS
+    from torchrl_sfl.envs.tasks import RANDOM_SPAWN_RINGS, fixed_start_ring_pairs
 
-    ex = _example()
     geo = generate_maze(rows=5, cols=5, seed=0).geometry
     start = (48.0, 48.0, 0.0)
-    pairs = ex.fixed_start_ring_pairs(geo, start, n_per_level=5, seed=0)
+    pairs = fixed_start_ring_pairs(geo, start, n_per_level=5, seed=0)
     assert list(pairs) == ["easy", "medium", "hard"]
     field = geo.distance_field(start[:2], resolution=8.0, player_radius=16.0)
     for lv, ps in pairs.items():
@@ -333,4 +339,4 @@ def test_fixed_start_ring_pairs_lie_in_their_geodesic_rings():
             assert s == start and geo.is_free(g[0], g[1], 16.0)
             d = float(geo.lookup(field, np.array(g[:2]), resolution=8.0, player_radius=16.0))
             assert lo - 16 <= d < hi + 16, (lv, g, d)  # cell centre vs truncated point: < 1 cell
-    assert pairs == ex.fixed_start_ring_pairs(geo, start, n_per_level=5, seed=0)  # deterministic
+    assert pairs == fixed_start_ring_pairs(geo, start, n_per_level=5, seed=0)  # deterministic

@@ -8,7 +8,8 @@ Two protocols:
   budgets 100 / 200 / 300 agent steps.
 * **fixed spawn** (SFL Table 2, Test-1 = ``deepmind_small``): the start is fixed at
   ``(128, -64)`` facing angle 0 and goals are uniform in four discs per level (easy, medium,
-  hard, hardest), budgets 100 / 200 / 300 / 400.
+  hard, hardest), budgets 100 / 200 / 300 / 400. On maps without published discs,
+  :func:`fixed_start_ring_pairs` bins goals from a fixed start in the random-spawn rings.
 
 Pairs are poses ``[x, y, angle_degrees]``; positions are integers because the ``warp`` cheat
 that sets them truncates to integers. They are saved as JSON (see :func:`save_pairs`) and
@@ -48,6 +49,7 @@ __all__ = [
     "difficulty_of",
     "random_spawn_pairs",
     "fixed_spawn_pairs",
+    "fixed_start_ring_pairs",
     "pairs_to_tasks",
     "save_pairs",
     "load_pairs",
@@ -285,6 +287,53 @@ def fixed_spawn_pairs(
             else:
                 raise ValueError(f"no free goal found in discs[{lv!r}]={ds} after {max_tries} tries")
         out[lv] = pairs
+    return out
+
+
+def fixed_start_ring_pairs(
+    geometry,
+    start: Sequence[float],
+    *,
+    n_per_level: int,
+    seed: int = 0,
+    player_radius: float = 16.0,
+) -> Pairs:
+    """Fixed-spawn pairs on maps without published discs: goals binned by geodesic distance
+    from the fixed start in the random-spawn rings (:data:`RANDOM_SPAWN_RINGS`: 0-200,
+    200-400, 400-600 map units).
+
+    Goals are drawn uniformly over the free 8-unit cells of a level's ring (centres truncated
+    to integers, kept if free for the player) with a uniform angle; a ring with no cell is
+    left out. Use :data:`RANDOM_SPAWN_BUDGETS` as budgets.
+
+    Args:
+        geometry: the map's :class:`~torchrl_sfl.envs.geometry.MapGeometry`.
+        start: the fixed start ``[x, y, angle]``.
+        n_per_level: pairs per level.
+        seed: RNG seed.
+        player_radius: clearance from walls.
+
+    Example:
+        >>> from torchrl_sfl.envs.mazes import generate_maze
+        >>> geo = generate_maze(rows=5, cols=5, seed=0).geometry
+        >>> pairs = fixed_start_ring_pairs(geo, (48.0, 48.0, 0.0), n_per_level=3)
+        >>> {lv: len(ps) for lv, ps in pairs.items()}
+        {'easy': 3, 'medium': 3, 'hard': 3}
+    """
+    rng = np.random.default_rng(seed)
+    field = geometry.distance_field(start[:2], resolution=8.0, player_radius=player_radius)
+    grid = geometry.occupancy(8.0, player_radius)
+    out = {}
+    for lv, (lo, hi) in RANDOM_SPAWN_RINGS.items():
+        cells = np.argwhere((field >= lo) & (field < hi) & grid.free)
+        pairs = []
+        while cells.size and len(pairs) < n_per_level:
+            cx, cy = grid.cell_to_world(cells[rng.integers(len(cells))])
+            x, y = float(math.trunc(cx)), float(math.trunc(cy))
+            if geometry.is_free(x, y, player_radius):
+                pairs.append((tuple(start), (x, y, float(round(rng.uniform(0, 360), 3)))))
+        if pairs:
+            out[lv] = pairs
     return out
 
 
