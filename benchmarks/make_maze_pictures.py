@@ -85,7 +85,8 @@ def bench(seed: int, sizes=((9, 9), (15, 15), (25, 25)), repeats: int = 3) -> No
     """Median wall time of each step for mazes of several sizes (loops=0.1, 4 texture variants)."""
     import vizdoom as vzd
 
-    from torchrl_sfl.envs.geometry import MapGeometry, freedoom2_textures
+    from torchrl_sfl.envs.geometry import MapGeometry
+    from torchrl_sfl.envs.wad import freedoom2_textures
     from torchrl_sfl.envs.mazes import generate_maze
 
     freedoom2_textures()  # parse the IWAD's texture list once, outside the timings

@@ -9,14 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from torchrl_sfl.envs.geometry import (
-    MapGeometry,
-    read_map,
-    read_wad,
-    visibility_shortest_paths,
-    wad_map_names,
-    write_wad,
-)
+from torchrl_sfl.envs.geometry import MapGeometry, visibility_shortest_paths
+from torchrl_sfl.envs.wad import read_map, read_wad, wad_map_names, write_wad
 from torchrl_sfl.envs.mazes import generate_maze
 
 SPTM = Path(__file__).resolve().parents[1].parent / "shared" / "maps" / "sptm"

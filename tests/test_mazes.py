@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from torchrl_sfl.envs.geometry import MapGeometry, freedoom2_textures, read_map, wad_map_names
+from torchrl_sfl.envs.geometry import MapGeometry
+from torchrl_sfl.envs.wad import freedoom2_textures, read_map, wad_map_names
 from torchrl_sfl.envs.mazes import DEFAULT_TEXTURES, LANDMARK_THINGS, generate_maze
 
 

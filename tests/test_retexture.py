@@ -7,7 +7,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from torchrl_sfl.envs.geometry import _MAP_LUMPS, MapGeometry, read_map, read_wad, wad_map_names
+from torchrl_sfl.envs.geometry import MapGeometry
+from torchrl_sfl.envs.wad import _MAP_LUMPS, read_map, read_wad, wad_map_names
 from torchrl_sfl.envs.mazes import generate_maze
 from torchrl_sfl.envs.retexture import retexture_wad
 

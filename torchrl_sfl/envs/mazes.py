@@ -38,7 +38,8 @@ from typing import Sequence
 
 import numpy as np
 
-from torchrl_sfl.envs.geometry import MapGeometry, freedoom2_flats, freedoom2_textures, write_wad
+from torchrl_sfl.envs.geometry import MapGeometry
+from torchrl_sfl.envs.wad import freedoom2_flats, freedoom2_textures, write_wad
 
 __all__ = ["generate_maze", "Maze", "DEFAULT_TEXTURES", "LANDMARK_THINGS"]
 
@@ -326,7 +327,7 @@ def _check_textures(textures: Sequence[str] | None) -> tuple[str, ...]:
     bad = [t for t in textures if t not in known]
     if bad:
         raise ValueError(f"unknown wall texture(s) {bad}: not a freedoom2 wall texture; "
-                         f"use e.g. {list(DEFAULT_TEXTURES[:6])} (see geometry.freedoom2_textures())")
+                         f"use e.g. {list(DEFAULT_TEXTURES[:6])} (see wad.freedoom2_textures())")
     return textures
 
 
@@ -377,10 +378,36 @@ def generate_maze(
         >>> g.number_of_edges()  # a perfect maze is a spanning tree: cells - 1 passages
         8
     """
+    _check_maze_size(rows, cols)
+    rows, cols = int(rows), int(cols)
+    pool = _check_maze_args(loops, cell_size, wall_thickness, texture_variants, wall_height, textures,
+                            floor_texture, ceiling_texture)
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0]))
+    open_ = _perfect_maze(rows, cols, rng)
+    if loops > 0:
+        _remove_walls(open_, loops, rng)
+    variants = [_wall_textures(open_, pool, np.random.default_rng(np.random.SeedSequence([int(seed), 1, v])))
+                for v in range(texture_variants)]
+    objs = np.zeros((0, 3))
+    if objects:
+        objs = _place_objects(open_, cell_size, wall_thickness, n_objects,
+                              np.random.default_rng(np.random.SeedSequence([int(seed), 2])))
+    start = ((0 + 0.5) * cell_size, (0 + 0.5) * cell_size, 0.0)
+    return Maze(rows=rows, cols=cols, cells=open_, cell_size=float(cell_size),
+                wall_thickness=float(wall_thickness), wall_height=float(wall_height),
+                textures=variants, objects=objs, start=start, seed=int(seed),
+                floor_texture=floor_texture.upper(), ceiling_texture=ceiling_texture.upper())
+
+
+def _check_maze_size(rows, cols) -> None:
     for name, v in (("rows", rows), ("cols", cols)):
         if int(v) != v or v < 2 or v > 64:
             raise ValueError(f"{name}={v} must be an integer in [2, 64]")
-    rows, cols = int(rows), int(cols)
+
+
+def _check_maze_args(loops, cell_size, wall_thickness, texture_variants, wall_height, textures,
+                     floor_texture, ceiling_texture) -> list[str]:
+    """Check :func:`generate_maze`'s arguments; the wall texture pool."""
     if not 0.0 <= loops <= 1.0:
         raise ValueError(f"loops={loops} must be in [0, 1] (fraction of remaining walls removed)")
     if not 0 < wall_thickness:
@@ -397,61 +424,61 @@ def generate_maze(
     for nm, fl in (("floor_texture", floor_texture), ("ceiling_texture", ceiling_texture)):
         if fl.upper() not in flats:
             raise ValueError(f"{nm}={fl!r} is not a freedoom2 flat (e.g. 'FLOOR0_1', 'CEIL1_1')")
+    return pool
 
-    rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0]))
-    open_ = _perfect_maze(rows, cols, rng)
-    if loops > 0:
-        walls = [(i, j) for i in range(1, 2 * rows) for j in range(1, 2 * cols)
-                 if (i + j) % 2 == 1 and not open_[i, j]]
-        k = int(round(loops * len(walls)))
-        for idx in rng.permutation(len(walls))[:k]:
-            open_[walls[idx]] = True
 
-    # textures: one per solid block; pillars take the texture of an adjacent wall block
+def _remove_walls(open_: np.ndarray, loops: float, rng: np.random.Generator) -> None:
+    """Open a ``loops`` fraction of the interior walls left by the perfect maze (in place)."""
+    n_i, n_j = open_.shape
+    walls = [(i, j) for i in range(1, n_i - 1) for j in range(1, n_j - 1)
+             if (i + j) % 2 == 1 and not open_[i, j]]
+    k = int(round(loops * len(walls)))
+    for idx in rng.permutation(len(walls))[:k]:
+        open_[walls[idx]] = True
+
+
+def _wall_textures(open_: np.ndarray, pool: Sequence[str], trng: np.random.Generator) -> dict[tuple[int, int], str]:
+    """One texture per solid block; pillars take the texture of an adjacent wall block."""
     solid = [(i, j) for i in range(open_.shape[0]) for j in range(open_.shape[1]) if not open_[i, j]]
-    variants = []
-    for v in range(texture_variants):
-        trng = np.random.default_rng(np.random.SeedSequence([int(seed), 1, v]))
-        tex: dict[tuple[int, int], str] = {}
-        for (i, j) in solid:
-            if i % 2 == 0 and j % 2 == 0:
-                continue
-            tex[(i, j)] = pool[int(trng.integers(len(pool)))]
-        for (i, j) in solid:
-            if i % 2 == 0 and j % 2 == 0:
-                adj = [tex[(i + di, j + dj)] for di, dj in ((0, 1), (1, 0), (0, -1), (-1, 0))
-                       if (i + di, j + dj) in tex]
-                tex[(i, j)] = adj[0] if adj else pool[int(trng.integers(len(pool)))]
-        variants.append(tex)
+    tex: dict[tuple[int, int], str] = {}
+    for (i, j) in solid:
+        if i % 2 == 0 and j % 2 == 0:
+            continue
+        tex[(i, j)] = pool[int(trng.integers(len(pool)))]
+    for (i, j) in solid:
+        if i % 2 == 0 and j % 2 == 0:
+            adj = [tex[(i + di, j + dj)] for di, dj in ((0, 1), (1, 0), (0, -1), (-1, 0))
+                   if (i + di, j + dj) in tex]
+            tex[(i, j)] = adj[0] if adj else pool[int(trng.integers(len(pool)))]
+    return tex
 
-    # landmark things stand against a wall face, at most one per cell, 2 units in front of the
-    # face so the sprite is not clipped by the wall. Their collision box reaches to
-    # (cell_size - wall_thickness) / 2 - 34 from the cell centre: the centre and the straight
-    # centre-to-centre paths through the cell stay free, the corridor is only narrowed.
-    orng = np.random.default_rng(np.random.SeedSequence([int(seed), 2]))
-    objs = np.zeros((0, 3))
-    if objects:
-        if cell_size - wall_thickness < 72:
-            raise ValueError(f"objects=True needs cell_size - wall_thickness >= 72 (got cell_size={cell_size}, "
-                             f"wall_thickness={wall_thickness}); pass objects=False for smaller cells")
-        n = max(1, rows * cols // 6) if n_objects is None else int(n_objects)
-        if n < 0:
-            raise ValueError(f"n_objects={n_objects} must be >= 0")
-        n = min(n, rows * cols)
-        off = (cell_size - wall_thickness) / 2 - 2.0
-        rows_out = []
-        for k in orng.permutation(rows * cols)[:n]:
-            r, c = divmod(int(k), cols)
-            sides = [(dr, dc) for dr, dc in ((1, 0), (-1, 0), (0, 1), (0, -1))
-                     if not open_[2 * r + 1 + dr, 2 * c + 1 + dc]]
-            if not sides:
-                continue
-            dr, dc = sides[int(orng.integers(len(sides)))]
-            typ = LANDMARK_THINGS[int(orng.integers(len(LANDMARK_THINGS)))]
-            rows_out.append(((c + 0.5) * cell_size + dc * off, (r + 0.5) * cell_size + dr * off, typ))
-        objs = np.asarray(rows_out, float).reshape(-1, 3)
-    start = ((0 + 0.5) * cell_size, (0 + 0.5) * cell_size, 0.0)
-    return Maze(rows=rows, cols=cols, cells=open_, cell_size=float(cell_size),
-                wall_thickness=float(wall_thickness), wall_height=float(wall_height),
-                textures=variants, objects=objs, start=start, seed=int(seed),
-                floor_texture=floor_texture.upper(), ceiling_texture=ceiling_texture.upper())
+
+def _place_objects(open_: np.ndarray, cell_size: float, wall_thickness: float, n_objects: int | None,
+                   orng: np.random.Generator) -> np.ndarray:
+    """Landmark things ``(N, 3)`` (x, y, type) against wall faces, at most one per cell.
+
+    Each stands 2 units in front of its face so the sprite is not clipped by the wall. Their
+    collision box reaches to ``(cell_size - wall_thickness) / 2 - 34`` from the cell centre: the
+    centre and the straight centre-to-centre paths through the cell stay free, the corridor is
+    only narrowed.
+    """
+    rows, cols = (open_.shape[0] - 1) // 2, (open_.shape[1] - 1) // 2
+    if cell_size - wall_thickness < 72:
+        raise ValueError(f"objects=True needs cell_size - wall_thickness >= 72 (got cell_size={cell_size}, "
+                         f"wall_thickness={wall_thickness}); pass objects=False for smaller cells")
+    n = max(1, rows * cols // 6) if n_objects is None else int(n_objects)
+    if n < 0:
+        raise ValueError(f"n_objects={n_objects} must be >= 0")
+    n = min(n, rows * cols)
+    off = (cell_size - wall_thickness) / 2 - 2.0
+    rows_out = []
+    for k in orng.permutation(rows * cols)[:n]:
+        r, c = divmod(int(k), cols)
+        sides = [(dr, dc) for dr, dc in ((1, 0), (-1, 0), (0, 1), (0, -1))
+                 if not open_[2 * r + 1 + dr, 2 * c + 1 + dc]]
+        if not sides:
+            continue
+        dr, dc = sides[int(orng.integers(len(sides)))]
+        typ = LANDMARK_THINGS[int(orng.integers(len(LANDMARK_THINGS)))]
+        rows_out.append(((c + 0.5) * cell_size + dc * off, (r + 0.5) * cell_size + dr * off, typ))
+    return np.asarray(rows_out, float).reshape(-1, 3)

@@ -15,26 +15,20 @@ the result bit for bit against ``FullyObsWrapper`` on thousands of random steps.
 
 from __future__ import annotations
 
-import copy
 from collections import deque
 from collections.abc import Sequence
 
 import numpy as np
 import torch
-from minigrid.core.constants import COLOR_NAMES, COLOR_TO_IDX, OBJECT_TO_IDX
+from minigrid.core.constants import COLOR_TO_IDX, OBJECT_TO_IDX
 from minigrid.core.grid import Grid
-from minigrid.core.mission import MissionSpace
-from minigrid.core.world_object import Door, Goal, Wall
-from minigrid.envs.multiroom import MultiRoomEnv
-from minigrid.minigrid_env import MiniGridEnv
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-__all__ = ["MiniGridGoalEnv", "LayoutMiniGridEnv", "LAYOUTS"]
+from torchrl_sfl.envs.minigrid_layouts import LAYOUTS, LayoutMiniGridEnv, build_layout
 
-#: Layout names accepted by :class:`MiniGridGoalEnv`.
-LAYOUTS = ("fourroom", "fourroom13", "multiroom")
+__all__ = ["MiniGridGoalEnv", "LayoutMiniGridEnv", "LAYOUTS"]
 
 #: minigrid action ids behind our actions 0..3 (left, right, forward, toggle).
 MINIGRID_ACTIONS = (0, 1, 2, 5)
@@ -44,68 +38,6 @@ _DX = (1, 0, -1, 0)  # minigrid DIR_TO_VEC: 0 right (+x), 1 down (+y), 2 left, 3
 _DY = (0, 1, 0, -1)
 _AGENT = OBJECT_TO_IDX["agent"]
 _AGENT_COLOR = COLOR_TO_IDX["red"]
-
-# The paper's FourRoom: 9x9 cells, 7x7 interior, doorways (4,3) (2,4) (6,5) (4,7).
-# Rows are y (top to bottom), columns x. "#" wall, "." floor.
-_FOURROOM9 = (
-    "#########",
-    "#...#...#",
-    "#...#...#",
-    "#.......#",
-    "##.##...#",
-    "#...##.##",
-    "#...#...#",
-    "#.......#",
-    "#########",
-)
-# Our 13x13 variant (11x11 interior) with the same topology: a vertical wall at x=6 with
-# doorways (6,3) and (6,10), a left horizontal wall at y=6 with doorway (3,6) and a right
-# horizontal wall at y=7 with doorway (9,7).
-_FOURROOM13 = (
-    "#############",
-    "#.....#.....#",
-    "#.....#.....#",
-    "#...........#",
-    "#.....#.....#",
-    "#.....#.....#",
-    "###.###.....#",
-    "#.....###.###",
-    "#.....#.....#",
-    "#.....#.....#",
-    "#...........#",
-    "#.....#.....#",
-    "#############",
-)
-_FOURROOM_DEFAULTS = {
-    "fourroom": (_FOURROOM9, (1, 1, 0), (6, 7)),
-    "fourroom13": (_FOURROOM13, (1, 1, 0), (9, 10)),
-}
-_MIN_ROOMS, _MAX_ROOMS = 2, 8
-
-
-def _grid_from_rows(rows: Sequence[str]) -> Grid:
-    grid = Grid(len(rows[0]), len(rows))
-    for y, row in enumerate(rows):
-        for x, ch in enumerate(row):
-            if ch == "#":
-                grid.set(x, y, Wall())
-    return grid
-
-
-def _multiroom_layout(num_rooms: int, layout_seed: int):
-    """Generates minigrid's MultiRoom (-v1 semantics: exactly ``num_rooms`` rooms)."""
-    env = MultiRoomEnv(minNumRooms=num_rooms, maxNumRooms=num_rooms, maxRoomSize=5)
-    env.reset(seed=int(layout_seed))
-    if len(env.rooms) != num_rooms:  # pragma: no cover - guaranteed by minigrid's generator
-        raise RuntimeError(f"minigrid built {len(env.rooms)} rooms instead of {num_rooms}")
-    grid = env.grid
-    goal = tuple(int(v) for v in env.goal_pos)
-    # The goal is given as an observation, not drawn in the grid (see the module docs).
-    if isinstance(grid.get(*goal), Goal):
-        grid.set(goal[0], goal[1], None)
-    start = (int(env.agent_pos[0]), int(env.agent_pos[1]), int(env.agent_dir))
-    return grid, start, goal
-
 
 def _is_unset(value) -> bool:
     """``None`` or an all ``-1`` request (what the env writes back after a reset)."""
@@ -117,38 +49,6 @@ def _is_unset(value) -> bool:
         return all(int(v) == -1 for v in np.asarray(value).reshape(-1))
     except (TypeError, ValueError):
         return False
-
-
-class LayoutMiniGridEnv(MiniGridEnv):
-    """A plain minigrid env that replays a fixed grid and start pose at each reset.
-
-    It is the reference implementation for :class:`MiniGridGoalEnv` (tests compare the fast
-    encoding with ``FullyObsWrapper`` on it) and the "raw minigrid" side of the benchmark.
-    Build it with :meth:`MiniGridGoalEnv.make_minigrid_env`.
-
-    Args:
-        grid: the grid to copy at each reset (doors in their initial state).
-        start_pose: ``(x, y, dir)`` of the agent after reset.
-        max_steps: minigrid's episode limit.
-    """
-
-    def __init__(self, grid: Grid, start_pose: Sequence[int], *, max_steps: int, **kwargs) -> None:
-        self._template = grid
-        self._start = tuple(int(v) for v in start_pose)
-        super().__init__(
-            mission_space=MissionSpace(mission_func=lambda: "reach the goal"),
-            width=grid.width,
-            height=grid.height,
-            max_steps=max_steps,
-            see_through_walls=True,
-            **kwargs,
-        )
-
-    def _gen_grid(self, width: int, height: int) -> None:
-        self.grid = copy.deepcopy(self._template)
-        self.agent_pos = (self._start[0], self._start[1])
-        self.agent_dir = self._start[2]
-        self.mission = "reach the goal"
 
 
 class MiniGridGoalEnv(EnvBase):
@@ -248,29 +148,7 @@ class MiniGridGoalEnv(EnvBase):
         terminate_on_goal: bool = True,
         device: torch.device | str | None = None,
     ) -> None:
-        if layout not in LAYOUTS:
-            raise ValueError(f"unknown layout={layout!r}; choose one of {LAYOUTS}")
-        if layout == "multiroom":
-            if num_rooms is None or isinstance(num_rooms, bool) or not isinstance(num_rooms, int):
-                raise ValueError(
-                    f"num_rooms={num_rooms!r} is required for layout='multiroom': an int in "
-                    f"[{_MIN_ROOMS}, {_MAX_ROOMS}]"
-                )
-            if not _MIN_ROOMS <= num_rooms <= _MAX_ROOMS:
-                raise ValueError(
-                    f"num_rooms={num_rooms} is out of range; allowed [{_MIN_ROOMS}, {_MAX_ROOMS}]"
-                )
-            grid, layout_start, layout_goal = _multiroom_layout(num_rooms, layout_seed)
-            default_limit = 40 * num_rooms
-        else:
-            if num_rooms is not None:
-                raise ValueError(
-                    f"num_rooms={num_rooms!r} only applies to layout='multiroom'; "
-                    f"leave it None for layout={layout!r}"
-                )
-            rows, layout_start, layout_goal = _FOURROOM_DEFAULTS[layout]
-            grid = _grid_from_rows(rows)
-            default_limit = 100
+        grid, layout_start, layout_goal, default_limit = build_layout(layout, num_rooms, layout_seed)
         if not (isinstance(goal_dir, int) and 0 <= goal_dir <= 3):
             raise ValueError(f"goal_dir={goal_dir!r} is out of range; allowed 0..3")
         if max_steps is None:
@@ -293,7 +171,32 @@ class MiniGridGoalEnv(EnvBase):
         self._layout_start = tuple(layout_start)
         self._layout_goal = tuple(layout_goal)
 
-        # Static structure: cell kinds, doors, encodings.
+        self._index_static_cells(grid)
+        self._free = self._reachable_floor()
+        self._free_set = set(self._free)
+
+        self._default_start = (self._check_start(start_pose, "start_pose") if start_pose is not None
+                               else self._layout_start)
+        self._default_goal = self._check_goal(goal_pos, "goal_pos") if goal_pos is not None else self._layout_goal
+        if self._default_start[:2] == self._default_goal:
+            raise ValueError(
+                f"start_pose={list(self._default_start)} lies on goal_pos={list(self._default_goal)}; "
+                "choose different cells"
+            )
+        self._goal_cache: dict[tuple[int, int], torch.Tensor] = {}
+        self._rng = np.random.default_rng()
+
+        # Episode state.
+        self._enc = self._base_enc.copy()
+        self._door_open = dict(self._door_init)
+        self._x, self._y, self._dir = self._default_start
+        self._goal = self._default_goal
+        self._goal_pixels = self._goal_image(self._goal)
+        self._t = 0
+        self._make_specs()
+
+    def _index_static_cells(self, grid: Grid) -> None:
+        """Static structure of the grid: cell kinds, doors, the cached encodings."""
         kinds = [[_FLOOR] * self.height for _ in range(self.width)]
         doors = []
         for x in range(self.width):
@@ -317,27 +220,6 @@ class MiniGridGoalEnv(EnvBase):
         self._open_enc = self._base_enc.copy()
         for x, y in self._doors:
             self._open_enc[x, y, 2] = 0
-        self._free = self._reachable_floor()
-        self._free_set = set(self._free)
-
-        self._default_start = self._check_start(start_pose, "start_pose") if start_pose is not None else self._layout_start
-        self._default_goal = self._check_goal(goal_pos, "goal_pos") if goal_pos is not None else self._layout_goal
-        if self._default_start[:2] == self._default_goal:
-            raise ValueError(
-                f"start_pose={list(self._default_start)} lies on goal_pos={list(self._default_goal)}; "
-                "choose different cells"
-            )
-        self._goal_cache: dict[tuple[int, int], torch.Tensor] = {}
-        self._rng = np.random.default_rng()
-
-        # Episode state.
-        self._enc = self._base_enc.copy()
-        self._door_open = dict(self._door_init)
-        self._x, self._y, self._dir = self._default_start
-        self._goal = self._default_goal
-        self._goal_pixels = self._goal_image(self._goal)
-        self._t = 0
-        self._make_specs()
 
     # ------------------------------------------------------------------ specs
     def _make_specs(self) -> None:

@@ -15,7 +15,7 @@ Example:
     >>> tmp = pathlib.Path(tempfile.mkdtemp())
     >>> src = generate_maze(3, 3, seed=0, objects=False).write_wad(tmp / "base.wad")
     >>> out = retexture_wad(src, tmp / "retex.wad", seed=7, n_variants=3)
-    >>> from torchrl_sfl.envs.geometry import wad_map_names
+    >>> from torchrl_sfl.envs.wad import wad_map_names
     >>> wad_map_names(out)
     ['MAP01', 'MAP02', 'MAP03']
 """
@@ -28,7 +28,7 @@ from typing import Sequence
 
 import numpy as np
 
-from torchrl_sfl.envs.geometry import _MAP_LUMPS, read_wad, write_wad
+from torchrl_sfl.envs.wad import _MAP_LUMPS, read_wad, write_wad
 from torchrl_sfl.envs.mazes import _check_textures
 
 __all__ = ["retexture_wad"]

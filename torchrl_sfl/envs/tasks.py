@@ -158,21 +158,10 @@ def random_spawn_pairs(
         ValueError: bad arguments, or a ring that no start can reach within ``max_starts``
             (e.g. a map smaller than the ring).
     """
-    _check_n(n_per_level)
-    if metric not in ("geodesic", "euclidean", "euclidean_radial"):
-        raise ValueError(f"metric={metric!r} must be 'geodesic', 'euclidean' or 'euclidean_radial'")
-    rings = dict(RANDOM_SPAWN_RINGS if rings is None else rings)
-    for name, ring in rings.items():
-        if len(ring) != 2 or not 0 <= ring[0] < ring[1]:
-            raise ValueError(f"ring {name}={ring!r} must be (low, high) with 0 <= low < high")
-    levels = list(rings) if levels is None else list(levels)
-    unknown = [lv for lv in levels if lv not in rings]
-    if unknown or not levels:
-        raise ValueError(f"levels={levels!r}: each must be one of {list(rings)}")
+    rings, levels = _check_random_spawn_args(n_per_level, rings, levels, metric)
     max_starts = 50 * n_per_level if max_starts is None else max_starts
     rng = np.random.default_rng(seed)
     grid = geometry.occupancy(resolution, player_radius)
-    half = 0.5 * grid.resolution
     out: Pairs = {lv: [] for lv in levels}
     starts = 0
     while any(len(out[lv]) < n_per_level for lv in levels):
@@ -189,49 +178,74 @@ def random_spawn_pairs(
             continue
         start = (sx, sy, float(round(rng.uniform(0.0, 360.0), 3)))
         field = geometry.distance_field((sx, sy), resolution=resolution, player_radius=player_radius)
-        if metric == "euclidean_radial":
-            for lv in levels:
-                if len(out[lv]) >= n_per_level:
-                    continue
-                lo, hi = rings[lv]
-                for _ in range(64):
-                    d, th = rng.uniform(lo, hi), rng.uniform(0.0, 2 * math.pi)
-                    x = float(math.trunc(sx + d * math.cos(th)))
-                    y = float(math.trunc(sy + d * math.sin(th)))
-                    if not (lo <= math.hypot(x - sx, y - sy) < hi) or not geometry.is_free(x, y, player_radius):
-                        continue
-                    if not np.isfinite(geometry.lookup(field, np.array((x, y)), resolution=resolution,
-                                                       player_radius=player_radius)):
-                        continue
-                    out[lv].append((start, (x, y, float(round(rng.uniform(0.0, 360.0), 3)))))
-                    break
-            continue
+        wanted = [(lv, rings[lv]) for lv in levels if len(out[lv]) < n_per_level]
+        draw = _radial_goal if metric == "euclidean_radial" else _ring_goal
         if metric == "euclidean":
             centres = grid.cell_to_world(np.stack(np.indices(grid.shape), -1).reshape(-1, 2)).reshape(*grid.shape, 2)
             field = np.where(np.isfinite(field), np.hypot(centres[..., 0] - sx, centres[..., 1] - sy), np.inf)
-        for lv in levels:
-            if len(out[lv]) >= n_per_level:
-                continue
-            lo, hi = rings[lv]
-            cells = np.argwhere((field >= lo) & (field < hi) & grid.free)
-            if len(cells) == 0:
-                continue
-            for _ in range(16):
-                c = cells[rng.integers(len(cells))]
-                cx, cy = grid.cell_to_world(c)
-                xy = _int_free_point(geometry, rng, float(cx), float(cy), half, player_radius)
-                if xy is None:
-                    continue
-                if metric == "euclidean":
-                    d = math.hypot(xy[0] - sx, xy[1] - sy)
-                else:
-                    d = float(geometry.lookup(field, np.array(xy), resolution=resolution,
-                                              player_radius=player_radius))
-                if lo <= d < hi:
-                    goal = (xy[0], xy[1], float(round(rng.uniform(0.0, 360.0), 3)))
-                    out[lv].append((start, goal))
-                    break
+        for lv, ring in wanted:
+            goal = draw(geometry, rng, grid, field, start, ring, metric, player_radius, resolution)
+            if goal is not None:
+                out[lv].append((start, goal))
     return out
+
+
+def _check_random_spawn_args(n_per_level, rings, levels, metric) -> tuple[dict, list]:
+    """Check :func:`random_spawn_pairs`'s arguments; its rings and levels."""
+    _check_n(n_per_level)
+    if metric not in ("geodesic", "euclidean", "euclidean_radial"):
+        raise ValueError(f"metric={metric!r} must be 'geodesic', 'euclidean' or 'euclidean_radial'")
+    rings = dict(RANDOM_SPAWN_RINGS if rings is None else rings)
+    for name, ring in rings.items():
+        if len(ring) != 2 or not 0 <= ring[0] < ring[1]:
+            raise ValueError(f"ring {name}={ring!r} must be (low, high) with 0 <= low < high")
+    levels = list(rings) if levels is None else list(levels)
+    unknown = [lv for lv in levels if lv not in rings]
+    if unknown or not levels:
+        raise ValueError(f"levels={levels!r}: each must be one of {list(rings)}")
+    return rings, levels
+
+
+def _radial_goal(geometry, rng, grid, field, start, ring, metric, player_radius, resolution) -> Pose | None:
+    """A goal at a straight-line distance uniform in ``ring`` and a uniform direction, free
+    and reachable from ``start`` (64 tries; ``metric="euclidean_radial"``)."""
+    sx, sy = start[0], start[1]
+    lo, hi = ring
+    for _ in range(64):
+        d, th = rng.uniform(lo, hi), rng.uniform(0.0, 2 * math.pi)
+        x = float(math.trunc(sx + d * math.cos(th)))
+        y = float(math.trunc(sy + d * math.sin(th)))
+        if not (lo <= math.hypot(x - sx, y - sy) < hi) or not geometry.is_free(x, y, player_radius):
+            continue
+        if not np.isfinite(geometry.lookup(field, np.array((x, y)), resolution=resolution,
+                                           player_radius=player_radius)):
+            continue
+        return (x, y, float(round(rng.uniform(0.0, 360.0), 3)))
+    return None
+
+
+def _ring_goal(geometry, rng, grid, field, start, ring, metric, player_radius, resolution) -> Pose | None:
+    """A goal uniform among the free cells whose ``field`` distance lies in ``ring`` (a free
+    integer point of the cell whose own distance is in the ring; 16 tries), or None."""
+    sx, sy = start[0], start[1]
+    lo, hi = ring
+    cells = np.argwhere((field >= lo) & (field < hi) & grid.free)
+    if len(cells) == 0:
+        return None
+    half = 0.5 * grid.resolution
+    for _ in range(16):
+        c = cells[rng.integers(len(cells))]
+        cx, cy = grid.cell_to_world(c)
+        xy = _int_free_point(geometry, rng, float(cx), float(cy), half, player_radius)
+        if xy is None:
+            continue
+        if metric == "euclidean":
+            d = math.hypot(xy[0] - sx, xy[1] - sy)
+        else:
+            d = float(geometry.lookup(field, np.array(xy), resolution=resolution, player_radius=player_radius))
+        if lo <= d < hi:
+            return (xy[0], xy[1], float(round(rng.uniform(0.0, 360.0), 3)))
+    return None
 
 
 def fixed_spawn_pairs(

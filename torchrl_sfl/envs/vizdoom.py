@@ -256,7 +256,7 @@ class ViZDoomGoalEnv(EnvBase):
 
     # -- construction --------------------------------------------------------------------------
     def _resolve_map(self, wad, map_name, maze_kwargs) -> tuple[Path, str]:
-        from torchrl_sfl.envs.geometry import wad_map_names
+        from torchrl_sfl.envs.wad import wad_map_names
 
         if wad is None:
             from torchrl_sfl.envs.mazes import generate_maze
