@@ -1,7 +1,7 @@
 #!/bin/bash
 # MSS on the MiniGrid protocol: 120K env steps per FourRoom run and 60K per MultiRoom run
 # (the SFL presets' total_frames when the MSS rows were measured; the SFL presets have trained
-# twice as long since session 10), no time cap, seeds 0..4. ENVS picks
+# twice as long since dc99cf6, 2026-12-18), no time cap, seeds 0..4. ENVS picks
 # the layouts (default: all four). Two lanes (seeds 0 2 and 1 3 4) run side by side on the
 # 2-core dev box (each with one torch thread, each writing its own JSON); the lanes' runs are
 # then merged and the MSS rows of docs/results.md rewritten from every run under OUT.

@@ -1,6 +1,6 @@
 #!/bin/bash
 # The SFL MiniGrid table of docs/results.md: FourRoom (240K env steps) and MultiRoom-2/3/4
-# (120K env steps, the presets' budgets since session 10), seeds 0..4 each. Two lanes run side by side, one per
+# (120K env steps, the presets' budgets since dc99cf6, 2026-12-18), seeds 0..4 each. Two lanes run side by side, one per
 # core of the 2-core dev box (every run uses one torch thread): lane A takes seeds 0 2 4 and
 # lane B seeds 1 3 of each layout, in the order below. Each run's training time therefore
 # includes sharing the CPU with the other lane. Finished runs are skipped, so rerunning
