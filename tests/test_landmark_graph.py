@@ -246,51 +246,6 @@ def test_failed_edge_is_removed_and_forgotten_after_decay():
     assert present == [False, False, True]  # 4 -> 1 -> 0.25
 
 
-def test_success_credit_keeps_a_traversed_edge_and_cuts_a_never_traversed_one():
-    # chain 0 <-> 1 <-> 2 plus a weak shortcut 0 <-> 2; both 0 -> 1 and 0 -> 2 fail twice,
-    # but 0 -> 1 was also traversed three times
-    N = [[0, 5, 2, 0], [5, 0, 5, 0], [2, 5, 0, 0], [0, 0, 0, 0]]
-    fails = torch.tensor([[0, 1], [0, 1], [0, 2], [0, 2], [-1, -1]])
-    made = torch.tensor([[0, 1], [0, 1], [0, 1], [-1, -1], [1, 1]])  # -1 rows and self-hops ignored
-
-    def run(credit: float) -> list[set]:
-        g = _graph(3, capacity=4, delta_edge=0, failure_decay=0.5, max_failures=1.0, success_credit=credit)
-        _record_counts(g, N)
-        g.record(landmark=torch.zeros(5, dtype=torch.long), localized=torch.zeros(5, dtype=torch.bool),
-                 failed_edges=fails, traversed_edges=made)
-        assert g.successes[0, 1] == 3 and g.successes.sum() == 3 and g.failures[0, 2] == 2
-        out = []
-        for _ in range(3):
-            g.rebuild()
-            out.append({e for e in ((0, 1), (0, 2)) if e in _edges(g)})
-        # successes decay with the failures: 3 -> 1.5 -> 0.75 -> 0.375
-        assert g.successes[0, 1].item() == pytest.approx(3 * 0.5**3)
-        return out
-
-    # without credit both are cut while their failures are >= 1 (2 -> 1 -> 0.5)
-    assert run(0.0) == [set(), set(), {(0, 1), (0, 2)}]
-    # with credit 1, 0 -> 1 (2 - 3 < 1) stays; 0 -> 2 is cut as before
-    assert run(1.0) == [{(0, 1)}, {(0, 1)}, {(0, 1), (0, 2)}]
-    # a landmark replacing slot 1 starts with no successes
-    g = _graph(3, capacity=3, success_credit=1.0)
-    g.record(landmark=torch.zeros(1, dtype=torch.long), localized=torch.zeros(1, dtype=torch.bool),
-             traversed_edges=torch.tensor([[0, 1], [1, 2], [2, 0]]))
-    g.visits.copy_(torch.tensor([5.0, 0.0, 5.0]))
-    assert g.add(torch.eye(3)[1:2], torch.eye(3)[1:2]).tolist() == [1]
-    assert g.successes.sum() == 1 and g.successes[2, 0] == 1  # into and out of slot 1: gone
-    with pytest.raises(ValueError, match="success_credit"):
-        _graph(2, success_credit=-1.0)
-
-
-def test_checkpoint_without_successes_loads():
-    g = _graph(3, capacity=4)
-    sd = {k: v for k, v in g.state_dict().items() if k != "successes"}  # written before they existed
-    g2 = _graph(0, capacity=4)
-    g2.successes.fill_(3.0)
-    g2.load_state_dict(sd)
-    assert torch.equal(g2.successes, torch.zeros(4, 4)) and torch.equal(g2.valid, g.valid)
-
-
 def test_failure_penalty_reroutes_without_removing():
     # 0 -> 1 direct is the cheapest; with 1 failure and a penalty, 0 -> 2 -> 1 wins
     N = [[0, 5, 5], [0, 0, 0], [0, 5, 0]]
@@ -467,6 +422,9 @@ def test_state_dict_round_trip():
     assert g.add_candidates(_sf_fn) == h.add_candidates(_sf_fn)
     expected_keys = {"obs", "sf", "valid", "visits", "counts", "failures", "order", "adjacency", "next_hop", "hops"}
     assert expected_keys <= set(sd.keys())
+    # a state dict with other buffers is refused (checkpoints carry a format version instead of shims)
+    with pytest.raises(RuntimeError, match="successes"):
+        h.load_state_dict({**sd, "successes": torch.zeros(5, 5)})
 
 
 def test_to_networkx():
@@ -484,6 +442,7 @@ def test_to_networkx():
     assert set(nxg.edges) == {(0, 1), (2, 1)}
     assert nxg.edges[2, 1]["count"] == 4.0 and nxg.edges[0, 1]["count"] == 2.0
     assert nxg.edges[0, 1]["failures"] == 0.0
+    assert set(nxg.edges[0, 1]) == {"count", "failures"}
     # networkx paths agree with the planner's tables
     assert nx.has_path(nxg, 2, 1) and not nx.has_path(nxg, 1, 2)
     assert g.hops[1, 2] == -1 and g.hops[2, 1] == 1
@@ -495,37 +454,14 @@ def test_constructor_validation():
         (dict(delta_add=1.5), "delta_add"),
         (dict(delta_edge=-1.0), "delta_edge"),
         (dict(delta_edge="mean"), "delta_edge"),
+        (dict(n_cand=0), "n_cand"),
+        (dict(replace="oldest"), "replace"),
+        (dict(candidate_order="oldest"), "candidate_order"),
     ):
         args = dict(capacity=3, obs_shape=(1,), sf_dim=2)
         args.update(kw)
         with pytest.raises(ValueError, match=match):
             LandmarkGraph(**args)
-
-
-def test_similarity_top_k_filter_drops_transitions_between_dissimilar_landmarks():
-    # 4 landmarks on a line (similarity decays with distance); counts connect neighbours
-    # and, through an aliased localisation, the far pair 0 <-> 3
-    sim = torch.tensor([[1.0, 0.9, 0.8, 0.1], [0.9, 1.0, 0.9, 0.2], [0.8, 0.9, 1.0, 0.9], [0.1, 0.2, 0.9, 1.0]])
-    counts = torch.tensor([[0, 5, 0, 4], [5, 0, 5, 0], [0, 5, 0, 5], [4, 0, 5, 0]], dtype=torch.float32)
-    valid = torch.ones(4, dtype=torch.bool)
-    plain = filter_edges(counts, valid, threshold=1.0)
-    assert plain[0, 3] and plain[3, 0]
-    adj = filter_edges(counts, valid, threshold=1.0, similarity=sim, similarity_top_k=2)
-    assert not adj[0, 3] and not adj[3, 0]  # 3 is not among 0's two most similar (1, 2), nor 0 among 3's (2, 1)
-    assert torch.equal(adj, plain & ~torch.tensor([[0, 0, 0, 1], [0, 0, 0, 0], [0, 0, 0, 0], [1, 0, 0, 0]], dtype=torch.bool))
-    # invalid slots never count among the nearest
-    valid2 = torch.tensor([True, False, True, True])
-    adj2 = filter_edges(counts, valid2, threshold=1.0, similarity=sim, similarity_top_k=1)
-    assert adj2.nonzero().tolist() == [[2, 3], [3, 2]]  # 0's nearest valid is 2 (no counts); 2 <-> 3
-    with pytest.raises(ValueError, match="similarity"):
-        filter_edges(counts, valid, threshold=1.0, similarity_top_k=2)
-    # through the graph: rebuild uses the landmarks' own SFS
-    g = LandmarkGraph(capacity=4, obs_shape=(1,), sf_dim=4, sfs_top_k=1, obs_dtype=torch.float32)
-    g.add(torch.zeros(4, 1), torch.eye(4))
-    g.sf.copy_(normalize(torch.tensor([[1.0, 0.3, 0, 0], [0.3, 1.0, 0.3, 0], [0, 0.3, 1.0, 0.3], [0, 0, 0.3, 1.0]])))
-    g.counts.copy_(counts)
-    g.rebuild()
-    assert not g.adjacency[0, 3] and g.adjacency[0, 1] and g.adjacency[3, 2]
 
 
 def test_planning_tables_with_a_ban_are_the_rebuilt_tables_minus_that_edge():
@@ -543,40 +479,12 @@ def test_planning_tables_with_a_ban_are_the_rebuilt_tables_minus_that_edge():
     banned[0, 2] = True
     nh_b, hops_b = g.planning_tables(banned)
     assert nh_b[0, 3] == 1 and hops_b[0, 3] == 3 and g.next_hop[0, 3] == 2
-
-
-def test_min_prob_filter_drops_rare_transitions():
-    counts = torch.tensor([[0, 90, 7, 3], [50, 0, 50, 0], [0, 10, 0, 10], [0, 0, 1, 0]], dtype=torch.float32)
-    valid = torch.ones(4, dtype=torch.bool)
-    adj = filter_edges(counts, valid, threshold=1.0, min_prob=0.05)
-    # row 0: 90/100 kept, 7/100 kept, 3/100 dropped; row 3: its only transition (1 <= threshold) is gone anyway
-    assert adj.nonzero().tolist() == [[0, 1], [0, 2], [1, 0], [1, 2], [2, 1], [2, 3]]
-    assert torch.equal(filter_edges(counts, valid, threshold=1.0, min_prob=0.0), counts > 1.0)
-    with pytest.raises(ValueError, match="edge_min_prob"):
-        LandmarkGraph(capacity=2, obs_shape=(1,), sf_dim=2, edge_min_prob=1.0)
-
-
-def test_edge_filters_combined_with_any_keep_frequent_or_similar_edges():
-    # 0 -> 1 frequent and similar, 0 -> 2 rare but similar (a real edge into a rarely
-    # visited place), 0 -> 3 frequent but dissimilar (a doorway), 0 -> 4 rare and
-    # dissimilar (aliasing): "any" drops only the last, "all" keeps only the first
-    counts = torch.zeros(5, 5)
-    counts[0, 1:] = torch.tensor([60.0, 3.0, 34.0, 3.0])
-    sim = torch.eye(5)
-    sim[0, 1:] = torch.tensor([0.9, 0.8, 0.1, 0.0])
-    valid = torch.ones(5, dtype=torch.bool)
-    kw = dict(threshold=1.0, similarity=sim, similarity_top_k=2, min_prob=0.05)
-    assert filter_edges(counts, valid, combine="any", **kw)[0].nonzero().flatten().tolist() == [1, 2, 3]
-    assert filter_edges(counts, valid, combine="all", **kw)[0].nonzero().flatten().tolist() == [1]
-    assert torch.equal(filter_edges(counts, valid, **kw), filter_edges(counts, valid, combine="all", **kw))
-    # a single filter is the same under either rule
-    one = dict(threshold=1.0, min_prob=0.05)
-    assert torch.equal(filter_edges(counts, valid, combine="any", **one), filter_edges(counts, valid, **one))
-    # k >= L - 1: every landmark passes the SFS filter, so under "any" nothing is dropped
-    wide = dict(kw, similarity_top_k=4)
-    assert torch.equal(filter_edges(counts, valid, combine="any", **wide), filter_edges(counts, valid, threshold=1.0))
-    assert torch.equal(filter_edges(counts, valid, combine="all", **wide), filter_edges(counts, valid, **one))
-    with pytest.raises(ValueError, match="combine"):
-        filter_edges(counts, valid, combine="either", **kw)
-    with pytest.raises(ValueError, match="edge_filter_combine"):
-        LandmarkGraph(capacity=2, obs_shape=(1,), sf_dim=2, edge_filter_combine="or")
+    # failure counts ban like a mask: any count above 0 removes the edge, 0 leaves it
+    counts = torch.zeros(4, 4)
+    counts[0, 2] = 0.5
+    assert torch.equal(g.planning_tables(counts)[0], nh_b)
+    assert torch.equal(g.planning_tables(torch.zeros(4, 4))[0], g.next_hop)
+    # with no other way the target is unreachable
+    banned[1, 2] = True
+    nh_c, hops_c = g.planning_tables(banned)
+    assert nh_c[0, 3] == -1 and hops_c[0, 3] == -1 and nh_c[3, 0] == 2

@@ -12,7 +12,6 @@ The algorithmic steps are small pure functions (``edge_threshold``, ``filter_edg
 
 from __future__ import annotations
 
-import math
 from typing import Callable, Sequence
 
 import networkx as nx
@@ -56,10 +55,6 @@ def filter_edges(
     temporal_window: int | None = None,
     failures: torch.Tensor | None = None,
     max_failures: float = 1.0,
-    similarity: torch.Tensor | None = None,
-    similarity_top_k: int | None = None,
-    min_prob: float = 0.0,
-    combine: str = "all",
 ) -> torch.Tensor:
     """Boolean adjacency ``i -> j`` from transition counts and the paper's filters.
 
@@ -70,25 +65,27 @@ def filter_edges(
       (SGM's k-nearest filter, random spawn);
     * ``temporal_window``: keep only edges with ``|order[i] - order[j]| < temporal_window``
       where ``order`` is the landmarks' insertion order (fixed spawn, supplement D.3);
-    * ``failures``: drop edges whose (decayed) failure count is ``>= max_failures``;
-    * ``min_prob`` (ours): keep ``i -> j`` only if ``N_ij / sum_k N_ik >= min_prob``, the
-      empirical probability of moving on to ``j`` from ``i`` (a rare transition between
-      two landmarks that are not neighbours is cheaper, as one edge of weight ``-log p``,
-      than the real path of several hops);
-    * ``similarity_top_k`` (ours): keep ``i -> j`` only if ``j`` is among the ``k`` landmarks
-      most similar to ``i`` by ``similarity`` (the landmarks' SFS matrix). Transitions
-      between far-apart landmarks are counted when an intermediate state is localised to
-      the wrong landmark (feature aliasing); such landmark pairs have low SFS.
-    * ``combine`` (ours) says how the two filters above act together when both are on:
-      ``"all"`` keeps an edge that passes both, ``"any"`` one that passes either. With
-      ``"any"`` an edge needs *evidence* (a frequent transition) or *proximity* (a
-      similar landmark): an aliasing edge is rare and joins dissimilar landmarks, while a
-      rarely taken real edge (into a room seldom visited) joins neighbours, and a
-      frequently taken real edge (through a doorway) may join landmarks that are not
-      among each other's most similar.
+    * ``failures``: drop edges whose (decayed) failure count is ``>= max_failures``.
+
+    Args:
+        counts: ``(L, L)`` landmark transition counts.
+        valid: ``(L,)`` bool mask of used landmark slots.
+        threshold: an edge needs more than this many transitions.
+        top_k: keep each vertex's ``k`` most frequent outgoing edges (``None``: all).
+        order: ``(L,)`` insertion order of the landmarks (needed by ``temporal_window``).
+        temporal_window: maximal insertion-order gap, exclusive (``None``: no limit).
+        failures: ``(L, L)`` decayed failure counts (``None``: no failure filter).
+        max_failures: an edge is dropped while its failure count is at least this.
+
+    Returns:
+        ``(L, L)`` bool adjacency.
+
+    Example:
+        >>> import torch
+        >>> counts = torch.tensor([[0.0, 3.0], [1.0, 0.0]])
+        >>> filter_edges(counts, torch.ones(2, dtype=torch.bool), threshold=1.0).tolist()
+        [[False, True], [False, False]]
     """
-    if combine not in ("all", "any"):
-        raise ValueError(f"combine={combine!r}: use 'all' or 'any'")
     L = counts.shape[0]
     eye = torch.eye(L, dtype=torch.bool, device=counts.device)
     adj = (counts > threshold) & valid.unsqueeze(0) & valid.unsqueeze(1) & ~eye
@@ -99,23 +96,6 @@ def filter_edges(
         adj &= gap < temporal_window
     if failures is not None:
         adj &= failures < max_failures
-    keep = []  # the optional filters of ours, combined by `combine`
-    if min_prob > 0:
-        c = counts.float() * valid.unsqueeze(0) * valid.unsqueeze(1) * ~eye
-        keep.append(c >= min_prob * c.sum(dim=1, keepdim=True))
-    if similarity_top_k is not None:
-        if similarity_top_k >= L - 1:  # every other landmark is among its k most similar:
-            near = torch.ones_like(adj)  # all pass (with combine="any", min_prob then drops none)
-        else:
-            if similarity is None:
-                raise ValueError("similarity_top_k needs the landmarks' similarity matrix")
-            sim = similarity.float().masked_fill(eye | ~valid.unsqueeze(0) | ~valid.unsqueeze(1), float("-inf"))
-            near = torch.zeros_like(adj)
-            near.scatter_(1, sim.topk(similarity_top_k, dim=1).indices, True)
-        keep.append(near)
-    if keep:
-        both = torch.stack(keep)
-        adj &= both.all(0) if combine == "all" else both.any(0)
     if top_k is not None and top_k < L:
         masked = torch.where(adj, counts.float(), torch.full_like(counts.float(), -1.0))
         kth = masked.topk(top_k, dim=1).indices
@@ -146,8 +126,36 @@ def edge_weights(
     return torch.where(adj, w.clamp_min(0.0), torch.full_like(w, float("inf")))
 
 
+_CHOICES = {
+    "replace": ("least_visited", "redundant"),
+    "candidate_order": ("newest", "novel"),
+}
+
+
+def _check_options(*, capacity: int, delta_add: float, delta_edge: float | str, n_cand: int, **choices: str) -> None:
+    """Raise ``ValueError`` for an invalid :class:`LandmarkGraph` option."""
+    for name, value in choices.items():
+        if value not in _CHOICES[name]:
+            raise ValueError(f"{name}={value!r}: use {' or '.join(map(repr, _CHOICES[name]))}")
+    if capacity < 1:
+        raise ValueError(f"capacity={capacity} must be >= 1")
+    if not -1.0 <= delta_add <= 1.0:
+        raise ValueError(f"delta_add={delta_add} must be a cosine similarity in [-1, 1]")
+    if not isinstance(delta_edge, str) and delta_edge < 0:
+        raise ValueError(f"delta_edge={delta_edge} must be >= 0 or 'median'")
+    edge_threshold(torch.zeros(1, 1), delta_edge)  # validates strings
+    if n_cand < 1:
+        raise ValueError(f"n_cand={n_cand} must be >= 1")
+
+
 class LandmarkGraph(nn.Module):
     """Fixed-capacity landmark graph with candidate buffer, edges and planning tables.
+
+    The buffers (landmark observations and SFs, visits, transition and failure counts,
+    adjacency, next-hop and hop tables, candidate ring buffer) checkpoint with
+    ``state_dict``. Edges are formed by :meth:`rebuild` from the transition counts
+    recorded by :meth:`record`, filtered by :func:`filter_edges` and weighted by
+    :func:`edge_weights`.
 
     Args:
         capacity: maximum number of landmarks (10 FourRoom, 30 MultiRoom, 2500/5000 ViZDoom).
@@ -160,43 +168,34 @@ class LandmarkGraph(nn.Module):
         candidate_capacity: size of the candidate ring buffer kept between additions.
         top_k: keep each vertex's top-k edges (``None`` disables).
         temporal_filter: keep edges between landmarks added at similar times, with window
-            ``max(int(temporal_fraction * |L|), temporal_min)`` (``None`` disables).
+            ``max(int(temporal_fraction * |L|), temporal_min)``.
+        temporal_fraction: see ``temporal_filter``.
+        temporal_min: see ``temporal_filter``.
         symmetric: symmetrise transition counts before thresholding (ViZDoom).
         max_failures: an edge is removed while its decayed failure count is at least this.
         failure_penalty: weight added per failure to an edge that is kept.
         failure_decay: failure counts are multiplied by this at every rebuild (the authors'
             code: 0.25 per rebuild every 20K steps, i.e. failures fade after ~80K steps).
-            Traversal successes (``success_credit``) decay at the same rate.
-        success_credit: ours, 0 (off) by default. Each recorded traversal of an edge (the
-            navigation policy reached the hop's landmark, ``traversed_edges`` of
-            :meth:`record`) offsets this many of its failures in the failure filter: an edge
-            is cut while ``failures - success_credit * successes >= max_failures``. With a
-            slow ``failure_decay`` this keeps cut an edge that keeps failing and is never
-            traversed (a false edge from feature aliasing), without cutting an edge that the
-            policy also makes; with 0 a failure cuts any edge alike.
+        replace: which landmark a new one replaces when the graph is full:
+            ``"least_visited"`` (the authors' code) or ``"redundant"`` (ours: the landmark
+            with the highest SFS to another landmark, so that frontier landmarks, which are
+            new and so rarely visited, are not the first to go).
         candidate_order: which buffered candidates :meth:`add_candidates` tries first:
             ``"newest"`` (the latest exploration at the frontier) or ``"novel"`` (ours: the
             candidate least similar to every landmark, re-evaluated after each addition,
             i.e. farthest-point selection in SFS; with one addition per ``N_add`` steps it
             spends the landmark budget on the least-covered place seen in that window).
-        edge_min_prob: keep an edge ``i -> j`` only if at least this fraction of the
-            transitions out of ``i`` go to ``j`` (ours, see :func:`filter_edges`; 0 disables).
-        sfs_top_k: keep an edge ``i -> j`` only if ``j`` is among the ``k`` landmarks with
-            the highest SFS to ``i`` (ours, see :func:`filter_edges`; ``None`` disables).
-        edge_filter_combine: ``"all"`` (an edge must pass both ``edge_min_prob`` and
-            ``sfs_top_k``) or ``"any"`` (either is enough; see :func:`filter_edges`).
-        replace: which landmark a new one replaces when the graph is full:
-            ``"least_visited"`` (the authors' code) or ``"redundant"`` (ours: the landmark
-            with the highest SFS to another landmark, so that frontier landmarks, which are
-            new and so rarely visited, are not the first to go).
 
     Example:
         >>> import torch
-        >>> g = LandmarkGraph(capacity=4, obs_shape=(2,), sf_dim=2)
-        >>> g.add(torch.tensor([[0, 0]], dtype=torch.uint8), torch.tensor([[1.0, 0.0]]))
-        tensor([0])
-        >>> int(g.num_landmarks)
-        1
+        >>> g = LandmarkGraph(capacity=4, obs_shape=(2,), sf_dim=2, delta_edge=0)
+        >>> g.add(torch.zeros(2, 2, dtype=torch.uint8), torch.eye(2))
+        tensor([0, 1])
+        >>> g.record(landmark=torch.tensor([0, 1]), localized=torch.tensor([True, True]),
+        ...          transition_from=torch.tensor([-1, 0]))
+        >>> g.rebuild()
+        >>> g.adjacency[:2, :2].tolist(), int(g.next_hop[0, 1])
+        ([[False, True], [False, False]], 1)
     """
 
     def __init__(
@@ -218,38 +217,14 @@ class LandmarkGraph(nn.Module):
         max_failures: float = 1.0,
         failure_penalty: float = 0.0,
         failure_decay: float = 0.25,
-        success_credit: float = 0.0,
         replace: str = "least_visited",
         candidate_order: str = "newest",
-        sfs_top_k: int | None = None,
-        edge_min_prob: float = 0.0,
-        edge_filter_combine: str = "all",
     ) -> None:
         super().__init__()
-        if edge_filter_combine not in ("all", "any"):
-            raise ValueError(f"edge_filter_combine={edge_filter_combine!r}: use 'all' or 'any'")
-        self.edge_filter_combine = edge_filter_combine
-        if candidate_order not in ("newest", "novel"):
-            raise ValueError(f"candidate_order={candidate_order!r}: use 'newest' or 'novel'")
+        _check_options(capacity=capacity, delta_add=delta_add, delta_edge=delta_edge, n_cand=n_cand,
+                       replace=replace, candidate_order=candidate_order)
         self.candidate_order = candidate_order
-        if sfs_top_k is not None and sfs_top_k < 1:
-            raise ValueError(f"sfs_top_k={sfs_top_k} must be >= 1 or None")
-        self.sfs_top_k = sfs_top_k
-        if not 0.0 <= edge_min_prob < 1.0:
-            raise ValueError(f"edge_min_prob={edge_min_prob} must be in [0, 1)")
-        self.edge_min_prob = edge_min_prob
-        if replace not in ("least_visited", "redundant"):
-            raise ValueError(f"replace={replace!r}: use 'least_visited' or 'redundant'")
         self.replace = replace
-        if capacity < 1:
-            raise ValueError(f"capacity={capacity} must be >= 1")
-        if not -1.0 <= delta_add <= 1.0:
-            raise ValueError(f"delta_add={delta_add} must be a cosine similarity in [-1, 1]")
-        if not isinstance(delta_edge, str) and delta_edge < 0:
-            raise ValueError(f"delta_edge={delta_edge} must be >= 0 or 'median'")
-        edge_threshold(torch.zeros(1, 1), delta_edge)  # validates strings
-        if n_cand < 1:
-            raise ValueError(f"n_cand={n_cand} must be >= 1")
         self.capacity = capacity
         self.obs_shape = tuple(obs_shape)
         self.sf_dim = sf_dim
@@ -264,9 +239,6 @@ class LandmarkGraph(nn.Module):
         self.max_failures = max_failures
         self.failure_penalty = failure_penalty
         self.failure_decay = failure_decay
-        if success_credit < 0:
-            raise ValueError(f"success_credit={success_credit} must be >= 0 (0: failures alone decide)")
-        self.success_credit = float(success_credit)
         C = capacity
         self.register_buffer("obs", torch.zeros(C, *self.obs_shape, dtype=obs_dtype))
         self.register_buffer("sf", torch.zeros(C, sf_dim))
@@ -274,7 +246,6 @@ class LandmarkGraph(nn.Module):
         self.register_buffer("visits", torch.zeros(C))
         self.register_buffer("counts", torch.zeros(C, C))
         self.register_buffer("failures", torch.zeros(C, C))
-        self.register_buffer("successes", torch.zeros(C, C))
         self.register_buffer("order", torch.zeros(C, dtype=torch.long))
         self.register_buffer("adjacency", torch.zeros(C, C, dtype=torch.bool))
         self.register_buffer("next_hop", torch.full((C, C), -1, dtype=torch.long))
@@ -341,8 +312,6 @@ class LandmarkGraph(nn.Module):
             self.counts[:, i].zero_()
             self.failures[i].zero_()
             self.failures[:, i].zero_()
-            self.successes[i].zero_()
-            self.successes[:, i].zero_()
             self.adjacency[i].zero_()
             self.adjacency[:, i].zero_()
             self.next_hop[i].fill_(-1)
@@ -435,9 +404,8 @@ class LandmarkGraph(nn.Module):
         transition_from: torch.Tensor | None = None,
         transition_mask: torch.Tensor | None = None,
         failed_edges: torch.Tensor | None = None,
-        traversed_edges: torch.Tensor | None = None,
     ) -> None:
-        """Count visits, landmark transitions and traversal outcomes from collected steps.
+        """Count visits, landmark transitions and traversal failures from collected steps.
 
         Args:
             landmark: ``(N,)`` localised landmark of each step.
@@ -448,8 +416,6 @@ class LandmarkGraph(nn.Module):
                 (e.g. random-policy steps only).
             failed_edges: ``(N, 2)`` edges the navigation policy failed to traverse
                 (rows with -1 are ignored).
-            traversed_edges: ``(N, 2)`` edges the navigation policy traversed (it reached the
-                hop's landmark; rows with -1 are ignored); used with ``success_credit``.
         """
         landmark = landmark.reshape(-1)
         localized = localized.reshape(-1)
@@ -464,19 +430,10 @@ class LandmarkGraph(nn.Module):
             flat = src[m] * C + landmark[m]
             self.counts.view(-1).index_add_(0, flat, torch.ones(flat.numel()))
         if failed_edges is not None:
-            self._count_edges(self.failures, failed_edges)
-        if traversed_edges is not None:
-            self._count_edges(self.successes, traversed_edges, skip_self=True)
-
-    def _count_edges(self, table: torch.Tensor, edges: torch.Tensor, *, skip_self: bool = False) -> None:
-        """Add one to ``table[i, j]`` per row ``(i, j)`` of ``edges`` (rows with -1 ignored)."""
-        e = edges.reshape(-1, 2)
-        keep = (e >= 0).all(dim=1)
-        if skip_self:
-            keep &= e[:, 0] != e[:, 1]
-        e = e[keep]
-        if e.numel():
-            table.view(-1).index_add_(0, e[:, 0] * self.capacity + e[:, 1], torch.ones(e.shape[0]))
+            e = failed_edges.reshape(-1, 2)
+            e = e[(e >= 0).all(dim=1)]
+            if e.numel():
+                self.failures.view(-1).index_add_(0, e[:, 0] * self.capacity + e[:, 1], torch.ones(e.shape[0]))
 
     def rebuild(self) -> None:
         """Form edges from counts and filters, recompute the planning tables, then decay the
@@ -505,12 +462,8 @@ class LandmarkGraph(nn.Module):
             top_k=self.top_k,
             order=self.order,
             temporal_window=window,
-            failures=self.failures - self.success_credit * self.successes if self.success_credit else self.failures,
+            failures=self.failures,
             max_failures=self.max_failures,
-            similarity=self.sf @ self.sf.T if self.sfs_top_k is not None else None,
-            similarity_top_k=self.sfs_top_k,
-            min_prob=self.edge_min_prob,
-            combine=self.edge_filter_combine,
         )
         self.adjacency.copy_(adj)
         self._weights = edge_weights(counts, adj, failures=self.failures, failure_penalty=self.failure_penalty)
@@ -518,46 +471,28 @@ class LandmarkGraph(nn.Module):
         self.next_hop.copy_(nh)
         self.hops.copy_(hops)
         self.failures.mul_(self.failure_decay)
-        self.successes.mul_(self.failure_decay)
 
-    def planning_tables(
-        self, banned: torch.Tensor | None = None, *, ban_cost: float = float("inf")
-    ) -> tuple[torch.Tensor, torch.Tensor]:
+    def planning_tables(self, banned: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """Next-hop and hop-count tables over the edge weights of the last :meth:`rebuild`.
 
         Args:
-            banned: ``(C, C)`` an evaluation episode's failed hops, as a mask or as failure
-                counts; ``None``: the graph's own tables.
-            ban_cost: ``inf`` removes the banned edges; a finite value adds
-                ``ban_cost * banned[i, j]`` to their weights instead (they stay usable when
-                no other path exists).
+            banned: ``(C, C)`` edges to leave out (e.g. an evaluation episode's failed hops),
+                as a bool mask or as counts (an edge with a count above 0 is removed);
+                ``None``: the graph's own tables.
+
+        Returns:
+            ``(next_hop, hops)``, both ``(C, C)`` long, ``-1`` where unreachable or unused.
         """
         w = getattr(self, "_weights", None)
         if w is None or w.shape != self.adjacency.shape:  # e.g. loaded from a checkpoint
             counts = self.counts + self.counts.T if self.symmetric else self.counts
             w = edge_weights(counts, self.adjacency, failures=self.failures, failure_penalty=self.failure_penalty)
-        if not ban_cost > 0:  # also NaN
-            raise ValueError(f"ban_cost={ban_cost}: a positive weight per failure, or inf (remove the edge)")
         if banned is not None:
-            hit = banned > 0
-            if math.isinf(ban_cost):
-                w = w.masked_fill(hit, float("inf"))
-            else:  # only the failed edges change (a huge cost may overflow to inf there, never NaN elsewhere)
-                w = torch.where(hit, w + ban_cost * banned.to(w.dtype), w)
+            w = w.masked_fill(banned > 0, float("inf"))
         nh, hops, _ = shortest_path_tables(w)
         nh[~self.valid] = -1
         hops[~self.valid] = -1
         return nh, hops
-
-    def _load_from_state_dict(self, state_dict, prefix, local_metadata, strict, missing_keys,
-                              unexpected_keys, error_msgs) -> None:
-        # checkpoints written before traversal successes were tracked have no such buffer:
-        # they load with none recorded (the filter is then what it was when they were made)
-        key = prefix + "successes"
-        if key not in state_dict and (prefix + "failures") in state_dict:
-            state_dict[key] = torch.zeros_like(state_dict[prefix + "failures"])
-        super()._load_from_state_dict(state_dict, prefix, local_metadata, strict, missing_keys,
-                                      unexpected_keys, error_msgs)
 
     # -------------------------------------------------------------------- export
     def to_networkx(self) -> nx.DiGraph:
@@ -568,6 +503,5 @@ class LandmarkGraph(nn.Module):
             g.add_node(i, visits=float(self.visits[i]), order=int(self.order[i]))
         src, dst = self.adjacency.nonzero(as_tuple=True)
         for i, j in zip(src.tolist(), dst.tolist()):
-            g.add_edge(i, j, count=float(self.counts[i, j]), failures=float(self.failures[i, j]),
-                       successes=float(self.successes[i, j]))
+            g.add_edge(i, j, count=float(self.counts[i, j]), failures=float(self.failures[i, j]))
         return g
