@@ -86,7 +86,7 @@ def _run(policy, start: int, steps: int, *, walls=frozenset(), goal=None, hook=N
         if hook is not None:
             hook(t, policy)
         out = policy(td)
-        row = {k: out[k][0].clone() for k in ("action", "exploring", "failed_edge", "traversed_edge", "landmark", *keys)}
+        row = {k: out[k][0].clone() for k in ("action", "exploring", "failed_edge", "landmark", *keys)}
         row["cell"] = cell
         log.append(row)
         cell = _step_cell(cell, int(out["action"][0]), walls)
@@ -153,41 +153,6 @@ def test_time_out_after_budget_steps():
     assert [bool(r["exploring"]) for r in log] == [False] * 5 + [True] * 2
     assert [r["cell"] for r in log[:6]] == list(range(6))
     assert all((r["failed_edge"] == -1).all() for r in log)  # a time-out is not a failed edge
-
-
-def test_hops_made_are_reported_as_traversed_edges():
-    policy, g, _ = _setup(n_land=4, n_front=40, n_explore=6)
-    log = _run(policy, 0, 9)
-    made = {t: r["traversed_edge"].tolist() for t, r in enumerate(log) if (r["traversed_edge"] >= 0).all()}
-    # localised at landmark 1 on cell 2, at 2 on cell 5, at the target 3 on cell 8
-    assert made == {2: [0, 1], 5: [1, 2], 8: [2, 3]}
-    assert all((r["traversed_edge"] == -1).all() for t, r in enumerate(log) if t not in made)
-    # the learner's graph counts them
-    g.record(landmark=torch.stack([r["landmark"] for r in log]), localized=torch.zeros(9, dtype=torch.bool),
-             traversed_edges=torch.stack([r["traversed_edge"] for r in log]))
-    assert g.successes[0, 1] == g.successes[1, 2] == g.successes[2, 3] == 1 and g.successes.sum() == 3
-
-
-def test_no_traversal_is_reported_for_a_hop_to_where_it_started():
-    # with a localisation threshold the agent is often not localised; a frontier plan can
-    # then target the landmark it was last localised at, whose next hop is itself, and
-    # walking back there is no hop made (no (t, t) report)
-    reports = []
-    for seed in range(10):
-        policy, g, _ = _setup(n_land=4, n_front=40, n_explore=3, epsilon=0.3, visits=(1.0, 1.0, 1.0, 1.0))
-        policy.localizer.delta_local = 0.95
-        policy.generator = torch.Generator().manual_seed(seed)
-        log = _run(policy, 4, 30)
-        reports += [r["traversed_edge"].tolist() for r in log if (r["traversed_edge"] >= 0).all()]
-    assert reports, "the scenario should make some hops"
-    assert all(i != j for i, j in reports), reports
-
-
-def test_a_failed_hop_is_not_a_traversed_edge():
-    policy, g, _ = _setup(n_land=3, n_front=40, n_explore=6)
-    log = _run(policy, 0, 8, walls=frozenset({(1, 2)}))  # the wall keeps the agent off landmark 1
-    assert any((r["failed_edge"] >= 0).all() for r in log)
-    assert all((r["traversed_edge"] == -1).all() for r in log)
 
 
 @pytest.mark.parametrize("n_land", [2, 3, 5])
@@ -437,64 +402,6 @@ def test_eval_replans_around_a_hop_that_failed_in_this_episode():
     assert int(log3[fail_t + 1]["sfl_waypoint"]) == 2
 
 
-def test_replan_cost_keeps_a_failed_hop_usable_when_no_other_path_exists():
-    # chain 0 <-> 1 <-> 2 <-> 3 plus a shortcut 0 -> 2. An episode that failed both ways into 2
-    # (0 -> 2 and 1 -> 2) has no path to 3 once failed hops are removed; with a finite cost per
-    # failure the planner still has one, and it takes the path with the fewest failures
-    _, g, _ = _setup()
-    g.counts[0, 2] = 50.0
-    g.rebuild()
-    both = torch.zeros(6, 6)
-    both[0, 2] = both[1, 2] = 1.0
-    nh, hops = g.planning_tables(both)  # ban_cost inf: removed
-    assert nh[0, 3] == -1 and hops[0, 3] == -1
-    nh, hops = g.planning_tables(both, ban_cost=100.0)
-    assert nh[0, 3] == 2 and hops[0, 3] == 2  # one failed hop either way: the shorter path
-    one = torch.zeros(6, 6)
-    one[0, 2] = 1.0
-    nh, _ = g.planning_tables(one, ban_cost=100.0)
-    assert nh[0, 3] == 1  # a path without failures beats the failed shortcut
-    twice = both.clone()
-    twice[0, 2] = 2.0
-    nh, _ = g.planning_tables(twice, ban_cost=100.0)
-    assert nh[0, 3] == 1  # two failures of the shortcut against one of 1 -> 2
-    nh, _ = g.planning_tables(both > 0)  # a boolean mask still bans
-    assert nh[0, 3] == -1
-    nh, hops = g.planning_tables(one, ban_cost=1e300)  # overflows to inf on the failed edge only
-    assert nh[0, 3] == 1 and hops[0, 3] == 3
-    for bad in (0.0, -1.0, float("nan")):
-        with pytest.raises(ValueError, match="ban_cost"):
-            g.planning_tables(one, ban_cost=bad)
-    assert torch.equal(g.planning_tables(torch.zeros(6, 6), ban_cost=100.0)[0], g.next_hop)
-
-
-def test_eval_replan_cost_counts_failures_and_keeps_a_waypoint():
-    # a wall between cells 1 and 2 makes every way into landmark 2 fail. Removing failed hops
-    # leaves landmark 3 unreachable and the agent without a waypoint (goal mode); with a
-    # finite replan_cost it keeps a path (landmark mode) and the failures are counted
-    walls = frozenset({(1, 2)})
-    runs = {}
-    for cost in (float("inf"), 100.0):
-        policy, g, _ = _setup(mode="eval", n_land=3, goal_link="nearest", replan=True, unstick=False,
-                              replan_cost=cost)
-        g.counts[0, 2] = 50.0
-        g.rebuild()
-        runs[cost] = (policy, _run(policy, 0, 30, walls=walls, goal=9))
-    hard, log_hard = runs[float("inf")]
-    soft, log_soft = runs[100.0]
-    assert int((hard._episode["banned"] > 0).sum()) == 2  # 0 -> 2 and 1 -> 2, once each
-    assert int(log_hard[0]["sfl_mode"]) == LANDMARK and int(log_hard[-1]["sfl_mode"]) == GOAL  # no path left
-    assert int(log_soft[-1]["sfl_mode"]) == LANDMARK  # still following a path
-    assert int(log_soft[-1]["sfl_waypoint"]) >= 0
-    assert float(soft._episode["banned"].sum()) > 2  # failed hops are retried and counted again
-    for bad in (dict(replan=True, replan_cost=0.0), dict(replan=True, replan_cost=None),
-                dict(replan=False, replan_cost=100.0)):
-        with pytest.raises(ValueError, match="replan_cost"):
-            _setup(mode="eval", **bad)
-    with pytest.raises(ValueError, match="replan_cost"):
-        _setup(mode="train", replan=True, replan_cost=100.0)
-
-
 def test_held_waypoint_is_rederived_when_the_graph_changes():
     # training: heading 0 -> 1 (bound for 3); the learner then cuts 0 -> 1 and adds a
     # shortcut 0 -> 2. The held waypoint 1 is no longer the next hop of the hop's start, so
@@ -513,107 +420,6 @@ def test_held_waypoint_is_rederived_when_the_graph_changes():
     td["is_init"] = torch.zeros(1, 1, dtype=torch.bool)
     out = policy(td)
     assert int(out["sfl_waypoint"][0]) == 2 and not (out["failed_edge"] >= 0).all()
-
-
-def test_skip_sfs_aims_past_sfs_close_landmarks_and_holds_that_waypoint():
-    # evaluation bound for the goal (cell 9, landmark 3): landmark 1 is SFS-closer to
-    # landmark 0 than landmark 2 is; a threshold between the two makes the first waypoint 2
-    # instead of 1, and it is held (not re-derived as stale) while the agent walks there
-    _, g, _ = _setup()
-    s01, s02 = float(g.sf[0] @ g.sf[1]), float(g.sf[0] @ g.sf[2])
-    assert s01 > s02
-    thr = (s01 + s02) / 2
-    policy, g, _ = _setup(mode="eval", goal_link="nearest", n_land=8, skip_sfs=thr)
-    log = _run(policy, 0, 3, goal=9)
-    assert int(log[0]["sfl_target"]) == 3
-    assert [int(r["sfl_waypoint"]) for r in log] == [2, 2, 2]
-    assert [int(r["sfl_hop_from"]) for r in log] == [0, 0, 0]
-    assert [r["cell"] for r in log] == [0, 1, 2]  # the greedy SF policy walks right
-    plain, _, _ = _setup(mode="eval", goal_link="nearest", n_land=8)
-    assert int(_run(plain, 0, 1, goal=9)[0]["sfl_waypoint"]) == 1
-
-
-@pytest.mark.parametrize("n_land", [2, 3])
-def test_skip_sfs_hop_gets_n_land_steps_per_edge_and_reports_the_first_edge(n_land):
-    # every landmark skipped: the waypoint is the goal landmark 3 itself, three edges away.
-    # A wall between cells 1 and 2 keeps the agent at landmark 0; the hop fails after
-    # 3 n_land steps (not n_land), and the failure names the path's first edge 0 -> 1
-    policy, g, _ = _setup(mode="eval", goal_link="nearest", skip_sfs=-1.0, n_land=n_land, unstick=True)
-    log = _run(policy, 0, 3 * n_land + 2, walls=frozenset({(1, 2)}), goal=9)
-    assert int(log[0]["sfl_waypoint"]) == 3
-    failed = [(t, r["failed_edge"].tolist()) for t, r in enumerate(log) if (r["failed_edge"] >= 0).all()]
-    assert failed[0] == (3 * n_land, [0, 1])
-    assert int(log[3 * n_land]["sfl_mode"]) == EXPLORE  # evaluation unsticks after the failure
-
-
-def test_skip_sfs_is_validated_and_reaches_only_the_eval_policy():
-    with pytest.raises(ValueError, match="skip_sfs"):
-        _setup(mode="eval", skip_sfs=1.5)
-    with pytest.raises(ValueError, match="evaluation option"):
-        _setup(mode="train", skip_sfs=0.9)
-    from torchrl_sfl.agents.sfl import SFLConfig, build_sfl_modules
-    from torchrl_sfl.modules import MiniGridEncoder
-
-    cfg = SFLConfig.preset("minigrid-fourroom", eval_skip_sfs=0.97)
-    _, _, train_policy, eval_policy = build_sfl_modules(cfg, encoder=MiniGridEncoder(grid_size=9),
-                                                        obs_shape=(9, 9, 3), num_actions=4)
-    assert eval_policy.skip_sfs == 0.97 and train_policy.skip_sfs is None
-    with pytest.raises(ValueError, match="eval_skip_sfs"):
-        SFLConfig(eval_skip_sfs=2.0)
-
-
-@pytest.mark.parametrize("plan_from_connected", [False, True])
-def test_plan_from_connected_skips_an_isolated_newest_landmark(plan_from_connected):
-    # a landmark added after the last rebuild (cell 1, slot 4) has no edges; the start (cell 1)
-    # localises to it, so only it is "reachable" and the agent heads for the goal's SF at once.
-    # plan_from_connected plans from the most similar landmark with an edge (landmark 0) instead.
-    policy, g, model = _setup(mode="eval", goal_link="reachable", plan_from_connected=plan_from_connected)
-    g.add(torch.tensor([[1]]), model.state_sf(torch.tensor([1])))
-    g.rebuild()
-    assert not g.adjacency[4].any() and not g.adjacency[:, 4].any()
-    assert int(g.localize(model.state_sf(torch.tensor([1])))[1][0]) == 4
-    log = _run(policy, 1, 12, goal=9)
-    assert int(log[0]["landmark"]) == 4  # the localisation itself is unchanged
-    if plan_from_connected:
-        assert log[0]["sfl_goal_landmark"] == 3 and log[0]["sfl_target"] == 3 and log[0]["sfl_mode"] == LANDMARK
-        assert log[0]["sfl_waypoint"] == 1  # the path 0 -> 1 -> 2 -> 3
-        assert [r["cell"] for r in log][-1] == 9
-    else:
-        assert log[0]["sfl_goal_landmark"] == 4 and log[0]["sfl_mode"] == GOAL
-    with pytest.raises(ValueError, match="plan_from_connected is an evaluation option"):
-        _setup(mode="train", plan_from_connected=True)
-
-
-def test_plan_from_connected_still_arrives_at_a_dead_end_target():
-    # landmark 4 (cell 8) is entered from 3 but has no edge out: the goal's landmark. The agent
-    # localised there plans from elsewhere, but it has arrived: goal mode, no failed edge
-    policy, g, model = _setup(mode="eval", goal_link="nearest", plan_from_connected=True, n_land=3)
-    g.add(torch.tensor([[8]]), model.state_sf(torch.tensor([8])))
-    g.counts[3, 4] = 5
-    g.rebuild()
-    assert g.adjacency[3, 4] and not g.adjacency[4].any()
-    log = _run(policy, 0, 14, goal=8)
-    assert log[0]["sfl_goal_landmark"] == 4 and log[0]["sfl_target"] == 4
-    modes = [int(r["sfl_mode"]) for r in log]
-    k = modes.index(GOAL)
-    assert int(log[k]["landmark"]) == 4  # localised at the target (cell 7 already is)
-    assert modes[k:k + 5] == [GOAL] * 5 and [r["cell"] for r in log[k + 1:k + 5]] == [8] * 4
-    assert all((r["failed_edge"] == -1).all() for r in log)
-
-
-def test_plan_from_connected_keeps_the_goal_mode_stall_rule():
-    # start on an edgeless landmark (cell 1), a wall between cells 1 and 2, the goal at cell 2
-    # and its own landmark: goal mode stalls and unsticks after 2 n_land steps without a landmark
-    # change, as without the option (the substitute landmark must not count as progress)
-    for pfc in (False, True):
-        policy, g, model = _setup(mode="eval", goal_link="nearest", plan_from_connected=pfc, n_land=3)
-        g.add(torch.tensor([[1]]), model.state_sf(torch.tensor([1])))
-        g.add(torch.tensor([[2]]), model.state_sf(torch.tensor([2])))
-        g.rebuild()
-        log = _run(policy, 1, 12, goal=2, walls=frozenset({(1, 2)}))
-        modes = [int(r["sfl_mode"]) for r in log]
-        assert EXPLORE in modes, pfc
-        assert modes.index(EXPLORE) <= 2 * 3 + 2, (pfc, modes)
 
 
 def test_avoid_loops_masks_an_action_already_taken_from_the_same_observation():

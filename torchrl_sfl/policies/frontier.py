@@ -1,19 +1,28 @@
 """SFL's collector policy: frontier-based exploration over the landmark graph.
 
 Algorithms 1 and 3 of Hoang et al. (2021) as a vectorised, per-environment mode machine
-whose state lives in the tensordict.
+whose state lives in the tensordict. One step runs these phases, each a method:
+
+1. :meth:`~FrontierExplorationPolicy._localise`: where the agent is in the graph.
+2. :meth:`~FrontierExplorationPolicy._plan`: a new target where an episode starts or an
+   exploration phase ends (a frontier landmark in training, the goal's landmark in evaluation).
+3. :meth:`~FrontierExplorationPolicy._advance_waypoint`: the next landmark of the path.
+4. :meth:`~FrontierExplorationPolicy._count_hop_steps`: steps spent on the hop, and its failure.
+5. :meth:`~FrontierExplorationPolicy._transition_modes`: landmark, explore and goal mode.
+6. :meth:`~FrontierExplorationPolicy._act`: the SF navigation policy or a random action.
 """
 
 from __future__ import annotations
 
-import math
+from dataclasses import dataclass
 
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
-from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs import TensorDictPrimer
 
+from torchrl_sfl.landmarks.graph import LandmarkGraph
 from torchrl_sfl.landmarks.planning import sample_frontier
 from torchrl_sfl.landmarks.sfs import masked_sfs, normalize
 from torchrl_sfl.transforms.landmark import LandmarkGraphTransform
@@ -23,6 +32,79 @@ __all__ = ["FrontierExplorationPolicy", "LANDMARK", "EXPLORE", "GOAL"]
 LANDMARK, EXPLORE, GOAL = 0, 1, 2
 
 _STATE_KEYS = ("sfl_mode", "sfl_target", "sfl_waypoint", "sfl_hop_from", "sfl_hop_steps", "sfl_budget", "sfl_explore_left")
+
+
+@dataclass
+class _EnvState:
+    """The per-env state of the mode machine during one step (``(B,)`` tensors).
+
+    The first seven fields are the ``sfl_*`` state keys, in the order of ``_STATE_KEYS``;
+    the goal fields are only used in evaluation (``None`` in training).
+    """
+
+    mode: torch.Tensor
+    target: torch.Tensor
+    waypoint: torch.Tensor
+    hop_from: torch.Tensor
+    hop_steps: torch.Tensor
+    budget: torch.Tensor
+    explore_left: torch.Tensor
+    goal_sf: torch.Tensor | None = None
+    goal_landmark: torch.Tensor | None = None
+    goal_steps: torch.Tensor | None = None
+
+
+@dataclass
+class _Location:
+    """Where the agent is: the localisation transform's outputs, ``(B,)`` each."""
+
+    landmark: torch.Tensor  # the landmark it is (last) localised at, -1 if none yet
+    localized: torch.Tensor  # bool, localised at this step
+    previous: torch.Tensor  # the last localised landmark before this step
+
+
+@dataclass
+class _HopUpdate:
+    """What :meth:`FrontierExplorationPolicy._advance_waypoint` found, ``(B,)`` each."""
+
+    arrived: torch.Tensor  # landmark mode, localised at the target
+    advanced: torch.Tensor  # a new hop begins at the agent's landmark
+    stuck: torch.Tensor  # landmark mode, not arrived, and no path to follow
+    next_waypoint: torch.Tensor  # the waypoint to head for, -1 where none
+
+
+class _PlanningTables:
+    """Shortest-path tables a step plans with: the graph's, or this episode's copy per env.
+
+    Args:
+        graph: the landmark graph.
+        episode: per-env tables of the current evaluation episodes (``replan``), or ``None``.
+        batch: number of envs.
+    """
+
+    def __init__(self, graph: LandmarkGraph, episode: dict | None, batch: int) -> None:
+        self.graph = graph
+        self.episode = episode
+        self.rows = torch.arange(batch)
+
+    def next_hop(self, source: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        """The next landmark on the shortest path from ``source`` to ``target`` (-1: none)."""
+        if self.episode is None:
+            return self.graph.next_hop[source, target]
+        return self.episode["next_hop"][self.rows, source, target]
+
+    def hops(self, source: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        """The number of hops from ``source`` to ``target`` (-1: unreachable)."""
+        if self.episode is None:
+            return self.graph.hops[source, target]
+        return self.episode["hops"][self.rows, source, target]
+
+    def reachable(self, source: torch.Tensor) -> torch.Tensor:
+        """``(B, C)`` bool: the landmarks reachable from each env's ``source`` (-1: none)."""
+        if self.episode is None:
+            return self.graph.reachable(source)
+        reach = self.episode["hops"][self.rows, source.clamp_min(0)] >= 0
+        return reach & (source >= 0).unsqueeze(1) & self.graph.valid.unsqueeze(0)
 
 
 class FrontierExplorationPolicy(TensorDictModuleBase):
@@ -40,23 +122,22 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
       agent localises at it or at a landmark closer to the target, not whenever the
       localisation flickers.
       If the next landmark is not reached within ``n_land`` steps the edge is reported as
-      failed (``"failed_edge"``, for the learner) and, in training, the agent starts
-      exploring where it is; a hop that is made is reported as ``"traversed_edge"``
-      (``(B, 2)``, -1 where none), which the graph's ``success_credit`` reads.
+      failed (``"failed_edge"``, ``(B, 2)``, -1 where none, for the learner) and, in
+      training, the agent starts exploring where it is.
     * **explore mode**: ``n_explore`` uniform random actions; these steps are flagged
       ``"exploring"`` and are the only ones that train the successor features.
-    * **goal mode** (evaluation, ``mode="eval"``): the goal observation ``goal_key`` is
+    * **goal mode** (evaluation, ``mode="eval"``): the goal observation (``goal_key``) is
       linked to a landmark (``goal_link``), the agent plans there through the graph and then
       heads for the goal's own SF. ``goal_link="nearest"`` (default) takes the landmark
       with the highest SFS to the goal, like the authors' code, which joins the goal to that
       landmark; ``"reachable"`` (ours, the MiniGrid presets) takes the most similar
       landmark *among those reachable from the agent's landmark* whenever it plans, so that
       a goal whose nearest landmark is new and not yet connected (no transitions recorded)
-      still gets a path to its neighbourhood instead of none. Evaluation does not explore, except that a navigation
-      policy stuck for ``n_land`` steps on one hop (``2 n_land`` in goal mode, counted while
-      the localised landmark does not change) takes ``n_land`` random steps and re-plans:
-      the greedy SF policy can otherwise pick a no-op (turning in place, toggling with no
-      door) forever.
+      still gets a path to its neighbourhood instead of none. Evaluation does not explore,
+      except that a navigation policy stuck for ``n_land`` steps on one hop (``2 n_land``
+      in goal mode, counted while the localised landmark does not change) takes ``n_land``
+      random steps and re-plans: the greedy SF policy can otherwise pick a no-op (turning
+      in place, toggling with no door) forever.
 
     The state (``sfl_*`` keys) must be carried between steps by the env: append
     :meth:`make_primer` (and ``InitTracker``) to it.
@@ -69,39 +150,22 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
         n_front: step limit for reaching the frontier.
         n_explore: random steps at the frontier.
         epsilon: epsilon of the navigation policy.
-        goal_key: key of the goal observation (evaluation).
+        goal_key: key of the goal observation, read in evaluation at each episode start
+            (default ``"goal_pixels"``, what :class:`~torchrl_sfl.envs.MiniGridGoalEnv`
+            writes); it must be an observation the SF model takes.
         unstick: in evaluation, take ``n_land`` random steps when navigation stalls (see
             goal mode above); ``False`` keeps following the plan (a failed hop is retried).
         goal_link: ``"reachable"`` or ``"nearest"`` (see goal mode above).
+        goal_steps: with ``unstick``, goal mode also unsticks after this many steps in a
+            row, whatever the localisation does (a greedy policy next to the goal can turn
+            back and forth while its localisation flickers, which counts as progress);
+            ``None`` keeps only the no-progress rule.
         replan: in evaluation, a hop that failed is removed from this episode's copy of
-            the graph (or penalised: see ``replan_cost``) and the agent re-plans around it
-            (Algorithm 3's "mark the edge failed and re-plan", applied within the episode;
-            the learner's graph is not touched).
-            Off by default (the MiniGrid presets turn it on; docs/results.md). Keeps
-            ``(B, C, C)`` tables, so only while the graph has at most
-            ``replan_max_landmarks`` slots.
+            the graph and the agent re-plans around it (Algorithm 3's "mark the edge failed
+            and re-plan", applied within the episode; the learner's graph is not touched).
+            Off by default (the MiniGrid presets turn it on). Keeps ``(B, C, C)`` tables,
+            so only while the graph has at most ``replan_max_landmarks`` slots.
         replan_max_landmarks: see ``replan``.
-        replan_cost: with ``replan``, what a failure does to its edge for the rest of the
-            episode. ``inf`` (default) removes the edge; a finite value adds that much to the
-            edge's weight per failure in this episode, so the planner prefers paths with
-            fewer failed hops but still takes a failed edge when every path to the target
-            has one (removing it would leave no path, and the agent would head for the goal
-            with no waypoint). Weights are ``-log`` transition probabilities, so a cost well
-            above a path's length (e.g. 100) orders paths by their failures first.
-        skip_sfs: ours, evaluation only, off by default. When the waypoint advances, skip
-            path landmarks whose SFS to the agent's landmark is at least this value and aim
-            at the first one below it (never past the target). A waypoint that is nearly
-            indistinguishable from where the agent is in SF space gives the greedy policy no
-            signal: in MultiRoom the path often hops to the *same cell with a door open*,
-            which only a detour to the door makes. Such a hop gets ``n_land`` steps per edge
-            it spans before it fails, and its failure is reported for the path's first
-            edge. ``None`` follows the path one landmark at a time (Algorithm 3).
-        plan_from_connected: ours, evaluation only, off by default. When the agent localises
-            at a landmark with no outgoing edge (typically one added in the last landmark
-            addition before the evaluation, which has recorded no transitions yet), plan and
-            follow paths from the most SFS-similar landmark that has one instead. Otherwise
-            the only landmark "reachable" from such a landmark is itself, and the agent heads
-            straight for the goal's SF however far it is.
         avoid_loops: ours, off (0) by default. A window of that many
             navigation steps (landmark and goal mode) in which each env remembers which
             action it took from which observation, for which waypoint. A greedy policy in a
@@ -111,10 +175,6 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
             next best one. When every action is masked none is. Observations are compared
             through a fixed random hash of their values (exact for the integer grids of
             MiniGrid; continuous observations rarely repeat, so it seldom fires there).
-        goal_steps: with ``unstick``, goal mode also unsticks after this many steps in a
-            row, whatever the localisation does (a greedy policy next to the goal can turn
-            back and forth while its localisation flickers, which counts as progress);
-            ``None`` keeps only the no-progress rule.
         generator: optional torch generator (actions and frontier sampling).
 
     Example:
@@ -148,9 +208,6 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
         goal_steps: int | None = None,
         replan: bool = False,
         replan_max_landmarks: int = 1024,
-        replan_cost: float = float("inf"),
-        skip_sfs: float | None = None,
-        plan_from_connected: bool = False,
         avoid_loops: int = 0,
         generator: torch.Generator | None = None,
     ) -> None:
@@ -159,11 +216,16 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
             raise ValueError(f"mode={mode!r}: use 'train' or 'eval'")
         if goal_link not in ("reachable", "nearest"):
             raise ValueError(f"goal_link={goal_link!r}: use 'reachable' or 'nearest'")
-        for name, v in (("n_land", n_land), ("n_front", n_front), ("n_explore", n_explore), ("num_actions", num_actions)):
-            if v < 1:
-                raise ValueError(f"{name}={v} must be >= 1")
+        for name, value in (("n_land", n_land), ("n_front", n_front), ("n_explore", n_explore),
+                            ("num_actions", num_actions)):
+            if value < 1:
+                raise ValueError(f"{name}={value} must be >= 1")
         if not 0.0 <= epsilon <= 1.0:
             raise ValueError(f"epsilon={epsilon} must be in [0, 1]")
+        if goal_steps is not None and goal_steps < 1:
+            raise ValueError(f"goal_steps={goal_steps} must be >= 1 or None")
+        if avoid_loops < 0:
+            raise ValueError(f"avoid_loops={avoid_loops}: a window of >= 0 steps (0: off)")
         self.localizer = localizer
         self.graph = localizer.graph
         self.num_actions = num_actions
@@ -175,61 +237,284 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
         self.goal_key = goal_key
         self.unstick = unstick
         self.goal_link = goal_link
-        if goal_steps is not None and goal_steps < 1:
-            raise ValueError(f"goal_steps={goal_steps} must be >= 1 or None")
         self.goal_steps = goal_steps
         self.replan = replan
-        if isinstance(replan_cost, bool) or not isinstance(replan_cost, (int, float)) or not replan_cost > 0:
-            raise ValueError(f"replan_cost={replan_cost!r}: a positive weight per failure, or inf (remove the edge)")
-        if not math.isinf(replan_cost) and not (replan and mode == "eval"):
-            raise ValueError(f"replan_cost={replan_cost} only acts with replan=True in mode='eval'")
-        self.replan_cost = float(replan_cost)
-        if skip_sfs is not None and not -1.0 <= skip_sfs <= 1.0:
-            raise ValueError(f"skip_sfs={skip_sfs} is an SFS (cosine) threshold: use a value in [-1, 1] or None")
-        if skip_sfs is not None and mode != "eval":
-            raise ValueError(
-                "skip_sfs is an evaluation option (mode='eval'): in training, a failed skipping hop "
-                "would report its first edge as failed although the agent may have passed it"
-            )
-        self.skip_sfs = skip_sfs
-        if plan_from_connected and mode != "eval":
-            raise ValueError("plan_from_connected is an evaluation option (mode='eval')")
-        self.plan_from_connected = bool(plan_from_connected)
-        if avoid_loops < 0:
-            raise ValueError(f"avoid_loops={avoid_loops}: a window of >= 0 steps (0: off)")
-        self.avoid_loops = int(avoid_loops)
-        self._hash_weights: torch.Tensor | None = None
         self.replan_max_landmarks = replan_max_landmarks
-        self._episode: dict | None = None  # eval: per-env banned hops and their tables
+        self.avoid_loops = int(avoid_loops)
         self.generator = generator
+        self._hash_weights: torch.Tensor | None = None
+        self._episode: dict | None = None  # eval: per-env banned hops and their tables
         in_keys = [localizer.in_key, "is_init", *_STATE_KEYS, *localizer.state_spec().keys()]
         if mode == "eval":
             in_keys += [goal_key, "sfl_goal_sf", "sfl_goal_landmark", "sfl_goal_steps"]
         loop_keys = ["sfl_loop_keys", "sfl_loop_actions"] if self.avoid_loops else []
         self.in_keys = in_keys + loop_keys
-        self.out_keys = ["action", "exploring", "failed_edge", "traversed_edge", *_STATE_KEYS, "landmark", "localized", *loop_keys]
+        self.out_keys = ["action", "exploring", "failed_edge", *_STATE_KEYS, "landmark", "localized", *loop_keys]
 
     # ------------------------------------------------------------------ specs
     def state_spec(self, batch_shape: torch.Size = torch.Size([])) -> Composite:
-        C = self.graph.capacity
+        """The spec of the per-env state this policy carries between steps (``sfl_*`` keys).
+
+        Args:
+            batch_shape: leading shape of every entry (e.g. the number of envs).
+        """
+        capacity = self.graph.capacity
         big = 2**31 - 1
         spec = self.localizer.state_spec(batch_shape)
         spec["sfl_mode"] = Bounded(0, 2, shape=batch_shape, dtype=torch.long)
-        spec["sfl_target"] = Bounded(-1, C - 1, shape=batch_shape, dtype=torch.long)
-        spec["sfl_waypoint"] = Bounded(-1, C - 1, shape=batch_shape, dtype=torch.long)
-        spec["sfl_hop_from"] = Bounded(-1, C - 1, shape=batch_shape, dtype=torch.long)
-        for k in ("sfl_hop_steps", "sfl_budget", "sfl_explore_left"):
-            spec[k] = Bounded(0, big, shape=batch_shape, dtype=torch.long)
+        for key in ("sfl_target", "sfl_waypoint", "sfl_hop_from"):
+            spec[key] = Bounded(-1, capacity - 1, shape=batch_shape, dtype=torch.long)
+        for key in ("sfl_hop_steps", "sfl_budget", "sfl_explore_left"):
+            spec[key] = Bounded(0, big, shape=batch_shape, dtype=torch.long)
         if self.mode == "eval":
             spec["sfl_goal_sf"] = Unbounded(shape=(*batch_shape, self.graph.sf_dim))
-            spec["sfl_goal_landmark"] = Bounded(-1, C - 1, shape=batch_shape, dtype=torch.long)
+            spec["sfl_goal_landmark"] = Bounded(-1, capacity - 1, shape=batch_shape, dtype=torch.long)
             spec["sfl_goal_steps"] = Bounded(0, big, shape=batch_shape, dtype=torch.long)
         if self.avoid_loops:
-            K = self.avoid_loops
-            spec["sfl_loop_keys"] = Unbounded(shape=(*batch_shape, K), dtype=torch.int64)
-            spec["sfl_loop_actions"] = Bounded(0, self.num_actions, shape=(*batch_shape, K), dtype=torch.long)
+            window = self.avoid_loops
+            spec["sfl_loop_keys"] = Unbounded(shape=(*batch_shape, window), dtype=torch.int64)
+            spec["sfl_loop_actions"] = Bounded(0, self.num_actions, shape=(*batch_shape, window), dtype=torch.long)
         return spec
 
+    def make_primer(self) -> TensorDictPrimer:
+        """A ``TensorDictPrimer`` that carries this policy's per-env state in the env."""
+        return TensorDictPrimer(self.state_spec(), default_value=0, expand_specs=True)
+
+    # ------------------------------------------------- per-episode re-planning
+    def _episode_tables(self, init: torch.Tensor, batch: int) -> dict:
+        """Per-env planning tables for the current evaluation episodes (reset at ``init``)."""
+        graph = self.graph
+        episode = self._episode
+        if episode is None or episode["B"] != batch or not torch.equal(episode["base"], graph.next_hop):
+            capacity = graph.capacity
+            episode = self._episode = {
+                "B": batch, "base": graph.next_hop.clone(),
+                "banned": torch.zeros(batch, capacity, capacity),  # this episode's failures per edge
+                "next_hop": graph.next_hop.expand(batch, capacity, capacity).clone(),
+                "hops": graph.hops.expand(batch, capacity, capacity).clone(),
+            }
+        elif init.any():
+            episode["banned"][init] = 0.0
+            episode["next_hop"][init] = graph.next_hop
+            episode["hops"][init] = graph.hops
+        return episode
+
+    def _ban(self, episode: dict, edges: torch.Tensor, envs: torch.Tensor) -> None:
+        """Remove failed ``edges`` (``(N, 2)``) from the episode tables of ``envs`` (``(N,)``)."""
+        for (source, dest), env in zip(edges.tolist(), envs.tolist()):
+            if source < 0 or dest < 0:
+                continue
+            episode["banned"][env, source, dest] += 1.0
+            next_hop, hops = self.graph.planning_tables(episode["banned"][env])
+            episode["next_hop"][env] = next_hop
+            episode["hops"][env] = hops
+
+    def _planning_tables(self, init: torch.Tensor, batch: int) -> _PlanningTables:
+        """The tables of this step: per-episode copies with ``replan`` in evaluation."""
+        replans = self.mode == "eval" and self.replan and self.graph.capacity <= self.replan_max_landmarks
+        return _PlanningTables(self.graph, self._episode_tables(init, batch) if replans else None, batch)
+
+    # ---------------------------------------------------------------- phases
+    def _localise(self, td: TensorDictBase) -> _Location:
+        """Run the localisation transform on ``td`` (it writes its keys there)."""
+        self.localizer(td)
+        batch = td.shape[0]
+        return _Location(
+            landmark=td.get("landmark_last"),
+            localized=td.get("localized"),
+            previous=td.get("landmark_from").reshape(batch),
+        )
+
+    @staticmethod
+    def _get(td: TensorDictBase, key: str, batch: int, fill: int) -> torch.Tensor:
+        """A ``(B,)`` copy of ``td[key]``, or ``fill`` where the key is missing."""
+        value = td.get(key, None)
+        if value is None:
+            return torch.full((batch,), fill, dtype=torch.long)
+        return value.reshape(batch).clone()
+
+    def _read_state(self, td: TensorDictBase, init: torch.Tensor) -> _EnvState:
+        """The mode machine's state from ``td``; in evaluation, the goal's SF at ``init``."""
+        batch = td.shape[0]
+        state = _EnvState(
+            mode=self._get(td, "sfl_mode", batch, LANDMARK),
+            target=self._get(td, "sfl_target", batch, -1),
+            waypoint=self._get(td, "sfl_waypoint", batch, -1),
+            hop_from=self._get(td, "sfl_hop_from", batch, -1),
+            hop_steps=self._get(td, "sfl_hop_steps", batch, 0),
+            budget=self._get(td, "sfl_budget", batch, 0),
+            explore_left=self._get(td, "sfl_explore_left", batch, 0),
+        )
+        if self.mode == "eval":
+            goal_sf = td.get("sfl_goal_sf", None)
+            state.goal_landmark = self._get(td, "sfl_goal_landmark", batch, -1)
+            goal_sf = torch.zeros(batch, self.graph.sf_dim) if goal_sf is None else goal_sf.reshape(batch, -1).clone()
+            if init.any():
+                goal_sf[init] = self.localizer.sf_model.state_sf(td.get(self.goal_key)[init])
+            state.goal_sf = goal_sf
+            state.goal_steps = self._get(td, "sfl_goal_steps", batch, 0)
+        return state
+
+    def _plan(self, state: _EnvState, landmark: torch.Tensor, init: torch.Tensor,
+              tables: _PlanningTables) -> torch.Tensor:
+        """Choose a new target where an episode starts or an exploration phase ended.
+
+        Training samples a frontier landmark reachable from ``landmark`` (the generator's
+        only draw besides the actions); evaluation links the goal to a landmark
+        (``goal_link``) and targets it. A new plan starts in landmark mode with no waypoint,
+        no hop steps and a budget of ``min(n_land * hops, n_front)``.
+
+        Returns:
+            ``(B,)`` bool, the envs that planned.
+        """
+        graph = self.graph
+        planning = init | ((state.mode == EXPLORE) & (state.explore_left <= 0))
+        has_graph = bool(graph.valid.any())
+        evaluating = self.mode == "eval"
+        if evaluating and has_graph and planning.any():
+            similarity = masked_sfs(state.goal_sf, graph.sf, graph.valid)  # (B, C) SFS of each env's goal
+            if self.goal_link == "reachable":
+                reach = tables.reachable(landmark)
+                similarity = torch.where(reach.any(1, keepdim=True),
+                                         similarity.masked_fill(~reach, float("-inf")), similarity)
+            state.goal_landmark = torch.where(planning, similarity.argmax(dim=1), state.goal_landmark)
+        if not planning.any():
+            return planning
+        if not has_graph:
+            target = torch.full((landmark.shape[0],), -1, dtype=torch.long)
+        elif evaluating:
+            target = state.goal_landmark
+        else:
+            target = sample_frontier(graph.visits, tables.reachable(landmark), generator=self.generator)
+        known = (landmark >= 0) & (target >= 0)
+        hops = torch.where(known, tables.hops(landmark.clamp_min(0), target.clamp_min(0)), torch.full_like(landmark, -1))
+        budget = (self.n_land * hops.clamp_min(1)).clamp_max(self.n_front)
+        state.target = torch.where(planning, target, state.target)
+        state.budget = torch.where(planning, budget, state.budget)
+        state.mode = torch.where(planning, torch.full_like(state.mode, LANDMARK), state.mode)
+        state.hop_steps = torch.where(planning, torch.zeros_like(state.hop_steps), state.hop_steps)
+        state.waypoint = torch.where(planning, torch.full_like(state.waypoint, -1), state.waypoint)
+        return planning
+
+    def _advance_waypoint(self, state: _EnvState, where: _Location, tables: _PlanningTables) -> _HopUpdate:
+        """Keep or advance the waypoint (the next landmark of the path) in landmark mode.
+
+        The waypoint is kept until the agent localises at it, or at a landmark fewer hops
+        from the target (it skipped ahead); only then does a new hop begin at the agent's
+        landmark (``state.hop_from``). Re-deriving it from the current localisation at every
+        step would make it flip whenever the localisation flickers between two landmarks,
+        and the agent would turn back and forth forever. A waypoint that is no longer the
+        next hop of its hop's start (the learner rebuilt the graph, or this episode removed
+        the hop) is re-derived like a fresh plan.
+        """
+        landmark, localized = where.landmark, where.localized
+        target, waypoint, hop_from = state.target, state.waypoint, state.hop_from
+        navigating = state.mode == LANDMARK
+        has_target = target >= 0
+        target_slot = target.clamp_min(0)
+        none = torch.full_like(landmark, -1)
+        on_graph = (landmark >= 0) & has_target
+        next_from_here = torch.where(on_graph, tables.next_hop(landmark.clamp_min(0), target_slot), none)
+        hops_from_here = torch.where(on_graph, tables.hops(landmark.clamp_min(0), target_slot), none)
+        hops_from_waypoint = torch.where((waypoint >= 0) & has_target,
+                                         tables.hops(waypoint.clamp_min(0), target_slot), none)
+        arrived = navigating & has_target & (landmark == target) & localized
+        held = navigating & (waypoint >= 0) & (hop_from >= 0) & has_target
+        next_from_start = torch.where(held, tables.next_hop(hop_from.clamp_min(0), target_slot), none)
+        stale = held & (next_from_start != waypoint)
+        fresh = navigating & ((waypoint < 0) | stale)
+        closer = (hops_from_here >= 0) & (hops_from_here < hops_from_waypoint)
+        reached = navigating & localized & (waypoint >= 0) & ((landmark == waypoint) | closer)
+        advanced = fresh | reached
+        state.hop_from = torch.where(advanced, landmark, hop_from)
+        next_waypoint = torch.where(advanced, next_from_here, waypoint)
+        stuck = navigating & ~arrived & (next_waypoint < 0)
+        return _HopUpdate(arrived=arrived, advanced=advanced, stuck=stuck, next_waypoint=next_waypoint)
+
+    def _count_hop_steps(self, state: _EnvState, where: _Location,
+                         hop: _HopUpdate) -> tuple[torch.Tensor, torch.Tensor]:
+        """Count navigation steps without progress; a hop fails after ``n_land`` of them.
+
+        Progress is a new hop (landmark mode) or a change of the localised landmark (goal
+        mode); other navigation steps add one to ``state.hop_steps``, and the other modes
+        reset it. Landmark mode also spends one step of the budget.
+
+        Returns:
+            ``failed`` (``(B,)`` bool) and ``failed_edge`` (``(B, 2)``: the failed hop's
+            start and waypoint, -1 where none failed).
+        """
+        navigating = state.mode == LANDMARK
+        in_goal_mode = state.mode == GOAL
+        progress = torch.where(in_goal_mode, where.landmark != where.previous, hop.advanced)
+        state.hop_steps = torch.where((navigating | in_goal_mode) & ~progress, state.hop_steps + 1,
+                                      torch.zeros_like(state.hop_steps))
+        failed = navigating & ~hop.arrived & ~hop.stuck & (state.hop_steps >= self.n_land)
+        failed_edge = torch.full((failed.shape[0], 2), -1, dtype=torch.long)
+        failed_edge[failed, 0] = state.hop_from[failed]
+        failed_edge[failed, 1] = hop.next_waypoint[failed]
+        state.budget = torch.where(navigating, state.budget - 1, state.budget)
+        return failed, failed_edge
+
+    def _transition_modes(self, state: _EnvState, hop: _HopUpdate, failed: torch.Tensor) -> None:
+        """Switch modes after the hop bookkeeping, and set the waypoint to head for.
+
+        Training: landmark mode ends (arrived, stuck, failed, or out of budget) in
+        ``n_explore`` steps of exploration. Evaluation: arriving or having no path leads to
+        goal mode; with ``unstick``, a failed hop, ``2 n_land`` goal-mode steps without
+        progress, or ``goal_steps`` goal-mode steps lead to ``n_land`` random steps.
+        """
+        navigating = state.mode == LANDMARK
+        in_goal_mode = state.mode == GOAL
+        mode, explore_left = state.mode, state.explore_left
+        if self.mode == "eval":
+            mode = torch.where(navigating & (hop.arrived | hop.stuck), torch.full_like(mode, GOAL), mode)
+            state.goal_steps = torch.where(in_goal_mode, state.goal_steps + 1, torch.zeros_like(state.goal_steps))
+            if self.unstick:
+                unstuck = failed | (in_goal_mode & (state.hop_steps > 2 * self.n_land))
+                if self.goal_steps is not None:
+                    unstuck = unstuck | (in_goal_mode & (state.goal_steps >= self.goal_steps))
+                mode = torch.where(unstuck, torch.full_like(mode, EXPLORE), mode)
+                explore_left = torch.where(unstuck, torch.full_like(explore_left, self.n_land), explore_left)
+            state.hop_steps = torch.where(failed, torch.zeros_like(state.hop_steps), state.hop_steps)
+        else:
+            done = navigating & (hop.arrived | hop.stuck | failed | (state.budget < 0))
+            mode = torch.where(done, torch.full_like(mode, EXPLORE), mode)
+            explore_left = torch.where(done, torch.full_like(explore_left, self.n_explore), explore_left)
+        state.mode, state.explore_left = mode, explore_left
+        state.hop_steps = torch.where(mode == EXPLORE, torch.zeros_like(state.hop_steps), state.hop_steps)
+        state.waypoint = torch.where(mode == LANDMARK, hop.next_waypoint, torch.full_like(hop.next_waypoint, -1))
+
+    def _act(self, td: TensorDictBase, state: _EnvState,
+             init: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, dict[str, torch.Tensor]]:
+        """Choose the actions: epsilon-greedy SF navigation, or random in explore mode.
+
+        The greedy action maximises ``<psi(s,a)/|psi(s,a)|, psi_hat(waypoint)>`` (the goal's
+        SF in goal mode), with the actions of a remembered loop masked (``avoid_loops``).
+        Every step draws ``B`` random actions and ``B`` epsilon coins, in that order.
+
+        Returns:
+            ``action``, ``exploring`` (``(B,)`` each) and the loop memory to write (empty
+            without ``avoid_loops``).
+        """
+        exploring = state.mode == EXPLORE
+        heading = self.graph.sf[state.waypoint.clamp_min(0)]
+        if self.mode == "eval":
+            heading = torch.where((state.mode == GOAL).unsqueeze(1), state.goal_sf, heading)
+        values = torch.einsum("bad,bd->ba", normalize(td.get(self.localizer.sf_key)), heading)
+        memory: dict[str, torch.Tensor] = {}
+        if self.avoid_loops:
+            values, memory = self._mask_loops(td, state, init, values)
+        greedy = values.argmax(dim=1)
+        batch = values.shape[0]
+        random_action = torch.randint(0, self.num_actions, (batch,), generator=self.generator)
+        coin = torch.rand(batch, generator=self.generator) < self.epsilon
+        action = torch.where(exploring | coin, random_action, greedy)
+        state.explore_left = torch.where(exploring, state.explore_left - 1, state.explore_left)
+        if self.avoid_loops:
+            memory = self._remember_loops(state, memory, action)
+        return action, exploring, memory
+
+    # ------------------------------------------------------------ avoid_loops
     def _loop_key(self, obs: torch.Tensor, waypoint: torch.Tensor, mode: torch.Tensor) -> torch.Tensor:
         """A fixed random int64 hash of each env's observation and what it heads for."""
         flat = obs.reshape(obs.shape[0], -1)
@@ -238,265 +523,85 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
             self._hash_weights = torch.randint(-(2**62), 2**62, (flat.shape[1],), generator=gen, dtype=torch.int64)
         if flat.is_floating_point():  # hash the bits
             flat = flat.double().contiguous().view(torch.int64)
-        h = (flat.to(torch.int64) * self._hash_weights).sum(dim=1)  # wraps around: a hash
-        return h * 1_000_003 + (waypoint + 2) * 3 + mode
+        hashed = (flat.to(torch.int64) * self._hash_weights).sum(dim=1)  # wraps around: a hash
+        return hashed * 1_000_003 + (waypoint + 2) * 3 + mode
 
-    def make_primer(self) -> TensorDictPrimer:
-        """A ``TensorDictPrimer`` that carries this policy's per-env state in the env."""
-        return TensorDictPrimer(self.state_spec(), default_value=0, expand_specs=True)
+    def _mask_loops(self, td: TensorDictBase, state: _EnvState, init: torch.Tensor,
+                    values: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """Mask the actions already taken from this observation for this waypoint.
 
-    # ------------------------------------------------- per-episode re-planning
-    def _episode_tables(self, init: torch.Tensor, B: int) -> dict:
-        """Per-env planning tables for the current evaluation episodes (reset at is_init)."""
-        g = self.graph
-        ep = self._episode
-        stale = ep is None or ep["B"] != B or not torch.equal(ep["base"], g.next_hop)
-        if stale:
-            C = g.capacity
-            ep = self._episode = {
-                "B": B, "base": g.next_hop.clone(),
-                "banned": torch.zeros(B, C, C),  # this episode's failures per edge
-                "next_hop": g.next_hop.expand(B, C, C).clone(),
-                "hops": g.hops.expand(B, C, C).clone(),
-            }
-        elif init.any():
-            ep["banned"][init] = 0.0
-            ep["next_hop"][init] = g.next_hop
-            ep["hops"][init] = g.hops
-        return ep
+        Returns:
+            the masked action values and the loop memory (``"keys"``, ``"actions"``, each
+            ``(B, avoid_loops)``, actions stored plus one so that 0 is empty; ``"key"``, this
+            step's ``(B,)`` key).
+        """
+        batch, window = values.shape[0], self.avoid_loops
+        keys, actions = td.get("sfl_loop_keys", None), td.get("sfl_loop_actions", None)
+        keys = torch.zeros(batch, window, dtype=torch.int64) if keys is None else keys.reshape(batch, window).clone()
+        actions = torch.zeros(batch, window, dtype=torch.long) if actions is None else actions.reshape(batch, window).clone()
+        keys[init], actions[init] = 0, 0  # a new episode remembers nothing
+        key = self._loop_key(td.get(self.localizer.in_key), state.waypoint, state.mode)
+        seen = (keys == key.unsqueeze(1)) & (actions > 0)  # (B, K): this observation, this waypoint
+        taken = torch.nn.functional.one_hot((actions - 1).clamp_min(0), self.num_actions).bool()
+        banned = (taken & seen.unsqueeze(-1)).any(dim=1)
+        banned &= ~banned.all(dim=1, keepdim=True)
+        return values.masked_fill(banned, float("-inf")), {"keys": keys, "actions": actions, "key": key}
 
-    def _ban(self, ep: dict, edges: torch.Tensor, envs: torch.Tensor) -> None:
-        for (i, j), b in zip(edges.tolist(), envs.tolist()):
-            if i < 0 or j < 0:
-                continue
-            ep["banned"][b, i, j] += 1.0
-            nh, hops = self.graph.planning_tables(ep["banned"][b], ban_cost=self.replan_cost)
-            ep["next_hop"][b] = nh
-            ep["hops"][b] = hops
-
-    def _connected_landmark(self, td: TensorDictBase, cur: torch.Tensor) -> torch.Tensor:
-        """``cur``, or where ``cur`` has no outgoing edge, the landmark with an outgoing edge
-        whose SF is most similar to the agent's state SF (see ``plan_from_connected``)."""
-        g = self.graph
-        has_out = g.adjacency.any(dim=1) & g.valid
-        if not bool(has_out.any()):
-            return cur
-        isolated = (cur >= 0) & ~has_out[cur.clamp_min(0)]
-        if not bool(isolated.any()):
-            return cur
-        s = masked_sfs(td.get("state_sf").reshape(cur.shape[0], -1), g.sf, has_out)
-        return torch.where(isolated, s.argmax(dim=1), cur)
+    @staticmethod
+    def _remember_loops(state: _EnvState, memory: dict[str, torch.Tensor],
+                        action: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Append this step's key and action to the window of each navigating env."""
+        keys, actions, key = memory["keys"], memory["actions"], memory["key"]
+        navigating = ((state.mode == LANDMARK) | (state.mode == GOAL)).unsqueeze(1)
+        keys = torch.where(navigating, torch.cat([keys[:, 1:], key.unsqueeze(1)], 1), keys)
+        actions = torch.where(navigating, torch.cat([actions[:, 1:], (action + 1).unsqueeze(1)], 1), actions)
+        return {"sfl_loop_keys": keys, "sfl_loop_actions": actions}
 
     # --------------------------------------------------------------- forward
-    def _get(self, td: TensorDictBase, key: str, B: int, fill: int) -> torch.Tensor:
-        v = td.get(key, None)
-        if v is None:
-            return torch.full((B,), fill, dtype=torch.long)
-        return v.reshape(B).clone()
+    def _write(self, td: TensorDictBase, state: _EnvState, action: torch.Tensor, exploring: torch.Tensor,
+               failed_edge: torch.Tensor, memory: dict[str, torch.Tensor]) -> None:
+        """Write the step's outputs and the next state into ``td``."""
+        if self.mode == "eval":
+            td.set("sfl_goal_sf", state.goal_sf)
+            td.set("sfl_goal_landmark", state.goal_landmark)
+        for key, value in memory.items():
+            td.set(key, value)
+        td.set("action", action)
+        td.set("exploring", exploring)
+        td.set("failed_edge", failed_edge)
+        if self.mode == "eval":
+            goal_steps = torch.where(state.mode == GOAL, state.goal_steps, torch.zeros_like(state.goal_steps))
+            td.set("sfl_goal_steps", goal_steps)
+        values = (state.mode, state.target, state.waypoint, state.hop_from, state.hop_steps,
+                  state.budget.clamp_min(0), state.explore_left.clamp_min(0))
+        for key, value in zip(_STATE_KEYS, values):
+            td.set(key, value)
 
     @torch.no_grad()
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """One step of every env's mode machine: writes ``"action"`` and the next state.
+
+        Args:
+            tensordict: one batch dimension (envs), or none (a single env).
+        """
         unbatched = tensordict.batch_dims == 0
         td = tensordict.unsqueeze(0) if unbatched else tensordict
         if td.batch_dims != 1:
             raise ValueError(
                 f"FrontierExplorationPolicy expects a tensordict with one batch dimension (envs); got {td.batch_size}"
             )
-        B = td.shape[0]
-        g = self.graph
-        self.localizer(td)
-        loc = td.get("landmark_last")  # where the agent is localised
-        localized = td.get("localized")
-        # where it plans from: the same, except with plan_from_connected at an edgeless landmark
-        cur = self._connected_landmark(td, loc) if self.plan_from_connected else loc
+        batch = td.shape[0]
+        where = self._localise(td)
         is_init = td.get("is_init", None)
-        init = torch.ones(B, dtype=torch.bool) if is_init is None else is_init.reshape(B)
-        mode = self._get(td, "sfl_mode", B, LANDMARK)
-        target = self._get(td, "sfl_target", B, -1)
-        waypoint = self._get(td, "sfl_waypoint", B, -1)
-        hop = self._get(td, "sfl_hop_steps", B, 0)
-        budget = self._get(td, "sfl_budget", B, 0)
-        expl = self._get(td, "sfl_explore_left", B, 0)
-        has_graph = bool(g.valid.any())
-        ev = self.mode == "eval"
-        ep = self._episode_tables(init, B) if ev and self.replan and g.capacity <= self.replan_max_landmarks else None
-        rows = torch.arange(B)
-
-        def next_hop(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-            return g.next_hop[a, b] if ep is None else ep["next_hop"][rows, a, b]
-
-        def hops_of(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-            return g.hops[a, b] if ep is None else ep["hops"][rows, a, b]
-
-        def reachable(src: torch.Tensor) -> torch.Tensor:
-            if ep is None:
-                return g.reachable(src)
-            r = ep["hops"][rows, src.clamp_min(0)] >= 0
-            return r & (src >= 0).unsqueeze(1) & g.valid.unsqueeze(0)
-
-        if ev:
-            goal_sf = td.get("sfl_goal_sf", None)
-            goal_lm = self._get(td, "sfl_goal_landmark", B, -1)
-            goal_sf = torch.zeros(B, g.sf_dim) if goal_sf is None else goal_sf.reshape(B, -1).clone()
-            if init.any():
-                model = self.localizer.sf_model
-                goal_sf[init] = model.state_sf(td.get(self.goal_key)[init])
-
-        # (1) plan where needed: episode start, or end of an exploration phase.
-        plan = init | ((mode == EXPLORE) & (expl <= 0))
-        if ev and has_graph and plan.any():
-            s = masked_sfs(goal_sf, g.sf, g.valid)  # (B, C) SFS of each env's goal
-            if self.goal_link == "reachable":
-                reach = reachable(cur)
-                s = torch.where(reach.any(1, keepdim=True), s.masked_fill(~reach, float("-inf")), s)
-            goal_lm = torch.where(plan, s.argmax(dim=1), goal_lm)
-        if ev:
-            td.set("sfl_goal_sf", goal_sf)
-            td.set("sfl_goal_landmark", goal_lm)
-        if plan.any():
-            if not has_graph:
-                tgt = torch.full((B,), -1, dtype=torch.long)
-            elif ev:
-                tgt = goal_lm
-            else:
-                tgt = sample_frontier(g.visits, reachable(cur), generator=self.generator)
-            hops = torch.where(
-                (cur >= 0) & (tgt >= 0), hops_of(cur.clamp_min(0), tgt.clamp_min(0)), torch.full_like(cur, -1)
-            )
-            new_budget = (self.n_land * hops.clamp_min(1)).clamp_max(self.n_front)
-            target = torch.where(plan, tgt, target)
-            budget = torch.where(plan, new_budget, budget)
-            mode = torch.where(plan, torch.full_like(mode, LANDMARK), mode)
-            hop = torch.where(plan, torch.zeros_like(hop), hop)
-            waypoint = torch.where(plan, torch.full_like(waypoint, -1), waypoint)
-
-        # (2) landmark / goal mode bookkeeping. The waypoint (next landmark of the path) is
-        # kept until the agent localises at it, or at a landmark fewer hops from the target
-        # (it skipped ahead); only then does it advance along the path. Re-deriving it from
-        # the current localisation at every step makes it flip whenever localisation
-        # flickers between two landmarks, and the agent then turns back and forth forever.
-        lm = mode == LANDMARK
-        gm = mode == GOAL
-        hop_from = self._get(td, "sfl_hop_from", B, -1)
-        tgt_ok = target >= 0
-        tc = target.clamp_min(0)
-        on = (cur >= 0) & tgt_ok
-
-        def aim(src: torch.Tensor, ok: torch.Tensor) -> torch.Tensor:
-            # the waypoint for a hop starting at landmark src: its next hop to the target,
-            # or with skip_sfs the first path landmark that is not SFS-close to src
-            nh = torch.where(ok, next_hop(src.clamp_min(0), tc), torch.full_like(src, -1))
-            if self.skip_sfs is None:
-                return nh
-            base = g.sf[src.clamp_min(0)]
-            for _ in range(g.capacity):  # a path has fewer hops than slots
-                skip = ok & (nh >= 0) & (nh != target) & ((g.sf[nh.clamp_min(0)] * base).sum(-1) >= self.skip_sfs)
-                if not skip.any():
-                    break
-                nh = torch.where(skip, next_hop(nh.clamp_min(0), tc), nh)
-            return nh
-
-        nh_cur = aim(cur, on)
-        h_cur = torch.where(on, hops_of(cur.clamp_min(0), tc), torch.full_like(cur, -1))
-        h_wp = torch.where((waypoint >= 0) & tgt_ok, hops_of(waypoint.clamp_min(0), tc), torch.full_like(cur, -1))
-        arrived = lm & tgt_ok & ((cur == target) | (loc == target)) & localized
-        # a waypoint that is no longer the next hop of its hop's start (the learner rebuilt
-        # the graph, or this episode banned the hop) is re-derived like a fresh plan
-        held = lm & (waypoint >= 0) & (hop_from >= 0) & tgt_ok
-        stale = held & (aim(hop_from, held) != waypoint)
-        fresh = lm & ((waypoint < 0) | stale)
-        reached = lm & localized & (waypoint >= 0) & (
-            (cur == waypoint) | (loc == waypoint) | ((h_cur >= 0) & (h_cur < h_wp))
-        )
-        advance = fresh | reached
-        # a hop made: the agent localised at the waypoint it was heading for (for the learner's
-        # success_credit; skipping ahead to a closer landmark does not count, nor does a
-        # "hop" to the landmark it started from, nor a skip_sfs hop, which spans several edges)
-        made = reached & ~fresh & (hop_from >= 0) & (hop_from != waypoint) & ((cur == waypoint) | (loc == waypoint))
-        made &= self.skip_sfs is None
-        traversed_edge = torch.full((B, 2), -1, dtype=torch.long)
-        traversed_edge[made, 0] = hop_from[made]
-        traversed_edge[made, 1] = waypoint[made]
-        hop_from = torch.where(advance, cur, hop_from)
-        nh = torch.where(advance, nh_cur, waypoint)
-        stuck = lm & ~arrived & (nh < 0)
-        # progress: a new hop began (landmark mode) or the landmark changed (goal mode)
-        prev_cur = td.get("landmark_from").reshape(B)
-        progress = torch.where(gm, loc != prev_cur, advance)
-        hop = torch.where((lm | gm) & ~progress, hop + 1, torch.zeros_like(hop))
-        goal_t = self._get(td, "sfl_goal_steps", B, 0) if ev else None
-        limit = self.n_land
-        if self.skip_sfs is not None:  # a skipping hop spans several edges: n_land steps per edge
-            span = torch.where(nh >= 0, hops_of(hop_from.clamp_min(0), tc) - hops_of(nh.clamp_min(0), tc),
-                               torch.ones_like(nh))
-            limit = self.n_land * span.clamp_min(1)
-        failed = lm & ~arrived & ~stuck & (hop >= limit)  # n_land steps (per edge) without reaching the hop
-        failed_edge = torch.full((B, 2), -1, dtype=torch.long)
-        failed_edge[failed, 0] = hop_from[failed]
-        first = nh if self.skip_sfs is None else next_hop(hop_from.clamp_min(0), tc)
-        failed_edge[failed, 1] = first[failed]
-        budget = torch.where(lm, budget - 1, budget)
-        if ev:
-            # Evaluation never explores for its own sake, but a navigation policy that stops
-            # making progress (n_land steps on one hop, 2 n_land in goal mode) takes n_land
-            # random steps to get unstuck, then plans again to the goal.
-            mode = torch.where(lm & (arrived | stuck), torch.full_like(mode, GOAL), mode)
-            goal_t = torch.where(gm, goal_t + 1, torch.zeros_like(goal_t))
-            if self.unstick:
-                unstuck = failed | (gm & (hop > 2 * self.n_land))
-                if self.goal_steps is not None:
-                    unstuck = unstuck | (gm & (goal_t >= self.goal_steps))
-                mode = torch.where(unstuck, torch.full_like(mode, EXPLORE), mode)
-                expl = torch.where(unstuck, torch.full_like(expl, self.n_land), expl)
-            hop = torch.where(failed, torch.zeros_like(hop), hop)
-        else:
-            done_lm = arrived | stuck | failed | (lm & (budget < 0))
-            mode = torch.where(lm & done_lm, torch.full_like(mode, EXPLORE), mode)
-            expl = torch.where(lm & done_lm, torch.full_like(expl, self.n_explore), expl)
-        hop = torch.where(mode == EXPLORE, torch.zeros_like(hop), hop)
-        waypoint = torch.where(mode == LANDMARK, nh, torch.full_like(nh, -1))
-
-        # (3) actions.
-        explore = mode == EXPLORE
-        target_vec = g.sf[waypoint.clamp_min(0)]
-        if ev:
-            target_vec = torch.where((mode == GOAL).unsqueeze(1), goal_sf, target_vec)
-        sf = td.get(self.localizer.sf_key)
-        q = torch.einsum("bad,bd->ba", normalize(sf), target_vec)
-        if self.avoid_loops:
-            K = self.avoid_loops
-            hk, ha = td.get("sfl_loop_keys", None), td.get("sfl_loop_actions", None)
-            hk = torch.zeros(B, K, dtype=torch.int64) if hk is None else hk.reshape(B, K).clone()
-            ha = torch.zeros(B, K, dtype=torch.long) if ha is None else ha.reshape(B, K).clone()
-            hk[init], ha[init] = 0, 0  # a new episode remembers nothing
-            key = self._loop_key(td.get(self.localizer.in_key), waypoint, mode)
-            seen = (hk == key.unsqueeze(1)) & (ha > 0)  # (B, K): this observation, this waypoint
-            banned = (torch.nn.functional.one_hot((ha - 1).clamp_min(0), self.num_actions).bool()
-                      & seen.unsqueeze(-1)).any(dim=1)
-            banned &= ~banned.all(dim=1, keepdim=True)
-            q = q.masked_fill(banned, float("-inf"))
-        greedy = q.argmax(dim=1)
-        rand = torch.randint(0, self.num_actions, (B,), generator=self.generator)
-        coin = torch.rand(B, generator=self.generator) < self.epsilon
-        action = torch.where(explore | coin, rand, greedy)
-        expl = torch.where(explore, expl - 1, expl)
-        if self.avoid_loops:
-            nav = (mode == LANDMARK) | (mode == GOAL)  # remember navigation steps only
-            hk = torch.where(nav.unsqueeze(1), torch.cat([hk[:, 1:], key.unsqueeze(1)], 1), hk)
-            ha = torch.where(nav.unsqueeze(1), torch.cat([ha[:, 1:], (action + 1).unsqueeze(1)], 1), ha)
-            td.set("sfl_loop_keys", hk)
-            td.set("sfl_loop_actions", ha)
-
-        if ep is not None and failed.any():
-            self._ban(ep, failed_edge[failed], failed.nonzero().squeeze(1))
-
-        td.set("action", action)
-        td.set("exploring", explore)
-        td.set("failed_edge", failed_edge)
-        td.set("traversed_edge", traversed_edge)
-        if ev:
-            td.set("sfl_goal_steps", torch.where(mode == GOAL, goal_t, torch.zeros_like(goal_t)))
-        for k, v in zip(_STATE_KEYS, (mode, target, waypoint, hop_from, hop, budget.clamp_min(0), expl.clamp_min(0))):
-            td.set(k, v)
+        init = torch.ones(batch, dtype=torch.bool) if is_init is None else is_init.reshape(batch)
+        state = self._read_state(td, init)
+        tables = self._planning_tables(init, batch)
+        self._plan(state, where.landmark, init, tables)
+        hop = self._advance_waypoint(state, where, tables)
+        failed, failed_edge = self._count_hop_steps(state, where, hop)
+        self._transition_modes(state, hop, failed)
+        action, exploring, memory = self._act(td, state, init)
+        if tables.episode is not None and failed.any():
+            self._ban(tables.episode, failed_edge[failed], failed.nonzero().squeeze(1))
+        self._write(td, state, action, exploring, failed_edge, memory)
         return td.squeeze(0) if unbatched else td
-
