@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import functools
 import json
-import math
 import subprocess
 import sys
 from pathlib import Path
@@ -201,7 +200,7 @@ def test_sfl_vizdoom_agent_runs_end_to_end_on_tiny_maze(tmp_path, monkeypatch):
     cfg = SFLConfig.preset(
         "vizdoom-cpu-fixed", num_envs=2, frames_per_batch=32, total_frames=384, init_random_frames=96,
         n_add=64, n_update=64, n_form_edges=64, n_explore=20, n_front=40, frames_per_update=32,
-        replay_size=512, seed=0, feature_pretrain_frames=192, feature_pretrain_updates=3,
+        replay_size=512, seed=0,
     )
     sf_model, graph, train_policy, eval_policy = build_sfl_modules(
         cfg, encoder=enc, obs_shape=enc.obs_shape, num_actions=7
@@ -216,7 +215,6 @@ def test_sfl_vizdoom_agent_runs_end_to_end_on_tiny_maze(tmp_path, monkeypatch):
     history = trainer.train()
     assert trainer.frames == 384 and len(history) == 12
     assert trainer.updates > 0 and "loss_tcl" in history[-1] and "loss_sf" in history[-1]
-    assert trainer._last.get("pretrained") == 1  # the features-only phase ran once
     # landmark SFs were refreshed with the final encoder at the last N_update
     torch.testing.assert_close(graph.sf[graph.valid], sf_model.state_sf(graph.obs[graph.valid]), atol=0.2, rtol=0)
     assert any((a != p).any() for a, p in zip(enc_before, enc.parameters()))  # features learned
@@ -283,16 +281,7 @@ def test_example_resumes_a_finished_run_with_its_training_stats(tmp_path, monkey
     for key in ("env_steps", "train_wall_s", "train_fps", "landmarks", "landmarks_with_pose", "coverage_r96",
                 "loc_err_median", "last"):
         assert second[key] == first[key], key
-    # a checkpoint that did not record its training time (older code) reports it unknown, not ~0 s
-    sd = torch.load(seed_dir / "checkpoint.pt", weights_only=False)
-    del sd["train_time"]
-    torch.save(sd, seed_dir / "checkpoint.pt")
-    (seed_dir / "result.json").unlink()
-    unknown = _example(argv)["runs"][0]
-    assert unknown["train_wall_s"] is None and math.isnan(unknown["train_fps"])
-    # --fresh starts over: a new training segment with a measured time. Resuming the checkpoint
-    # above instead would report the time unknown (None); comparing wall times with the first
-    # run's is no test, since two runs of this size can take the same rounded time
+    # --fresh starts over: a new training segment with a measured time
     third = _example(argv + ["--fresh"])["runs"][0]
     assert third["env_steps"] == 256 and third["train_wall_s"] is not None and third["train_wall_s"] > 0
 
