@@ -34,7 +34,7 @@ import time
 
 import torch
 
-from torchrl_sfl.agents.sfl import SFLConfig, SFLTrainer, build_sfl_modules
+from torchrl_sfl.agents import SFLConfig, SFLTrainer, build_sfl_modules
 from torchrl_sfl.envs import MiniGridGoalEnv
 from torchrl_sfl.modules import MiniGridEncoder
 

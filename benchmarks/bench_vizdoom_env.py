@@ -30,7 +30,6 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
 import torch
 
 DEFAULT_WAD = Path(__file__).resolve().parents[1].parent / "shared" / "maps" / "sptm" / "D3_battle_navigation_split.wad"

@@ -21,8 +21,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -30,7 +28,7 @@ from pathlib import Path
 import torch
 
 from torchrl_sfl.agents.mss import MSS_PRESETS, MSSTrainer
-from torchrl_sfl.agents.sfl import atomic_write_text
+from torchrl_sfl.agents import atomic_write_text
 from torchrl_sfl.envs import MiniGridGoalEnv
 from torchrl_sfl.evaluation import Evaluator, Task, mean_se
 
