@@ -24,7 +24,7 @@ import torch
 from torchrl.envs import Compose, InitTracker, SerialEnv, TransformedEnv
 from torchrl.record.loggers import CSVLogger
 
-from torchrl_sfl.agents.sfl import SFLConfig, SFLTrainer, atomic_write_text, build_sfl_modules, parse_overrides
+from torchrl_sfl.agents import SFLConfig, SFLTrainer, atomic_write_text, build_sfl_modules, parse_overrides
 from torchrl_sfl.envs import MiniGridGoalEnv
 from torchrl_sfl.evaluation import Evaluator, Task, aggregate
 from torchrl_sfl.modules import MiniGridEncoder
@@ -44,7 +44,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--fresh", action="store_true", help="ignore an existing checkpoint")
     p.add_argument("--rebuild-graph", action="store_true",
                    help="form the graph's edges again with this run's config before the final evaluation "
-                        "(evaluate a trained checkpoint under other edge filters, e.g. --set edge_min_prob=0.05). "
+                        "(evaluate a trained checkpoint under other edge filters, e.g. --set top_k=5). "
                         "The rebuild also re-applies the failure filter to the failures recorded since the last "
                         "training rebuild, so it changes the edges even with no --set: compare against a "
                         "--rebuild-graph run of the unchanged config")
@@ -72,7 +72,7 @@ def main(argv=None) -> dict:
     probe.close()
 
     overrides = dict(seed=args.seed, num_envs=args.num_envs, frames_per_batch=16 * args.num_envs,
-                     eval_interval=args.eval_interval, eval_episodes=args.eval_episodes,
+                     eval_interval=args.eval_interval,
                      checkpoint_interval=10_000)
     if args.frames is not None:
         overrides["total_frames"] = args.frames
@@ -88,10 +88,10 @@ def main(argv=None) -> dict:
         config, encoder=encoder, obs_shape=obs_shape, num_actions=MiniGridGoalEnv.num_actions
     )
 
-    # --- evaluation: fixed start, goal observation, `eval_episodes` episodes in one batch
-    n_eval = min(config.eval_episodes, 20)
+    # --- evaluation: fixed start, goal observation, --eval-episodes episodes, 20 at a time
+    n_eval = min(args.eval_episodes, 20)
     eval_env = TransformedEnv(SerialEnv(n_eval, env_fn), Compose(InitTracker(), eval_policy.make_primer()))
-    evaluator = Evaluator(eval_env, [task], episodes_per_task=config.eval_episodes)
+    evaluator = Evaluator(eval_env, [task], episodes_per_task=args.eval_episodes)
 
     def evaluate(trainer: SFLTrainer) -> dict:
         res = evaluator.run(eval_policy, seed=args.seed)

@@ -1,4 +1,5 @@
-"""A tiny seeded end-to-end SFLTrainer run on FourRoom improves on its untrained start."""
+"""SFLTrainer end to end on FourRoom: it learns, resumes, refuses what it cannot use, and a
+loop assembled from the public pieces (the README's) learns exactly as it does."""
 
 from __future__ import annotations
 
@@ -8,7 +9,7 @@ import functools
 import pytest
 import torch
 
-from torchrl_sfl.agents.sfl import SFLConfig, SFLTrainer, build_sfl_modules, parse_overrides
+from torchrl_sfl.agents import SFLConfig, SFLTrainer, build_sfl_modules, parse_overrides
 from torchrl_sfl.envs import MiniGridGoalEnv
 from torchrl_sfl.modules import MiniGridEncoder
 from torchrl_sfl.objectives.contrastive import TimeContrastiveLoss
@@ -100,12 +101,6 @@ def test_training_improves_features_and_successor_features(trained):
 
 
 def test_checkpoint_with_other_buffer_sizes_is_refused_with_the_fix(tmp_path):
-    import functools
-
-    from torchrl_sfl.agents.sfl import SFLConfig, SFLTrainer, build_sfl_modules
-    from torchrl_sfl.envs import MiniGridGoalEnv
-    from torchrl_sfl.modules import MiniGridEncoder
-
     env_fn = functools.partial(MiniGridGoalEnv, layout="fourroom")
 
     def trainer(ckpt, **kw):
@@ -123,11 +118,17 @@ def test_checkpoint_with_other_buffer_sizes_is_refused_with_the_fix(tmp_path):
     with pytest.raises(ValueError, match=r"gamma=0.95 \(this config: 0.99\).*--set gamma=0.95"):
         trainer(ckpt, gamma=0.99)
     assert trainer(ckpt).frames == 0  # the same settings load
-    # a checkpoint from before edge_filter_combine existed still loads
+    # a checkpoint of another format version is refused, naming the way out
+    from torchrl_sfl.agents import FORMAT_VERSION
+
     sd = torch.load(ckpt, weights_only=False)
-    del sd["config"]["edge_filter_combine"]
-    torch.save(sd, ckpt)
-    assert trainer(ckpt).frames == 0
+    assert sd["format_version"] == FORMAT_VERSION
+    for version in (FORMAT_VERSION - 1, None):
+        sd["format_version"] = version
+        torch.save(sd, ckpt)
+        with pytest.raises(ValueError, match=rf"format version {version!r}.*reads format version {FORMAT_VERSION}"
+                                             r".*--fresh, or another --out"):
+            trainer(ckpt)
 
 
 def test_killed_run_resumes_from_its_last_checkpoint_with_its_training_time(tmp_path):
@@ -163,59 +164,32 @@ def test_killed_run_resumes_from_its_last_checkpoint_with_its_training_time(tmp_
     assert torch.load(ckpt, weights_only=False)["frames"] == 768
 
 
-def test_feature_update_every_k_th_sf_step():
-    # 7 SF steps with feature_update_every=3: feature (TCL) steps on SF steps 0, 3 and 6 only;
-    # every step's figures still carry the latest TCL ones; the encoder moves only on them
-    cfg = SFLConfig.preset("minigrid-fourroom", total_frames=256, num_envs=4, frames_per_batch=64,
-                           init_random_frames=10**9, batch_size=64, slice_len=16, seed=0, feature_update_every=3)
-    sf_model, graph, policy, _ = build_sfl_modules(cfg, encoder=MiniGridEncoder(grid_size=9), obs_shape=(9, 9, 3),
-                                                   num_actions=4)
-    trainer = SFLTrainer(cfg, env_fn=functools.partial(MiniGridGoalEnv, layout="fourroom"), sf_model=sf_model,
-                         graph=graph, policy=policy, progress=False)
-    trainer.train()  # collects 256 frames into the replay; no learning before init_random_frames
-    assert trainer.updates == 0
-    stepped, outs = [], []
-    for _ in range(7):
-        before = [p.detach().clone() for p in sf_model.encoder.parameters()]
-        outs.append(trainer.learn())
-        stepped.append(any(not torch.equal(b, p) for b, p in zip(before, sf_model.encoder.parameters())))
-    assert stepped == [True, False, False, True, False, False, True]
-    assert all("loss_sf" in o for o in outs)
-    assert [o["loss_tcl"] for o in outs[:3]] == [outs[0]["loss_tcl"]] * 3  # the latest TCL figures
-    assert outs[3]["loss_tcl"] != outs[0]["loss_tcl"]
-    with pytest.raises(ValueError, match="feature_update_every"):
-        SFLConfig(feature_update_every=0)
-
-
 def test_boolean_overrides_parse_and_misspelt_flags_are_refused():
-    # `--set edges_from_random_steps=false` must mean False (a string "false" is truthy)
-    assert parse_overrides(["edges_from_random_steps=false", "sf_center=True", "n_add=5"]) == {
-        "edges_from_random_steps": False, "sf_center": True, "n_add": 5}
-    assert SFLConfig.preset("minigrid-multiroom", **parse_overrides(["edges_from_random_steps=FALSE"])).edges_from_random_steps is False
+    # `--set eval_replan=false` must mean False (a string "false" is truthy)
+    assert parse_overrides(["eval_replan=false", "sf_center=True", "n_add=5"]) == {
+        "eval_replan": False, "sf_center": True, "n_add": 5}
+    assert SFLConfig.preset("minigrid-multiroom", **parse_overrides(["eval_replan=FALSE"])).eval_replan is False
     assert SFLConfig.preset("minigrid-multiroom", **parse_overrides(["sf_center=TRUE"])).sf_center is True
-    with pytest.raises(ValueError, match=r"edges_from_random_steps='no' must be True or False.*--set edges_from_random_steps=False"):
-        SFLConfig(edges_from_random_steps="no")
+    with pytest.raises(ValueError, match=r"eval_replan='no' must be True or False.*--set eval_replan=False"):
+        SFLConfig(eval_replan="no")
     with pytest.raises(ValueError, match="sf_center=1 must be True or False"):
         SFLConfig(sf_center=1)
 
 
-@pytest.mark.parametrize("random_only", [True, False])
-def test_update_graph_counts_transitions_of_random_steps_or_of_all_steps(random_only):
+def test_update_graph_counts_the_transitions_of_random_steps():
     # one env, 5 steps localised at landmarks 0 1 2 1 0; only the actions at steps 1 and 2 are
-    # random. Random-only counts 1->2 (the random action at step 1 led to step 2) and 2->1; all
-    # steps count 0->1, 1->2, 2->1 and 1->0.
+    # random: the random action at step 1 led to step 2 (1->2), the one at step 2 to step 3 (2->1)
     from tensordict import TensorDict
 
     cfg = SFLConfig.preset("minigrid-fourroom", total_frames=64, num_envs=1, frames_per_batch=16,
-                           edges_from_random_steps=random_only, n_add=10**9, n_update=10**9, n_form_edges=10**9)
+                           n_add=10**9, n_update=10**9, n_form_edges=10**9)
     sf_model, graph, policy, _ = build_sfl_modules(cfg, encoder=MiniGridEncoder(grid_size=9), obs_shape=(9, 9, 3),
                                                    num_actions=4)
     trainer = SFLTrainer(cfg, env_fn=functools.partial(MiniGridGoalEnv, layout="fourroom"), sf_model=sf_model,
                          graph=graph, policy=policy, progress=False)
     graph.add(torch.zeros(3, 9, 9, 3, dtype=torch.uint8), torch.eye(3, graph.sf_dim))
-    lm = torch.tensor([[0, 1, 2, 1, 0]])
     batch = TensorDict({
-        "landmark": lm, "localized": torch.ones(1, 5, dtype=torch.bool),
+        "landmark": torch.tensor([[0, 1, 2, 1, 0]]), "localized": torch.ones(1, 5, dtype=torch.bool),
         "landmark_from": torch.tensor([[-1, 0, 1, 2, 1]]),
         "exploring": torch.tensor([[False, True, True, False, False]]),
         "failed_edge": torch.full((1, 5, 2), -1), "landmark_sfs": torch.ones(1, 5),
@@ -223,34 +197,8 @@ def test_update_graph_counts_transitions_of_random_steps_or_of_all_steps(random_
     }, [1, 5])
     trainer.update_graph(batch)
     got = {(i, j): int(graph.counts[i, j]) for i, j in graph.counts.nonzero().tolist()}
-    assert got == ({(1, 2): 1, (2, 1): 1} if random_only else {(0, 1): 1, (1, 2): 1, (2, 1): 1, (1, 0): 1})
+    assert got == {(1, 2): 1, (2, 1): 1}
     assert graph.visits[:3].tolist() == [2.0, 2.0, 1.0]
-
-
-def test_update_graph_records_traversed_edges_and_the_config_sets_the_credit():
-    from tensordict import TensorDict
-
-    cfg = SFLConfig.preset("minigrid-fourroom", total_frames=64, num_envs=1, frames_per_batch=16,
-                           success_credit=2.0, n_add=10**9, n_update=10**9, n_form_edges=10**9)
-    sf_model, graph, policy, _ = build_sfl_modules(cfg, encoder=MiniGridEncoder(grid_size=9), obs_shape=(9, 9, 3),
-                                                   num_actions=4)
-    assert graph.success_credit == 2.0
-    trainer = SFLTrainer(cfg, env_fn=functools.partial(MiniGridGoalEnv, layout="fourroom"), sf_model=sf_model,
-                         graph=graph, policy=policy, progress=False)
-    graph.add(torch.zeros(3, 9, 9, 3, dtype=torch.uint8), torch.eye(3, graph.sf_dim))
-    made = torch.full((1, 4, 2), -1)
-    made[0, 1] = torch.tensor([0, 1])
-    made[0, 3] = torch.tensor([1, 2])
-    batch = TensorDict({
-        "landmark": torch.tensor([[0, 1, 1, 2]]), "localized": torch.ones(1, 4, dtype=torch.bool),
-        "landmark_from": torch.tensor([[-1, 0, 1, 1]]), "exploring": torch.zeros(1, 4, dtype=torch.bool),
-        "failed_edge": torch.full((1, 4, 2), -1), "traversed_edge": made, "landmark_sfs": torch.ones(1, 4),
-        "pixels": torch.zeros(1, 4, 9, 9, 3, dtype=torch.uint8),
-    }, [1, 4])
-    trainer.update_graph(batch)
-    got = {(i, j): float(graph.successes[i, j]) for i, j in graph.successes.nonzero().tolist()}
-    assert got == {(0, 1): 1.0, (1, 2): 1.0}
-    assert SFLConfig.preset("minigrid-multiroom").success_credit == 0.0  # off in the presets
 
 
 def test_frozen_encoder_features_are_cached_exactly_and_rebuilt_on_resume(tmp_path):
@@ -331,14 +279,115 @@ def test_minigrid_presets_replan_in_evaluation_only():
     assert off.replan is False
 
 
-def test_eval_replan_cost_reaches_the_evaluation_policy_and_is_validated():
-    def eval_policy(cfg):
-        return build_sfl_modules(cfg, encoder=MiniGridEncoder(grid_size=9), obs_shape=(9, 9, 3), num_actions=4)[3]
+def test_removed_options_are_refused_by_name():
+    for name in ("success_credit", "tcl_cross_negatives", "feature_update_every", "eval_replan_cost",
+                 "edges_from_random_steps", "train_features", "eval_episodes"):
+        with pytest.raises(ValueError, match=rf"unknown SFLConfig fields \['{name}'\].*docs/ablations.md"):
+            SFLConfig.preset("minigrid-fourroom", **{name: 1})
+    import dataclasses
 
-    assert eval_policy(SFLConfig.preset("minigrid-multiroom", eval_replan_cost=100)).replan_cost == 100.0
-    assert eval_policy(SFLConfig.preset("minigrid-multiroom")).replan_cost == float("inf")  # None: remove
-    for bad in (0, -1.0, True, "x"):
-        with pytest.raises(ValueError, match="eval_replan_cost"):
-            SFLConfig(eval_replan=True, eval_replan_cost=bad)
-    with pytest.raises(ValueError, match="eval_replan=True"):
-        SFLConfig(eval_replan_cost=100.0)  # would be ignored without re-planning
+    assert len(dataclasses.fields(SFLConfig)) <= 50
+    with pytest.raises(ValueError, match="feature_train_frames=-1.*0: a fixed encoder"):
+        SFLConfig(feature_train_frames=-1)
+
+
+def test_a_fixed_encoder_builds_no_feature_loss():
+    from torchrl_sfl.agents import build_sfl_losses, build_sfl_optimizers
+
+    cfg = SFLConfig.preset("minigrid-fourroom", feature_train_frames=0)
+    sf_model, _, _, _ = build_sfl_modules(cfg, encoder=MiniGridEncoder(grid_size=9), obs_shape=(9, 9, 3), num_actions=4)
+    sf_loss, tcl_loss = build_sfl_losses(cfg, sf_model)
+    assert tcl_loss is None and build_sfl_optimizers(cfg, sf_model)[1] is None
+    # the trainer's SF loss is configured from the config (not the loss's defaults)
+    assert (sf_loss.gamma, sf_loss.n_steps, sf_loss.ignore_terminal) == (0.95, 1, True)
+    vz = SFLConfig.preset("vizdoom-cpu-fixed")
+    sf_model, _, _, _ = build_sfl_modules(vz, encoder=MiniGridEncoder(grid_size=9, feature_dim=128),
+                                          obs_shape=(9, 9, 3), num_actions=4)
+    sf_loss, tcl_loss = build_sfl_losses(vz, sf_model)
+    assert (sf_loss.n_steps, sf_loss.ignore_terminal, tcl_loss.triplets_per_slice) == (5, False, 4)
+
+
+def test_an_env_with_one_hot_actions_is_refused_with_the_fix():
+    from torchrl.data import OneHot
+
+    class OneHotFourRoom(MiniGridGoalEnv):
+        def __init__(self, **kw):
+            super().__init__(**kw)
+            self.action_spec = OneHot(4)
+
+    cfg = SFLConfig.preset("minigrid-fourroom", total_frames=64, num_envs=1, frames_per_batch=16)
+    m, g, p, _ = build_sfl_modules(cfg, encoder=MiniGridEncoder(grid_size=9), obs_shape=(9, 9, 3), num_actions=4)
+    trainer = SFLTrainer(cfg, env_fn=functools.partial(OneHotFourRoom, layout="fourroom"), sf_model=m, graph=g,
+                         policy=p, progress=False)
+    with pytest.raises(ValueError, match="one-hot action spec.*categorical_action_encoding=True"):
+        trainer.train()
+
+
+def test_user_parts_are_used_and_checkpoints_resume_with_them(tmp_path):
+    from torchrl_sfl.agents import build_sfl_replay
+    from torchrl_sfl.landmarks import LandmarkGraphUpkeep
+
+    def make(ckpt, total_frames):
+        cfg = SFLConfig.preset("minigrid-fourroom", total_frames=total_frames, num_envs=2, frames_per_batch=128,
+                               init_random_frames=128, frames_per_update=64, seed=0)
+        torch.manual_seed(0)
+        m, g, p, _ = build_sfl_modules(cfg, encoder=MiniGridEncoder(grid_size=9), obs_shape=(9, 9, 3), num_actions=4)
+        parts = dict(replay_buffer=build_sfl_replay(cfg), sf_optim=torch.optim.SGD(m.sf_net.parameters(), lr=1e-3),
+                     upkeep=LandmarkGraphUpkeep(g, n_add=256, n_update=256, n_form_edges=256))
+        return SFLTrainer(cfg, env_fn=functools.partial(MiniGridGoalEnv, layout="fourroom"), sf_model=m, graph=g,
+                          policy=p, progress=False, checkpoint_path=ckpt, **parts), parts
+
+    ckpt = tmp_path / "ckpt.pt"
+    trainer, parts = make(ckpt, 256)
+    assert all(getattr(trainer, k if k != "replay_buffer" else "replay") is v for k, v in parts.items())
+    assert trainer.tcl_loss is not None and trainer.feature_optim is not None  # the rest is built
+    trainer.train()
+    assert trainer.updates > 0 and isinstance(trainer.sf_optim, torch.optim.SGD)
+    assert trainer.upkeep.last == {"add": 256, "update": 256, "edges": 256}
+    resumed, parts = make(ckpt, 512)
+    assert resumed.frames == 256 and len(resumed.replay) == 256 and resumed.upkeep.last["add"] == 256
+    assert resumed.sf_optim.state_dict()["param_groups"][0]["lr"] == 1e-3
+    resumed.train()
+    assert resumed.frames == 512
+
+
+def _readme_snippet() -> str:
+    from pathlib import Path
+
+    text = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    section = text.split("## Composing the pieces", 1)[1]
+    return section.split("```python\n", 1)[1].split("```", 1)[0]
+
+
+def test_the_readme_loop_assembled_from_the_pieces_learns_exactly_as_the_trainer():
+    # the README's hand-written loop (own replay, optimisers, target updater, graph upkeep)
+    # against SFLTrainer with the same config and the same initial weights: the same landmarks,
+    # edges, replay and, after ~100 gradient steps of both losses, the same parameters
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        torch.manual_seed(0)
+        scope: dict = {}
+        exec(compile(_readme_snippet(), "README.md", "exec"), scope)
+        config = scope["config"]
+        torch.manual_seed(0)
+        m, g, p, _ = build_sfl_modules(config, encoder=MiniGridEncoder(grid_size=9), obs_shape=(9, 9, 3),
+                                       num_actions=4)
+        trainer = SFLTrainer(config, env_fn=functools.partial(MiniGridGoalEnv, layout="fourroom"), sf_model=m,
+                             graph=g, policy=p, progress=False)
+        trainer.train()
+    finally:
+        torch.set_num_threads(threads)
+    assert trainer.updates == 8 * (2048 - 1024) // 64 + 8  # learning from init_random_frames on
+    mine, theirs = scope["sf_model"].state_dict(), trainer.sf_model.state_dict()
+    assert mine.keys() == theirs.keys()
+    for k in mine:
+        assert torch.equal(mine[k], theirs[k]), k
+    for k in ("valid", "obs", "counts", "adjacency", "visits"):
+        assert torch.equal(getattr(scope["graph"], k), getattr(trainer.graph, k)), k
+    assert int(trainer.graph.num_landmarks) == 1  # landmark 0; N_add = 3000 is past this budget
+    assert len(scope["replay"]) == len(trainer.replay) == 2048
+    # and the SF model learned: it moved from its initial weights
+    torch.manual_seed(0)
+    init, _, _, _ = build_sfl_modules(config, encoder=MiniGridEncoder(grid_size=9), obs_shape=(9, 9, 3), num_actions=4)
+    assert any(not torch.equal(a, b) for a, b in zip(init.sf_net.parameters(), trainer.sf_model.sf_net.parameters()))

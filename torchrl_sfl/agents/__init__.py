@@ -1,8 +1,43 @@
-"""agents"""
-from torchrl_sfl.agents.mss import (  # noqa: F401 (issue 4, MSS)
-    MSS_PRESETS,
-    MSSConfig,
-    MSSTrainer,
-    evaluate_mss,
-    make_mss_env,
+"""Agents: SFL (config, builders, trainer, checkpoints) and the MSS baseline."""
+
+from torchrl_sfl.agents.build import (
+    FEATURE_LR,
+    build_sfl_losses,
+    build_sfl_modules,
+    build_sfl_optimizers,
+    build_sfl_replay,
 )
+from torchrl_sfl.agents.checkpoint import (
+    FORMAT_VERSION,
+    atomic_save,
+    atomic_write_text,
+    load_checkpoint,
+    save_checkpoint,
+)
+from torchrl_sfl.agents.config import PRESETS, SFLConfig, parse_overrides
+from torchrl_sfl.agents.mss import MSS_PRESETS, MSSConfig, MSSTrainer, evaluate_mss, make_mss_env
+from torchrl_sfl.agents.trainer import SFLTrainer, check_categorical_actions, with_shared_features
+
+__all__ = [
+    "FEATURE_LR",
+    "FORMAT_VERSION",
+    "MSS_PRESETS",
+    "MSSConfig",
+    "MSSTrainer",
+    "PRESETS",
+    "SFLConfig",
+    "SFLTrainer",
+    "atomic_save",
+    "atomic_write_text",
+    "build_sfl_losses",
+    "build_sfl_modules",
+    "build_sfl_optimizers",
+    "build_sfl_replay",
+    "check_categorical_actions",
+    "evaluate_mss",
+    "load_checkpoint",
+    "make_mss_env",
+    "parse_overrides",
+    "save_checkpoint",
+    "with_shared_features",
+]

@@ -1,0 +1,139 @@
+"""Build SFL's pieces from an :class:`~torchrl_sfl.agents.config.SFLConfig` in one call each.
+
+:func:`build_sfl_modules` gives the networks, the graph and the two policies,
+:func:`build_sfl_losses` the two losses, :func:`build_sfl_replay` the replay buffer and
+:func:`build_sfl_optimizers` the optimisers, all exactly as
+:class:`~torchrl_sfl.agents.trainer.SFLTrainer` configures them, so a hand-written loop
+built from them learns as the trainer does.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import torch
+from torch import nn
+from torchrl.data import LazyTensorStorage, SliceSampler, TensorDictReplayBuffer
+
+from torchrl_sfl.agents.config import SFLConfig
+from torchrl_sfl.landmarks.graph import LandmarkGraph
+from torchrl_sfl.modules.successor import SuccessorFeatureModel, SuccessorFeatureNetwork
+from torchrl_sfl.objectives.contrastive import TimeContrastiveLoss
+from torchrl_sfl.objectives.successor import SuccessorFeatureLoss
+from torchrl_sfl.policies.frontier import FrontierExplorationPolicy
+from torchrl_sfl.transforms.landmark import LandmarkGraphTransform
+
+__all__ = ["FEATURE_LR", "build_sfl_modules", "build_sfl_losses", "build_sfl_replay", "build_sfl_optimizers"]
+
+#: learning rate of the feature (time-contrastive) optimiser; pass your own optimiser for another
+FEATURE_LR = 5e-4
+
+
+def build_sfl_modules(
+    config: SFLConfig,
+    *,
+    encoder: nn.Module,
+    obs_shape: Sequence[int],
+    num_actions: int,
+    obs_key: str = "pixels",
+    obs_dtype: torch.dtype = torch.uint8,
+):
+    """Build the SF model, landmark graph, localiser and train/eval policies from a config.
+
+    Returns ``(sf_model, graph, train_policy, eval_policy)``; the two policies share the
+    graph and the model.
+    """
+    scale = config.sf_output_scale
+    if scale == "horizon":
+        scale = 1.0 / (1.0 - config.gamma)
+    elif isinstance(scale, str):
+        raise ValueError(f"SFLConfig.sf_output_scale={scale!r}: use a positive number or 'horizon'")
+    sf_net = SuccessorFeatureNetwork(
+        feature_dim=config.feature_dim, num_actions=num_actions, hidden=config.sf_hidden,
+        batch_norm=config.sf_batch_norm, output_scale=scale,
+    )
+    sf_model = SuccessorFeatureModel(encoder, sf_net, center=config.sf_center)
+    graph = LandmarkGraph(
+        capacity=config.max_landmarks,
+        obs_shape=obs_shape,
+        obs_dtype=obs_dtype,
+        sf_dim=config.feature_dim,
+        delta_add=config.delta_add,
+        delta_edge=config.delta_edge,
+        n_cand=config.n_cand,
+        top_k=config.top_k,
+        temporal_filter=config.temporal_filter,
+        symmetric=config.symmetric_counts,
+        replace=config.replace,
+        candidate_order=config.candidate_order,
+        candidate_capacity=config.candidate_capacity,
+    )
+
+    def policy(mode: str, eps: float) -> FrontierExplorationPolicy:
+        extra = (
+            {"goal_link": config.eval_goal_link, "goal_steps": config.eval_goal_steps,
+             "replan": config.eval_replan, "avoid_loops": config.eval_avoid_loops}
+            if mode == "eval" else {}
+        )
+        loc = LandmarkGraphTransform(
+            graph, sf_model, in_key=obs_key, window=config.window, delta_local=config.delta_local
+        )
+        return FrontierExplorationPolicy(
+            loc,
+            num_actions=num_actions,
+            mode=mode,
+            n_land=config.eval_n_land if mode == "eval" and config.eval_n_land is not None else config.n_land,
+            n_front=config.n_front,
+            n_explore=config.n_explore,
+            epsilon=eps,
+            **extra,
+        )
+
+    return sf_model, graph, policy("train", config.eps_train), policy("eval", config.eps_eval)
+
+
+def build_sfl_losses(
+    config: SFLConfig, sf_model: SuccessorFeatureModel, *, obs_key: str = "pixels"
+) -> tuple[SuccessorFeatureLoss, TimeContrastiveLoss | None]:
+    """The SF loss and the time-contrastive feature loss as the trainer configures them.
+
+    The SF loss bootstraps over ``config.n_steps`` steps with ``config.gamma``, ignores goal
+    termination when ``config.sf_ignore_terminal`` and trains on random-policy steps only
+    (the paper); the feature loss draws ``config.tcl_triplets_per_slice`` anchors per slice
+    (``slice_len`` when None). The feature loss is ``None`` when
+    ``config.feature_train_frames == 0`` (a fixed encoder). Both read ``obs_key``.
+    Batches are ``[B, T]`` trajectory slices (see :func:`build_sfl_replay`).
+    """
+    sf_loss = SuccessorFeatureLoss(
+        sf_model, gamma=config.gamma, n_steps=config.n_steps, ignore_terminal=config.sf_ignore_terminal,
+    )
+    sf_loss.set_keys(observation=obs_key, next_observation=("next", obs_key))
+    tcl_loss = None
+    if config.feature_train_frames != 0:
+        tcl_loss = TimeContrastiveLoss(sf_model.encoder, triplets_per_slice=config.tcl_triplets_per_slice or config.slice_len)
+        tcl_loss.set_keys(observation=obs_key)
+    return sf_loss, tcl_loss
+
+
+def build_sfl_replay(config: SFLConfig) -> TensorDictReplayBuffer:
+    """The trainer's replay: ``config.replay_size`` flat transitions, sampled as contiguous
+    single-trajectory slices of ``config.slice_len`` steps keyed by the collector's
+    ``("collector", "traj_ids")`` (reshape a sample of ``batch_size`` to
+    ``[batch_size // slice_len, slice_len]``). The losses read ``obs_key``, ``action``,
+    ``exploring``, ``("next", obs_key)`` and ``("next", "terminated")``."""
+    return TensorDictReplayBuffer(
+        storage=LazyTensorStorage(config.replay_size),
+        sampler=SliceSampler(slice_len=config.slice_len, traj_key=("collector", "traj_ids"), strict_length=True),
+    )
+
+
+def build_sfl_optimizers(
+    config: SFLConfig, sf_model: SuccessorFeatureModel
+) -> tuple[torch.optim.Optimizer, torch.optim.Optimizer | None]:
+    """Adam on the SF head (``config.lr``) and, unless the encoder is fixed
+    (``feature_train_frames == 0``), Adam on the encoder (:data:`FEATURE_LR`)."""
+    sf_optim = torch.optim.Adam(sf_model.sf_net.parameters(), lr=config.lr)
+    feature_optim = None
+    if config.feature_train_frames != 0:
+        feature_optim = torch.optim.Adam(sf_model.encoder.parameters(), lr=FEATURE_LR)
+    return sf_optim, feature_optim

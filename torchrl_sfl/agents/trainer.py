@@ -1,0 +1,422 @@
+"""The SFL trainer: collect with the frontier policy, learn SFs and features, keep the graph.
+
+:class:`SFLTrainer` builds whatever part it is not given (from
+:mod:`torchrl_sfl.agents.build` and :class:`~torchrl_sfl.landmarks.LandmarkGraphUpkeep`),
+so any of the replay buffer, losses, optimisers, target updater or graph upkeep can be
+the user's own; checkpoints and resume work either way.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import time
+from pathlib import Path
+from typing import Callable
+
+import torch
+from tensordict import TensorDictBase
+from torch import nn
+from torchrl.collectors import Collector
+from torchrl.data import OneHot
+from torchrl.envs import Compose, EnvBase, InitTracker, SerialEnv, TransformedEnv
+from torchrl.objectives import HardUpdate
+
+from torchrl_sfl.agents.build import build_sfl_losses, build_sfl_optimizers, build_sfl_replay
+from torchrl_sfl.agents.checkpoint import load_checkpoint, save_checkpoint
+from torchrl_sfl.agents.config import SFLConfig
+from torchrl_sfl.landmarks.graph import LandmarkGraph
+from torchrl_sfl.landmarks.upkeep import LandmarkGraphUpkeep
+from torchrl_sfl.modules.successor import SuccessorFeatureModel
+from torchrl_sfl.objectives.contrastive import TimeContrastiveLoss
+from torchrl_sfl.objectives.successor import SuccessorFeatureLoss
+from torchrl_sfl.policies.frontier import FrontierExplorationPolicy
+
+__all__ = ["SFLTrainer", "check_categorical_actions", "with_shared_features"]
+
+
+def check_categorical_actions(env: EnvBase) -> None:
+    """Refuse an env whose action spec is one-hot: the frontier policy writes integer actions
+    (an env reading them as one-hot vectors would silently never move)."""
+    spec = env.action_spec
+    if isinstance(spec, OneHot):
+        raise ValueError(
+            f"{type(env).__name__} has a one-hot action spec ({type(spec).__name__}), but the SFL policies write "
+            "integer actions: build the env with a categorical action spec, e.g. "
+            "GymWrapper(env, categorical_action_encoding=True) or GymEnv(name, categorical_action_encoding=True)"
+        )
+
+
+def with_shared_features(sample: TensorDictBase, encoder: nn.Module, obs_key: str = "pixels") -> TensorDictBase:
+    """A shallow copy of a ``[B, T]`` slice batch carrying ``features`` and
+    ``("next", "features")`` from one encoder pass over its ``T + 1`` frames, with gradient.
+
+    The trainer uses it when the time-contrastive triplets cover most frames of a slice: the
+    feature loss trains through these features and the SF loss reads them (detached), i.e.
+    the features from before that step's feature update.
+    """
+    B, T = sample.shape
+    frames = torch.cat([sample.get(obs_key), sample.get(("next", obs_key))[:, -1:]], dim=1)
+    phi = encoder(frames.flatten(0, 1)).reshape(B, T + 1, -1)
+    sample = sample.clone(False)
+    sample.set("features", phi[:, :T])
+    sample.set(("next", "features"), phi[:, 1:])
+    return sample
+
+
+class SFLTrainer:
+    """Train SFL: collect with the frontier policy, learn SF and features, grow the graph.
+
+    Args:
+        config: hyperparameters.
+
+    Keyword Args:
+        env_fn: importable factory of one training env (no transforms needed; categorical
+            actions).
+        sf_model, graph, policy: from :func:`~torchrl_sfl.agents.build_sfl_modules`.
+        replay_buffer: default :func:`~torchrl_sfl.agents.build_sfl_replay`. A replay of
+            your own must sample ``[batch_size]`` rows reshapeable to ``[-1, slice_len]``
+            slices and carry an ``"index"`` entry if the feature cache is used.
+        sf_loss, tcl_loss: default :func:`~torchrl_sfl.agents.build_sfl_losses` (no feature
+            loss when ``feature_train_frames == 0``).
+        sf_optim, feature_optim: default :func:`~torchrl_sfl.agents.build_sfl_optimizers`.
+        target_updater: default ``HardUpdate(sf_loss, value_network_update_interval=config.target_update)``.
+        upkeep: default ``LandmarkGraphUpkeep.from_config(config, graph, sf_model=sf_model)``.
+        obs_key: the observation key.
+        eval_fn: optional ``callable(trainer) -> dict`` run every ``config.eval_interval``
+            frames; its result is logged.
+        logger: optional ``torchrl.record.loggers.Logger``.
+        checkpoint_path: where to write an atomic checkpoint every
+            ``config.checkpoint_interval`` frames and at the end; an existing one is resumed
+            (a checkpoint of another format version is refused).
+        progress: show a tqdm progress bar.
+    """
+
+    def __init__(
+        self,
+        config: SFLConfig,
+        *,
+        env_fn: Callable[[], EnvBase],
+        sf_model: SuccessorFeatureModel,
+        graph: LandmarkGraph,
+        policy: FrontierExplorationPolicy,
+        replay_buffer=None,
+        sf_loss: SuccessorFeatureLoss | None = None,
+        tcl_loss: TimeContrastiveLoss | None = None,
+        sf_optim: torch.optim.Optimizer | None = None,
+        feature_optim: torch.optim.Optimizer | None = None,
+        target_updater=None,
+        upkeep: LandmarkGraphUpkeep | None = None,
+        obs_key: str = "pixels",
+        eval_fn: Callable[["SFLTrainer"], dict] | None = None,
+        logger=None,
+        checkpoint_path: str | os.PathLike | None = None,
+        progress: bool = True,
+    ) -> None:
+        self.config = c = config
+        self.env_fn, self.sf_model, self.graph, self.policy = env_fn, sf_model, graph, policy
+        self.obs_key, self.eval_fn, self.logger, self.progress = obs_key, eval_fn, logger, progress
+        self.checkpoint_path = Path(checkpoint_path) if checkpoint_path else None
+        self.upkeep = upkeep if upkeep is not None else LandmarkGraphUpkeep.from_config(
+            c, graph, sf_model=sf_model, obs_key=obs_key)
+        if sf_loss is None or (tcl_loss is None and c.feature_train_frames != 0):
+            built_sf, built_tcl = build_sfl_losses(c, sf_model, obs_key=obs_key)
+            sf_loss = sf_loss if sf_loss is not None else built_sf
+            tcl_loss = tcl_loss if tcl_loss is not None else built_tcl
+        self.sf_loss, self.tcl_loss = sf_loss, tcl_loss
+        self.target_updater = target_updater if target_updater is not None else HardUpdate(
+            sf_loss, value_network_update_interval=c.target_update)
+        if sf_optim is None or (feature_optim is None and tcl_loss is not None):
+            built_sf_optim, built_feature_optim = build_sfl_optimizers(c, sf_model)
+            sf_optim = sf_optim if sf_optim is not None else built_sf_optim
+            feature_optim = feature_optim if feature_optim is not None else built_feature_optim
+        self.sf_optim, self.feature_optim = sf_optim, feature_optim if tcl_loss is not None else None
+        self.replay = replay_buffer if replay_buffer is not None else build_sfl_replay(c)
+        #: phi(obs) and phi(next obs) of every replay entry, ``[replay_size, 2, d]``, kept once
+        #: the encoder is frozen (see :meth:`features_frozen`), so SF steps skip the encoder
+        self._feature_cache: torch.Tensor | None = None
+        self.frames = 0
+        self.updates = 0
+        self._tcl_stats: dict = {}
+        self._last = {"eval": 0, "ckpt": 0}
+        self.history: list[dict] = []
+        self.last_row: dict = {}  # the scalars of the last logged row (kept in checkpoints)
+        #: seconds spent in :meth:`train`, summed over resumed segments and saved with every checkpoint
+        self.train_time = 0.0
+        self._segment_t0: float | None = None
+        if self.checkpoint_path is not None and self.checkpoint_path.exists():
+            self.load(self.checkpoint_path)
+
+    @property
+    def generator(self) -> torch.Generator:
+        """The generator of the upkeep's SF-centre draws."""
+        return self.upkeep.generator
+
+    # ------------------------------------------------------------ building
+    def make_env(self) -> EnvBase:
+        """The batched training env: ``num_envs`` copies with InitTracker and the policy primer."""
+        c = self.config
+        base = SerialEnv(c.num_envs, self.env_fn) if c.num_envs > 1 else self.env_fn()
+        check_categorical_actions(base)
+        env = TransformedEnv(base, Compose(InitTracker(), self.policy.make_primer()))
+        env.set_seed(c.seed)
+        return env
+
+    def _state_sf(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.sf_model.state_sf(obs)
+
+    # ------------------------------------------------------------ learning
+    def update_graph(self, batch: TensorDictBase) -> None:
+        """Graph upkeep from a collected batch ``[num_envs, T]`` (single writer): see
+        :class:`~torchrl_sfl.landmarks.LandmarkGraphUpkeep`."""
+        self.upkeep.step(batch, self.frames, self._state_sf, replay=self.replay)
+
+    def features_frozen(self) -> bool:
+        """True once the encoder will not change again: no feature loss, or past
+        ``feature_train_frames``."""
+        c = self.config
+        if self.tcl_loss is None:
+            return True
+        return c.feature_train_frames is not None and self.frames >= c.feature_train_frames
+
+    @torch.no_grad()
+    def _encode(self, obs: torch.Tensor, batch_size: int = 1024) -> torch.Tensor:
+        enc = self.sf_model.encoder
+        return torch.cat([enc(obs[i : i + batch_size]) for i in range(0, obs.shape[0], batch_size)])
+
+    def _build_feature_cache(self) -> None:
+        """Encode every replay entry once (the encoder is frozen from now on)."""
+        n = len(self.replay)
+        cache = torch.zeros(self.config.replay_size, 2, self.config.feature_dim)
+        if n:
+            data = self.replay.storage[:n]
+            cache[:n, 0] = self._encode(data.get(self.obs_key))
+            cache[:n, 1] = self._encode(data.get(("next", self.obs_key)))
+        self._feature_cache = cache
+
+    def add_to_replay(self, data: TensorDictBase) -> torch.Tensor:
+        """Extend the replay with flat transitions (and the feature cache, once built);
+        returns their storage indices. Extend the trainer's replay only through here."""
+        index = self.replay.extend(data)
+        if self._feature_cache is not None:
+            self._feature_cache[index, 0] = self._encode(data.get(self.obs_key))
+            self._feature_cache[index, 1] = self._encode(data.get(("next", self.obs_key)))
+        return index
+
+    def sample(self, num_batches: int = 1) -> TensorDictBase:
+        """``num_batches`` minibatches of trajectory slices in one sampler call, shape
+        ``[num_batches, batch_size // slice_len, slice_len]``; with the feature cache built,
+        they carry ``features`` and ``("next", "features")``."""
+        c = self.config
+        out = self.replay.sample(batch_size=num_batches * c.batch_size).reshape(num_batches, -1, c.slice_len)
+        if self._feature_cache is not None:
+            f = self._feature_cache[out.get("index").reshape(out.shape)]
+            out.set("features", f[..., 0, :])
+            out.set(("next", "features"), f[..., 1, :])
+        return out
+
+    def learn(self, sample: TensorDictBase | None = None) -> dict:
+        """One gradient step of the SF loss (and the time-contrastive feature loss).
+
+        Args:
+            sample: a minibatch of slices ``[B, T]`` (one of :meth:`sample`'s); drawn here
+                when omitted.
+        """
+        c = self.config
+        if sample is None:
+            sample = self.sample()[0]
+        out = {}
+        if self.tcl_loss is not None and (c.feature_train_frames is None or self.frames < c.feature_train_frames):
+            if 3 * self.tcl_loss.triplets_per_slice >= sample.shape[1]:
+                sample = with_shared_features(sample, self.sf_model.encoder, self.obs_key)
+            self._tcl_stats = self.feature_step(sample)
+            out.update(self._tcl_stats)
+        out.update(self.sf_step(sample))
+        self.updates += 1
+        return out
+
+    def feature_step(self, sample: TensorDictBase) -> dict:
+        """One optimiser step of the time-contrastive loss on ``sample`` (its ``features``
+        if present, else the loss encodes the frames)."""
+        tl = self.tcl_loss(sample)
+        self.feature_optim.zero_grad()
+        tl["loss_tcl"].backward()
+        self.feature_optim.step()
+        return {k: float(v.detach()) for k, v in tl.items()}
+
+    def sf_step(self, sample: TensorDictBase) -> dict:
+        """One optimiser step of the SF loss on ``sample`` (its ``features`` if present,
+        else the loss encodes the frames), then the target-network counter."""
+        sl = self.sf_loss(sample)
+        self.sf_optim.zero_grad()
+        sl["loss_sf"].backward()
+        torch.nn.utils.clip_grad_norm_(self.sf_model.sf_net.parameters(), self.config.grad_clip)
+        self.sf_optim.step()
+        self.target_updater.step()
+        return {k: float(v.detach()) for k, v in sl.items()}
+
+    # ---------------------------------------------------------------- loop
+    def _replay_keys(self) -> list:
+        """The batch entries the replay keeps (what the losses read, and the slice keys)."""
+        k = self.obs_key
+        return [k, "action", "exploring", ("next", k), ("next", "terminated"), ("collector", "traj_ids")]
+
+    def _traj_offset(self) -> int:
+        """A new collector numbers trajectories from 0 again: the offset that shifts its ids
+        past the ones already in the replay (after a resume), so slices never join two."""
+        if not len(self.replay):
+            return 0
+        return int(self.replay.storage[: len(self.replay)].get(("collector", "traj_ids")).max()) + 1
+
+    def train(self) -> list[dict]:
+        """Run until ``config.total_frames``; returns the logged history."""
+        c = self.config
+        torch.manual_seed(c.seed + self.frames)
+        remaining = c.total_frames - self.frames
+        if remaining < c.frames_per_batch:
+            return self.history
+        collector = Collector(self.make_env(), self.policy, frames_per_batch=c.frames_per_batch,
+                              total_frames=remaining - remaining % c.frames_per_batch)
+        bar = None
+        if self.progress:
+            from tqdm.auto import tqdm
+
+            bar = tqdm(total=c.total_frames, initial=self.frames, desc="SFL", unit="f")
+        t0 = self._segment_t0 = time.perf_counter()
+        frames0, traj_offset, stats = self.frames, self._traj_offset(), {}
+        try:
+            for batch in collector:
+                stats = self._train_on_batch(batch, traj_offset, stats)
+                collector.update_policy_weights_()
+                self._after_batch(batch, stats, frames0, t0, bar)
+        finally:
+            collector.shutdown()
+            if bar is not None:
+                bar.close()
+            self.train_time += time.perf_counter() - t0
+            self._segment_t0 = None
+        self.wall_time = time.perf_counter() - t0
+        if self.checkpoint_path:
+            self.save(self.checkpoint_path)
+        return self.history
+
+    def _train_on_batch(self, batch: TensorDictBase, traj_offset: int, stats: dict) -> dict:
+        """Graph upkeep, replay and the batch's gradient steps; returns the latest figures."""
+        c = self.config
+        self.frames += batch.numel()
+        if traj_offset:
+            batch.set(("collector", "traj_ids"), batch.get(("collector", "traj_ids")) + traj_offset)
+        self.update_graph(batch)
+        if self._feature_cache is None and self.features_frozen():
+            self._build_feature_cache()
+        self.add_to_replay(batch.select(*self._replay_keys()).reshape(-1))
+        if self.frames >= c.init_random_frames and len(self.replay) > c.slice_len * 4:
+            n = max(1, batch.numel() // c.frames_per_update)
+            minibatches = self.sample(n)  # one sampler call for the batch's n steps
+            for i in range(n):
+                stats = self.learn(minibatches[i])
+        return stats
+
+    def _after_batch(self, batch: TensorDictBase, stats: dict, frames0: int, t0: float, bar) -> None:
+        """Log a row, evaluate and checkpoint on their intervals, advance the progress bar."""
+        c = self.config
+        row = {
+            "frames": self.frames,
+            "landmarks": int(self.graph.num_landmarks),
+            "edges": int(self.graph.adjacency.sum()),
+            "explore_frac": float(batch.get("exploring").float().mean()),
+            "fps": (self.frames - frames0) / max(time.perf_counter() - t0, 1e-9),
+            **stats,
+        }
+        if c.eval_interval and self.eval_fn and self.frames - self._last["eval"] >= c.eval_interval:
+            self._last["eval"] = self.frames
+            row.update(self.eval_fn(self))
+        self._log(row)
+        if bar is not None:
+            bar.update(batch.numel())
+            bar.set_postfix(L=row["landmarks"], E=row["edges"], fps=int(row["fps"]))
+        if self.checkpoint_path and c.checkpoint_interval and self.frames - self._last["ckpt"] >= c.checkpoint_interval:
+            self._last["ckpt"] = self.frames
+            self.save(self.checkpoint_path)
+
+    def _log(self, row: dict) -> None:
+        self.history.append(row)
+        self.last_row = {k: v for k, v in row.items() if isinstance(v, (int, float))}
+        if self.logger is not None:
+            for k, v in row.items():
+                if k != "frames" and isinstance(v, (int, float)) and math.isfinite(v):
+                    self.logger.log_scalar(k, v, step=row["frames"])
+
+    # ---------------------------------------------------------- checkpoint
+    def state_dict(self) -> dict:
+        """Everything a resumed run needs (see :mod:`torchrl_sfl.agents.checkpoint`)."""
+        sd = {
+            "frames": self.frames,
+            "updates": self.updates,
+            "last": dict(self._last),
+            "upkeep": self.upkeep.state_dict(),
+            "sf_model": self.sf_model.state_dict(),
+            "graph": self.graph.state_dict(),
+            "sf_loss": self.sf_loss.state_dict(),
+            "sf_optim": self.sf_optim.state_dict(),
+            "target_counter": self.target_updater.counter,
+            "replay": self.replay.state_dict(),
+            "config": dataclasses.asdict(self.config),
+            "train_time": self.train_time + (0.0 if self._segment_t0 is None else time.perf_counter() - self._segment_t0),
+            "last_row": dict(self.last_row),
+            "extra": self.extra_state_dict(),
+        }
+        if self.feature_optim is not None:
+            sd["feature_optim"] = self.feature_optim.state_dict()
+        return sd
+
+    def _check_compatible(self, sd: dict, path) -> None:
+        """Refuse a checkpoint whose buffers, SF scale or discount do not fit this config,
+        naming the fix. ``gamma`` is the SF's definition: a resumed run would otherwise go on
+        training another target, and ``sf_output_scale="horizon"`` (``1 / (1 - gamma)``)
+        would rescale the loaded network's output."""
+        saved, now = sd["config"], dataclasses.asdict(self.config)
+        problems = [f"{name}={saved[name]!r} (this config: {now[name]!r})"
+                    for name in ("max_landmarks", "candidate_capacity", "feature_dim", "sf_output_scale", "gamma")
+                    if saved[name] != now[name]]
+        if problems:
+            sets = " ".join(f"--set {p.split(' ')[0]}" for p in problems)
+            raise ValueError(
+                f"checkpoint {path} was trained with {', '.join(problems)}; load it with the same "
+                f"settings (e.g. {sets}) or start a fresh run (--fresh, or another --out)"
+            )
+
+    def save(self, path: str | os.PathLike) -> None:
+        save_checkpoint(self.state_dict(), path)
+
+    def load(self, path: str | os.PathLike) -> None:
+        sd = load_checkpoint(path)
+        self._check_compatible(sd, path)
+        self.frames, self.updates = sd["frames"], sd["updates"]
+        self._last.update(sd["last"])
+        self.upkeep.load_state_dict(sd["upkeep"])
+        self.sf_model.load_state_dict(sd["sf_model"])
+        self.graph.load_state_dict(sd["graph"])
+        self.sf_loss.load_state_dict(sd["sf_loss"])
+        self.sf_optim.load_state_dict(sd["sf_optim"])
+        self.target_updater.counter = sd["target_counter"]
+        self.replay.load_state_dict(sd["replay"])
+        self._feature_cache = None  # rebuilt from the loaded replay when training goes on
+        if self.feature_optim is not None:
+            self.feature_optim.load_state_dict(sd["feature_optim"])
+        self.train_time = float(sd["train_time"])
+        self.last_row = dict(sd["last_row"])
+        self.load_extra_state(sd["extra"])
+
+    def extra_state_dict(self) -> dict:
+        """Extra state a subclass saves in every checkpoint (default: none).
+
+        :meth:`load_extra_state` gets it back; it runs inside ``__init__`` when a checkpoint
+        is resumed, so a subclass whose own attributes are set after ``super().__init__``
+        should keep the state and apply it there.
+        """
+        return {}
+
+    def load_extra_state(self, state: dict) -> None:
+        """Counterpart of :meth:`extra_state_dict` (default: ignore)."""
