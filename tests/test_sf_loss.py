@@ -339,39 +339,105 @@ def test_time_contrastive_encodes_each_frame_once(k):
     assert calls == [distinct] and distinct <= min(B * T, 3 * B * k)
 
 
-def test_time_contrastive_cross_slice_negatives_exact():
-    # slice b holds "places" 100*b + t: the cross negative of triplet i is the negative drawn for
-    # triplet i + k (the next slice, wrapping), so it is far away; the loss averages both hinges.
-    B, T, k, margin, scale = 3, 20, 4, 2.0, 0.1
+def _ring_loss_batch(B: int, T: int, seed: int = 0) -> TensorDict:
+    td = _random_walks(B, T, torch.Generator().manual_seed(seed))
+    td["exploring"] = torch.rand(B, T, generator=torch.Generator().manual_seed(seed + 1)) < 0.6
+    return td
+
+
+def test_sf_loss_keys_follow_set_keys():
+    model = _tabular_model()
+    loss = SuccessorFeatureLoss(model, gamma=0.9)
+    assert loss.in_keys == ["pixels", ("next", "pixels"), "action", "exploring", ("next", "terminated")]
+    assert loss.out_keys == ["loss_sf", "sf_td_error", "sf_valid_fraction"]
+    td = _ring_loss_batch(4, 6)
+    ref = loss(td)
+    assert sorted(ref.keys()) == sorted(loss.out_keys)
+    loss.set_keys(observation="obs", next_observation=("next", "obs"), action="act", exploring="random",
+                  terminated=("next", "end"))
+    assert loss.in_keys == ["obs", ("next", "obs"), "act", "random", ("next", "end")]
+    renamed = TensorDict({"obs": td["pixels"], "act": td["action"], "random": td["exploring"],
+                          "next": {"obs": td["next", "pixels"], "end": td["next", "terminated"]}}, td.batch_size)
+    assert set(renamed.keys(True, True)) == set(loss.in_keys)
+    out = loss(renamed.select(*loss.in_keys))
+    for k in loss.out_keys:
+        assert torch.equal(out[k], ref[k]), k
+    loss.set_keys(observation=None)  # None restores the default
+    assert loss.in_keys[0] == "pixels"
+    with pytest.raises(ValueError, match="not an accepted"):
+        loss.set_keys(pixels="obs")
+
+
+@pytest.mark.parametrize("n_steps", [1, 2])
+def test_sf_loss_reductions(n_steps):
+    B, T = 4, 4 + n_steps - 1  # B * (T - n + 1) = 16 starts: a power of two, so * n and / n are exact
+    S = T - n_steps + 1
+    td = _ring_loss_batch(B, T, seed=3)
+    torch.manual_seed(0)
+    model = _tabular_model()
+    out = {r: SuccessorFeatureLoss(model, gamma=0.9, n_steps=n_steps, reduction=r)(td) for r in ("mean", "sum", "none")}
+    default = SuccessorFeatureLoss(model, gamma=0.9, n_steps=n_steps)(td)
+    assert torch.equal(default["loss_sf"], out["mean"]["loss_sf"])
+    per = out["none"]["loss_sf"]
+    assert per.shape == (B, S)
+    valid = torch.stack([td["exploring"][:, k : k + S] for k in range(n_steps)], 2).all(2)
+    assert 0 < int(valid.sum()) < B * S
+    assert (per[~valid] == 0).all() and (per[valid] > 0).all()
+    assert torch.equal(per.sum(), out["sum"]["loss_sf"])
+    assert torch.equal(out["mean"]["loss_sf"], out["sum"]["loss_sf"] / valid.sum())
+    for k in ("sf_td_error", "sf_valid_fraction"):  # diagnostics do not depend on the reduction
+        assert torch.equal(out["none"][k], default[k]) and torch.equal(out["sum"][k], default[k])
+    # all transitions valid: sum == mean * n exactly (n = 16)
+    td["exploring"] = torch.ones(B, T, dtype=torch.bool)
+    mean = SuccessorFeatureLoss(model, gamma=0.9, n_steps=n_steps)(td)["loss_sf"]
+    total = SuccessorFeatureLoss(model, gamma=0.9, n_steps=n_steps, reduction="sum")(td)["loss_sf"]
+    assert torch.equal(total, mean * (B * S))
+    # the gradient of the sum is the gradient of the per-element losses' sum
+    grads = {}
+    for r in ("none", "sum"):
+        model.zero_grad()
+        SuccessorFeatureLoss(model, gamma=0.9, n_steps=n_steps, reduction=r)(td)["loss_sf"].sum().backward()
+        grads[r] = [p.grad.clone() for p in model.sf_net.parameters()]
+    for a, b in zip(grads["none"], grads["sum"]):
+        assert torch.equal(a, b)
+    with pytest.raises(ValueError, match="reduction"):
+        SuccessorFeatureLoss(model, reduction="max")
+
+
+def test_time_contrastive_keys_and_reductions():
+    B, T, k = 2, 20, 8  # 16 triplets: a power of two
     obs = (torch.arange(T).view(1, T, 1) + 100 * torch.arange(B).view(B, 1, 1)).float()
     td = TensorDict({"pixels": obs}, [B, T])
-    loss = TimeContrastiveLoss(_TimeEncoder(scale), margin=margin, triplets_per_slice=k, cross_negatives=True,
-                               generator=torch.Generator().manual_seed(5))
-    out = loss(td)
+
+    def run(reduction=None):
+        loss = TimeContrastiveLoss(_TimeEncoder(0.1), triplets_per_slice=k, reduction=reduction,
+                                   generator=torch.Generator().manual_seed(5))
+        return loss, loss(td)
+
+    loss, mean = run()
+    assert loss.in_keys == ["pixels"] and loss.out_keys == ["loss_tcl", "tcl_accuracy"]
+    assert sorted(mean.keys()) == sorted(loss.out_keys)
+    _, total = run("sum")
+    _, none = run("none")
+    assert none["loss_tcl"].shape == (B, k)
     a, p, n = sample_triplet_indices(T, B * k, generator=torch.Generator().manual_seed(5))
-    rows = torch.arange(B).repeat_interleave(k)
-    va, vp, vn = (100 * rows + a).float(), (100 * rows + p).float(), (100 * rows + n).float()
-    vx = vn.roll(-k)
-    d_ap, d_an, d_ax = scale * (va - vp).abs(), scale * (va - vn).abs(), scale * (va - vx).abs()
-    expected = 0.5 * (torch.relu(margin + d_ap - d_an).mean() + torch.relu(margin + d_ap - d_ax).mean())
-    torch.testing.assert_close(out["loss_tcl"].detach(), expected)
-    assert out["tcl_cross_accuracy"].item() == 1.0 and (vx // 100 != va // 100).all()
-    # a scripted encoder that aliases the slices (f ignores 100*b): in-slice order is still learned,
-    # but every cross negative is as close as an in-slice one, so only the cross term sees it
-    alias = TimeContrastiveLoss(_AliasEncoder(), margin=margin, triplets_per_slice=k, cross_negatives=True,
-                                generator=torch.Generator().manual_seed(5))(td)
-    plain = TimeContrastiveLoss(_AliasEncoder(), margin=margin, triplets_per_slice=k,
-                                generator=torch.Generator().manual_seed(5))(td)
-    assert alias["loss_tcl"].item() > plain["loss_tcl"].item() and alias["tcl_cross_accuracy"].item() < 1.0
-    with pytest.raises(ValueError, match="cross_negatives=True needs >= 2 slices"):
-        TimeContrastiveLoss(_TimeEncoder(1.0), cross_negatives=True)(td[:1])
-
-
-class _AliasEncoder(nn.Module):
-    """f(o) = time within the slice: places of different slices look alike."""
-
-    def forward(self, obs):
-        return obs.float() % 100
+    expected = torch.relu(2.0 + 0.1 * (a - p).abs().float() - 0.1 * (a - n).abs().float()).view(B, k)
+    torch.testing.assert_close(none["loss_tcl"].detach(), expected)
+    assert (none["loss_tcl"] > 0).any()
+    assert torch.equal(total["loss_tcl"], mean["loss_tcl"] * (B * k))
+    assert torch.equal(none["loss_tcl"].sum(), total["loss_tcl"])
+    assert torch.equal(none["tcl_accuracy"], mean["tcl_accuracy"])
+    # renamed keys: read from the renamed entry only
+    loss, _ = run()
+    loss.set_keys(observation="frames", features="phi")
+    assert loss.in_keys == ["frames"]
+    loss.generator.manual_seed(5)
+    out = loss(TensorDict({"frames": obs}, [B, T]))
+    assert torch.equal(out["loss_tcl"], mean["loss_tcl"])
+    with pytest.raises(KeyError):
+        loss(td)
+    with pytest.raises(ValueError, match="reduction"):
+        TimeContrastiveLoss(_TimeEncoder(1.0), reduction="avg")
 
 
 def test_output_scale_reparametrises_the_sf_head():

@@ -10,6 +10,8 @@ from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.objectives import LossModule
 
+from torchrl_sfl.objectives._common import check_reduction, read_key
+
 __all__ = ["TimeContrastiveLoss", "sample_triplet_indices"]
 
 
@@ -59,23 +61,24 @@ class TimeContrastiveLoss(LossModule):
     Args:
         encoder: the feature encoder ``f`` (e.g. :class:`MiniGridEncoder`, norm 10).
         margin: triplet margin ``m`` (2).
-        pos_radius, neg_min, neg_max: the time windows (2, 10, 15).
+        pos_radius: positives are at most this many steps from the anchor (2).
+        neg_min: negatives are at least this many steps from the anchor (10).
+        neg_max: negatives are at most this many steps from the anchor (15).
         triplets_per_slice: anchors drawn per slice.
         squared: use squared distances.
-        cross_negatives: also use a negative from *another* slice of the batch (our
-            addition, not the paper's: a second hinge term, averaged with the first). The
-            in-slice negatives are only 10-15 steps away, so nothing pushes apart distant
-            places that look alike; frames of other slices (other envs, other times) are
-            often far away, as in the reachability negatives of SPTM (Savinov et al.,
-            2018). Not always: the replay sampler may draw two slices of one trajectory,
-            and under a fixed spawn early frames of all envs are near the start, so some
-            cross negatives are close places. Reuses the batch's encoded negatives (no
-            extra encoder pass); needs ``B >= 2`` slices.
+        generator: torch generator for the triplet draws (``None``: the global RNG).
+        reduction: how ``loss_tcl`` reduces the per-triplet hinge losses, as in TorchRL
+            losses: ``"mean"`` (default), ``"sum"``, or ``"none"``: a ``[B,
+            triplets_per_slice]`` tensor, one row per slice.
 
-    Keys (``set_keys``): ``observation`` ("pixels") of slices ``[B, T]`` with
-    ``T > neg_min``; optional ``features`` ("features", ``[B, T, d]``): the encoder's output
-    for those frames, computed by the caller *with* gradient (e.g. one encoder pass shared
-    with :class:`SuccessorFeatureLoss`); when present the encoder is not called.
+    Keys (``set_keys``; :attr:`in_keys` lists the one always read): ``observation``
+    ("pixels") of slices ``[B, T]`` with ``T > neg_min``; optional ``features``
+    ("features", ``[B, T, d]``): the encoder's output for those frames, computed by the
+    caller *with* gradient (e.g. one encoder pass shared with :class:`SuccessorFeatureLoss`);
+    when present the encoder is not called.
+
+    Returns a TensorDict with the :attr:`out_keys`: ``loss_tcl`` and the scalar diagnostic
+    ``tcl_accuracy`` (the fraction of triplets whose positive is nearer than the negative).
 
     Example:
         >>> import torch
@@ -85,6 +88,10 @@ class TimeContrastiveLoss(LossModule):
         >>> td = TensorDict({"pixels": torch.randint(0, 11, (2, 20, 9, 9, 3), dtype=torch.uint8)}, [2, 20])
         >>> sorted(loss(td).keys())
         ['loss_tcl', 'tcl_accuracy']
+        >>> loss.in_keys
+        ['pixels']
+        >>> TimeContrastiveLoss(MiniGridEncoder(grid_size=9), reduction="none")(td)["loss_tcl"].shape
+        torch.Size([2, 8])
     """
 
     @dataclass
@@ -96,6 +103,7 @@ class TimeContrastiveLoss(LossModule):
 
     tensor_keys: _AcceptedKeys
     default_keys = _AcceptedKeys
+    out_keys = ["loss_tcl", "tcl_accuracy"]
 
     def __init__(
         self,
@@ -107,9 +115,10 @@ class TimeContrastiveLoss(LossModule):
         neg_max: int = 15,
         triplets_per_slice: int = 8,
         squared: bool = False,
-        cross_negatives: bool = False,
         generator: torch.Generator | None = None,
+        reduction: str | None = None,
     ) -> None:
+        reduction = check_reduction(reduction)
         if not 0 < pos_radius < neg_min <= neg_max:
             raise ValueError(
                 f"need 0 < pos_radius ({pos_radius}) < neg_min ({neg_min}) <= neg_max ({neg_max})"
@@ -122,8 +131,13 @@ class TimeContrastiveLoss(LossModule):
         self.neg_max = neg_max
         self.triplets_per_slice = triplets_per_slice
         self.squared = squared
-        self.cross_negatives = bool(cross_negatives)
         self.generator = generator
+        self.reduction = reduction
+
+    @property
+    def in_keys(self) -> list[NestedKey]:
+        """The keys the loss always reads (the optional ``features`` key aside)."""
+        return [self.tensor_keys.observation]
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         pass
@@ -134,8 +148,6 @@ class TimeContrastiveLoss(LossModule):
                 f"TimeContrastiveLoss expects slices [B, T]; got batch size {tuple(tensordict.batch_size)}"
             )
         B, T = tensordict.shape
-        if self.cross_negatives and B < 2:
-            raise ValueError(f"cross_negatives=True needs >= 2 slices per batch; got B={B}")
         k = self.triplets_per_slice
         a, p, n = sample_triplet_indices(
             T, B * k, pos_radius=self.pos_radius, neg_min=self.neg_min, neg_max=self.neg_max, generator=self.generator
@@ -154,20 +166,17 @@ class TimeContrastiveLoss(LossModule):
             f = feats.flatten(0, 1).flatten(1)[flat]
         else:
             uniq, inverse = torch.unique(flat, return_inverse=True)
-            obs = tensordict.get(self.tensor_keys.observation)
+            obs = read_key(tensordict, self.tensor_keys.observation, "observation", "TimeContrastiveLoss")
             emb = self.encoder(obs.flatten(0, 1)[uniq]).flatten(1)
             f = emb[inverse]  # (B*k, 3, d)
         d_ap = (f[:, 0] - f[:, 1]).norm(dim=-1)
         d_an = (f[:, 0] - f[:, 2]).norm(dim=-1)
         if self.squared:
             d_ap, d_an = d_ap**2, d_an**2
-        loss = torch.relu(self.margin + d_ap - d_an).mean()
-        out = {"tcl_accuracy": (d_ap < d_an).float().mean().detach()}
-        if self.cross_negatives:
-            # triplet i takes the negative of triplet i + k: the same draw, one slice further
-            d_ax = (f[:, 0] - f[:, 2].roll(-k, dims=0)).norm(dim=-1)
-            if self.squared:
-                d_ax = d_ax**2
-            loss = 0.5 * (loss + torch.relu(self.margin + d_ap - d_ax).mean())
-            out["tcl_cross_accuracy"] = (d_ap < d_ax).float().mean().detach()
-        return TensorDict({"loss_tcl": loss, **out}, [])
+        hinge = torch.relu(self.margin + d_ap - d_an)  # (B*k,), slice by slice
+        if self.reduction == "none":
+            loss = hinge.reshape(B, k)
+        else:
+            loss = hinge.mean() if self.reduction == "mean" else hinge.sum()
+        accuracy = (d_ap < d_an).float().mean().detach()
+        return TensorDict({"loss_tcl": loss, "tcl_accuracy": accuracy}, [])

@@ -13,6 +13,7 @@ from torch import nn
 from torchrl.objectives import LossModule
 
 from torchrl_sfl.modules.successor import SuccessorFeatureModel
+from torchrl_sfl.objectives._common import check_reduction, masked_reduce, read_key
 
 __all__ = ["SuccessorFeatureLoss"]
 
@@ -50,14 +51,21 @@ class SuccessorFeatureLoss(LossModule):
             paper). With ``n_steps=1`` the target bootstraps with the uniform policy's mean
             over actions whatever action was taken, so every transition is valid data for
             ``psi(s, a)``; ``False`` uses them all (an option of ours, off by default).
+        reduction: how ``loss_sf`` reduces the per-transition losses (each the Huber loss
+            averaged over feature dimensions), as in TorchRL losses: ``"mean"`` (default)
+            over the valid transitions, ``"sum"`` over them, or ``"none"``: a
+            ``[B, T - n_steps + 1]`` tensor, one entry per start ``t``, 0 where the
+            transition is not valid.
 
-    Keys (``set_keys``): ``observation`` ("pixels"), ``action``, ``exploring``,
-    ``terminated`` (read under ``"next"``), ``next_observation`` (("next", "pixels")), and
-    the optional precomputed ``features`` ("features", ``phi(s_t)``) and ``next_features``
-    (("next", "features"), ``phi(s_{t+1})``), both ``[B, T, d]``.
+    Keys (``set_keys``; :attr:`in_keys` lists the ones always read): ``observation``
+    ("pixels"), ``action``, ``exploring``, ``terminated`` (("next", "terminated")),
+    ``next_observation`` (("next", "pixels")), and the optional precomputed ``features``
+    ("features", ``phi(s_t)``) and ``next_features`` (("next", "features"),
+    ``phi(s_{t+1})``), both ``[B, T, d]``, read when both are present.
 
-    Returns a TensorDict with ``loss_sf`` and the diagnostics ``sf_td_error`` (mean absolute
-    TD error) and ``sf_valid_fraction``.
+    Returns a TensorDict with the :attr:`out_keys`: ``loss_sf`` and the diagnostics
+    ``sf_td_error`` (mean absolute TD error over the valid transitions) and
+    ``sf_valid_fraction``, both scalars whatever the reduction.
 
     Example:
         >>> import torch
@@ -73,6 +81,10 @@ class SuccessorFeatureLoss(LossModule):
         >>> out = loss(td)
         >>> out["loss_sf"].shape
         torch.Size([])
+        >>> loss.in_keys
+        ['pixels', ('next', 'pixels'), 'action', 'exploring', ('next', 'terminated')]
+        >>> SuccessorFeatureLoss(model, reduction="none")(td)["loss_sf"].shape
+        torch.Size([4, 3])
     """
 
     @dataclass
@@ -89,6 +101,7 @@ class SuccessorFeatureLoss(LossModule):
 
     tensor_keys: _AcceptedKeys
     default_keys = _AcceptedKeys
+    out_keys = ["loss_sf", "sf_td_error", "sf_valid_fraction"]
     sf_net: nn.Module
     sf_net_params: TensorDictParams
     target_sf_net_params: TensorDictParams
@@ -102,7 +115,9 @@ class SuccessorFeatureLoss(LossModule):
         delta_clip: float = 1.0,
         ignore_terminal: bool = False,
         random_steps_only: bool = True,
+        reduction: str | None = None,
     ) -> None:
+        reduction = check_reduction(reduction)
         if not 0.0 <= gamma < 1.0:
             raise ValueError(f"gamma={gamma} must be in [0, 1)")
         if n_steps < 1:
@@ -120,6 +135,13 @@ class SuccessorFeatureLoss(LossModule):
                 "the behaviour policy's intermediate actions, so they must be random"
             )
         self.random_steps_only = random_steps_only
+        self.reduction = reduction
+
+    @property
+    def in_keys(self) -> list[NestedKey]:
+        """The keys the loss always reads (the optional ``features`` keys aside)."""
+        k = self.tensor_keys
+        return [k.observation, k.next_observation, k.action, k.exploring, k.terminated]
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:  # no value estimator
         pass
@@ -135,20 +157,23 @@ class SuccessorFeatureLoss(LossModule):
         n = self.n_steps
         if T < n:
             raise ValueError(f"slices of length T={T} are too short for n_steps={n}")
+        def read(key: NestedKey, name: str) -> torch.Tensor:
+            return read_key(tensordict, key, name, "SuccessorFeatureLoss")
+
         feats = tensordict.get(keys.features, None)
         next_feats = tensordict.get(keys.next_features, None)
         if feats is not None and next_feats is not None:  # precomputed phi(s_0..s_T)
             phi = torch.cat([feats, next_feats[:, -1:]], dim=1).detach()
         else:
-            obs = tensordict.get(keys.observation)
-            next_last = tensordict.get(keys.next_observation)[:, -1:]
+            obs = read(keys.observation, "observation")
+            next_last = read(keys.next_observation, "next_observation")[:, -1:]
             frames = torch.cat([obs, next_last], dim=1)  # s_0 .. s_T
             with torch.no_grad():
                 phi = self.encoder(frames.flatten(0, 1)).reshape(B, T + 1, -1)
         # Successor states: s_{t+1} is obs[t+1] inside the slice, next_obs[T-1] at the end.
-        action = tensordict.get(keys.action).reshape(B, T).long()
-        exploring = tensordict.get(keys.exploring).reshape(B, T).bool()
-        term = tensordict.get(keys.terminated).reshape(B, T).float()
+        action = read(keys.action, "action").reshape(B, T).long()
+        exploring = read(keys.exploring, "exploring").reshape(B, T).bool()
+        term = read(keys.terminated, "terminated").reshape(B, T).float()
         S = T - n + 1  # starts t = 0 .. T-n
         disc = self.gamma ** torch.arange(n, dtype=phi.dtype)
         cumulant = torch.stack([phi[:, k : k + S] for k in range(n)], dim=2)  # (B, S, n, d)
@@ -172,9 +197,8 @@ class SuccessorFeatureLoss(LossModule):
         if not self.random_steps_only:
             mask = torch.ones_like(mask)
         per = F.huber_loss(pred, target, delta=self.delta_clip, reduction="none").mean(dim=-1)
-        denom = mask.sum().clamp_min(1.0)
-        loss = (per * mask).sum() / denom
-        err = ((pred - target).abs().mean(dim=-1) * mask).sum() / denom
+        loss = masked_reduce(per, mask, self.reduction)
+        err = masked_reduce((pred - target).abs().mean(dim=-1), mask, "mean")
         return TensorDict(
             {
                 "loss_sf": loss,
