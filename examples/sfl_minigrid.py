@@ -68,7 +68,8 @@ def main(argv=None) -> dict:
     probe = env_fn()
     obs_shape = tuple(probe.observation_spec["pixels"].shape)
     budget = probe.max_steps
-    task = Task(start=list(probe.default_start_pose), goal=list(probe.default_goal_pos), budget=budget, difficulty=args.layout)
+    task = Task(start=list(probe.default_start_pose), goal=list(probe.default_goal_pos), budget=budget,
+                difficulty=args.layout)
     probe.close()
 
     overrides = dict(seed=args.seed, num_envs=args.num_envs, frames_per_batch=16 * args.num_envs,

@@ -144,7 +144,8 @@ def test_killed_run_resumes_from_its_last_checkpoint_with_its_training_time(tmp_
 
     def trainer(ckpt, eval_fn=None):
         cfg = SFLConfig.preset("minigrid-fourroom", total_frames=768, num_envs=2, frames_per_batch=128,
-                               init_random_frames=128, frames_per_update=128, checkpoint_interval=256, eval_interval=512,
+                               init_random_frames=128, frames_per_update=128, checkpoint_interval=256,
+                               eval_interval=512,
                                seed=0)
         m, g, p, _ = build_sfl_modules(cfg, encoder=MiniGridEncoder(grid_size=9), obs_shape=(9, 9, 3), num_actions=4)
         return SFLTrainer(cfg, env_fn=env_fn, sf_model=m, graph=g, policy=p, progress=False,

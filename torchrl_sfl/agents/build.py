@@ -110,7 +110,8 @@ def build_sfl_losses(
     sf_loss.set_keys(observation=obs_key, next_observation=("next", obs_key))
     tcl_loss = None
     if config.feature_train_frames != 0:
-        tcl_loss = TimeContrastiveLoss(sf_model.encoder, triplets_per_slice=config.tcl_triplets_per_slice or config.slice_len)
+        triplets = config.tcl_triplets_per_slice or config.slice_len
+        tcl_loss = TimeContrastiveLoss(sf_model.encoder, triplets_per_slice=triplets)
         tcl_loss.set_keys(observation=obs_key)
     return sf_loss, tcl_loss
 

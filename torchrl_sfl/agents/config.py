@@ -134,11 +134,13 @@ class SFLConfig:
         for name, ok in checks.items():
             if not ok:
                 raise ValueError(
-                    f"SFLConfig.{name}={getattr(self, name)!r} is invalid; expected {hints.get(name, 'a positive value')}"
+                    f"SFLConfig.{name}={getattr(self, name)!r} is invalid; "
+                    f"expected {hints.get(name, 'a positive value')}"
                 )
         if self.eval_n_land is not None and (isinstance(self.eval_n_land, bool) or not isinstance(self.eval_n_land, int)
                                              or self.eval_n_land < 1):
-            raise ValueError(f"SFLConfig.eval_n_land={self.eval_n_land!r}: a positive number of steps, or None (n_land)")
+            raise ValueError(f"SFLConfig.eval_n_land={self.eval_n_land!r}: a positive number of steps, "
+                             "or None (n_land)")
         if self.feature_train_frames is not None and (isinstance(self.feature_train_frames, bool)
                                                       or not isinstance(self.feature_train_frames, int)
                                                       or self.feature_train_frames < 0):
@@ -160,7 +162,7 @@ class SFLConfig:
         return cls(**{**PRESETS[name], **overrides})
 
 
-# MiniGrid: tables 5/6 right column with our measured changes (update rate, horizon SF head, encoder frozen halfway, redundant-landmark replacement, novel candidates, gamma 0.95, evaluation unstick/loop mask/re-plan) (docs/ablations.md)
+# MiniGrid: tables 5/6 right column with our measured changes, each one a row of (docs/ablations.md)
 _MINIGRID = dict(
     frames_per_update=8, target_update=50, sf_output_scale="horizon", feature_train_frames=60_000,
     replace="redundant", candidate_order="novel", candidate_capacity=4096, eval_goal_steps=16,
@@ -175,7 +177,7 @@ _VIZDOOM = dict(
     window=8, symmetric_counts=True, sf_ignore_terminal=False, total_frames=2_000_000,
 )
 PRESETS: dict[str, dict] = {
-    # 20 landmarks and 240K env steps, the encoder frozen at 120K: the CPU budget that reaches the table (docs/ablations.md)
+    # 20 landmarks, 240K env steps, the encoder frozen at 120K: the budget that reaches the table (docs/ablations.md)
     "minigrid-fourroom": dict(_MINIGRID, max_landmarks=20, total_frames=240_000, feature_train_frames=120_000),
     # 30 landmarks, an update per 4 steps, training past the goal, 4 steps per evaluation hop (docs/ablations.md)
     "minigrid-multiroom": dict(_MINIGRID, max_landmarks=30, frames_per_update=4, train_terminate_on_goal=False,

@@ -15,13 +15,11 @@ Pieces: :class:`~torchrl_sfl.modules.uvfa.UVFANetwork` wrapped as a ``QValueActo
 
 from __future__ import annotations
 
-import dataclasses
 import time
 from dataclasses import dataclass
 from typing import Callable
 
 import torch
-from tensordict import TensorDictBase
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.envs import Compose, EnvBase, InitTracker, TensorDictPrimer, TransformedEnv
@@ -269,12 +267,11 @@ class MSSTrainer:
         """
         if total_steps < 1:
             raise ValueError(f"total_steps={total_steps} must be >= 1")
-        cfg = self.cfg
+        fpb = self.cfg.frames_per_batch
+        total = -(-int(total_steps) // fpb) * fpb
         env = make_mss_env(self.env_fn())
         env.set_seed(self.seed)
         self.policy.train()
-        fpb = cfg.frames_per_batch
-        total = -(-int(total_steps) // fpb) * fpb
         collector = Collector(env, self.policy, frames_per_batch=fpb, total_frames=total)
         bar = None
         if progress:
@@ -282,51 +279,21 @@ class MSSTrainer:
 
             bar = tqdm(total=total, desc="MSS train", unit="step")
         t0 = time.perf_counter()
-        debt, stats, next_log = 0.0, {}, log_interval
-        episodes, successes = 0, 0
-        max_traj = -1
+        run = {"debt": 0.0, "stats": {}, "next_log": log_interval, "episodes": 0, "successes": 0, "max_traj": -1}
         for batch in collector:
-            flat = batch.reshape(-1)
-            # traj ids restart with every collector: offset them so that episodes of
-            # successive train() calls never share an id (HER groups rows by it)
-            traj = flat.get(("collector", "traj_ids"))
-            max_traj = max(max_traj, int(traj.max()))
-            flat.set(("collector", "traj_ids"), traj + self._traj_offset)
-            # store what learning and HER read; the policy's per-episode goals and the env
-            # goal (observation-sized, never read from replay) stay out of the buffer
-            self.rb.extend(flat.exclude(*self.REPLAY_EXCLUDE))
-            n = flat.shape[0]
-            self.env_steps += n
-            done = flat["next", "done"].reshape(-1)
-            episodes += int(done.sum())
-            if ("next", "agent_pos") in flat.keys(True):  # ground truth, metrics only
-                for x, y in flat["next", "agent_pos"].reshape(-1, 2).tolist():
-                    self.visited_cells.add((x, y))
-            successes += int((flat["next", "success"].reshape(-1) & done).sum())
-            if self.env_steps >= self._next_refresh:
-                self.refresh_landmarks()
-                self._next_refresh = self.env_steps + cfg.landmark_interval
-            if self.env_steps > cfg.warmup_steps and len(self.rb) >= cfg.batch_size:
-                debt += n * cfg.updates_per_step
-                while debt >= 1:
-                    stats = self.update()
-                    debt -= 1
+            n = self._store_batch(batch, run)
+            self._learn_from_batch(n, run)
             if bar is not None:
                 bar.update(n)
-                if stats:
-                    bar.set_postfix(loss=f"{stats['loss']:.3f}", lm=self.planner.n)
-            if logger is not None and self.env_steps >= next_log:
-                for k, v in stats.items():
-                    logger.log_scalar(f"train/{k}", v, step=self.env_steps)
-                logger.log_scalar("train/episodes", episodes, step=self.env_steps)
-                logger.log_scalar("train/env_goal_successes", successes, step=self.env_steps)
-                logger.log_scalar("train/landmarks", self.planner.n, step=self.env_steps)
-                logger.log_scalar("train/cells_visited", len(self.visited_cells), step=self.env_steps)
-                next_log += log_interval
+                if run["stats"]:
+                    bar.set_postfix(loss=f"{run['stats']['loss']:.3f}", lm=self.planner.n)
+            if logger is not None and self.env_steps >= run["next_log"]:
+                self._log_scalars(logger, run)
+                run["next_log"] += log_interval
             if time_budget_s is not None and time.perf_counter() - t0 > time_budget_s:
                 break
         collector.shutdown()
-        self._traj_offset += max_traj + 1
+        self._traj_offset += run["max_traj"] + 1
         if bar is not None:
             bar.close()
         self.refresh_landmarks()
@@ -334,10 +301,52 @@ class MSSTrainer:
             "env_steps": self.env_steps,
             "updates": self.updates,
             "wall_s": time.perf_counter() - t0,
-            "train_episodes": episodes,
+            "train_episodes": run["episodes"],
             "cells_visited": len(self.visited_cells),
-            **stats,
+            **run["stats"],
         }
+
+    def _store_batch(self, batch, run: dict) -> int:
+        """Write a collected batch to the replay and count its episodes; returns its steps."""
+        flat = batch.reshape(-1)
+        # traj ids restart with every collector: offset them so that episodes of
+        # successive train() calls never share an id (HER groups rows by it)
+        traj = flat.get(("collector", "traj_ids"))
+        run["max_traj"] = max(run["max_traj"], int(traj.max()))
+        flat.set(("collector", "traj_ids"), traj + self._traj_offset)
+        # store what learning and HER read; the policy's per-episode goals and the env
+        # goal (observation-sized, never read from replay) stay out of the buffer
+        self.rb.extend(flat.exclude(*self.REPLAY_EXCLUDE))
+        n = flat.shape[0]
+        self.env_steps += n
+        done = flat["next", "done"].reshape(-1)
+        run["episodes"] += int(done.sum())
+        if ("next", "agent_pos") in flat.keys(True):  # ground truth, metrics only
+            for x, y in flat["next", "agent_pos"].reshape(-1, 2).tolist():
+                self.visited_cells.add((x, y))
+        run["successes"] += int((flat["next", "success"].reshape(-1) & done).sum())
+        return n
+
+    def _learn_from_batch(self, n: int, run: dict) -> None:
+        """Refresh the landmarks on schedule and take the gradient steps ``n`` env steps owe."""
+        cfg = self.cfg
+        if self.env_steps >= self._next_refresh:
+            self.refresh_landmarks()
+            self._next_refresh = self.env_steps + cfg.landmark_interval
+        if self.env_steps > cfg.warmup_steps and len(self.rb) >= cfg.batch_size:
+            run["debt"] += n * cfg.updates_per_step
+            while run["debt"] >= 1:
+                run["stats"] = self.update()
+                run["debt"] -= 1
+
+    def _log_scalars(self, logger, run: dict) -> None:
+        step = self.env_steps
+        for k, v in run["stats"].items():
+            logger.log_scalar(f"train/{k}", v, step=step)
+        logger.log_scalar("train/episodes", run["episodes"], step=step)
+        logger.log_scalar("train/env_goal_successes", run["successes"], step=step)
+        logger.log_scalar("train/landmarks", self.planner.n, step=step)
+        logger.log_scalar("train/cells_visited", len(self.visited_cells), step=step)
 
     def evaluate(self, env: EnvBase, **kwargs) -> torch.Tensor:
         """:func:`evaluate_mss` with this trainer's policy."""

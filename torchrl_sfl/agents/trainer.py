@@ -363,7 +363,8 @@ class SFLTrainer:
             "target_counter": self.target_updater.counter,
             "replay": self.replay.state_dict(),
             "config": dataclasses.asdict(self.config),
-            "train_time": self.train_time + (0.0 if self._segment_t0 is None else time.perf_counter() - self._segment_t0),
+            "train_time": self.train_time + (0.0 if self._segment_t0 is None
+                                             else time.perf_counter() - self._segment_t0),
             "last_row": dict(self.last_row),
             "extra": self.extra_state_dict(),
         }
