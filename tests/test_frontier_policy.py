@@ -14,8 +14,17 @@ import torch
 from tensordict import TensorDict
 from torch import nn
 
-from torchrl_sfl.landmarks import LandmarkGraph, normalize, state_sf
-from torchrl_sfl.policies.frontier import EXPLORE, GOAL, LANDMARK, FrontierExplorationPolicy
+from torchrl_sfl.landmarks import LandmarkGraph, state_sf
+from torchrl_sfl.policies.frontier import (
+    EXPLORE,
+    GOAL,
+    LANDMARK,
+    FrontierExplorationPolicy,
+    _EnvState,
+    _HopUpdate,
+    _Location,
+    _PlanningTables,
+)
 from torchrl_sfl.transforms.landmark import LandmarkGraphTransform
 
 N_CELLS, LEFT, RIGHT, STAY = 10, 0, 1, 2
@@ -272,7 +281,8 @@ def test_empty_graph_explores_and_state_spec():
     assert all(bool(r["exploring"]) for r in log)
     assert all(int(r["sfl_target"]) == -1 for r in log)
     spec = policy.state_spec()
-    for k in ("sfl_mode", "sfl_target", "sfl_waypoint", "sfl_hop_steps", "sfl_budget", "sfl_explore_left", "landmark_last"):
+    for k in ("sfl_mode", "sfl_target", "sfl_waypoint", "sfl_hop_steps", "sfl_budget", "sfl_explore_left",
+              "landmark_last"):
         assert k in spec.keys()
     assert "sfl_goal_sf" not in spec.keys()
     ev = FrontierExplorationPolicy(LandmarkGraphTransform(g, model, in_key="cell"), num_actions=3, mode="eval")
@@ -468,3 +478,256 @@ def test_avoid_loops_in_training_reaches_a_frontier_behind_a_no_op():
             assert at7 == [RIGHT] * len(at7)
         else:
             assert at7[:3] == [RIGHT, STAY, LEFT], at7
+
+
+# ------------------------------------------------------------------------------ the phases
+# Each phase of FrontierExplorationPolicy.forward on hand-made states of the chain world
+# (landmarks 0 - 1 - 2 - 3 on cells 0, 3, 6, 9; the path 0 -> 3 is 0, 1, 2, 3).
+
+
+def _long(values) -> torch.Tensor:
+    return torch.tensor(values, dtype=torch.long)
+
+
+def _state(batch: int, **fields) -> _EnvState:
+    """A state of ``batch`` envs; each field is a scalar (all envs) or a list (per env)."""
+    values = dict(mode=LANDMARK, target=3, waypoint=-1, hop_from=-1, hop_steps=0, budget=10, explore_left=0)
+    values.update(fields)
+    out = {}
+    for name, value in values.items():
+        if name == "goal_sf":
+            out[name] = value
+        elif value is not None:
+            out[name] = _long(value) if isinstance(value, (list, tuple)) else torch.full((batch,), value)
+    return _EnvState(**out)
+
+
+def _where(landmark, localized=None, previous=None) -> _Location:
+    landmark = _long(landmark)
+    localized = torch.ones_like(landmark, dtype=torch.bool) if localized is None else torch.tensor(localized)
+    return _Location(landmark=landmark, localized=localized,
+                     previous=landmark.clone() if previous is None else _long(previous))
+
+
+def _hop(next_waypoint, *, arrived=None, advanced=None, stuck=None) -> _HopUpdate:
+    next_waypoint = _long(next_waypoint)
+    no = torch.zeros_like(next_waypoint, dtype=torch.bool)
+    flags = {k: no if v is None else torch.tensor(v) for k, v in
+             dict(arrived=arrived, advanced=advanced, stuck=stuck).items()}
+    return _HopUpdate(next_waypoint=next_waypoint, **flags)
+
+
+def test_localise_reads_the_transform_outputs():
+    policy, _, _ = _setup()
+    td = TensorDict({"cell": torch.tensor([[0], [5], [8]]), "is_init": torch.ones(3, 1, dtype=torch.bool)}, [3])
+    where = policy._localise(td)
+    assert where.landmark.tolist() == [0, 2, 3] and where.localized.tolist() == [True] * 3
+    assert where.previous.tolist() == [-1, -1, -1]  # an episode start: no landmark before
+    assert "sf" in td.keys()  # the SFs the navigation policy reads
+
+
+def test_advance_waypoint_at_the_waypoint_or_a_landmark_closer_to_the_target():
+    policy, g, _ = _setup()
+    assert g.hops[1, 3] == 2 and g.hops[2, 3] == 1
+    # env: 0 at its waypoint 1; 1 skipped ahead to 2 (closer to 3 than the waypoint 1);
+    # 2 flickered back to 0 while heading 1 -> 2; 3 at landmark 1 but not localised;
+    # 4 at the target; 5 a fresh plan (no waypoint yet); 6 exploring
+    state = _state(7, mode=[LANDMARK] * 6 + [EXPLORE], waypoint=[1, 1, 2, 1, 2, -1, -1],
+                   hop_from=[0, 0, 1, 0, 1, -1, -1])
+    where = _where([1, 2, 0, 1, 3, 0, 0], localized=[True, True, True, False, True, True, True])
+    hop = policy._advance_waypoint(state, where, _PlanningTables(g, None, 7))
+    assert hop.advanced.tolist() == [True, True, False, False, True, True, False]
+    assert hop.next_waypoint[:4].tolist() == [2, 3, 2, 1] and int(hop.next_waypoint[5]) == 1
+    assert state.hop_from.tolist() == [1, 2, 1, 0, 3, 0, -1]
+    assert hop.arrived.tolist() == [False] * 4 + [True, False, False]
+    assert not hop.stuck.any()
+    assert int(hop.next_waypoint[6]) == -1  # explore mode keeps no waypoint
+
+
+def test_advance_waypoint_rederives_a_stale_waypoint_and_reports_no_path_as_stuck():
+    policy, g, _ = _setup()
+    g.counts[0, 1] = 0.0  # the learner cut the hop 0 -> 1 and found a shortcut 0 -> 2
+    g.counts[0, 2] = 50.0
+    g.rebuild()
+    state = _state(1, waypoint=[1], hop_from=[0])
+    hop = policy._advance_waypoint(state, _where([0]), _PlanningTables(g, None, 1))
+    assert hop.advanced.tolist() == [True] and hop.next_waypoint.tolist() == [2]
+    g.counts[2, 3] = 0.0  # now the target is out of reach
+    g.rebuild()
+    state = _state(1)
+    hop = policy._advance_waypoint(state, _where([0]), _PlanningTables(g, None, 1))
+    assert hop.stuck.tolist() == [True] and hop.next_waypoint.tolist() == [-1]
+
+
+def test_count_hop_steps_reports_a_failure_after_n_land_steps_without_progress():
+    n_land = 3
+    policy, _, _ = _setup(n_land=n_land)
+    # landmark mode: 0 on its n_land-th step, 1 one step short, 2 advanced, 3 arrived;
+    # goal mode: 4 at the same landmark (no progress), 5 at a new one; 6 exploring
+    state = _state(7, mode=[LANDMARK] * 4 + [GOAL, GOAL, EXPLORE], hop_from=[0] * 7,
+                   hop_steps=[n_land - 1, n_land - 2, n_land - 1, n_land - 1, 4, 4, 2])
+    where = _where([0, 0, 0, 3, 2, 3, 1], previous=[0, 0, 0, 2, 2, 2, 1])
+    hop = _hop([1] * 7, advanced=[False, False, True, False, False, False, False],
+               arrived=[False, False, False, True, False, False, False])
+    failed, failed_edge = policy._count_hop_steps(state, where, hop)
+    assert failed.tolist() == [True] + [False] * 6
+    assert failed_edge.tolist() == [[0, 1]] + [[-1, -1]] * 6
+    assert state.hop_steps.tolist() == [n_land, n_land - 1, 0, n_land, 5, 0, 0]
+    assert state.budget.tolist() == [9] * 4 + [10] * 3  # landmark mode spends its budget
+
+
+def test_transition_modes_in_training_end_landmark_mode_in_exploration():
+    n_explore = 6
+    policy, _, _ = _setup(n_explore=n_explore)
+    # 0 arrived, 1 stuck, 2 failed, 3 out of budget, 4 on its way, 5 exploring
+    state = _state(6, mode=[LANDMARK] * 5 + [EXPLORE], budget=[3, 3, 3, -1, 3, 3], hop_steps=[2, 2, 0, 2, 2, 0],
+                   explore_left=[0, 0, 0, 0, 0, 4])
+    hop = _hop([3, -1, 1, 2, 2, -1], arrived=[True] + [False] * 5, stuck=[False, True] + [False] * 4)
+    failed = torch.tensor([False, False, True, False, False, False])
+    policy._transition_modes(state, hop, failed)
+    assert state.mode.tolist() == [EXPLORE] * 4 + [LANDMARK, EXPLORE]
+    assert state.explore_left.tolist() == [n_explore] * 4 + [0, 4]
+    assert state.waypoint.tolist() == [-1] * 4 + [2, -1]
+    assert state.hop_steps.tolist() == [0] * 4 + [2, 0]
+
+
+@pytest.mark.parametrize("unstick", [True, False])
+def test_transition_modes_in_evaluation_go_to_goal_mode_or_unstick(unstick):
+    n_land = 3
+    policy, _, model = _setup(mode="eval", n_land=n_land, unstick=unstick)
+    # 0 arrived, 1 stuck (no path), 2 failed, 3 out of budget (ignored in evaluation),
+    # 4 goal mode past 2 n_land steps without progress, 5 goal mode at 2 n_land
+    state = _state(6, mode=[LANDMARK] * 4 + [GOAL, GOAL], budget=[3, 3, 3, -1, 3, 3],
+                   hop_steps=[1, 1, 0, 1, 2 * n_land + 1, 2 * n_land], goal_steps=[0, 0, 0, 0, 5, 5],
+                   goal_sf=torch.zeros(6, N_CELLS), goal_landmark=3)
+    hop = _hop([3, -1, 1, 2, -1, -1], arrived=[True] + [False] * 5, stuck=[False, True] + [False] * 4)
+    failed = torch.tensor([False, False, True, False, False, False])
+    policy._transition_modes(state, hop, failed)
+    assert state.goal_steps.tolist() == [0, 0, 0, 0, 6, 6]  # goal-mode steps in a row
+    if unstick:
+        assert state.mode.tolist() == [GOAL, GOAL, EXPLORE, LANDMARK, EXPLORE, GOAL]
+        assert state.explore_left.tolist() == [0, 0, n_land, 0, n_land, 0]
+        assert state.hop_steps.tolist() == [1, 1, 0, 1, 0, 2 * n_land]
+    else:  # a failed hop is retried, goal mode goes on
+        assert state.mode.tolist() == [GOAL, GOAL, LANDMARK, LANDMARK, GOAL, GOAL]
+        assert state.explore_left.tolist() == [0] * 6
+    assert state.waypoint.tolist()[:2] == [-1, -1] and int(state.waypoint[3]) == 2
+
+
+def test_transition_modes_goal_steps_limit():
+    policy, _, _ = _setup(mode="eval", n_land=3, goal_steps=3)
+    state = _state(2, mode=[GOAL, GOAL], goal_steps=[2, 1], goal_sf=torch.zeros(2, N_CELLS), goal_landmark=3)
+    policy._transition_modes(state, _hop([-1, -1]), torch.zeros(2, dtype=torch.bool))
+    assert state.goal_steps.tolist() == [3, 2] and state.mode.tolist() == [EXPLORE, GOAL]
+
+
+def test_plan_turns_a_finished_exploration_into_landmark_mode():
+    n_land, n_front = 4, 40
+    policy, g, _ = _setup(n_land=n_land, n_front=n_front)
+    # 0 explored its last step, 1 still exploring, 2 starts an episode
+    state = _state(3, mode=[EXPLORE, EXPLORE, LANDMARK], target=[-1, -1, 2], waypoint=[-1, -1, 2],
+                   hop_steps=[0, 0, 3], budget=[0, 0, 1], explore_left=[0, 2, 0])
+    init = torch.tensor([False, False, True])
+    planning = policy._plan(state, _long([0, 0, 0]), init, _PlanningTables(g, None, 3))
+    assert planning.tolist() == [True, False, True]
+    assert state.mode.tolist() == [LANDMARK, EXPLORE, LANDMARK]
+    assert state.target.tolist() == [3, -1, 3]  # the least visited landmark, the frontier
+    assert state.budget.tolist() == [n_land * 3, 0, n_land * 3]  # min(n_land * hops, n_front)
+    assert state.waypoint.tolist() == [-1, -1, -1] and state.hop_steps.tolist() == [0, 0, 0]
+
+
+@pytest.mark.parametrize("goal_link, goal_landmark", [("nearest", 3), ("reachable", 2)])
+def test_plan_links_the_goal_in_evaluation(goal_link, goal_landmark):
+    policy, g, model = _setup(mode="eval", goal_link=goal_link, n_land=2, n_front=40)
+    g.counts[2, 3] = 0.0  # the goal's nearest landmark 3 is out of reach from 0
+    g.rebuild()
+    goal_sf = model.state_sf(torch.tensor([9]))
+    state = _state(1, target=[-1], goal_sf=goal_sf, goal_landmark=[-1])
+    policy._plan(state, _long([0]), torch.tensor([True]), _PlanningTables(g, None, 1))
+    assert state.goal_landmark.tolist() == [goal_landmark] and state.target.tolist() == [goal_landmark]
+    hops = int(g.hops[0, goal_landmark])
+    assert state.budget.tolist() == [2 * max(hops, 1)]
+
+
+def test_act_heads_for_the_waypoint_or_the_goal_and_explores_at_random():
+    policy, g, model = _setup(mode="eval")
+    cells = torch.tensor([[5], [5], [5], [5]])
+    td = TensorDict({"cell": cells, "sf": model(cells)}, [4])
+    goal_sf = model.state_sf(torch.tensor([9])).expand(4, -1)
+    state = _state(4, mode=[GOAL, LANDMARK, LANDMARK, EXPLORE], waypoint=[-1, 0, 3, -1],
+                   explore_left=[0, 0, 0, 5], goal_sf=goal_sf, goal_landmark=3, goal_steps=0)
+    replica = torch.Generator().manual_seed(0)  # the policy's generator, as _setup seeds it
+    action, exploring, memory = policy._act(td, state, torch.zeros(4, dtype=torch.bool))
+    random_action = torch.randint(0, 3, (4,), generator=replica)
+    assert action[:3].tolist() == [RIGHT, LEFT, RIGHT]  # to the goal (cell 9), landmark 0, landmark 3
+    assert int(action[3]) == int(random_action[3])  # explore mode: this step's random action
+    assert exploring.tolist() == [False, False, False, True]
+    assert state.explore_left.tolist() == [0, 0, 0, 4]
+    assert memory == {}  # no avoid_loops
+
+
+def test_each_step_draws_b_actions_and_b_coins_and_frontier_samples_only_when_planning():
+    # evaluation never samples a frontier: the generator advances by randint(B) and rand(B)
+    # per step, so a run is reproducible from the generator's seed
+    B, steps = 3, 12
+    policy, _, _ = _setup(mode="eval", epsilon=0.5, n_land=3)
+    policy.generator = torch.Generator().manual_seed(5)
+    keys = list(policy.state_spec().keys())
+    td = TensorDict({"cell": _long([[0], [4], [8]]), "goal_cell": _long([[9], [0], [5]]),
+                     "is_init": torch.ones(B, 1, dtype=torch.bool)}, [B])
+    replica = torch.Generator().manual_seed(5)
+    for _ in range(steps):
+        out = policy(td)
+        random_action = torch.randint(0, 3, (B,), generator=replica)
+        coin = torch.rand(B, generator=replica) < 0.5
+        chosen = coin | out["exploring"]
+        assert torch.equal(out["action"][chosen], random_action[chosen])
+        td = out.select(*keys).clone()
+        td["cell"] = out["cell"]
+        td["goal_cell"] = out["goal_cell"]
+        td["is_init"] = torch.zeros(B, 1, dtype=torch.bool)
+    assert torch.equal(policy.generator.get_state(), replica.get_state())
+
+
+@pytest.mark.parametrize("mode", ["train", "eval"])
+def test_an_unbatched_step_is_a_batch_of_one(mode):
+    logs = []
+    for unbatched in (False, True):
+        policy, _, _ = _setup(mode=mode, epsilon=0.2, n_land=3, avoid_loops=4, replan=(mode == "eval"))
+        keys = list(policy.state_spec().keys())
+        td = TensorDict({"cell": _long([[0]]), "goal_cell": _long([[9]]),
+                         "is_init": torch.ones(1, 1, dtype=torch.bool)}, [1])
+        log = []
+        for t in range(40):
+            out = policy(td[0]).unsqueeze(0) if unbatched else policy(td)
+            log.append(out.select("action", "failed_edge", *keys).clone())
+            td = out.select(*keys).clone()
+            td["cell"] = _long([[_step_cell(int(out["cell"][0]), int(out["action"][0]), frozenset({(1, 2)}))]])
+            td["goal_cell"] = _long([[9]])
+            td["is_init"] = torch.tensor([[t % 15 == 14]])
+        logs.append(log)
+    for a, b in zip(*logs):
+        assert (a == b).all()
+
+
+def test_goal_key_is_a_constructor_argument():
+    policy, _, _ = _setup(mode="eval")
+    assert policy.goal_key == "goal_cell" and "goal_cell" in policy.in_keys
+    model = TableSF(_chain_sf())
+    g = LandmarkGraph(capacity=4, obs_shape=(1,), sf_dim=N_CELLS, obs_dtype=torch.long)
+    default = FrontierExplorationPolicy(LandmarkGraphTransform(g, model, in_key="cell"), num_actions=3, mode="eval")
+    assert default.goal_key == "goal_pixels" and "goal_pixels" in default.in_keys
+
+
+def test_advance_waypoint_keeps_it_at_a_landmark_as_far_from_the_target():
+    # a side landmark 4 with 0 -> 4 -> 2: as many hops from the target 3 as the waypoint 1.
+    # Localised there, the agent has not come closer: the waypoint stays
+    policy, g, model = _setup()
+    g.add(torch.tensor([[4]]), model.state_sf(torch.tensor([4])))
+    src, dst = torch.tensor([0, 4]).repeat(2), torch.tensor([4, 2]).repeat(2)
+    g.record(landmark=dst, localized=torch.ones_like(dst, dtype=torch.bool), transition_from=src)
+    g.rebuild()
+    assert g.next_hop[0, 3] == 1 and g.hops[4, 3] == g.hops[1, 3] == 2
+    state = _state(2, waypoint=[1, 1], hop_from=[0, 0])
+    hop = policy._advance_waypoint(state, _where([4, 2]), _PlanningTables(g, None, 2))
+    assert hop.advanced.tolist() == [False, True] and hop.next_waypoint.tolist() == [1, 3]

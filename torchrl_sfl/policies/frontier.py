@@ -1,15 +1,7 @@
 """SFL's collector policy: frontier-based exploration over the landmark graph.
 
 Algorithms 1 and 3 of Hoang et al. (2021) as a vectorised, per-environment mode machine
-whose state lives in the tensordict. One step runs these phases, each a method:
-
-1. :meth:`~FrontierExplorationPolicy._localise`: where the agent is in the graph.
-2. :meth:`~FrontierExplorationPolicy._plan`: a new target where an episode starts or an
-   exploration phase ends (a frontier landmark in training, the goal's landmark in evaluation).
-3. :meth:`~FrontierExplorationPolicy._advance_waypoint`: the next landmark of the path.
-4. :meth:`~FrontierExplorationPolicy._count_hop_steps`: steps spent on the hop, and its failure.
-5. :meth:`~FrontierExplorationPolicy._transition_modes`: landmark, explore and goal mode.
-6. :meth:`~FrontierExplorationPolicy._act`: the SF navigation policy or a random action.
+whose state lives in the tensordict; :meth:`FrontierExplorationPolicy.forward` lists its phases.
 """
 
 from __future__ import annotations
@@ -31,16 +23,14 @@ __all__ = ["FrontierExplorationPolicy", "LANDMARK", "EXPLORE", "GOAL"]
 
 LANDMARK, EXPLORE, GOAL = 0, 1, 2
 
-_STATE_KEYS = ("sfl_mode", "sfl_target", "sfl_waypoint", "sfl_hop_from", "sfl_hop_steps", "sfl_budget", "sfl_explore_left")
+_STATE_KEYS = ("sfl_mode", "sfl_target", "sfl_waypoint", "sfl_hop_from", "sfl_hop_steps", "sfl_budget",
+               "sfl_explore_left")
 
 
 @dataclass
 class _EnvState:
-    """The per-env state of the mode machine during one step (``(B,)`` tensors).
-
-    The first seven fields are the ``sfl_*`` state keys, in the order of ``_STATE_KEYS``;
-    the goal fields are only used in evaluation (``None`` in training).
-    """
+    """The per-env state of the mode machine in one step: the ``sfl_*`` keys, ``(B,)`` each
+    (the goal fields only in evaluation, ``None`` in training)."""
 
     mode: torch.Tensor
     target: torch.Tensor
@@ -112,31 +102,28 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
 
     Every environment runs its own mode machine, in one batched pass:
 
-    * **landmark mode**: at an episode start (``"is_init"``) or after exploring, sample a
-      frontier landmark with probability proportional to ``1 / visits`` among the
-      landmarks reachable from the current one, with a step budget of
-      ``min(n_land * path_length, n_front)``. Each step heads for the next landmark of the
-      shortest path (the waypoint, one gather in the graph's next-hop table) with the SF
-      navigation policy ``argmax_a <psi(s,a)/|psi(s,a)|, psi_hat(waypoint)>``,
-      epsilon-greedy. The waypoint advances along the path (Algorithm 3) only when the
-      agent localises at it or at a landmark closer to the target, not whenever the
-      localisation flickers.
-      If the next landmark is not reached within ``n_land`` steps the edge is reported as
-      failed (``"failed_edge"``, ``(B, 2)``, -1 where none, for the learner) and, in
-      training, the agent starts exploring where it is.
+    * **landmark mode**: at an episode start (``"is_init"``) or after exploring, sample a frontier
+      landmark with probability proportional to ``1 / visits`` among the landmarks reachable from
+      the current one, with a step budget of ``min(n_land * path_length, n_front)``. Each step heads
+      for the next landmark of the shortest path (the waypoint, one gather in the graph's next-hop
+      table) with the SF navigation policy ``argmax_a <psi(s,a)/|psi(s,a)|, psi_hat(waypoint)>``,
+      epsilon-greedy. The waypoint advances along the path (Algorithm 3) only when the agent
+      localises at it or at a landmark closer to the target, not whenever the localisation flickers.
+      If the next landmark is not reached within ``n_land`` steps the edge is reported as failed
+      (``"failed_edge"``, ``(B, 2)``, -1 where none, for the learner) and, in training, the agent
+      starts exploring where it is.
     * **explore mode**: ``n_explore`` uniform random actions; these steps are flagged
       ``"exploring"`` and are the only ones that train the successor features.
-    * **goal mode** (evaluation, ``mode="eval"``): the goal observation (``goal_key``) is
-      linked to a landmark (``goal_link``), the agent plans there through the graph and then
-      heads for the goal's own SF. ``goal_link="nearest"`` (default) takes the landmark
-      with the highest SFS to the goal, like the authors' code, which joins the goal to that
-      landmark; ``"reachable"`` (ours, the MiniGrid presets) takes the most similar
-      landmark *among those reachable from the agent's landmark* whenever it plans, so that
-      a goal whose nearest landmark is new and not yet connected (no transitions recorded)
-      still gets a path to its neighbourhood instead of none. Evaluation does not explore,
-      except that a navigation policy stuck for ``n_land`` steps on one hop (``2 n_land``
-      in goal mode, counted while the localised landmark does not change) takes ``n_land``
-      random steps and re-plans: the greedy SF policy can otherwise pick a no-op (turning
+    * **goal mode** (evaluation, ``mode="eval"``): the goal observation (``goal_key``) is linked to
+      a landmark (``goal_link``), the agent plans there through the graph and then heads for the
+      goal's own SF. ``goal_link="nearest"`` (default) takes the landmark with the highest SFS to
+      the goal, like the authors' code, which joins the goal to that landmark; ``"reachable"``
+      (ours, the MiniGrid presets) takes the most similar landmark *among those reachable from the
+      agent's landmark* whenever it plans, so that a goal whose nearest landmark is new and not yet
+      connected (no transitions recorded) still gets a path to its neighbourhood instead of none.
+      Evaluation does not explore, except that a navigation policy stuck for ``n_land`` steps on one
+      hop (``2 n_land`` in goal mode, counted while the localised landmark does not change) takes
+      ``n_land`` random steps and re-plans: the greedy SF policy can otherwise pick a no-op (turning
       in place, toggling with no door) forever.
 
     The state (``sfl_*`` keys) must be carried between steps by the env: append
@@ -166,14 +153,13 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
             Off by default (the MiniGrid presets turn it on). Keeps ``(B, C, C)`` tables,
             so only while the graph has at most ``replan_max_landmarks`` slots.
         replan_max_landmarks: see ``replan``.
-        avoid_loops: ours, off (0) by default. A window of that many
-            navigation steps (landmark and goal mode) in which each env remembers which
-            action it took from which observation, for which waypoint. A greedy policy in a
-            deterministic env that is back at an observation and would take the same action
-            again is in a loop (in MiniGrid, most often "forward" into a wall, which leaves
-            the observation as it was); the remembered actions are masked, so it tries the
-            next best one. When every action is masked none is. Observations are compared
-            through a fixed random hash of their values (exact for the integer grids of
+        avoid_loops: ours, off (0) by default. A window of that many navigation steps (landmark and
+            goal mode) in which each env remembers which action it took from which observation, for
+            which waypoint. A greedy policy in a deterministic env that is back at an observation
+            and would take the same action again is in a loop (in MiniGrid, most often "forward"
+            into a wall, which leaves the observation as it was); the remembered actions are masked,
+            so it tries the next best one. When every action is masked none is. Observations are
+            compared through a fixed random hash of their values (exact for the integer grids of
             MiniGrid; continuous observations rarely repeat, so it seldom fires there).
         generator: optional torch generator (actions and frontier sampling).
 
@@ -183,7 +169,8 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
         >>> from torchrl_sfl.modules import MiniGridEncoder, SuccessorFeatureModel, SuccessorFeatureNetwork
         >>> from torchrl_sfl.transforms.landmark import LandmarkGraphTransform
         >>> from tensordict import TensorDict
-        >>> model = SuccessorFeatureModel(MiniGridEncoder(grid_size=9), SuccessorFeatureNetwork(feature_dim=64, num_actions=4))
+        >>> model = SuccessorFeatureModel(MiniGridEncoder(grid_size=9),
+        ...                               SuccessorFeatureNetwork(feature_dim=64, num_actions=4))
         >>> graph = LandmarkGraph(capacity=10, obs_shape=(9, 9, 3), sf_dim=64)
         >>> policy = FrontierExplorationPolicy(LandmarkGraphTransform(graph, model), num_actions=4)
         >>> td = TensorDict({"pixels": torch.zeros(2, 9, 9, 3, dtype=torch.uint8),
@@ -251,7 +238,6 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
         self.in_keys = in_keys + loop_keys
         self.out_keys = ["action", "exploring", "failed_edge", *_STATE_KEYS, "landmark", "localized", *loop_keys]
 
-    # ------------------------------------------------------------------ specs
     def state_spec(self, batch_shape: torch.Size = torch.Size([])) -> Composite:
         """The spec of the per-env state this policy carries between steps (``sfl_*`` keys).
 
@@ -280,7 +266,6 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
         """A ``TensorDictPrimer`` that carries this policy's per-env state in the env."""
         return TensorDictPrimer(self.state_spec(), default_value=0, expand_specs=True)
 
-    # ------------------------------------------------- per-episode re-planning
     def _episode_tables(self, init: torch.Tensor, batch: int) -> dict:
         """Per-env planning tables for the current evaluation episodes (reset at ``init``)."""
         graph = self.graph
@@ -314,7 +299,6 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
         replans = self.mode == "eval" and self.replan and self.graph.capacity <= self.replan_max_landmarks
         return _PlanningTables(self.graph, self._episode_tables(init, batch) if replans else None, batch)
 
-    # ---------------------------------------------------------------- phases
     def _localise(self, td: TensorDictBase) -> _Location:
         """Run the localisation transform on ``td`` (it writes its keys there)."""
         self.localizer(td)
@@ -386,8 +370,8 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
             target = state.goal_landmark
         else:
             target = sample_frontier(graph.visits, tables.reachable(landmark), generator=self.generator)
-        known = (landmark >= 0) & (target >= 0)
-        hops = torch.where(known, tables.hops(landmark.clamp_min(0), target.clamp_min(0)), torch.full_like(landmark, -1))
+        hops = torch.where((landmark >= 0) & (target >= 0), tables.hops(landmark.clamp_min(0), target.clamp_min(0)),
+                           torch.full_like(landmark, -1))
         budget = (self.n_land * hops.clamp_min(1)).clamp_max(self.n_front)
         state.target = torch.where(planning, target, state.target)
         state.budget = torch.where(planning, budget, state.budget)
@@ -514,7 +498,6 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
             memory = self._remember_loops(state, memory, action)
         return action, exploring, memory
 
-    # ------------------------------------------------------------ avoid_loops
     def _loop_key(self, obs: torch.Tensor, waypoint: torch.Tensor, mode: torch.Tensor) -> torch.Tensor:
         """A fixed random int64 hash of each env's observation and what it heads for."""
         flat = obs.reshape(obs.shape[0], -1)
@@ -536,9 +519,9 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
             step's ``(B,)`` key).
         """
         batch, window = values.shape[0], self.avoid_loops
-        keys, actions = td.get("sfl_loop_keys", None), td.get("sfl_loop_actions", None)
-        keys = torch.zeros(batch, window, dtype=torch.int64) if keys is None else keys.reshape(batch, window).clone()
-        actions = torch.zeros(batch, window, dtype=torch.long) if actions is None else actions.reshape(batch, window).clone()
+        keys, actions = (torch.zeros(batch, window, dtype=torch.int64) if value is None
+                         else value.reshape(batch, window).clone()
+                         for value in (td.get("sfl_loop_keys", None), td.get("sfl_loop_actions", None)))
         keys[init], actions[init] = 0, 0  # a new episode remembers nothing
         key = self._loop_key(td.get(self.localizer.in_key), state.waypoint, state.mode)
         seen = (keys == key.unsqueeze(1)) & (actions > 0)  # (B, K): this observation, this waypoint
@@ -557,7 +540,6 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
         actions = torch.where(navigating, torch.cat([actions[:, 1:], (action + 1).unsqueeze(1)], 1), actions)
         return {"sfl_loop_keys": keys, "sfl_loop_actions": actions}
 
-    # --------------------------------------------------------------- forward
     def _write(self, td: TensorDictBase, state: _EnvState, action: torch.Tensor, exploring: torch.Tensor,
                failed_edge: torch.Tensor, memory: dict[str, torch.Tensor]) -> None:
         """Write the step's outputs and the next state into ``td``."""
@@ -580,6 +562,13 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
     @torch.no_grad()
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """One step of every env's mode machine: writes ``"action"`` and the next state.
+
+        The phases, each a method: :meth:`_localise` (where the agent is in the graph),
+        :meth:`_read_state`, :meth:`_plan` (a new target where an episode starts or an
+        exploration phase ends), :meth:`_advance_waypoint` (the next landmark of the path),
+        :meth:`_count_hop_steps` (steps on the hop, and its failure), :meth:`_transition_modes`
+        (landmark, explore and goal mode), :meth:`_act` (SF navigation or a random action),
+        then the removal of failed hops (``replan``) and :meth:`_write`.
 
         Args:
             tensordict: one batch dimension (envs), or none (a single env).
