@@ -53,6 +53,56 @@ def parse_args(argv=None) -> argparse.Namespace:
     return p.parse_args(argv)
 
 
+def keep_train_set(trainer: SFLTrainer, config: SFLConfig, args: argparse.Namespace, out: Path, ckpt: Path) -> None:
+    """Record the --set overrides a run trains under; a resumed run must ask the same ones."""
+    sets_file = out / "train_set.json"
+    if config.total_frames - trainer.frames < config.frames_per_batch:  # nothing left to train
+        return
+    if trainer.frames > 0 and sets_file.exists():
+        before = json.loads(sets_file.read_text())
+        if parse_overrides(before) != parse_overrides(args.set):
+            shown = lambda sets: " ".join(f"--set {x}" for x in sets) or "no --set"  # noqa: E731
+            raise SystemExit(
+                f"{ckpt} was trained with {shown(before)}, but this command asks "
+                f"{shown(args.set)}: resume it with the same --set, or start over (--fresh, "
+                f"or another --out)")
+    elif trainer.frames == 0:
+        out.mkdir(parents=True, exist_ok=True)
+        sets_file.write_text(json.dumps(list(args.set)))
+
+
+def write_result(args, res, trainer, graph, history, train_time, frames_before, out: Path) -> dict:
+    """``result.json``: success, env steps, training time and speed, graph size, overrides."""
+    sets_file = out / "train_set.json"
+    fps = [h["fps"] for h in history[-5:]] if history else [float("nan")]
+    result = {
+        "layout": args.layout if args.layout != "multiroom" else f"multiroom-{args.num_rooms}",
+        "seed": args.seed,
+        "success": res.success_rate,
+        "env_steps": trainer.frames,
+        "train_wall_s": train_time,
+        "train_fps": sum(fps) / len(fps),
+        "landmarks": int(graph.num_landmarks),
+        "edges": int(graph.adjacency.sum()),
+    }
+    if args.rebuild_graph:
+        result["rebuilt_graph"] = True  # evaluated on a graph formed again after training
+    prev = out / "result.json"
+    old = json.loads(prev.read_text()) if prev.exists() else {}
+    if sets_file.exists():  # the overrides it trained under (the benchmark checks them)
+        result["train_set"] = json.loads(sets_file.read_text())
+    elif "train_set" in old:
+        result["train_set"] = old["train_set"]
+    if trainer.frames == frames_before and old:
+        # nothing left to train (a finished run evaluated again): keep the training figures
+        result.update(train_wall_s=old["train_wall_s"], train_fps=old["train_fps"],
+                      reevaluated_utc=time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+                      eval_set=list(args.set))
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(json.dumps(result, indent=2), out / "result.json")  # a killed run leaves no half file
+    return result
+
+
 def main(argv=None) -> dict:
     args = parse_args(argv)
     torch.manual_seed(args.seed)
@@ -109,20 +159,7 @@ def main(argv=None) -> dict:
         eval_fn=evaluate, logger=logger, checkpoint_path=ckpt, progress=not args.no_progress,
     )
     frames_before = trainer.frames
-    # the --set overrides the run trains under: a resumed run must keep them
-    sets_file = out / "train_set.json"
-    if config.total_frames - trainer.frames >= config.frames_per_batch:  # something left to train
-        if trainer.frames > 0 and sets_file.exists():
-            before = json.loads(sets_file.read_text())
-            if parse_overrides(before) != parse_overrides(args.set):
-                shown = lambda sets: " ".join(f"--set {x}" for x in sets) or "no --set"  # noqa: E731
-                raise SystemExit(
-                    f"{ckpt} was trained with {shown(before)}, but this command asks "
-                    f"{shown(args.set)}: resume it with the same --set, or start over (--fresh, "
-                    f"or another --out)")
-        elif trainer.frames == 0:
-            out.mkdir(parents=True, exist_ok=True)
-            sets_file.write_text(json.dumps(list(args.set)))
+    keep_train_set(trainer, config, args, out, ckpt)
     t0 = time.perf_counter()
     history = trainer.train()
     train_time = time.perf_counter() - t0
@@ -133,32 +170,7 @@ def main(argv=None) -> dict:
     res = evaluator.run(eval_policy, seed=args.seed)
     table = aggregate([res])
     print(table.to_markdown())
-    fps = [h["fps"] for h in history[-5:]] if history else [float("nan")]
-    result = {
-        "layout": args.layout if args.layout != "multiroom" else f"multiroom-{args.num_rooms}",
-        "seed": args.seed,
-        "success": res.success_rate,
-        "env_steps": trainer.frames,
-        "train_wall_s": train_time,
-        "train_fps": sum(fps) / len(fps),
-        "landmarks": int(graph.num_landmarks),
-        "edges": int(graph.adjacency.sum()),
-    }
-    if args.rebuild_graph:
-        result["rebuilt_graph"] = True  # evaluated on a graph formed again after training
-    prev = out / "result.json"
-    old = json.loads(prev.read_text()) if prev.exists() else {}
-    if sets_file.exists():  # the overrides it trained under (the benchmark checks them)
-        result["train_set"] = json.loads(sets_file.read_text())
-    elif "train_set" in old:
-        result["train_set"] = old["train_set"]
-    if trainer.frames == frames_before and old:
-        # nothing left to train (a finished run evaluated again): keep the training figures
-        result.update(train_wall_s=old["train_wall_s"], train_fps=old["train_fps"],
-                      reevaluated_utc=time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
-                      eval_set=list(args.set))
-    out.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(json.dumps(result, indent=2), out / "result.json")  # a killed run leaves no half file
+    result = write_result(args, res, trainer, graph, history, train_time, frames_before, out)
     print(json.dumps(result))
     eval_env.close()
     return result
