@@ -19,6 +19,7 @@ success table (mean +- SE over the seeds run, here one).
 from __future__ import annotations
 
 import argparse
+import functools
 import time
 
 import torch
@@ -47,6 +48,53 @@ def parse_args() -> argparse.Namespace:
     p.add_argument("--log-dir", default="runs/mss_minigrid")
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     return p.parse_args()
+
+
+@torch.no_grad()
+def refresh_mss_landmarks(rb, uvfa, planner, policy, cfg) -> None:
+    """FPS in UVFA feature space over a random subset of replay states."""
+    n = len(rb)
+    k = min(cfg.landmark_pool_size, n)
+    pool = rb.storage[:].get(("next", "pixels"))[torch.randperm(n)[:k]]
+    chosen = farthest_point_sampling(uvfa.encode(pool), cfg.max_landmarks,
+                                     start_index=int(torch.randint(k, ())))
+    planner.build(pool[chosen], uvfa)  # pairwise clipped UVFA distances + shortest paths
+    policy.set_goal_pool(pool)  # exploration goals: random stored states
+
+
+def dqn_update(rb, loss_fn, optim, target_update, cfg) -> dict:
+    """One DQN step on a HER-relabelled batch; returns its figures."""
+    sample = rb.sample()  # HER-relabelled batch
+    loss = loss_fn(sample)["loss"]
+    optim.zero_grad()
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(loss_fn.parameters(), cfg.grad_clip)
+    optim.step()
+    target_update.step()
+    return {"loss": loss.item(), "her_reached_frac": (sample["next", "reward"] == 0).float().mean().item()}
+
+
+def log_train(logger, stats: dict, episodes: int, updates: int, steps: int) -> None:
+    for k, v in stats.items():
+        logger.log_scalar(f"train/{k}", v, step=steps)
+    logger.log_scalar("train/episodes", episodes, step=steps)
+    logger.log_scalar("train/updates", updates, step=steps)
+
+
+def evaluate_and_report(make_env, policy, planner, logger, args, name, steps, updates, train_s) -> None:
+    """The paper's evaluation protocol and a printed success table."""
+    # fixed start and goal observation, --eval-episodes episodes (100 in the paper)
+    eval_env = make_env()
+    task = Task(start=list(eval_env.default_start_pose), goal=list(eval_env.default_goal_pos),
+                budget=eval_env.max_steps, difficulty=name)
+    policy.eval()
+    result = Evaluator(eval_env, [task], episodes_per_task=args.eval_episodes).run(policy, seed=args.seed)
+    table = aggregate([result])
+    logger.log_scalar("eval/success_rate", result.success_rate, step=steps)
+    print(f"\nMSS {name}, seed {args.seed}: {steps} env steps, {updates} updates, "
+          f"train {train_s:.0f} s, landmarks {planner.n}")
+    print(table.to_markdown())
+
 
 
 def main() -> None:
@@ -94,16 +142,7 @@ def main() -> None:
     policy = MSSPolicy(uvfa, planner, eps_plan=cfg.eps_plan, eps_explore=cfg.eps_explore,
                        eps_eval=cfg.eps_eval)
 
-    @torch.no_grad()
-    def refresh_landmarks() -> None:
-        # FPS in UVFA feature space over a random subset of replay states
-        n = len(rb)
-        k = min(cfg.landmark_pool_size, n)
-        pool = rb.storage[:].get(("next", "pixels"))[torch.randperm(n)[:k]]
-        chosen = farthest_point_sampling(uvfa.encode(pool), cfg.max_landmarks,
-                                         start_index=int(torch.randint(k, ())))
-        planner.build(pool[chosen], uvfa)  # pairwise clipped UVFA distances + shortest paths
-        policy.set_goal_pool(pool)  # exploration goals: random stored states
+    refresh_landmarks = functools.partial(refresh_mss_landmarks, rb, uvfa, planner, policy, cfg)
 
     # ---- training loop
     env = make_mss_env(make_env())  # InitTracker + primers for the per-episode goals
@@ -124,42 +163,20 @@ def main() -> None:
         if steps > cfg.warmup_steps and len(rb) >= cfg.batch_size:
             debt += flat.shape[0] * cfg.updates_per_step
             while debt >= 1:
-                sample = rb.sample()  # HER-relabelled batch
-                loss = loss_fn(sample)["loss"]
-                optim.zero_grad()
-                loss.backward()
-                torch.nn.utils.clip_grad_norm_(loss_fn.parameters(), cfg.grad_clip)
-                optim.step()
-                target_update.step()
+                stats = dqn_update(rb, loss_fn, optim, target_update, cfg)
                 updates, debt = updates + 1, debt - 1
-                stats = {"loss": loss.item(),
-                         "her_reached_frac": (sample["next", "reward"] == 0).float().mean().item()}
         bar.update(flat.shape[0])
         if stats:
             bar.set_postfix(loss=f"{stats['loss']:.3f}", landmarks=planner.n)
         if steps >= next_log:
-            for k, v in stats.items():
-                logger.log_scalar(f"train/{k}", v, step=steps)
-            logger.log_scalar("train/episodes", episodes, step=steps)
-            logger.log_scalar("train/updates", updates, step=steps)
+            log_train(logger, stats, episodes, updates, steps)
             next_log += 1000
     bar.close()
     collector.shutdown()
     refresh_landmarks()
     train_s = time.perf_counter() - t0
 
-    # ---- evaluation: the paper's protocol, fixed start and goal observation, 100 episodes
-    eval_env = make_env()
-    task = Task(start=list(eval_env.default_start_pose), goal=list(eval_env.default_goal_pos),
-                budget=eval_env.max_steps, difficulty=name)
-    policy.eval()
-    result = Evaluator(eval_env, [task], episodes_per_task=args.eval_episodes).run(policy, seed=args.seed)
-    table = aggregate([result])
-    logger.log_scalar("eval/success_rate", result.success_rate, step=steps)
-    print(f"\nMSS {name}, seed {args.seed}: {steps} env steps, {updates} updates, "
-          f"train {train_s:.0f} s, landmarks {planner.n}")
-    print(table.to_markdown())
-
+    evaluate_and_report(make_env, policy, planner, logger, args, name, steps, updates, train_s)
 
 if __name__ == "__main__":
     main()
