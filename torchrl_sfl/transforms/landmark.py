@@ -29,18 +29,22 @@ class LandmarkGraphTransform(Transform):
       (``delta_local=None`` localises every step to the argmax, our reading of the
       MiniGrid setting ``delta_local = 1``),
     * ``"landmark_from"``: the last landmark the agent was localised at *before* this step
-      (-1 if none), so that the learner can count transitions ``landmark_from -> landmark``.
+      (-1 if none), so that the learner can count transitions ``landmark_from -> landmark``,
+    * the per-environment state carried to the next step: ``"landmark_last"`` and, for
+      ``window > 1``, the SFS history ``"sfs_history"`` and its length ``"sfs_count"``.
 
-    The per-environment state (``"landmark_last"`` and, for ``window > 1``, the SFS
-    history) lives in the tensordict. The transform works in two places:
+    :meth:`transform_observation_spec` declares all of them (:meth:`output_spec_dict`).
+    The transform works in two places:
 
-    * inside an env (``TransformedEnv(env, Compose(InitTracker(), LandmarkGraphTransform(...)))``),
-      where it reads the previous state from the root tensordict in ``_step`` and resets
-      it in ``_reset``;
+    * inside an env (``TransformedEnv(env, Compose(InitTracker(), LandmarkGraphTransform(...)))``):
+      ``_step`` reads the previous state from the root tensordict, ``_reset`` starts it
+      afresh for the environments being reset;
     * as a module at the head of a policy (``forward``), which is what multi-process
       collectors need so that workers see the learner's graph and SF weights. There the
       state is read from and written to the root, reset on ``"is_init"``, and carried
       between steps by the env's ``TensorDictPrimer`` (see :meth:`state_spec`).
+
+    Both give the same outputs for the same observations and episode starts.
 
     Args:
         graph: the landmark graph (read only).
@@ -61,6 +65,8 @@ class LandmarkGraphTransform(Transform):
         >>> td = TensorDict({"sf": torch.tensor([[[0.9, 0.1]]]), "is_init": torch.ones(1, 1, dtype=torch.bool)}, [1])
         >>> t(td)["landmark"]
         tensor([0])
+        >>> sorted(t.output_spec_dict())
+        ['landmark', 'landmark_from', 'landmark_last', 'landmark_sfs', 'localized', 'state_sf']
     """
 
     def __init__(
@@ -150,14 +156,14 @@ class LandmarkGraphTransform(Transform):
     # ------------------------------------------------------------ env usage
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
         fresh = torch.zeros(next_tensordict.shape[0] if next_tensordict.batch_dims else 1, dtype=torch.bool)
-        return self._apply(next_tensordict, tensordict, fresh)
+        return self._localize(next_tensordict, tensordict, fresh)
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
         reset = tensordict.get("_reset", None) if tensordict is not None else None
         fresh = None if reset is None else reset.reshape(-1)
-        return self._apply(tensordict_reset, tensordict, fresh)
+        return self._localize(tensordict_reset, tensordict, fresh)
 
-    def _apply(self, obs_td: TensorDictBase, prev: TensorDictBase | None, fresh) -> TensorDictBase:
+    def _localize(self, obs_td: TensorDictBase, prev: TensorDictBase | None, fresh) -> TensorDictBase:
         unbatched = obs_td.batch_dims == 0
         if unbatched:
             obs_td = obs_td.unsqueeze(0)
@@ -168,14 +174,18 @@ class LandmarkGraphTransform(Transform):
             obs_td = obs_td.squeeze(0)
         return self._write(obs_td, out)
 
-    def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:  # pragma: no cover - _step is used
-        return self._apply(next_tensordict, None, None)
+    def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
+        # a stateless call would localise every step as an episode start: refuse it
+        raise RuntimeError(
+            "LandmarkGraphTransform carries state between steps: use it inside a TransformedEnv "
+            "(_step/_reset) or call it as a module (forward, with 'is_init' and the primed state)"
+        )
 
     # --------------------------------------------------------- module usage
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         is_init = tensordict.get("is_init", None)
         fresh = None if is_init is None else is_init.reshape(tensordict.shape[0] if tensordict.batch_dims else 1)
-        return self._apply(tensordict, tensordict, fresh)
+        return self._localize(tensordict, tensordict, fresh)
 
     # ---------------------------------------------------------------- specs
     def state_spec(self, batch_shape: torch.Size = torch.Size([])) -> Composite:
@@ -189,13 +199,18 @@ class LandmarkGraphTransform(Transform):
         return Composite(spec, shape=batch_shape)
 
     def output_spec_dict(self, batch_shape: torch.Size = torch.Size([])) -> dict:
+        """Specs of every entry the transform writes, the carried state included.
+
+        ``"landmark_sfs"`` is a cosine similarity, in ``[-1, 1]`` up to rounding (a state
+        equal to a landmark may give ``1 + 1e-7``), hence unbounded.
+        """
         C = self.graph.capacity
         d = self.graph.sf_dim
         specs = {
             "state_sf": Unbounded(shape=(*batch_shape, d)),
             "landmark": Bounded(-1, C - 1, shape=batch_shape, dtype=torch.long),
             "landmark_from": Bounded(-1, C - 1, shape=batch_shape, dtype=torch.long),
-            "landmark_sfs": Bounded(-1.0, 1.0, shape=batch_shape),
+            "landmark_sfs": Unbounded(shape=batch_shape),
             "localized": Categorical(2, shape=batch_shape, dtype=torch.bool),
         }
         if self.sf_model is not None:
@@ -205,6 +220,7 @@ class LandmarkGraphTransform(Transform):
         return specs
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        """Add the specs of :meth:`output_spec_dict` to the env's observation spec."""
         for k, v in self.output_spec_dict(observation_spec.shape).items():
             observation_spec[k] = v
         return observation_spec
