@@ -3,9 +3,11 @@
 from torchrl_sfl.landmarks.graph import LandmarkGraph, edge_threshold, edge_weights, filter_edges
 from torchrl_sfl.landmarks.planning import extract_path, sample_frontier, shortest_path_tables
 from torchrl_sfl.landmarks.sfs import masked_sfs, normalize, sfs, state_sf, window_median
+from torchrl_sfl.landmarks.upkeep import LandmarkGraphUpkeep
 
 __all__ = [
     "LandmarkGraph",
+    "LandmarkGraphUpkeep",
     "edge_threshold",
     "edge_weights",
     "filter_edges",
