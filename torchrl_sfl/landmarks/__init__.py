@@ -1,5 +1,6 @@
 """Landmark graph, SFS and planning: the algorithmic core of SFL."""
 
+from torchrl_sfl.landmarks.fps import farthest_point_sampling
 from torchrl_sfl.landmarks.graph import LandmarkGraph, edge_threshold, edge_weights, filter_edges
 from torchrl_sfl.landmarks.planning import extract_path, sample_frontier, shortest_path_tables
 from torchrl_sfl.landmarks.sfs import masked_sfs, normalize, sfs, state_sf, window_median
@@ -14,12 +15,10 @@ __all__ = [
     "extract_path",
     "sample_frontier",
     "shortest_path_tables",
+    "farthest_point_sampling",
     "masked_sfs",
     "normalize",
     "sfs",
     "state_sf",
     "window_median",
 ]
-from torchrl_sfl.landmarks.fps import farthest_point_sampling  # noqa: E402 (issue 4, MSS)
-
-__all__ += ["farthest_point_sampling"]
