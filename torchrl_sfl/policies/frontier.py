@@ -390,6 +390,9 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
         and the agent would turn back and forth forever. A waypoint that is no longer the
         next hop of its hop's start (the learner rebuilt the graph, or this episode removed
         the hop) is re-derived like a fresh plan.
+
+        Returns:
+            arrival, new hops, no path and the waypoint to head for, per env (:class:`_HopUpdate`).
         """
         landmark, localized = where.landmark, where.localized
         target, waypoint, hop_from = state.target, state.waypoint, state.hop_from
