@@ -60,7 +60,8 @@ def test_record_counts_visits_and_transitions_exactly():
     assert torch.equal(g.counts, expected)
     # a second call accumulates; [envs, T]-shaped inputs are flattened
     g.record(
-        landmark=lm.view(2, 4), localized=loc.view(2, 4), transition_from=frm.view(2, 4), transition_mask=mask.view(2, 4)
+        landmark=lm.view(2, 4), localized=loc.view(2, 4), transition_from=frm.view(2, 4),
+        transition_mask=mask.view(2, 4),
     )
     assert g.visits.tolist() == [4.0, 6.0, 2.0, 0.0, 0.0]
     assert torch.equal(g.counts, 2 * expected)
@@ -219,7 +220,8 @@ def test_failed_edge_is_removed_and_forgotten_after_decay():
     _record_counts(g, N)
     g.rebuild()
     assert (0, 1) in _edges(g) and g.next_hop[0, 1] == 1
-    g.record(landmark=torch.tensor([0]), localized=torch.tensor([F]), failed_edges=torch.tensor([[0, 1], [0, 1], [0, 1]]))
+    g.record(landmark=torch.tensor([0]), localized=torch.tensor([F]),
+             failed_edges=torch.tensor([[0, 1], [0, 1], [0, 1]]))
     # 3 failures decay by 0.5 per rebuild: 3 -> 1.5 -> 0.75; the edge is gone while >= 1
     present = []
     for _ in range(4):
@@ -403,7 +405,8 @@ def test_localize_and_reachable():
 def test_state_dict_round_trip():
     g = _graph(3, capacity=5, delta_edge=0)
     _record_counts(g, [[0, 2, 0], [1, 0, 3], [0, 1, 0]])
-    g.record(landmark=torch.tensor([0, 1, 1]), localized=torch.ones(3, dtype=torch.bool), failed_edges=torch.tensor([[2, 1]]))
+    g.record(landmark=torch.tensor([0, 1, 1]), localized=torch.ones(3, dtype=torch.bool),
+             failed_edges=torch.tensor([[2, 1]]))
     g.offer_candidates(torch.rand(2, 5, generator=torch.Generator().manual_seed(0)))
     g.rebuild()
     sd = g.state_dict()

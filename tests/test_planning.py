@@ -142,7 +142,8 @@ def test_sample_frontier_frequencies_follow_inverse_visits():
 def test_sample_frontier_respects_per_row_masks_and_empty_rows():
     visits = torch.tensor([1.0, 1.0, 1.0, 1.0])
     masks = torch.tensor(
-        [[True, False, False, False], [False, True, True, False], [False, False, False, False], [True, True, True, True]]
+        [[True, False, False, False], [False, True, True, False],
+         [False, False, False, False], [True, True, True, True]]
     )
     B = 2000
     rows = masks.repeat(B, 1)

@@ -121,7 +121,8 @@ def test_exploring_mask_excludes_non_random_steps():
     # actions, and the successor observation of a masked last step of a slice
     bad = td.clone()
     g = torch.Generator().manual_seed(7)
-    bad["action"] = torch.where(mask, td["action"], (td["action"] + 1 + torch.randint(0, A - 1, (B, T), generator=g)) % A)
+    other = (td["action"] + 1 + torch.randint(0, A - 1, (B, T), generator=g)) % A
+    bad["action"] = torch.where(mask, td["action"], other)
     last_masked = ~mask[:, -1]
     bad["next", "pixels"][last_masked, -1] = 1e3
     assert not torch.equal(bad["action"], td["action"])
@@ -260,7 +261,8 @@ def test_triplet_indices_windows(T):
 def test_triplet_indices_errors_and_custom_windows():
     with pytest.raises(ValueError, match="neg_min"):
         sample_triplet_indices(10, 4)
-    a, p, n = sample_triplet_indices(30, 2000, pos_radius=1, neg_min=5, neg_max=6, generator=torch.Generator().manual_seed(1))
+    a, p, n = sample_triplet_indices(30, 2000, pos_radius=1, neg_min=5, neg_max=6,
+                                     generator=torch.Generator().manual_seed(1))
     assert set((p - a).abs().unique().tolist()) == {1}
     assert set((n - a).abs().unique().tolist()) == {5, 6}
     with pytest.raises(ValueError, match="pos_radius"):

@@ -120,9 +120,9 @@ def _reference_median(history: torch.Tensor, count: torch.Tensor | None) -> torc
     out = torch.empty(B, L)
     for b in range(B):
         c = W if count is None else min(max(int(count[b]), 1), W)
-        for l in range(L):
-            vals = sorted(history[b, W - c :, l].tolist())
-            out[b, l] = vals[(c - 1) // 2]  # lower median
+        for j in range(L):
+            vals = sorted(history[b, W - c :, j].tolist())
+            out[b, j] = vals[(c - 1) // 2]  # lower median
     return out
 
 

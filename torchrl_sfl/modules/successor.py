@@ -143,7 +143,8 @@ class SuccessorFeatureModel(nn.Module):
         was = self.training
         self.eval()
         try:
-            parts = [state_sf(self(obs[i : i + batch_size]), normalized=False) for i in range(0, obs.shape[0], batch_size)]
+            parts = [state_sf(self(obs[i : i + batch_size]), normalized=False)
+                     for i in range(0, obs.shape[0], batch_size)]
         finally:
             self.train(was)
         self.sf_offset.copy_(torch.cat(parts).mean(0))

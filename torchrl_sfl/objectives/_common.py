@@ -38,5 +38,6 @@ def read_key(tensordict: TensorDictBase, key: NestedKey, name: str, loss: str) -
     """``tensordict[key]``, or a ``KeyError`` that names the key and its ``set_keys`` name."""
     value = tensordict.get(key, None)
     if value is None:
-        raise KeyError(f"{loss} reads {name!r} from {key!r}, which the input lacks (rename it with set_keys({name}=...))")
+        raise KeyError(f"{loss} reads {name!r} from {key!r}, which the input lacks "
+                       f"(rename it with set_keys({name}=...))")
     return value

@@ -71,7 +71,8 @@ class SuccessorFeatureLoss(LossModule):
         >>> import torch
         >>> from tensordict import TensorDict
         >>> from torchrl_sfl.modules import MiniGridEncoder, SuccessorFeatureModel, SuccessorFeatureNetwork
-        >>> model = SuccessorFeatureModel(MiniGridEncoder(grid_size=9), SuccessorFeatureNetwork(feature_dim=64, num_actions=4))
+        >>> model = SuccessorFeatureModel(MiniGridEncoder(grid_size=9),
+        ...                               SuccessorFeatureNetwork(feature_dim=64, num_actions=4))
         >>> loss = SuccessorFeatureLoss(model, gamma=0.99)
         >>> B, T = 4, 3
         >>> obs = torch.randint(0, 11, (B, T, 9, 9, 3), dtype=torch.uint8)
