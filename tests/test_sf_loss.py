@@ -443,7 +443,7 @@ def test_time_contrastive_keys_and_reductions():
 
 
 def test_output_scale_reparametrises_the_sf_head():
-    from torchrl_sfl.agents.sfl import SFLConfig, build_sfl_modules
+    from torchrl_sfl.agents import SFLConfig, build_sfl_modules
     from torchrl_sfl.modules import MiniGridEncoder
 
     torch.manual_seed(0)
