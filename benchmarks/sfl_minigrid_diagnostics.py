@@ -20,8 +20,9 @@ from SF-learning quality.
 
 With ``--trace N`` it also runs N evaluation episodes (the benchmark's protocol) and prints,
 per episode, whether it succeeded and the sequence of (mode, localised landmark, waypoint)
-changes with the agent's cell (landmarks as ``#slot(cell)``), so that a failure can be attributed to planning (wrong goal
-landmark, no path), traversal (a hop that is never reached) or the final goal approach.
+changes with the agent's cell (landmarks as ``#slot(cell)``), so that a failure can be attributed
+to planning (wrong goal landmark, no path), traversal (a hop that is never reached) or the final
+goal approach.
 """
 
 from __future__ import annotations
@@ -66,23 +67,20 @@ def multiroom_rooms(env: MiniGridGoalEnv) -> dict[tuple[int, int], int]:
     return comp
 
 
-def failure_filter_stats(counts: torch.Tensor, failures: torch.Tensor, successes: torch.Tensor,
-                         adjacency: torch.Tensor, valid: torch.Tensor | None = None, *,
-                         eps: float = 1e-6) -> dict[str, float]:
+def failure_filter_stats(counts: torch.Tensor, failures: torch.Tensor, adjacency: torch.Tensor,
+                         valid: torch.Tensor | None = None, *, eps: float = 1e-6) -> dict[str, float]:
     """What the failure filter did to a graph: among the landmark pairs ``(i, j)``, ``i != j``,
     with recorded transitions, how many are edges, how many are not edges although they carry
-    recorded (decayed) failures ("cut"), the transitions those cut pairs carried, and how many
-    cut pairs also carry recorded traversals (``successes``); and the strongly connected
-    components of the directed graph over the ``valid`` landmarks (all if ``None``), as it
-    is and with the cut pairs put back.
+    recorded (decayed) failures ("cut") and the transitions those cut pairs carried; and the
+    strongly connected components of the directed graph over the ``valid`` landmarks (all if
+    ``None``), as it is and with the cut pairs put back.
 
     Example:
         >>> c = torch.tensor([[0., 5, 2], [5, 0, 0], [2, 0, 0]])
         >>> f = torch.tensor([[0., 1, 0], [0, 0, 0], [0, 0, 0]])
-        >>> s = torch.tensor([[0., 0.5, 0], [0, 0, 0], [0, 0, 0]])
         >>> a = torch.tensor([[0, 0, 1], [1, 0, 0], [1, 0, 0]], dtype=torch.bool)
-        >>> failure_filter_stats(c, f, s, a)
-        {'pairs': 4, 'edges': 3, 'cut': 1, 'cut_transitions': 5.0, 'cut_with_traversals': 1, 'components': 2, 'components_uncut': 1}
+        >>> failure_filter_stats(c, f, a)
+        {'pairs': 4, 'edges': 3, 'cut': 1, 'cut_transitions': 5.0, 'components': 2, 'components_uncut': 1}
     """
     off = ~torch.eye(counts.shape[0], dtype=torch.bool, device=counts.device)
     seen = (counts > 0) & off
@@ -96,7 +94,7 @@ def failure_filter_stats(counts: torch.Tensor, failures: torch.Tensor, successes
         return nx.number_strongly_connected_components(g)
 
     return {"pairs": int(seen.sum()), "edges": int((adjacency & off).sum()), "cut": int(cut.sum()),
-            "cut_transitions": float(counts[cut].sum()), "cut_with_traversals": int((cut & (successes > eps)).sum()),
+            "cut_transitions": float(counts[cut].sum()),
             "components": components(adjacency), "components_uncut": components(adjacency | cut)}
 
 
@@ -149,11 +147,10 @@ def main(argv=None) -> None:
     env_doors = list(getattr(env, "door_positions", ()) or ())  # MultiRoom: o(pen) / c(losed) / a(gent) per door
     cells = {i: agent_cell(graph.obs[i]) for i in idx}
     print(f"frames {sd['frames']}, landmarks {len(idx)}, edges {int(graph.adjacency.sum())}")
-    ff = failure_filter_stats(graph.counts, graph.failures, graph.successes, graph.adjacency, graph.valid)
+    ff = failure_filter_stats(graph.counts, graph.failures, graph.adjacency, graph.valid)
     print(f"failure filter: {ff['pairs']} landmark pairs with transitions, {ff['edges']} edges; {ff['cut']} pairs "
-          f"cut with recorded failures ({ff['cut_transitions']:.0f} transitions), {ff['cut_with_traversals']} of them "
-          f"also with recorded traversals; {ff['components']} strongly connected components "
-          f"({ff['components_uncut']} with the cut pairs put back)")
+          f"cut with recorded failures ({ff['cut_transitions']:.0f} transitions); {ff['components']} strongly "
+          f"connected components ({ff['components_uncut']} with the cut pairs put back)")
     for i in idx:
         o = graph.obs[i]
         x, y = cells[i]
@@ -213,18 +210,11 @@ def main(argv=None) -> None:
         trace(args, cfg, env_fn, sf_model, graph, cells)
 
 
-def navigation_quality(env, sf_model, gamma: float, max_dist: int = 10) -> dict:
-    """Greedy SF navigation against BFS distances on the (cell, heading, door states) state
-    space (FourRoom has no doors: (cell, heading)). MultiRoom states include every open/closed
-    combination of the doors and the doorways (with that door open); the env's internal state
-    is set directly, since no reset can open a door."""
+def _door_state_space(env, doors: tuple) -> tuple[list, dict, list, dict]:
+    """Every (x, y, heading, door states) state of ``env``, its index, its observation and
+    its successor under each action, read by setting the env's internal state directly."""
     import itertools
-    from collections import deque
 
-    doors = tuple(getattr(env, "door_positions", ()) or ())
-    if len(doors) > 4:  # 2^doors door combinations and a dense (A, N, N) transition array
-        raise SystemExit(f"--nav enumerates every door combination: {len(doors)} doors are too many "
-                         "(at most 4, i.e. MultiRoom with up to 5 rooms)")
     base = env.static_encoding(doors_open=False).numpy()
 
     def set_state(s) -> None:
@@ -251,15 +241,16 @@ def navigation_quality(env, sf_model, gamma: float, max_dist: int = 10) -> dict:
             set_state(s)
             env._step(TensorDict({"action": torch.tensor(a)}, []))
             succ[s, a] = (env._x, env._y, env._dir, tuple(env._door_open[c] for c in doors))
-    N, A = len(states), env.num_actions
-    P = np.zeros((A, N, N))
-    for (s, a), n in succ.items():
-        P[a, index[s], index[n]] = 1.0
-    pred = [[] for _ in range(N)]
-    for (s, a), n in succ.items():
-        pred[index[n]].append(index[s])
-    dist = np.full((N, N), -1)  # dist[s, t]
-    for t in range(N):
+    return states, index, obs, succ
+
+
+def _shortest_path_lengths(num_states: int, pred: list[list[int]]) -> np.ndarray:
+    """``dist[s, t]``: the fewest steps from state ``s`` to state ``t`` (-1 if unreachable), by a
+    breadth-first search backwards from every ``t`` over the predecessor lists ``pred``."""
+    from collections import deque
+
+    dist = np.full((num_states, num_states), -1)  # dist[s, t]
+    for t in range(num_states):
         dist[t, t] = 0
         q = deque([t])
         while q:
@@ -268,8 +259,29 @@ def navigation_quality(env, sf_model, gamma: float, max_dist: int = 10) -> dict:
                 if dist[v, t] < 0:
                     dist[v, t] = dist[u, t] + 1
                     q.append(v)
+    return dist
+
+
+def navigation_quality(env, sf_model, gamma: float, max_dist: int = 10) -> dict:
+    """Greedy SF navigation against BFS distances on the (cell, heading, door states) state
+    space (FourRoom has no doors: (cell, heading)). MultiRoom states include every open/closed
+    combination of the doors and the doorways (with that door open); the env's internal state
+    is set directly, since no reset can open a door."""
+    doors = tuple(getattr(env, "door_positions", ()) or ())
+    if len(doors) > 4:  # 2^doors door combinations and a dense (A, N, N) transition array
+        raise SystemExit(f"--nav enumerates every door combination: {len(doors)} doors are too many "
+                         "(at most 4, i.e. MultiRoom with up to 5 rooms)")
+    states, index, obs, succ = _door_state_space(env, doors)
+    N, A = len(states), env.num_actions
+    P = np.zeros((A, N, N))
+    for (s, a), n in succ.items():
+        P[a, index[s], index[n]] = 1.0
+    pred = [[] for _ in range(N)]
+    for (s, a), n in succ.items():
+        pred[index[n]].append(index[s])
+    dist = _shortest_path_lengths(N, pred)  # dist[s, t]
     nxt = np.array([[index[succ[s, a]] for a in range(A)] for s in states])  # (N, A)
-    O = torch.stack(obs)
+    obs_batch = torch.stack(obs)
 
     def score(psi: np.ndarray) -> float:  # psi (N, A, d)
         pn = psi / np.linalg.norm(psi, axis=2, keepdims=True)
@@ -291,10 +303,10 @@ def navigation_quality(env, sf_model, gamma: float, max_dist: int = 10) -> dict:
     M = np.linalg.inv(np.eye(N) - gamma * P.mean(0))
     sr = np.eye(N)[:, None] + gamma * np.einsum("asj,jk->sak", P, M)  # exact SR, one-hot features
     with torch.no_grad():
-        raw = sf_model(O)
+        raw = sf_model(obs_batch)
         learned = raw.double().numpy()
         used = sf_model.used_sf(raw).double().numpy()  # what the policy acts on (centred if sf_center)
-        phi = sf_model.features(O).double().numpy()
+        phi = sf_model.features(obs_batch).double().numpy()
     exact = np.einsum("sak,kd->sad", sr, phi)
     out = {
         "learned_sf": score(used),

@@ -113,17 +113,14 @@ def test_diagnostics_failure_filter_stats_counts_cut_pairs_off_the_diagonal():
 
     counts = torch.tensor([[9.0, 5, 2, 0], [5, 0, 0, 1], [2, 0, 0, 0], [0, 1, 0, 0]])
     failures = torch.tensor([[3.0, 1, 0, 0], [0, 0, 0, 0.5], [0, 0, 0, 0], [2, 0, 0, 0]])
-    successes = torch.tensor([[0.0, 0.5, 0, 0], [0, 0, 0, 0], [0, 0, 0, 0], [0, 0, 0, 0]])
     adjacency = torch.tensor([[0, 0, 1, 0], [1, 0, 0, 0], [1, 0, 0, 0], [0, 0, 0, 0]], dtype=torch.bool)
     # seen pairs: (0,1) (1,0) (0,2) (2,0) (1,3) (3,1); the self-loop (0,0) and the failure on
-    # (3,0), which has no transitions, do not count; cut: (0,1) with 5 transitions and a
-    # traversal, (1,3) with 1 transition and none
+    # (3,0), which has no transitions, do not count; cut: (0,1) with 5 transitions, (1,3) with 1
     # strongly connected components: {0, 2}, {1}, {3} as they are; with (0,1) and (1,3) put
     # back, {0, 1, 2} (1 -> 0 is an edge) and {3} (no edge leaves 3)
-    assert diag.failure_filter_stats(counts, failures, successes, adjacency) == {
-        "pairs": 6, "edges": 3, "cut": 2, "cut_transitions": 6.0, "cut_with_traversals": 1,
-        "components": 3, "components_uncut": 2}
+    assert diag.failure_filter_stats(counts, failures, adjacency) == {
+        "pairs": 6, "edges": 3, "cut": 2, "cut_transitions": 6.0, "components": 3, "components_uncut": 2}
     # landmark 3 not valid: it is left out of the components
     valid = torch.tensor([True, True, True, False])
-    got = diag.failure_filter_stats(counts, failures, successes, adjacency, valid)
+    got = diag.failure_filter_stats(counts, failures, adjacency, valid)
     assert (got["components"], got["components_uncut"]) == (2, 1)
