@@ -91,7 +91,9 @@ def diagnostics(trainer: MSSTrainer, env: MiniGridGoalEnv, *, pairs: int = 400) 
                         dist[v] = dist[u] + 1
                         nxt.append(v)
             frontier = nxt
-        a_obs.append(obs(a)); b_obs.append(obs(b)); true.append(float(dist[b]))
+        a_obs.append(obs(a))
+        b_obs.append(obs(b))
+        true.append(float(dist[b]))
     ud = trainer.uvfa.distance(torch.stack(a_obs), torch.stack(b_obs))
     corr = torch.corrcoef(torch.stack([ud, torch.tensor(true)]))[0, 1]
     out["uvfa_dist_corr"] = round(float(corr), 3)
@@ -134,8 +136,9 @@ def write_results(runs: list[dict], path: Path, command: str, threads: int) -> s
     for e in ENVS:
         rs = sorted(by_env.get(e, []), key=lambda r: r["seed"])
         if not rs:
-            cells.append("not run"); steps.append("-"); walls.append("-"); seeds.append("-")
-            diag_noop.append("-"); diag_cells.append("-"); diag_corr.append("-")
+            cells.append("not run")
+            for column in (steps, walls, seeds, diag_noop, diag_cells, diag_corr):
+                column.append("-")
             continue
         m, se = mean_se([100.0 * r["success_rate"] for r in rs])
         cells.append(f"{m:.1f} +- {se:.1f}%" if len(rs) > 1 else f"{m:.1f}% (1 seed, no SE)")

@@ -268,19 +268,9 @@ def test_policy_action_matches_plan_then_act_on_subgoal():
 
 
 # ----------------------------------------------------------------------------- benchmark resume
-def _load_mss_benchmark():
-    import importlib.util
-    from pathlib import Path
-
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "mss_minigrid.py"
-    spec = importlib.util.spec_from_file_location("mss_minigrid_benchmark", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
 def test_mss_benchmark_resume_refuses_runs_of_other_settings(tmp_path):
-    bench = _load_mss_benchmark()
+    import benchmarks.mss_minigrid as bench
+
     out = tmp_path / "runs.json"
     runs = [{"env": "fourroom", "seed": 0, "episodes": 100, "max_steps": 120000,
              "time_budget_s": 1e9}]
