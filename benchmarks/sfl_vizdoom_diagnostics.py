@@ -21,14 +21,14 @@ landmark with one frame of its stack most similar to the goal frame (per-frame f
 ``oracle``, the landmark truly nearest the goal (the graph's coverage bound).
 
 Usage (a finished run; about as long as its evaluation), then one table over several runs:
-    python benchmarks/sfl_vizdoom_diagnostics.py runs/sfl_vizdoom_bench/test1-fixed@500k --seed 0 --json runs/diag/test1.json
+    python benchmarks/sfl_vizdoom_diagnostics.py runs/sfl_vizdoom_bench/test1-fixed@500k --seed 0 \
+        --json runs/diag/test1.json
     python benchmarks/sfl_vizdoom_diagnostics.py --combine runs/diag/*.json
 """
 
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import json
 import shlex
 from collections import defaultdict
@@ -36,15 +36,33 @@ from pathlib import Path
 
 import torch
 
-ROOT = Path(__file__).resolve().parents[1]
 R = 96.0  # the ground-truth diagnostics' radius (map units)
 
 
-def _example():
-    spec = importlib.util.spec_from_file_location("sfl_vizdoom_example", ROOT / "examples" / "sfl_vizdoom.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+def run_parser() -> argparse.ArgumentParser:
+    """The flags of ``examples/sfl_vizdoom.py`` (same names and defaults) that rebuild a run:
+    its map and protocol, agent and evaluation envs; the others are ignored."""
+    p = argparse.ArgumentParser(prog="examples/sfl_vizdoom.py")
+    p.add_argument("--wad", default=None)
+    p.add_argument("--map", default=None)
+    p.add_argument("--maze", default="5x5")
+    p.add_argument("--maze-seed", type=int, default=0)
+    p.add_argument("--protocol", default="fixed", choices=["fixed", "random"])
+    p.add_argument("--start", default=None)
+    p.add_argument("--frames", type=int, default=None)
+    p.add_argument("--preset", default=None)
+    p.add_argument("--encoder", default=None)
+    p.add_argument("--pairs", type=int, default=50)
+    p.add_argument("--num-envs", type=int, default=8)
+    p.add_argument("--eval-envs", type=int, default=8)
+    p.add_argument("--out", default="runs/sfl_vizdoom")
+    p.add_argument("--set", action="append", default=[])
+    return p
+
+
+def parse_run_args(argv: list[str]) -> argparse.Namespace:
+    """A run's example argv (:func:`run_args`) as the example reads the flags of :func:`run_parser`."""
+    return run_parser().parse_known_args(argv)[0]
 
 
 def run_args(run_dir: Path) -> list[str]:
@@ -60,15 +78,24 @@ def run_args(run_dir: Path) -> list[str]:
 
 
 def diagnose(run_dir: Path, seed: int) -> dict:
+    from torchrl_sfl.agents import parse_overrides
     from torchrl_sfl.envs.vizdoom import ViZDoomGoalEnv
+    from torchrl_sfl.envs.vizdoom_protocol import vizdoom_protocol
     from torchrl_sfl.evaluation import Evaluator
+    from torchrl_sfl.evaluation.pose_diagnostics import build_vizdoom_agent, make_vizdoom_eval_env
     from torchrl_sfl.policies.frontier import GOAL
 
-    ex = _example()
-    args = ex.parse_args(run_args(run_dir) + ["--no-progress"])
-    env_kwargs, tasks, _, name, preset, encoder_preset = ex.protocol(args)
-    trainer, eval_policy = ex.build_agent(args, seed, env_kwargs, encoder_preset, preset)
-    if not trainer.checkpoint_path.exists() or trainer.frames < trainer.config.total_frames - trainer.config.frames_per_batch:
+    args = parse_run_args(run_args(run_dir))
+    start = None if args.start is None else tuple(float(v) for v in args.start.split(","))
+    env_kwargs, tasks, _, name, preset, encoder_preset = vizdoom_protocol(
+        protocol=args.protocol, wad=args.wad, map_name=args.map, maze=args.maze, maze_seed=args.maze_seed,
+        start=start, preset=args.preset, encoder=args.encoder, pairs=args.pairs)
+    trainer, eval_policy = build_vizdoom_agent(
+        preset=preset, encoder_preset=encoder_preset, env_kwargs=env_kwargs, seed=seed,
+        out_dir=Path(args.out) / f"seed{seed}", num_envs=args.num_envs, total_frames=args.frames,
+        overrides=parse_overrides(args.set), progress=False)
+    last_batch = trainer.config.total_frames - trainer.config.frames_per_batch
+    if not trainer.checkpoint_path.exists() or trainer.frames < last_batch:
         raise ValueError(f"{trainer.checkpoint_path}: not a finished run ({trainer.frames} env steps)")
     lm_xy = trainer.landmark_pose  # (C, 2) true positions of the landmarks (NaN: unknown)
     g = trainer.graph
@@ -112,7 +139,8 @@ def diagnose(run_dir: Path, seed: int) -> dict:
             r["success"].append(bool(rollout.get(("next", "success")).reshape(mask.shape)[i][mask[i]].any()))
             r["goal_mode"].append(float((mode[i][mask[i]] == GOAL).float().mean()))
 
-    eval_env = ex.make_eval_env(args, seed, env_kwargs, eval_policy)
+    eval_env = make_vizdoom_eval_env(env_kwargs=env_kwargs, seed=seed, eval_policy=eval_policy,
+                                     num_envs=args.eval_envs)
     ev = Evaluator(eval_env, tasks, episodes_per_task=1, pack_tasks=args.eval_envs > 1,
                    start_key=ViZDoomGoalEnv.start_key, goal_key=ViZDoomGoalEnv.goal_key)
     ev.run(eval_policy, seed=seed, callback=record)
@@ -159,7 +187,8 @@ def to_markdown(d: dict) -> str:
               "|---|---|---|---|---|"]
     for level, v in d["levels"].items():
         cells = [f"{v['goal_link_err_median']:.0f} ({100 * v['goal_link_within']:.0f}%)"] + [
-            f"{v[f'link_{m}_err_median']:.0f} ({100 * v[f'link_{m}_within']:.0f}%)" for m in ("features", "frame", "oracle")
+            f"{v[f'link_{m}_err_median']:.0f} ({100 * v[f'link_{m}_within']:.0f}%)"
+            for m in ("features", "frame", "oracle")
         ]
         lines.append(f"| {level} | " + " | ".join(cells) + " |")
     return "\n".join(lines)

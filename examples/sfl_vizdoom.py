@@ -22,7 +22,6 @@ scalars), ``checkpoint.pt`` (atomic; rerunning resumes), ``result.json``; and
 from __future__ import annotations
 
 import argparse
-import functools
 import json
 import math
 import shlex
@@ -31,24 +30,13 @@ import time
 from pathlib import Path
 
 import torch
-from torchrl.envs import Compose, InitTracker, SerialEnv, TransformedEnv
-from torchrl.record.loggers import CSVLogger
 
-from torchrl_sfl.agents import SFLConfig, build_sfl_modules, parse_overrides
-from torchrl_sfl.envs.tasks import (
-    FIXED_SPAWN_BUDGETS,
-    RANDOM_SPAWN_BUDGETS,
-    fixed_spawn_pairs,
-    fixed_start_ring_pairs,
-    pairs_to_tasks,
-    random_spawn_pairs,
-)
-from torchrl_sfl.envs.vizdoom import ACTION_NAMES, ViZDoomGoalEnv, make_vizdoom_env
+from torchrl_sfl.agents import parse_overrides
+from torchrl_sfl.envs.vizdoom import ViZDoomGoalEnv
+from torchrl_sfl.envs.vizdoom_protocol import vizdoom_protocol
 from torchrl_sfl.evaluation import Evaluator, aggregate
-from torchrl_sfl.evaluation.pose_diagnostics import PoseDiagnosticsTrainer
-from torchrl_sfl.modules.vizdoom_encoder import VIZDOOM_ENCODER_PRESETS, ViZDoomEncoder
-
-TEST1 = "deepmind_small"
+from torchrl_sfl.evaluation.pose_diagnostics import build_vizdoom_agent, make_vizdoom_eval_env
+from torchrl_sfl.modules.vizdoom_encoder import VIZDOOM_ENCODER_PRESETS
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -82,59 +70,29 @@ def parse_args(argv=None) -> argparse.Namespace:
     return p.parse_args(argv)
 
 
-# ----------------------------------------------------------------------------- environment
-def make_env(*, frame_stack: int = 4, **kwargs) -> TransformedEnv:
-    """One env: 4-frame stack on ``pixels``, goal frame stacked 4 times (supplement C.1).
-
-    The fixed-spawn protocol trains from the test start pose (Test-1: ``(128, -64, 0)``),
-    which is not the map's own player spawn: ``default_start`` is where resets without a
-    ``"start_pose"`` (the collectors') start."""
-    return make_vizdoom_env(frame_stack=frame_stack, init_tracker=False, **kwargs)
+# ------------------------------------------------------------------------------ protocol
+def protocol(args):
+    """The env settings, evaluation tasks (pairs seed 0: the same for every training seed),
+    map geometry, map name, SFL preset and encoder preset that ``args`` select: the env is
+    4 stacked frames with the goal frame stacked 4 times (supplement C.1); fixed spawn trains
+    from the test start pose (Test-1: ``(128, -64, 0)``), not the map's own player spawn."""
+    start = None if args.start is None else tuple(float(v) for v in args.start.split(","))
+    return vizdoom_protocol(protocol=args.protocol, wad=args.wad, map_name=args.map, maze=args.maze,
+                            maze_seed=args.maze_seed, start=start, preset=args.preset, encoder=args.encoder,
+                            pairs=args.pairs)
 
 
 # ------------------------------------------------------------------------------------ main
 def build_agent(args, seed: int, env_kwargs: dict, encoder_preset: str, preset: str):
     """The trainer (resuming ``<out>/seed<seed>/checkpoint.pt`` if there is one) and the
-    eval-mode policy of one seed."""
-    torch.manual_seed(seed)
-    # a killed run resumes from the last checkpoint (written atomically every 100K env steps)
-    overrides = dict(seed=seed, num_envs=args.num_envs, frames_per_batch=16 * args.num_envs,
-                     checkpoint_interval=100_000)
-    if args.frames is not None:
-        overrides["total_frames"] = args.frames
-    overrides.update(parse_overrides(args.set))
-    encoder = ViZDoomEncoder.preset(encoder_preset)
-    overrides.setdefault("feature_dim", encoder.feature_dim)
-    config = SFLConfig.preset(preset, **overrides)
-    if config.feature_dim != encoder.feature_dim:
-        raise ValueError(f"feature_dim={config.feature_dim} but encoder {encoder_preset!r} emits {encoder.feature_dim}")
-
-    # --- networks, landmark graph, frontier-exploration policy (train) and its eval twin
-    sf_model, graph, train_policy, eval_policy = build_sfl_modules(
-        config, encoder=encoder, obs_shape=encoder.obs_shape, num_actions=len(ACTION_NAMES)
-    )
-
-    # --- training: 8 envs (SerialEnv), collector, replay, TCL + SF losses, graph upkeep; the
-    # trainer also records every landmark's true pose for the diagnostics (the agent never sees it)
-    env_fn = functools.partial(make_env, seed=seed, **env_kwargs)
-    out = Path(args.out) / f"seed{seed}"
-    ckpt = out / "checkpoint.pt"
-    if args.fresh:
-        ckpt.unlink(missing_ok=True)
-    trainer = PoseDiagnosticsTrainer(
-        config, env_fn=env_fn, sf_model=sf_model, graph=graph, policy=train_policy,
-        logger=CSVLogger(exp_name="log", log_dir=str(out)), checkpoint_path=ckpt, progress=not args.no_progress,
-    )
-    return trainer, eval_policy
-
-
-def make_eval_env(args, seed: int, env_kwargs: dict, eval_policy) -> TransformedEnv:
-    """``--eval-envs`` envs side by side (each runs its own start-goal pair), with the eval
-    policy's state primer."""
-    eval_fn = functools.partial(make_env, seed=10_000 + seed, **{**env_kwargs, "random_start": False})
-    n_eval = args.eval_envs
-    return TransformedEnv(SerialEnv(n_eval, eval_fn) if n_eval > 1 else eval_fn(),
-                          Compose(InitTracker(), eval_policy.make_primer()))
+    eval-mode policy of one seed: the encoder, SF network, landmark graph and
+    frontier-exploration policy (train) with its eval twin; the trainer runs 8 envs
+    (SerialEnv), collector, replay, TCL + SF losses and graph upkeep, and also records every
+    landmark's true pose for the diagnostics (the agent never sees it)."""
+    return build_vizdoom_agent(preset=preset, encoder_preset=encoder_preset, env_kwargs=env_kwargs, seed=seed,
+                               out_dir=Path(args.out) / f"seed{seed}", num_envs=args.num_envs,
+                               total_frames=args.frames, overrides=parse_overrides(args.set), fresh=args.fresh,
+                               progress=not args.no_progress)
 
 
 def run_seed(args, seed: int, env_kwargs: dict, tasks, encoder_preset: str, preset: str, geometry) -> dict:
@@ -153,7 +111,8 @@ def run_seed(args, seed: int, env_kwargs: dict, tasks, encoder_preset: str, pres
 
     # --- evaluation: one episode per start-goal pair, eval-mode policy (goal = 4x goal frame)
     # (batched: each of the eval envs runs its own start-goal pair of the same budget)
-    eval_env = make_eval_env(args, seed, env_kwargs, eval_policy)
+    eval_env = make_vizdoom_eval_env(env_kwargs=env_kwargs, seed=seed, eval_policy=eval_policy,
+                                     num_envs=args.eval_envs)
     t1 = time.perf_counter()
     evaluator = Evaluator(eval_env, tasks, episodes_per_task=1, pack_tasks=args.eval_envs > 1,
                           start_key=ViZDoomGoalEnv.start_key, goal_key=ViZDoomGoalEnv.goal_key)
@@ -189,49 +148,6 @@ def run_seed(args, seed: int, env_kwargs: dict, tasks, encoder_preset: str, pres
     (out / "result.json").write_text(json.dumps(result, indent=2))
     print(json.dumps({k: v for k, v in result.items() if k not in ("last", "graph")}))
     return {"result": result, "eval": res}
-
-
-def protocol(args):
-    """Env settings, evaluation tasks, map geometry, map name, SFL preset and encoder preset
-    of the map and protocol that ``args`` select."""
-    preset = args.preset or f"vizdoom-cpu-{args.protocol}"
-    encoder_preset = args.encoder or ("cpu" if preset.startswith("vizdoom-cpu") else "paper")
-    enc_cfg = VIZDOOM_ENCODER_PRESETS[encoder_preset]
-    env_kwargs = dict(grayscale=enc_cfg["frame_channels"] == 1, downsample=120 // enc_cfg["frame_size"][0],
-                      random_start=args.protocol == "random")
-    if args.wad is None:
-        rows, cols = (int(v) for v in args.maze.lower().split("x"))
-        env_kwargs["maze_kwargs"] = dict(rows=rows, cols=cols, seed=args.maze_seed)
-        name = f"maze{rows}x{cols}-s{args.maze_seed}"
-    else:
-        env_kwargs["wad"] = str(Path(args.wad).expanduser().resolve())
-        env_kwargs["map"] = args.map
-        name = f"{Path(args.wad).name.split('.')[0]}-{args.map or 'first'}"
-
-    # --- tasks of the protocol (pairs seed 0: the same tasks for every training seed)
-    probe = ViZDoomGoalEnv(**env_kwargs)
-    geometry = probe.geometry
-    spawn = probe.reset()["pose"].tolist()
-    probe.close()
-    if args.protocol == "random":
-        pairs = random_spawn_pairs(geometry, n_per_level=args.pairs, seed=0)
-        budgets = RANDOM_SPAWN_BUDGETS
-    else:
-        if args.start is not None:
-            start = tuple(float(v) for v in args.start.split(","))
-        elif TEST1 in name:
-            start = (128.0, -64.0, 0.0)
-        else:
-            start = tuple(float(v) for v in spawn)
-        env_kwargs["default_start"] = start  # training resets start here
-        if TEST1 in name and args.start is None:
-            pairs = fixed_spawn_pairs(geometry, n_per_level=args.pairs, seed=0)
-            budgets = FIXED_SPAWN_BUDGETS
-        else:
-            pairs = fixed_start_ring_pairs(geometry, start, n_per_level=args.pairs, seed=0)
-            budgets = RANDOM_SPAWN_BUDGETS
-    tasks = pairs_to_tasks(pairs, budgets)
-    return env_kwargs, tasks, geometry, name, preset, encoder_preset
 
 
 def main(argv=None) -> dict:

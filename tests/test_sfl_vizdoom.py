@@ -329,3 +329,96 @@ def test_fixed_start_ring_pairs_lie_in_their_geodesic_rings():
             d = float(geo.lookup(field, np.array(g[:2]), resolution=8.0, player_radius=16.0))
             assert lo - 16 <= d < hi + 16, (lv, g, d)  # cell centre vs truncated point: < 1 cell
     assert pairs == fixed_start_ring_pairs(geo, start, n_per_level=5, seed=0)  # deterministic
+
+
+# ----------------------------------------------------------------------------- the run's protocol and agent
+def test_vizdoom_env_settings_follow_the_encoder_preset_and_the_map():
+    from torchrl_sfl.envs.vizdoom_protocol import vizdoom_env_settings
+
+    kw, name, preset, enc = vizdoom_env_settings(maze="3X4", maze_seed=2)
+    assert (name, preset, enc) == ("maze3x4-s2", "vizdoom-cpu-fixed", "cpu")
+    assert kw == dict(grayscale=True, downsample=2, random_start=False, maze_kwargs=dict(rows=3, cols=4, seed=2))
+    kw, name, preset, enc = vizdoom_env_settings(protocol="random", wad="maps/office2.wad_manymaps_test.wad",
+                                                 map_name="map05", preset="vizdoom-random")
+    assert (name, preset, enc) == ("office2-map05", "vizdoom-random", "paper")
+    assert kw["wad"] == str(Path("maps/office2.wad_manymaps_test.wad").resolve()) and kw["map"] == "map05"
+    assert (kw["grayscale"], kw["downsample"], kw["random_start"]) == (False, 1, True)
+    assert vizdoom_env_settings(wad="x.wad")[1] == "x-first"
+
+
+def test_vizdoom_protocol_pairs_pick_the_start_and_budgets_of_each_protocol():
+    from torchrl_sfl.envs.mazes import generate_maze
+    from torchrl_sfl.envs.tasks import RANDOM_SPAWN_BUDGETS, fixed_start_ring_pairs, random_spawn_pairs
+    from torchrl_sfl.envs.vizdoom_protocol import vizdoom_protocol_pairs
+
+    geo = generate_maze(rows=5, cols=5, seed=0).geometry
+    spawn = [48.0, 48.0, 0.0]
+    pairs, budgets, start = vizdoom_protocol_pairs(geo, protocol="random", name="maze5x5-s0", spawn=spawn, pairs=3)
+    assert start is None and budgets == RANDOM_SPAWN_BUDGETS
+    assert pairs == random_spawn_pairs(geo, n_per_level=3, seed=0)
+    # fixed spawn off Test-1: rings from the map's spawn, or from an explicit start
+    pairs, budgets, start = vizdoom_protocol_pairs(geo, protocol="fixed", name="maze5x5-s0", spawn=spawn, pairs=3)
+    assert start == (48.0, 48.0, 0.0) and budgets == RANDOM_SPAWN_BUDGETS
+    assert pairs == fixed_start_ring_pairs(geo, start, n_per_level=3, seed=0)
+    # an explicit start on Test-1 leaves its discs for the rings
+    explicit = ("80", 48, 90)
+    pairs, budgets, start = vizdoom_protocol_pairs(geo, protocol="fixed", name="deepmind_small-map05",
+                                                   spawn=spawn, start=explicit, pairs=3)
+    assert start == (80.0, 48.0, 90.0) and budgets == RANDOM_SPAWN_BUDGETS
+    assert pairs == fixed_start_ring_pairs(geo, start, n_per_level=3, seed=0)
+
+
+def test_test1_fixed_protocol_uses_its_start_and_discs():
+    if not SPTM.is_dir():
+        pytest.skip(f"SPTM maps not found at {SPTM}")
+    from torchrl_sfl.envs.geometry import MapGeometry
+    from torchrl_sfl.envs.tasks import FIXED_SPAWN_BUDGETS, FIXED_SPAWN_START, fixed_spawn_pairs
+    from torchrl_sfl.envs.vizdoom_protocol import vizdoom_protocol_pairs
+
+    geo = MapGeometry.from_wad(SPTM / "deepmind_small.wad_manymaps_test.wad", "MAP05")
+    pairs, budgets, start = vizdoom_protocol_pairs(geo, protocol="fixed", name="deepmind_small-map05",
+                                                   spawn=[0.0, 0.0, 0.0], pairs=2)
+    assert start == FIXED_SPAWN_START and budgets == FIXED_SPAWN_BUDGETS
+    assert pairs == fixed_spawn_pairs(geo, n_per_level=2, seed=0)
+
+
+def test_build_vizdoom_agent_config_checkpoint_and_feature_dim(tmp_path):
+    from torchrl_sfl.evaluation.pose_diagnostics import PoseDiagnosticsTrainer, build_vizdoom_agent
+
+    kw = dict(preset="vizdoom-cpu-fixed", encoder_preset="cpu", env_kwargs=dict(maze_kwargs=dict(rows=3, cols=3)),
+              seed=3, out_dir=tmp_path / "seed3", progress=False)
+    trainer, eval_policy = build_vizdoom_agent(num_envs=2, total_frames=640, overrides={"n_add": 7}, **kw)
+    c = trainer.config
+    assert isinstance(trainer, PoseDiagnosticsTrainer) and eval_policy is not trainer.policy
+    assert (c.seed, c.num_envs, c.frames_per_batch, c.checkpoint_interval, c.total_frames) == (3, 2, 32, 100_000, 640)
+    assert (c.n_add, c.feature_dim) == (7, 128)
+    assert trainer.checkpoint_path == tmp_path / "seed3" / "checkpoint.pt"
+    assert trainer.env_fn.keywords == dict(seed=3, maze_kwargs=dict(rows=3, cols=3))
+    # overrides win over the run's settings; a feature_dim the encoder does not emit is refused
+    assert build_vizdoom_agent(overrides={"frames_per_batch": 64}, **kw)[0].config.frames_per_batch == 64
+    with pytest.raises(ValueError, match="feature_dim=64 but encoder 'cpu' emits 128"):
+        build_vizdoom_agent(overrides={"feature_dim": 64}, **kw)
+    # fresh deletes the checkpoint instead of resuming it
+    trainer.checkpoint_path.parent.mkdir(parents=True, exist_ok=True)
+    trainer.checkpoint_path.write_bytes(b"not a checkpoint")
+    build_vizdoom_agent(fresh=True, **kw)
+    assert not trainer.checkpoint_path.exists()
+
+
+def test_vizdoom_diagnostics_reads_a_run_command_as_the_example_does(tmp_path):
+    import benchmarks.sfl_vizdoom_diagnostics as diag
+
+    cmd = ("python examples/sfl_vizdoom.py --wad m.wad --map map05 --protocol random --frames 1000 --seeds 2 "
+           "--set n_add=4 --set sf_lr=0.1 --random-baseline --eval-envs 4 --fresh --out runs/x")
+    (tmp_path / "summary.json").write_text(json.dumps({"command": cmd}))
+    argv = diag.run_args(tmp_path)
+    assert "--fresh" not in argv
+    args = diag.parse_run_args(argv)
+    assert (args.wad, args.map, args.protocol, args.frames, args.eval_envs, args.out) == (
+        "m.wad", "map05", "random", 1000, 4, "runs/x")
+    assert args.set == ["n_add=4", "sf_lr=0.1"] and (args.num_envs, args.pairs, args.maze) == (8, 50, "5x5")
+    # every flag it reads is one of the example's
+    helptext = subprocess.run([sys.executable, str(ROOT / "examples" / "sfl_vizdoom.py"), "--help"],
+                              capture_output=True, text=True, check=True).stdout
+    flags = [a.option_strings[0] for a in diag.run_parser()._actions if a.option_strings[0].startswith("--")]
+    assert flags and all(f in helptext for f in flags)

@@ -16,6 +16,7 @@ _LAZY = {
     "Maze": "torchrl_sfl.envs.mazes",
     "MapGeometry": "torchrl_sfl.envs.geometry",
     "retexture_wad": "torchrl_sfl.envs.retexture",
+    "vizdoom_protocol": "torchrl_sfl.envs.vizdoom_protocol",
 }
 
 __all__ = list(_LAZY)

@@ -4,20 +4,28 @@
 remembers the true pose of every landmark (from the candidate step it was taken from) and
 the localisation error of the localised training steps. The agent never sees poses (the
 env's ``"pose"`` entry): they only measure landmark coverage of the map and localisation
-error afterwards (:meth:`PoseDiagnosticsTrainer.diagnostics`). Used by
-``examples/sfl_vizdoom.py``.
+error afterwards (:meth:`PoseDiagnosticsTrainer.diagnostics`).
+
+:func:`build_vizdoom_agent` builds that trainer and the eval-mode policy of one ViZDoom run
+(seed), and :func:`make_vizdoom_eval_env` the envs evaluating it side by side: used by
+``examples/sfl_vizdoom.py`` and ``benchmarks/sfl_vizdoom_diagnostics.py``.
 """
 
 from __future__ import annotations
 
 import collections
+import functools
+import os
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
 
-from torchrl_sfl.agents import SFLTrainer
+from torchrl_sfl.agents import SFLConfig, SFLTrainer, build_sfl_modules
 
-__all__ = ["PoseDiagnosticsTrainer"]
+__all__ = ["PoseDiagnosticsTrainer", "build_vizdoom_agent", "make_vizdoom_eval_env"]
 
 
 class PoseDiagnosticsTrainer(SFLTrainer):
@@ -102,3 +110,103 @@ class PoseDiagnosticsTrainer(SFLTrainer):
             "loc_err_median": float(err.median()),
             f"loc_within_r{int(radius)}": float((err <= radius).float().mean()),
         }
+
+
+def _make_env(*, frame_stack: int = 4, **kwargs):
+    """One env: 4-frame stack on ``pixels``, goal frame stacked 4 times (supplement C.1).
+
+    The fixed-spawn protocol trains from the test start pose (Test-1: ``(128, -64, 0)``),
+    which is not the map's own player spawn: ``default_start`` is where resets without a
+    ``"start_pose"`` (the collectors') start."""
+    from torchrl_sfl.envs.vizdoom import make_vizdoom_env
+
+    return make_vizdoom_env(frame_stack=frame_stack, init_tracker=False, **kwargs)
+
+
+def build_vizdoom_agent(
+    *,
+    preset: str,
+    encoder_preset: str,
+    env_kwargs: Mapping[str, Any],
+    seed: int,
+    out_dir: str | os.PathLike,
+    num_envs: int = 8,
+    total_frames: int | None = None,
+    overrides: Mapping[str, Any] | None = None,
+    fresh: bool = False,
+    progress: bool = True,
+) -> tuple[PoseDiagnosticsTrainer, Any]:
+    """The trainer and the eval-mode frontier policy of one seed of a ViZDoom run.
+
+    Seeds torch with ``seed``, builds the encoder preset, the config (``num_envs`` envs of 16
+    steps per batch, a checkpoint every 100K env steps, ``feature_dim`` from the encoder),
+    the SF network, landmark graph and train/eval policies (:func:`~torchrl_sfl.agents.build_sfl_modules`)
+    and a :class:`PoseDiagnosticsTrainer` that logs CSV scalars to ``out_dir/log`` and resumes
+    ``out_dir/checkpoint.pt`` if there is one.
+
+    Args:
+        preset: :class:`~torchrl_sfl.agents.SFLConfig` preset name.
+        encoder_preset: :class:`~torchrl_sfl.modules.vizdoom_encoder.ViZDoomEncoder` preset name.
+        env_kwargs: :class:`~torchrl_sfl.envs.vizdoom.ViZDoomGoalEnv` keyword arguments
+            (:func:`~torchrl_sfl.envs.vizdoom_protocol.vizdoom_protocol`); the training envs get ``seed``.
+        seed: the run's seed (config, torch, training envs).
+        out_dir: the seed's folder (checkpoint and CSV log).
+        num_envs: training envs (the paper's 8 samplers).
+        total_frames: training env steps (``None``: the preset's).
+        overrides: further SFLConfig fields (they win over the ones above).
+        fresh: delete an existing checkpoint first instead of resuming it.
+        progress: show a progress bar while training.
+
+    Returns:
+        ``(trainer, eval_policy)``.
+
+    Raises:
+        ValueError: ``feature_dim`` overridden to differ from what the encoder emits.
+    """
+    from torchrl.record.loggers import CSVLogger
+
+    from torchrl_sfl.envs.vizdoom import ACTION_NAMES
+    from torchrl_sfl.modules.vizdoom_encoder import ViZDoomEncoder
+
+    torch.manual_seed(seed)
+    # a killed run resumes from the last checkpoint (written atomically every 100K env steps)
+    fields = dict(seed=seed, num_envs=num_envs, frames_per_batch=16 * num_envs, checkpoint_interval=100_000)
+    if total_frames is not None:
+        fields["total_frames"] = total_frames
+    fields.update(overrides or {})
+    encoder = ViZDoomEncoder.preset(encoder_preset)
+    fields.setdefault("feature_dim", encoder.feature_dim)
+    config = SFLConfig.preset(preset, **fields)
+    if config.feature_dim != encoder.feature_dim:
+        raise ValueError(f"feature_dim={config.feature_dim} but encoder {encoder_preset!r} emits {encoder.feature_dim}")
+    sf_model, graph, train_policy, eval_policy = build_sfl_modules(
+        config, encoder=encoder, obs_shape=encoder.obs_shape, num_actions=len(ACTION_NAMES)
+    )
+    env_fn = functools.partial(_make_env, seed=seed, **env_kwargs)
+    out = Path(out_dir)
+    ckpt = out / "checkpoint.pt"
+    if fresh:
+        ckpt.unlink(missing_ok=True)
+    trainer = PoseDiagnosticsTrainer(
+        config, env_fn=env_fn, sf_model=sf_model, graph=graph, policy=train_policy,
+        logger=CSVLogger(exp_name="log", log_dir=str(out)), checkpoint_path=ckpt, progress=progress,
+    )
+    return trainer, eval_policy
+
+
+def make_vizdoom_eval_env(*, env_kwargs: Mapping[str, Any], seed: int, eval_policy, num_envs: int = 8):
+    """``num_envs`` evaluation envs side by side (each runs its own start-goal pair; one env
+    when ``num_envs`` is 1), seeded ``10_000 + seed``, without random starts, with
+    ``InitTracker`` and the eval policy's state primer.
+
+    Args:
+        env_kwargs: :class:`~torchrl_sfl.envs.vizdoom.ViZDoomGoalEnv` keyword arguments.
+        seed: the run's seed.
+        eval_policy: the eval-mode :class:`~torchrl_sfl.policies.FrontierExplorationPolicy`.
+        num_envs: envs evaluating pairs side by side.
+    """
+    from torchrl.envs import Compose, InitTracker, SerialEnv, TransformedEnv
+
+    eval_fn = functools.partial(_make_env, seed=10_000 + seed, **{**env_kwargs, "random_start": False})
+    return TransformedEnv(SerialEnv(num_envs, eval_fn) if num_envs > 1 else eval_fn(),
+                          Compose(InitTracker(), eval_policy.make_primer()))
