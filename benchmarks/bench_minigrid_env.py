@@ -197,9 +197,9 @@ def main() -> None:
                 "`EnvBase.step` adds TorchRL's public step; `step_and_maybe_reset` (what collectors call) "
                 "adds step_mdp and the done check; `rollout` also stores and stacks the trajectory. "
                 "The gap between `EnvBase.step` and the last two columns is TorchRL's per-step "
-                "bookkeeping, outside the env. The encoder ratio compares `FullyObsWrapper.observation()` with the cached "
-                "encoder alone. Ratios are medians of per-repeat ratios. The dev box is shared with other developers, so absolute numbers vary "
-                "between runs; the ratios of a row come from the same run.",
+                "bookkeeping, outside the env. The encoder ratio compares `FullyObsWrapper.observation()` with "
+                "the cached encoder alone. Ratios are medians of per-repeat ratios. The dev box is shared with "
+                "other developers, so absolute numbers vary between runs; the ratios of a row come from the same run.",
             ]
         )
         path = Path(__file__).resolve().parents[1] / "docs" / "benchmarks.md"

@@ -187,7 +187,8 @@ def accuracy(n_pairs: int = 40) -> None:
         refined = np.array([geo.geodesic_distance(p, q) for p, q in pairs]) - truth
         grid = np.array([geo.geodesic_distance(p, q, exact=False) for p, q in pairs]) - truth
         field = np.array([float(geo.lookup(geo.distance_field(p), q)) for p, q in pairs]) / truth - 1
-        print(f"| seed={seed} loops={loops} objects={objects} | {n_pairs} | {refined.mean():.3f}, {refined.max():.3f} | "
+        print(f"| seed={seed} loops={loops} objects={objects} | {n_pairs} | "
+              f"{refined.mean():.3f}, {refined.max():.3f} | "
               f"{grid.mean():.2f}, {grid.max():.2f} | {100 * field.mean():.2f}%, {100 * field.max():.2f}% |")
 
 

@@ -95,7 +95,8 @@ def main() -> None:
     out_dir.mkdir(parents=True, exist_ok=True)
     report = {
         "command": "python benchmarks/random_actions_vizdoom.py --maps " + " ".join(a.maps) + " --seeds "
-                   + " ".join(map(str, a.seeds)) + f" --pairs {a.pairs} --frame-skip {a.frame_skip} --radius {a.radius:g} --metric {a.metric}"
+                   + " ".join(map(str, a.seeds))
+                   + f" --pairs {a.pairs} --frame-skip {a.frame_skip} --radius {a.radius:g} --metric {a.metric}"
                    + (" --walk" if a.walk else ""),
         "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
         "machine": f"{os.cpu_count()}-core CPU dev box",

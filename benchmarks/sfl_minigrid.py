@@ -30,7 +30,8 @@ ROOT = Path(__file__).resolve().parents[1]
 EXAMPLE = ROOT / "examples" / "sfl_minigrid.py"
 
 COLUMNS = ["fourroom", "multiroom-2", "multiroom-3", "multiroom-4"]
-HEADERS = {"fourroom": "FourRoom", "multiroom-2": "MultiRoom-2", "multiroom-3": "MultiRoom-3", "multiroom-4": "MultiRoom-4"}
+HEADERS = {"fourroom": "FourRoom", "multiroom-2": "MultiRoom-2", "multiroom-3": "MultiRoom-3",
+           "multiroom-4": "MultiRoom-4"}
 
 
 def _preset_of(layout: str | None) -> str | None:
@@ -174,9 +175,11 @@ def write_row(results: dict[str, list[dict]], command: str, results_md: Path, la
     lines = text.split("\n")
     lines = [ln for ln in lines if not ln.startswith(f"| {label} |") and not ln.startswith(f"- {label}:")]
     # insert the row after the last method row of the MiniGrid table, the note after its notes
-    idx = max((i for i, ln in enumerate(lines) if ln.startswith("| Random actions |") or ln.startswith("| SFL (ours")), default=None)
+    idx = max((i for i, ln in enumerate(lines) if ln.startswith("| Random actions |") or ln.startswith("| SFL (ours")),
+              default=None)
     if idx is None:
-        lines += ["", "| method | FourRoom | MultiRoom-2 | MultiRoom-3 | MultiRoom-4 |", "|---|---|---|---|---|", row, "", note]
+        lines += ["", "| method | FourRoom | MultiRoom-2 | MultiRoom-3 | MultiRoom-4 |", "|---|---|---|---|---|", row,
+                  "", note]
     else:
         lines.insert(idx + 1, row)
         j = max(i for i, ln in enumerate(lines) if ln.startswith("- Random actions:") or ln.startswith("- SFL (ours"))
@@ -207,7 +210,8 @@ def main(argv=None) -> None:
     if args.rebuild_graph and not args.reevaluate:
         # finished runs would return their stored result untouched, new ones be rebuilt after training
         p.error("--rebuild-graph needs --reevaluate")
-    command = args.command or "python benchmarks/sfl_minigrid.py " + shlex.join(argv if argv is not None else sys.argv[1:])
+    command = args.command or "python benchmarks/sfl_minigrid.py " + shlex.join(
+        argv if argv is not None else sys.argv[1:])
     results: dict[str, list[dict]] = {}
     out = Path(args.out)
     for layout in args.layouts:

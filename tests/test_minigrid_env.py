@@ -182,7 +182,8 @@ def test_termination_exactly_on_goal():
     assert on_goal.sum() >= 5  # random starts reach the goal now and then
 
 
-@pytest.mark.parametrize("kwargs,limit", [({"layout": "fourroom"}, 100), ({"layout": "multiroom", "num_rooms": 3}, 120)])
+@pytest.mark.parametrize("kwargs,limit",
+                         [({"layout": "fourroom"}, 100), ({"layout": "multiroom", "num_rooms": 3}, 120)])
 def test_truncation_at_limit(kwargs, limit):
     env = MiniGridGoalEnv(**kwargs)
     assert env.max_steps == limit

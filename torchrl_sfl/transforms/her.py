@@ -38,7 +38,7 @@ subset, leaves ``terminated`` untouched, and needs an explicit achieved-goal ent
 from __future__ import annotations
 
 import math
-from typing import Callable, Sequence
+from typing import Callable
 
 import numpy as np
 import torch
