@@ -6,6 +6,7 @@ from torchrl_sfl.agents.build import (
     build_sfl_modules,
     build_sfl_optimizers,
     build_sfl_replay,
+    build_sfl_target_updater,
 )
 from torchrl_sfl.agents.checkpoint import (
     FORMAT_VERSION,
@@ -33,6 +34,7 @@ __all__ = [
     "build_sfl_modules",
     "build_sfl_optimizers",
     "build_sfl_replay",
+    "build_sfl_target_updater",
     "check_categorical_actions",
     "evaluate_mss",
     "load_checkpoint",

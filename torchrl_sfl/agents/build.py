@@ -2,7 +2,8 @@
 
 :func:`build_sfl_modules` gives the networks, the graph and the two policies,
 :func:`build_sfl_losses` the two losses, :func:`build_sfl_replay` the replay buffer and
-:func:`build_sfl_optimizers` the optimisers, all exactly as
+:func:`build_sfl_optimizers` the optimisers and :func:`build_sfl_target_updater` the SF target's
+hard update, all exactly as
 :class:`~torchrl_sfl.agents.trainer.SFLTrainer` configures them, so a hand-written loop
 built from them learns as the trainer does.
 """
@@ -20,10 +21,12 @@ from torchrl_sfl.landmarks.graph import LandmarkGraph
 from torchrl_sfl.modules.successor import SuccessorFeatureModel, SuccessorFeatureNetwork
 from torchrl_sfl.objectives.contrastive import TimeContrastiveLoss
 from torchrl_sfl.objectives.successor import SuccessorFeatureLoss
+from torchrl_sfl.objectives.target import HardUpdateWithBuffers
 from torchrl_sfl.policies.frontier import FrontierExplorationPolicy
 from torchrl_sfl.transforms.landmark import LandmarkGraphTransform
 
-__all__ = ["FEATURE_LR", "build_sfl_modules", "build_sfl_losses", "build_sfl_replay", "build_sfl_optimizers"]
+__all__ = ["FEATURE_LR", "build_sfl_modules", "build_sfl_losses", "build_sfl_replay", "build_sfl_optimizers",
+           "build_sfl_target_updater"]
 
 #: learning rate of the feature (time-contrastive) optimiser; pass your own optimiser for another
 FEATURE_LR = 5e-4
@@ -138,3 +141,21 @@ def build_sfl_optimizers(
     if config.feature_train_frames != 0:
         feature_optim = torch.optim.Adam(sf_model.encoder.parameters(), lr=FEATURE_LR)
     return sf_optim, feature_optim
+
+
+def build_sfl_target_updater(config: SFLConfig, sf_loss: SuccessorFeatureLoss) -> HardUpdateWithBuffers:
+    """The SF target's hard update every ``config.target_update`` SF steps, copying the
+    online network's parameters *and* buffers (BatchNorm running statistics; see
+    :class:`~torchrl_sfl.objectives.HardUpdateWithBuffers`). Call its ``step()`` after each
+    SF optimiser step.
+
+    Example:
+        >>> from torchrl_sfl.modules import MiniGridEncoder
+        >>> config = SFLConfig.preset("minigrid-fourroom")
+        >>> sf_model = build_sfl_modules(config, encoder=MiniGridEncoder(grid_size=9), obs_shape=(9, 9, 3),
+        ...                              num_actions=4)[0]
+        >>> updater = build_sfl_target_updater(config, build_sfl_losses(config, sf_model)[0])
+        >>> updater.value_network_update_interval == config.target_update
+        True
+    """
+    return HardUpdateWithBuffers(sf_loss, value_network_update_interval=config.target_update)

@@ -21,9 +21,9 @@ from torch import nn
 from torchrl.collectors import Collector
 from torchrl.data import OneHot
 from torchrl.envs import Compose, EnvBase, InitTracker, SerialEnv, TransformedEnv
-from torchrl.objectives import HardUpdate
 
-from torchrl_sfl.agents.build import build_sfl_losses, build_sfl_optimizers, build_sfl_replay
+from torchrl_sfl.agents.build import (build_sfl_losses, build_sfl_optimizers, build_sfl_replay,
+                                      build_sfl_target_updater)
 from torchrl_sfl.agents.checkpoint import load_checkpoint, save_checkpoint
 from torchrl_sfl.agents.config import SFLConfig
 from torchrl_sfl.landmarks.graph import LandmarkGraph
@@ -81,7 +81,9 @@ class SFLTrainer:
         sf_loss, tcl_loss: default :func:`~torchrl_sfl.agents.build_sfl_losses` (no feature
             loss when ``feature_train_frames == 0``).
         sf_optim, feature_optim: default :func:`~torchrl_sfl.agents.build_sfl_optimizers`.
-        target_updater: default ``HardUpdate(sf_loss, value_network_update_interval=config.target_update)``.
+        target_updater: default :func:`~torchrl_sfl.agents.build_sfl_target_updater` (a hard update
+            every ``config.target_update`` SF steps that copies parameters and BatchNorm buffers;
+            torchrl's ``HardUpdate`` copies parameters only).
         upkeep: default ``LandmarkGraphUpkeep.from_config(config, graph, sf_model=sf_model)``.
         obs_key: the observation key.
         eval_fn: optional ``callable(trainer) -> dict`` run every ``config.eval_interval``
@@ -125,8 +127,8 @@ class SFLTrainer:
             sf_loss = sf_loss if sf_loss is not None else built_sf
             tcl_loss = tcl_loss if tcl_loss is not None else built_tcl
         self.sf_loss, self.tcl_loss = sf_loss, tcl_loss
-        self.target_updater = target_updater if target_updater is not None else HardUpdate(
-            sf_loss, value_network_update_interval=c.target_update)
+        self.target_updater = target_updater if target_updater is not None else build_sfl_target_updater(
+            c, sf_loss)
         if sf_optim is None or (feature_optim is None and tcl_loss is not None):
             built_sf_optim, built_feature_optim = build_sfl_optimizers(c, sf_model)
             sf_optim = sf_optim if sf_optim is not None else built_sf_optim

@@ -2,5 +2,6 @@
 
 from torchrl_sfl.objectives.contrastive import TimeContrastiveLoss, sample_triplet_indices
 from torchrl_sfl.objectives.successor import SuccessorFeatureLoss
+from torchrl_sfl.objectives.target import HardUpdateWithBuffers
 
-__all__ = ["SuccessorFeatureLoss", "TimeContrastiveLoss", "sample_triplet_indices"]
+__all__ = ["HardUpdateWithBuffers", "SuccessorFeatureLoss", "TimeContrastiveLoss", "sample_triplet_indices"]

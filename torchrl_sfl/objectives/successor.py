@@ -33,8 +33,12 @@ class SuccessorFeatureLoss(LossModule):
     whose ``n`` actions ``a_t..a_{t+n-1}`` were all taken by the random policy
     (``exploring`` mask): landmark-following steps never train the SF.
 
-    The target network is a copy of the SF network's parameters (``convert_to_functional``),
-    updated with ``torchrl.objectives.HardUpdate``. Features are computed by the model's
+    The target network is a copy of the SF network's parameters and buffers
+    (``convert_to_functional``), run in ``eval()`` mode, so a BatchNorm target normalises with
+    its stored running statistics: update it with
+    :class:`~torchrl_sfl.objectives.HardUpdateWithBuffers`, which copies the buffers with the
+    parameters (``torchrl.objectives.HardUpdate`` copies parameters only and would leave the
+    target's statistics at their initial 0 and 1). Features are computed by the model's
     encoder without gradient (the encoder has its own loss), unless the slices already carry
     them under the ``features`` and ``next_features`` keys (e.g. cached while the encoder
     is frozen, or shared with the feature loss's forward pass); those are used detached.
