@@ -49,6 +49,13 @@ def _natural(path: Path) -> list:
     return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", path.as_posix())]
 
 
+def _steps_label(x: float, _pos=None) -> str:
+    """Tick label of an env-step count: 120000 -> '120K', 2000000 -> '2M'."""
+    if abs(x) >= 1e6:
+        return f"{x / 1e6:g}M"
+    return f"{x / 1e3:g}K" if abs(x) >= 1e3 else f"{x:g}"
+
+
 def metric_file(run: Path, metric: str) -> Path | None:
     """``run/log/scalars/<metric>.csv`` (the SFL examples) or ``run/scalars/<metric>.csv``."""
     for f in (run / "log" / "scalars" / f"{metric}.csv", run / "scalars" / f"{metric}.csv"):
@@ -118,6 +125,7 @@ def plot_groups(groups: dict[str, dict[str, Series]], out: Path, *, title: str |
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import FuncFormatter
 
     n = len(groups)
     fig, axes = plt.subplots(1, n, figsize=(4.2 * n, 3.4), squeeze=False, sharey=True)
@@ -131,6 +139,7 @@ def plot_groups(groups: dict[str, dict[str, Series]], out: Path, *, title: str |
             ax.legend(loc="lower right", fontsize=8)
         ax.set_title(label)
         ax.set_xlabel("env steps")
+        ax.xaxis.set_major_formatter(FuncFormatter(_steps_label))
         ax.grid(alpha=0.3)
         if ylim is not None:
             ax.set_ylim(*ylim)
