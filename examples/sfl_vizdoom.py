@@ -13,6 +13,12 @@ localisation error against the true poses).
         --map map05 --protocol fixed --frames 200000     # Test-1, fixed spawn (disc protocol)
     python examples/sfl_vizdoom.py --wad ../shared/maps/sptm/office2.wad_manymaps_test.wad \\
         --map map05 --protocol random --frames 2000000 --preset vizdoom-random --encoder paper
+    python examples/sfl_vizdoom.py --encoder oracle      # diagnostic: features of the true pose
+
+``--encoder oracle`` replaces the image encoder by a fixed feature map of the ground-truth pose
+(:class:`~torchrl_sfl.modules.OraclePoseEncoder`; the goal of each task is its goal pose). It
+is privileged information that isolates the graph, SF and navigation path from representation
+learning: its rows are "oracle features", never SFL's own results.
 
 Outputs land in ``--out`` (default ``runs/sfl_vizdoom``), one folder per seed: ``log/`` (CSV
 scalars), ``checkpoint.pt`` (atomic; rerunning resumes), ``result.json``; and
@@ -36,6 +42,7 @@ from torchrl_sfl.envs.vizdoom import ViZDoomGoalEnv
 from torchrl_sfl.envs.vizdoom_protocol import vizdoom_protocol
 from torchrl_sfl.evaluation import Evaluator, aggregate
 from torchrl_sfl.evaluation.pose_diagnostics import build_vizdoom_agent, make_vizdoom_eval_env
+from torchrl_sfl.modules.oracle import ORACLE_ENCODER
 from torchrl_sfl.modules.vizdoom_encoder import VIZDOOM_ENCODER_PRESETS
 
 
@@ -51,8 +58,9 @@ def parse_args(argv=None) -> argparse.Namespace:
                    "(128,-64,0) on deepmind_small, else the map's own spawn)")
     p.add_argument("--frames", type=int, default=None, help="training env steps (paper: 2M; default preset's)")
     p.add_argument("--preset", default=None, help="SFLConfig preset (default vizdoom-cpu-<protocol>)")
-    p.add_argument("--encoder", default=None, choices=sorted(VIZDOOM_ENCODER_PRESETS),
-                   help="encoder preset (default: cpu for vizdoom-cpu-* presets, else paper)")
+    p.add_argument("--encoder", default=None, choices=[*sorted(VIZDOOM_ENCODER_PRESETS), ORACLE_ENCODER],
+                   help="encoder preset (default: cpu for vizdoom-cpu-* presets, else paper); oracle: "
+                   "fixed features of the true pose, a privileged diagnostic (rows are 'oracle features', not SFL)")
     p.add_argument("--seeds", type=int, default=1, help="number of training seeds (0..n-1)")
     p.add_argument("--seed", type=int, default=0, help="first seed")
     p.add_argument("--pairs", type=int, default=50, help="start-goal pairs per difficulty (paper 50)")
@@ -83,22 +91,34 @@ def protocol(args):
 
 
 # ------------------------------------------------------------------------------------ main
-def build_agent(args, seed: int, env_kwargs: dict, encoder_preset: str, preset: str):
+def features_label(encoder_preset: str) -> str:
+    """How a result row is labelled: SFL with learned features, or the oracle diagnostic."""
+    if encoder_preset == ORACLE_ENCODER:
+        return "oracle features (true pose, privileged; a diagnostic, not SFL)"
+    return "SFL (learned features)"
+
+
+def build_agent(args, seed: int, env_kwargs: dict, encoder_preset: str, preset: str, geometry=None):
     """The trainer (resuming ``<out>/seed<seed>/checkpoint.pt`` if there is one) and the
     eval-mode policy of one seed: the encoder, SF network, landmark graph and
     frontier-exploration policy (train) with its eval twin; the trainer runs 8 envs
     (SerialEnv), collector, replay, TCL + SF losses and graph upkeep, and also records every
-    landmark's true pose for the diagnostics (the agent never sees it)."""
+    landmark's true pose for the diagnostics (the agent never sees it, except with the
+    oracle encoder, whose features are the pose: ``geometry`` places its RBF centres)."""
     return build_vizdoom_agent(preset=preset, encoder_preset=encoder_preset, env_kwargs=env_kwargs, seed=seed,
                                out_dir=Path(args.out) / f"seed{seed}", num_envs=args.num_envs,
                                total_frames=args.frames, overrides=parse_overrides(args.set), fresh=args.fresh,
-                               progress=not args.no_progress)
+                               progress=not args.no_progress, geometry=geometry)
 
 
 def run_seed(args, seed: int, env_kwargs: dict, tasks, encoder_preset: str, preset: str, geometry) -> dict:
-    trainer, eval_policy = build_agent(args, seed, env_kwargs, encoder_preset, preset)
+    trainer, eval_policy = build_agent(args, seed, env_kwargs, encoder_preset, preset, geometry)
     graph, out = trainer.graph, trainer.checkpoint_path.parent
     trainer.train()
+    # torchrl's SerialEnv.close() (the collector's shutdown) raises torch's thread count by its
+    # number of envs: keep --threads for the evaluation and the next seed (on a busy 2-core
+    # machine, 2 threads made the evaluation ~10x slower)
+    torch.set_num_threads(args.threads)
     # training time summed over resumed segments (the checkpoint keeps it); NaN for a checkpoint
     # that did not record it, unless an earlier result.json of the same run did
     train_time = trainer.train_time
@@ -109,10 +129,11 @@ def run_seed(args, seed: int, env_kwargs: dict, tasks, encoder_preset: str, pres
             train_time = old["train_wall_s"]
     train_fps = trainer.frames / train_time if train_time and math.isfinite(train_time) else float("nan")
 
-    # --- evaluation: one episode per start-goal pair, eval-mode policy (goal = 4x goal frame)
+    # --- evaluation: one episode per start-goal pair, eval-mode policy (goal = 4x goal frame,
+    # or the goal pose with the oracle encoder)
     # (batched: each of the eval envs runs its own start-goal pair of the same budget)
     eval_env = make_vizdoom_eval_env(env_kwargs=env_kwargs, seed=seed, eval_policy=eval_policy,
-                                     num_envs=args.eval_envs)
+                                     num_envs=args.eval_envs, frame_stack=1 if encoder_preset == ORACLE_ENCODER else 4)
     t1 = time.perf_counter()
     evaluator = Evaluator(eval_env, tasks, episodes_per_task=1, pack_tasks=args.eval_envs > 1,
                           start_key=ViZDoomGoalEnv.start_key, goal_key=ViZDoomGoalEnv.goal_key)
@@ -122,10 +143,12 @@ def run_seed(args, seed: int, env_kwargs: dict, tasks, encoder_preset: str, pres
     if args.random_baseline:  # policy=None: uniform random actions from the action spec
         random_success = evaluator.run(None, seed=seed).difficulty_success_rates()
     eval_env.close()
+    torch.set_num_threads(args.threads)  # as after training: for the next seed
     result = {
         "seed": seed,
         "preset": preset,
         "encoder": encoder_preset,
+        "features": features_label(encoder_preset),
         "success": res.difficulty_success_rates(),
         "random_actions_success": random_success,
         "env_steps": trainer.frames,
@@ -157,11 +180,13 @@ def main(argv=None) -> dict:
     runs = [run_seed(args, s, env_kwargs, tasks, encoder_preset, preset, geometry)
             for s in range(args.seed, args.seed + args.seeds)]
     table = aggregate([r["eval"] for r in runs])
-    print(f"\n{name}, {args.protocol} spawn, preset {preset}, encoder {encoder_preset}")
+    print(f"\n{name}, {args.protocol} spawn, preset {preset}, encoder {encoder_preset}: "
+          f"{features_label(encoder_preset)}")
     print(table.to_markdown())
     summary = {
         "command": "python examples/sfl_vizdoom.py " + shlex.join(sys.argv[1:] if argv is None else argv),
         "map": name, "protocol": args.protocol, "preset": preset, "encoder": encoder_preset,
+        "features": features_label(encoder_preset),
         "seeds": table.seeds, "success_mean": table.mean, "success_se": table.se,
         "env_steps": [r["result"]["env_steps"] for r in runs],
         "train_wall_s": [r["result"]["train_wall_s"] for r in runs],

@@ -40,8 +40,14 @@ def build_sfl_modules(
     num_actions: int,
     obs_key: str = "pixels",
     obs_dtype: torch.dtype = torch.uint8,
+    goal_key: str = "goal_pixels",
 ):
     """Build the SF model, landmark graph, localiser and train/eval policies from a config.
+
+    ``obs_key`` is the observation the encoder reads (``obs_shape``, ``obs_dtype``: what the
+    graph stores for each landmark) and ``goal_key`` the goal observation the eval policy
+    reads at each episode start (e.g. ``"pose"`` and ``"goal_pose"`` for
+    :class:`~torchrl_sfl.modules.OraclePoseEncoder`).
 
     Returns ``(sf_model, graph, train_policy, eval_policy)``; the two policies share the
     graph and the model.
@@ -89,6 +95,7 @@ def build_sfl_modules(
             n_front=config.n_front,
             n_explore=config.n_explore,
             epsilon=eps,
+            goal_key=goal_key,
             **extra,
         )
 

@@ -75,7 +75,10 @@ def vizdoom_env_settings(
         maze: generated maze size ``"ROWSxCOLS"`` (without ``wad``).
         maze_seed: seed of the generated maze.
         preset: SFLConfig preset (default ``"vizdoom-cpu-<protocol>"``).
-        encoder: encoder preset (default ``"cpu"`` for the ``vizdoom-cpu-*`` presets, else ``"paper"``).
+        encoder: encoder preset (default ``"cpu"`` for the ``vizdoom-cpu-*`` presets, else
+            ``"paper"``), or ``"oracle"`` (:class:`~torchrl_sfl.modules.OraclePoseEncoder`:
+            features of the true pose, a privileged diagnostic; the frames are then the
+            ``"cpu"`` preset's, the cheapest to render, and unused).
 
     Returns:
         ``(env_kwargs, name, preset, encoder_preset)``: the frames follow the encoder preset
@@ -86,11 +89,12 @@ def vizdoom_env_settings(
         >>> env_kwargs["maze_kwargs"], name, preset, encoder
         ({'rows': 3, 'cols': 4, 'seed': 2}, 'maze3x4-s2', 'vizdoom-cpu-fixed', 'cpu')
     """
+    from torchrl_sfl.modules.oracle import ORACLE_ENCODER
     from torchrl_sfl.modules.vizdoom_encoder import VIZDOOM_ENCODER_PRESETS
 
     preset = preset or f"vizdoom-cpu-{protocol}"
     encoder_preset = encoder or ("cpu" if preset.startswith("vizdoom-cpu") else "paper")
-    enc_cfg = VIZDOOM_ENCODER_PRESETS[encoder_preset]
+    enc_cfg = VIZDOOM_ENCODER_PRESETS["cpu" if encoder_preset == ORACLE_ENCODER else encoder_preset]
     env_kwargs = dict(grayscale=enc_cfg["frame_channels"] == 1, downsample=120 // enc_cfg["frame_size"][0],
                       random_start=protocol == "random")
     if wad is None:

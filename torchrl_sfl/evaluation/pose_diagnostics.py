@@ -2,13 +2,16 @@
 
 :class:`PoseDiagnosticsTrainer` is an :class:`~torchrl_sfl.agents.SFLTrainer` that also
 remembers the true pose of every landmark (from the candidate step it was taken from) and
-the localisation error of the localised training steps. The agent never sees poses (the
-env's ``"pose"`` entry): they only measure landmark coverage of the map and localisation
-error afterwards (:meth:`PoseDiagnosticsTrainer.diagnostics`).
+the localisation error of the localised training steps. With a learned encoder the agent
+never sees poses (the env's ``"pose"`` entry): they only measure landmark coverage of the
+map and localisation error afterwards (:meth:`PoseDiagnosticsTrainer.diagnostics`).
 
 :func:`build_vizdoom_agent` builds that trainer and the eval-mode policy of one ViZDoom run
 (seed), and :func:`make_vizdoom_eval_env` the envs evaluating it side by side: used by
-``examples/sfl_vizdoom.py`` and ``benchmarks/sfl_vizdoom_diagnostics.py``.
+``examples/sfl_vizdoom.py`` and ``benchmarks/sfl_vizdoom_diagnostics.py``. Its
+``encoder_preset="oracle"`` (:func:`vizdoom_encoder`) is the exception to "never sees
+poses": a diagnostic whose features are the true pose (privileged information; "oracle
+features" rows, not SFL).
 """
 
 from __future__ import annotations
@@ -18,14 +21,15 @@ import functools
 import os
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
 
 from torchrl_sfl.agents import SFLConfig, SFLTrainer, build_sfl_modules
 
-__all__ = ["PoseDiagnosticsTrainer", "build_vizdoom_agent", "make_vizdoom_eval_env"]
+__all__ = ["PoseDiagnosticsTrainer", "VizdoomEncoderChoice", "build_vizdoom_agent", "make_vizdoom_eval_env",
+           "vizdoom_encoder"]
 
 
 class PoseDiagnosticsTrainer(SFLTrainer):
@@ -123,6 +127,50 @@ def _make_env(*, frame_stack: int = 4, **kwargs):
     return make_vizdoom_env(frame_stack=frame_stack, init_tracker=False, **kwargs)
 
 
+class VizdoomEncoderChoice(NamedTuple):
+    """The encoder of a ViZDoom run and the observation it reads.
+
+    Attributes:
+        encoder: the encoder module.
+        obs_key: the observation the encoder reads (``"pixels"``, or ``"pose"`` for the oracle).
+        goal_key: the goal observation of evaluation tasks (``"goal_pixels"`` or ``"goal_pose"``).
+        obs_dtype: what the landmark graph stores.
+        frame_stack: frames per observation in the env (1 for the oracle: frames are unused).
+        oracle: whether the features are the privileged oracle ones.
+    """
+
+    encoder: torch.nn.Module
+    obs_key: str
+    goal_key: str
+    obs_dtype: torch.dtype
+    frame_stack: int
+    oracle: bool
+
+
+def vizdoom_encoder(encoder_preset: str, geometry=None) -> VizdoomEncoderChoice:
+    """The encoder of a preset name: a :class:`~torchrl_sfl.modules.vizdoom_encoder.ViZDoomEncoder`
+    preset on 4 stacked frames, or ``"oracle"`` (:data:`~torchrl_sfl.modules.ORACLE_ENCODER`):
+    :class:`~torchrl_sfl.modules.OraclePoseEncoder` centres every 40 units over ``geometry``,
+    reading the env's true ``"pose"`` and the task's ``"goal_pose"`` (privileged information: a
+    diagnostic, reported as "oracle features", never as SFL).
+
+    Example:
+        >>> from torchrl_sfl.envs.mazes import generate_maze
+        >>> choice = vizdoom_encoder("oracle", generate_maze(rows=3, cols=3, seed=1).geometry)
+        >>> choice.obs_key, choice.goal_key, choice.frame_stack, choice.encoder.feature_dim
+        ('pose', 'goal_pose', 1, 72)
+    """
+    from torchrl_sfl.modules.oracle import ORACLE_ENCODER, OraclePoseEncoder
+    from torchrl_sfl.modules.vizdoom_encoder import ViZDoomEncoder
+
+    if encoder_preset == ORACLE_ENCODER:
+        if geometry is None:
+            raise ValueError("the oracle encoder needs the map's geometry (vizdoom_protocol(...).geometry)")
+        return VizdoomEncoderChoice(OraclePoseEncoder.from_geometry(geometry), "pose", "goal_pose",
+                                    torch.float32, 1, True)
+    return VizdoomEncoderChoice(ViZDoomEncoder.preset(encoder_preset), "pixels", "goal_pixels", torch.uint8, 4, False)
+
+
 def build_vizdoom_agent(
     *,
     preset: str,
@@ -135,18 +183,22 @@ def build_vizdoom_agent(
     overrides: Mapping[str, Any] | None = None,
     fresh: bool = False,
     progress: bool = True,
+    geometry=None,
 ) -> tuple[PoseDiagnosticsTrainer, Any]:
     """The trainer and the eval-mode frontier policy of one seed of a ViZDoom run.
 
-    Seeds torch with ``seed``, builds the encoder preset, the config (``num_envs`` envs of 16
-    steps per batch, a checkpoint every 100K env steps, ``feature_dim`` from the encoder),
-    the SF network, landmark graph and train/eval policies (:func:`~torchrl_sfl.agents.build_sfl_modules`)
-    and a :class:`PoseDiagnosticsTrainer` that logs CSV scalars to ``out_dir/log`` and resumes
-    ``out_dir/checkpoint.pt`` if there is one.
+    Seeds torch with ``seed``, builds the encoder (:func:`vizdoom_encoder`), the config
+    (``num_envs`` envs of 16 steps per batch, a checkpoint every 100K env steps,
+    ``feature_dim`` from the encoder; ``feature_train_frames=0`` with the fixed oracle
+    encoder), the SF network, landmark graph and train/eval policies
+    (:func:`~torchrl_sfl.agents.build_sfl_modules`, on the encoder's observation and goal
+    keys) and a :class:`PoseDiagnosticsTrainer` that logs CSV scalars to ``out_dir/log`` and
+    resumes ``out_dir/checkpoint.pt`` if there is one.
 
     Args:
         preset: :class:`~torchrl_sfl.agents.SFLConfig` preset name.
-        encoder_preset: :class:`~torchrl_sfl.modules.vizdoom_encoder.ViZDoomEncoder` preset name.
+        encoder_preset: :class:`~torchrl_sfl.modules.vizdoom_encoder.ViZDoomEncoder` preset name,
+            or ``"oracle"`` (features of the true pose: a privileged diagnostic).
         env_kwargs: :class:`~torchrl_sfl.envs.vizdoom.ViZDoomGoalEnv` keyword arguments
             (:func:`~torchrl_sfl.envs.vizdoom_protocol.vizdoom_protocol`); the training envs get ``seed``.
         seed: the run's seed (config, torch, training envs).
@@ -156,17 +208,18 @@ def build_vizdoom_agent(
         overrides: further SFLConfig fields (they win over the ones above).
         fresh: delete an existing checkpoint first instead of resuming it.
         progress: show a progress bar while training.
+        geometry: the map's :class:`~torchrl_sfl.envs.geometry.MapGeometry` (needed by the
+            oracle encoder).
 
     Returns:
         ``(trainer, eval_policy)``.
 
     Raises:
-        ValueError: ``feature_dim`` overridden to differ from what the encoder emits.
+        ValueError: a ``feature_dim`` the encoder does not emit, or a feature loss for the oracle.
     """
     from torchrl.record.loggers import CSVLogger
 
     from torchrl_sfl.envs.vizdoom import ACTION_NAMES
-    from torchrl_sfl.modules.vizdoom_encoder import ViZDoomEncoder
 
     torch.manual_seed(seed)
     # a killed run resumes from the last checkpoint (written atomically every 100K env steps)
@@ -174,15 +227,20 @@ def build_vizdoom_agent(
     if total_frames is not None:
         fields["total_frames"] = total_frames
     fields.update(overrides or {})
-    encoder = ViZDoomEncoder.preset(encoder_preset)
+    choice = vizdoom_encoder(encoder_preset, geometry)
+    encoder = choice.encoder
+    if choice.oracle and fields.setdefault("feature_train_frames", 0) != 0:  # fixed features
+        raise ValueError("the oracle encoder is fixed: feature_train_frames must be 0")
     fields.setdefault("feature_dim", encoder.feature_dim)
     config = SFLConfig.preset(preset, **fields)
     if config.feature_dim != encoder.feature_dim:
         raise ValueError(f"feature_dim={config.feature_dim} but encoder {encoder_preset!r} emits {encoder.feature_dim}")
     sf_model, graph, train_policy, eval_policy = build_sfl_modules(
-        config, encoder=encoder, obs_shape=encoder.obs_shape, num_actions=len(ACTION_NAMES)
+        config, encoder=encoder, obs_shape=encoder.obs_shape, num_actions=len(ACTION_NAMES),
+        obs_key=choice.obs_key, obs_dtype=choice.obs_dtype, goal_key=choice.goal_key,
     )
-    env_fn = functools.partial(_make_env, seed=seed, **env_kwargs)
+    stack = {} if choice.frame_stack == 4 else {"frame_stack": choice.frame_stack}
+    env_fn = functools.partial(_make_env, seed=seed, **stack, **env_kwargs)
     out = Path(out_dir)
     ckpt = out / "checkpoint.pt"
     if fresh:
@@ -190,11 +248,13 @@ def build_vizdoom_agent(
     trainer = PoseDiagnosticsTrainer(
         config, env_fn=env_fn, sf_model=sf_model, graph=graph, policy=train_policy,
         logger=CSVLogger(exp_name="log", log_dir=str(out)), checkpoint_path=ckpt, progress=progress,
+        obs_key=choice.obs_key,
     )
     return trainer, eval_policy
 
 
-def make_vizdoom_eval_env(*, env_kwargs: Mapping[str, Any], seed: int, eval_policy, num_envs: int = 8):
+def make_vizdoom_eval_env(*, env_kwargs: Mapping[str, Any], seed: int, eval_policy, num_envs: int = 8,
+                          frame_stack: int = 4):
     """``num_envs`` evaluation envs side by side (each runs its own start-goal pair; one env
     when ``num_envs`` is 1), seeded ``10_000 + seed``, without random starts, with
     ``InitTracker`` and the eval policy's state primer.
@@ -204,9 +264,12 @@ def make_vizdoom_eval_env(*, env_kwargs: Mapping[str, Any], seed: int, eval_poli
         seed: the run's seed.
         eval_policy: the eval-mode :class:`~torchrl_sfl.policies.FrontierExplorationPolicy`.
         num_envs: envs evaluating pairs side by side.
+        frame_stack: frames per observation (the training envs'; :func:`vizdoom_encoder`
+            gives it: 1 for the oracle encoder, which reads the pose).
     """
     from torchrl.envs import Compose, InitTracker, SerialEnv, TransformedEnv
 
-    eval_fn = functools.partial(_make_env, seed=10_000 + seed, **{**env_kwargs, "random_start": False})
+    eval_fn = functools.partial(_make_env, seed=10_000 + seed, frame_stack=frame_stack,
+                                **{**env_kwargs, "random_start": False})
     return TransformedEnv(SerialEnv(num_envs, eval_fn) if num_envs > 1 else eval_fn(),
                           Compose(InitTracker(), eval_policy.make_primer()))
