@@ -14,7 +14,7 @@ from torchrl_sfl.landmarks import LandmarkGraph
 from torchrl_sfl.modules import MiniGridEncoder, SuccessorFeatureModel, SuccessorFeatureNetwork
 from torchrl_sfl.transforms.landmark import LandmarkGraphTransform
 
-WRITTEN = ("state_sf", "landmark", "landmark_from", "landmark_sfs", "localized", "landmark_last")
+WRITTEN = ("state_sf", "landmark", "landmark_from", "landmark_sfs", "localized", "landmark_last", "sfs")
 
 
 def _model() -> SuccessorFeatureModel:

@@ -32,6 +32,26 @@ __all__ = ["FEATURE_LR", "build_sfl_modules", "build_sfl_losses", "build_sfl_rep
 FEATURE_LR = 5e-4
 
 
+def graph_rule_kwargs(rules: str) -> dict:
+    """The :class:`LandmarkGraph` arguments of ``SFLConfig.graph_rules``.
+
+    ``"ours"``: more than ``delta_edge`` transitions, ``-log`` probability weights, failed edges
+    removed while their count, decayed by 0.25 per rebuild, is at least 1. ``"authors"`` (their
+    ViZDoom code): at least ``delta_edge`` transitions, ``1 / N`` weights, an edge with more
+    than one failure keeps its place with the capacity added to its weight, and failures fade
+    by 0.25 per rebuild (subtracted).
+
+    Example:
+        >>> graph_rule_kwargs("authors")["weight_rule"]
+        'inverse'
+    """
+    if rules == "authors":
+        return {"inclusive_threshold": True, "weight_rule": "inverse", "failure_rule": "penalty"}
+    if rules == "ours":
+        return {}
+    raise ValueError(f"graph_rules={rules!r}: use 'ours' or 'authors'")
+
+
 def build_sfl_modules(
     config: SFLConfig,
     *,
@@ -71,7 +91,9 @@ def build_sfl_modules(
         delta_edge=config.delta_edge,
         n_cand=config.n_cand,
         top_k=config.top_k,
-        temporal_filter=config.temporal_filter,
+        temporal_filter=bool(config.temporal_filter),
+        temporal_order="slot" if config.temporal_filter == "slot" else "insertion",
+        **graph_rule_kwargs(config.graph_rules),
         symmetric=config.symmetric_counts,
         replace=config.replace,
         candidate_order=config.candidate_order,
@@ -85,7 +107,8 @@ def build_sfl_modules(
             if mode == "eval" else {}
         )
         loc = LandmarkGraphTransform(
-            graph, sf_model, in_key=obs_key, window=config.window, delta_local=config.delta_local
+            graph, sf_model, in_key=obs_key, window=config.window, delta_local=config.delta_local,
+            median_rule="authors" if config.graph_rules == "authors" else "lower",
         )
         return FrontierExplorationPolicy(
             loc,
@@ -96,6 +119,8 @@ def build_sfl_modules(
             n_explore=config.n_explore,
             epsilon=eps,
             goal_key=goal_key,
+            traversal=config.traversal,
+            reach_sfs=config.reach_sfs,
             **extra,
         )
 

@@ -78,7 +78,8 @@ class SFLConfig:
     n_form_edges: int = 1_000
     window: int = 1
     top_k: int | None = None
-    temporal_filter: bool = False
+    temporal_filter: bool | str = False  # True / "insertion": ours (insertion order); "slot": the authors' code
+    graph_rules: str = "ours"  # "authors": >= median, 1/N weights, failure penalty, true median, one rebuild
     symmetric_counts: bool = False
     replace: str = "least_visited"  # the authors' code; "redundant" is ours (see LandmarkGraph)
     candidate_order: str = "newest"  # "novel" is ours: farthest-point choice among buffered candidates
@@ -88,6 +89,8 @@ class SFLConfig:
     n_explore: int = 40
     n_land: int = 8
     eps_train: float = 0.1
+    traversal: str = "localized"  # "sfs": the authors' code (reach by SFS, re-plan on failure)
+    reach_sfs: float = 0.9  # the SFS a waypoint must exceed under traversal="sfs" (the authors' code)
     # --- evaluation (ours unless noted; FrontierExplorationPolicy)
     eps_eval: float = 0.05
     eval_goal_link: str = "nearest"  # the code: the goal joins its most similar landmark; "reachable" is ours
@@ -146,6 +149,12 @@ class SFLConfig:
                                                       or self.feature_train_frames < 0):
             raise ValueError(f"SFLConfig.feature_train_frames={self.feature_train_frames!r}: a number of frames >= 0 "
                              "(0: a fixed encoder), or None (train the encoder throughout)")
+        choices = {"graph_rules": ("ours", "authors"), "traversal": ("localized", "sfs"),
+                   "temporal_filter": (False, True, "insertion", "slot")}
+        for name, allowed in choices.items():
+            value = getattr(self, name)
+            if not any(value is a if isinstance(a, bool) else value == a for a in allowed):
+                raise ValueError(f"SFLConfig.{name}={value!r}: use one of {', '.join(map(repr, allowed))}")
         if self.delta_edge != "median" and (isinstance(self.delta_edge, str) or self.delta_edge < 0):
             raise ValueError(f"SFLConfig.delta_edge={self.delta_edge!r}: use a number >= 0 or 'median'")
 

@@ -55,11 +55,12 @@ def filter_edges(
     temporal_window: int | None = None,
     failures: torch.Tensor | None = None,
     max_failures: float = 1.0,
+    inclusive: bool = False,
 ) -> torch.Tensor:
     """Boolean adjacency ``i -> j`` from transition counts and the paper's filters.
 
-    An edge exists when ``counts[i, j] > threshold``, both landmarks are valid and
-    ``i != j``; then
+    An edge exists when ``counts[i, j] > threshold`` (``inclusive``: ``>=``, and ``> 0``), both
+    landmarks are valid and ``i != j``; then
 
     * ``top_k``: each vertex keeps only its ``k`` outgoing edges with the most transitions
       (SGM's k-nearest filter, random spawn);
@@ -76,6 +77,7 @@ def filter_edges(
         temporal_window: maximal insertion-order gap, exclusive (``None``: no limit).
         failures: ``(L, L)`` decayed failure counts (``None``: no failure filter).
         max_failures: an edge is dropped while its failure count is at least this.
+        inclusive: keep counts equal to the threshold (the authors' code: at least the median).
 
     Returns:
         ``(L, L)`` bool adjacency.
@@ -88,7 +90,8 @@ def filter_edges(
     """
     L = counts.shape[0]
     eye = torch.eye(L, dtype=torch.bool, device=counts.device)
-    adj = (counts > threshold) & valid.unsqueeze(0) & valid.unsqueeze(1) & ~eye
+    kept = ((counts >= threshold) & (counts > 0)) if inclusive else (counts > threshold)
+    adj = kept & valid.unsqueeze(0) & valid.unsqueeze(1) & ~eye
     if temporal_window is not None:
         if order is None:
             raise ValueError("temporal_window needs the landmarks' insertion order")
@@ -111,24 +114,52 @@ def edge_weights(
     *,
     failures: torch.Tensor | None = None,
     failure_penalty: float = 0.0,
+    rule: str = "neglog",
+    penalty_above: float | None = None,
 ) -> torch.Tensor:
-    """Edge weights ``-log(N_ij / sum_j N_ij)`` (the authors' MiniGrid choice), ``inf`` off-edge.
+    """Edge weights, ``inf`` off-edge.
 
-    The paper's ``exp(-N)`` underflows for large counts; the negative log of the empirical
-    transition probability stays finite and is still smaller for frequent transitions.
-    ``failure_penalty * failures[i, j]`` is added to penalise edges that failed recently.
+    ``rule="neglog"``: ``-log(N_ij / sum_j N_ij)`` (the authors' MiniGrid choice). The paper's
+    ``exp(-N)`` underflows for large counts; the negative log of the empirical transition
+    probability stays finite and is still smaller for frequent transitions.
+    ``rule="inverse"``: ``1 / N_ij`` (the authors' ViZDoom code).
+
+    Failures: with ``penalty_above=None``, ``failure_penalty * failures[i, j]`` is added; with a
+    number, ``failure_penalty`` is added once to every edge whose failure count is above it (the
+    authors' code adds the landmark capacity to edges with more than one failure).
+
+    Example:
+        >>> import torch
+        >>> counts = torch.tensor([[0.0, 4.0], [2.0, 0.0]])
+        >>> adj = counts > 0
+        >>> edge_weights(counts, adj, rule="inverse").tolist()
+        [[inf, 0.25], [0.5, inf]]
+        >>> edge_weights(counts, adj, rule="inverse", failures=torch.tensor([[0.0, 2.0], [1.0, 0.0]]),
+        ...              failure_penalty=10.0, penalty_above=1.0).tolist()
+        [[inf, 10.25], [0.5, inf]]
     """
+    if rule not in ("neglog", "inverse"):
+        raise ValueError(f"edge weight rule={rule!r}: use 'neglog' or 'inverse'")
     c = counts.float() * adj
-    row = c.sum(dim=1, keepdim=True).clamp_min(1e-12)
-    w = -torch.log((c / row).clamp_min(1e-12))
+    if rule == "inverse":
+        w = 1.0 / c.clamp_min(1.0)
+    else:
+        row = c.sum(dim=1, keepdim=True).clamp_min(1e-12)
+        w = -torch.log((c / row).clamp_min(1e-12))
     if failures is not None and failure_penalty:
-        w = w + failure_penalty * failures
+        if penalty_above is None:
+            w = w + failure_penalty * failures
+        else:
+            w = w + failure_penalty * (failures > penalty_above).float()
     return torch.where(adj, w.clamp_min(0.0), torch.full_like(w, float("inf")))
 
 
 _CHOICES = {
     "replace": ("least_visited", "redundant"),
     "candidate_order": ("newest", "novel"),
+    "temporal_order": ("insertion", "slot"),
+    "weight_rule": ("neglog", "inverse"),
+    "failure_rule": ("remove", "penalty"),
 }
 
 
@@ -174,8 +205,19 @@ class LandmarkGraph(nn.Module):
         symmetric: symmetrise transition counts before thresholding (ViZDoom).
         max_failures: an edge is removed while its decayed failure count is at least this.
         failure_penalty: weight added per failure to an edge that is kept.
-        failure_decay: failure counts are multiplied by this at every rebuild (the authors'
-            code: 0.25 per rebuild every 20K steps, i.e. failures fade after ~80K steps).
+        failure_decay: with ``failure_rule="remove"``, failure counts are multiplied by this at
+            every rebuild; with ``"penalty"``, this is subtracted from them (floored at 0), as in
+            the authors' code (0.25 per rebuild every 20K steps: a failure fades in ~80K steps).
+        failure_rule: ``"remove"`` (ours): an edge is left out while its decayed failure count is
+            at least ``max_failures``; ``"penalty"`` (the authors' code): an edge whose failure
+            count is above ``max_failures`` stays, with the landmark capacity added to its weight.
+        inclusive_threshold: an edge needs at least ``delta_edge`` transitions (the authors'
+            code, ``>=`` the median) rather than more than it (ours, ``>``).
+        temporal_order: what ``temporal_filter`` compares: ``"insertion"`` (ours: the order the
+            landmarks were added in, exclusive window) or ``"slot"`` (the authors' code: the
+            landmarks' storage indices, inclusive window; a replaced landmark keeps its slot).
+        weight_rule: ``"neglog"`` (``-log`` transition probability) or ``"inverse"`` (``1 / N``,
+            the authors' ViZDoom code); see :func:`edge_weights`.
         replace: which landmark a new one replaces when the graph is full:
             ``"least_visited"`` (the authors' code) or ``"redundant"`` (ours: the landmark
             with the highest SFS to another landmark, so that frontier landmarks, which are
@@ -219,10 +261,19 @@ class LandmarkGraph(nn.Module):
         failure_decay: float = 0.25,
         replace: str = "least_visited",
         candidate_order: str = "newest",
+        failure_rule: str = "remove",
+        inclusive_threshold: bool = False,
+        temporal_order: str = "insertion",
+        weight_rule: str = "neglog",
     ) -> None:
         super().__init__()
         _check_options(capacity=capacity, delta_add=delta_add, delta_edge=delta_edge, n_cand=n_cand,
-                       replace=replace, candidate_order=candidate_order)
+                       replace=replace, candidate_order=candidate_order, failure_rule=failure_rule,
+                       temporal_order=temporal_order, weight_rule=weight_rule)
+        self.failure_rule = failure_rule
+        self.inclusive_threshold = inclusive_threshold
+        self.temporal_order = temporal_order
+        self.weight_rule = weight_rule
         self.candidate_order = candidate_order
         self.replace = replace
         self.capacity = capacity
@@ -452,25 +503,40 @@ class LandmarkGraph(nn.Module):
         valid = self.valid
         n = int(valid.sum())
         thr = edge_threshold(counts[valid][:, valid], self.delta_edge)
-        window = None
+        window, order = None, self.order
         if self.temporal_filter:
             window = max(int(self.temporal_fraction * n), self.temporal_min)
+            if self.temporal_order == "slot":  # |i - j| <= window over storage indices
+                order, window = torch.arange(self.capacity, device=counts.device), window + 1
+        removing = self.failure_rule == "remove"
         adj = filter_edges(
             counts,
             valid,
             threshold=thr,
             top_k=self.top_k,
-            order=self.order,
+            order=order,
             temporal_window=window,
-            failures=self.failures,
+            failures=self.failures if removing else None,
             max_failures=self.max_failures,
+            inclusive=self.inclusive_threshold,
         )
         self.adjacency.copy_(adj)
-        self._weights = edge_weights(counts, adj, failures=self.failures, failure_penalty=self.failure_penalty)
+        self._weights = self._edge_weights(counts, adj)
         nh, hops = self.planning_tables()
         self.next_hop.copy_(nh)
         self.hops.copy_(hops)
-        self.failures.mul_(self.failure_decay)
+        if removing:
+            self.failures.mul_(self.failure_decay)
+        else:
+            self.failures.sub_(self.failure_decay).clamp_(min=0.0)
+
+    def _edge_weights(self, counts: torch.Tensor, adj: torch.Tensor) -> torch.Tensor:
+        """:func:`edge_weights` under this graph's weight and failure rules."""
+        if self.failure_rule == "penalty":
+            return edge_weights(counts, adj, failures=self.failures, failure_penalty=float(self.capacity),
+                                rule=self.weight_rule, penalty_above=self.max_failures)
+        return edge_weights(counts, adj, failures=self.failures, failure_penalty=self.failure_penalty,
+                            rule=self.weight_rule)
 
     def planning_tables(self, banned: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """Next-hop and hop-count tables over the edge weights of the last :meth:`rebuild`.
@@ -486,7 +552,7 @@ class LandmarkGraph(nn.Module):
         w = getattr(self, "_weights", None)
         if w is None or w.shape != self.adjacency.shape:  # e.g. loaded from a checkpoint
             counts = self.counts + self.counts.T if self.symmetric else self.counts
-            w = edge_weights(counts, self.adjacency, failures=self.failures, failure_penalty=self.failure_penalty)
+            w = self._edge_weights(counts, self.adjacency)
         if banned is not None:
             w = w.masked_fill(banned > 0, float("inf"))
         nh, hops, _ = shortest_path_tables(w)

@@ -82,31 +82,46 @@ def masked_sfs(query: torch.Tensor, landmarks: torch.Tensor, valid: torch.Tensor
     return out.masked_fill(~valid, float("-inf"))
 
 
-def window_median(history: torch.Tensor, count: torch.Tensor | None = None) -> torch.Tensor:
+def window_median(history: torch.Tensor, count: torch.Tensor | None = None, *, rule: str = "lower") -> torch.Tensor:
     """Median over the time window of SFS histories (supplement D.1).
 
     Args:
         history: ``(B, W, L)`` SFS vectors of the last W steps (most recent last).
         count: optional ``(B,)`` number of valid entries at the end of each window (after
             an episode start fewer than W steps exist). Missing entries are ignored.
+        rule: ``"lower"`` (ours): the lower median of the valid steps, also over a window that
+            is still filling; ``"authors"`` (the authors' code): the true median (the mean of
+            the two middle values for an even count) of a full window, and the last value while
+            the window fills.
 
     Returns:
-        ``(B, L)``: for each landmark, the median over the valid steps. With an even number
-        of valid steps the lower median is returned (as ``torch.median``).
+        ``(B, L)``: for each landmark, the median over the valid steps.
 
     Example:
         >>> import torch
-        >>> h = torch.tensor([[[0.1], [0.9], [0.5]]])
+        >>> h = torch.tensor([[[0.1], [0.9], [0.5], [0.7]]])
         >>> window_median(h)
         tensor([[0.5000]])
-        >>> window_median(h, torch.tensor([1]))  # only the last step is valid
+        >>> window_median(h, rule="authors")
+        tensor([[0.6000]])
+        >>> window_median(h, torch.tensor([2]))  # the last two steps are valid
         tensor([[0.5000]])
+        >>> window_median(h, torch.tensor([2]), rule="authors")  # filling: the last value
+        tensor([[0.7000]])
     """
     if history.dim() != 3:
         raise ValueError(f"history must be (B, W, L); got {tuple(history.shape)}")
+    if rule not in ("lower", "authors"):
+        raise ValueError(f"rule={rule!r}: use 'lower' or 'authors'")
+    B, W, L = history.shape
+    if rule == "authors":
+        full = history.quantile(0.5, dim=1) if W > 1 else history[:, -1]
+        if count is None:
+            return full
+        filling = (count.reshape(B) < W).unsqueeze(1)
+        return torch.where(filling, history[:, -1], full)
     if count is None:
         return history.median(dim=1).values
-    B, W, L = history.shape
     count = count.clamp(1, W)
     steps = torch.arange(W, device=history.device)
     valid = steps.unsqueeze(0) >= (W - count).unsqueeze(1)  # (B, W)

@@ -59,6 +59,9 @@ class LandmarkGraphUpkeep:
             before every landmark-SF refresh; ``None``: no centring.
         center_min_samples: centre only once the replay holds this many entries.
         generator: draws the replay states of the centre (default: seeded with 0).
+        rebuild_once: form the edges at most once per call: an edge formation due in the same
+            call as an addition (which already rebuilt) is skipped. ``False`` keeps both, which
+            with ``n_add == n_form_edges`` rebuilds twice and decays the failures twice.
 
     Counters (the frames of the last addition, refresh and edge formation) are in
     :meth:`state_dict`, so a resumed run keeps the schedule.
@@ -76,6 +79,7 @@ class LandmarkGraphUpkeep:
         center_model=None,
         center_min_samples: int = 1,
         generator: torch.Generator | None = None,
+        rebuild_once: bool = False,
     ) -> None:
         for name, value in (("n_add", n_add), ("n_update", n_update), ("n_form_edges", n_form_edges)):
             if value < 1:
@@ -87,6 +91,7 @@ class LandmarkGraphUpkeep:
         self.center_model = center_model
         self.center_min_samples = center_min_samples
         self.generator = generator if generator is not None else torch.Generator().manual_seed(0)
+        self.rebuild_once = rebuild_once
         self.last = {"add": 0, "update": 0, "edges": 0}
 
     @classmethod
@@ -101,6 +106,7 @@ class LandmarkGraphUpkeep:
             delta_add=config.delta_add, obs_key=obs_key,
             center_model=sf_model if config.sf_center else None, center_min_samples=config.slice_len,
             generator=generator if generator is not None else torch.Generator().manual_seed(config.seed),
+            rebuild_once=config.graph_rules == "authors",
         )
 
     @staticmethod
@@ -167,10 +173,11 @@ class LandmarkGraphUpkeep:
             g.refresh_sf(state_sf_fn)
             out["refreshed"] = True
         if frames - self.last["edges"] >= self.n_form_edges:
-            # with n_add == n_form_edges an addition and this formation rebuild twice (kept as is)
+            # without rebuild_once, n_add == n_form_edges rebuilds twice here (the "ours" rules)
             self.last["edges"] = frames
-            g.rebuild()
-            out["rebuilds"] += 1
+            if not (self.rebuild_once and out["rebuilds"]):
+                g.rebuild()
+                out["rebuilds"] += 1
         return out
 
     def _refresh_center(self, replay) -> None:

@@ -51,6 +51,8 @@ class _Location:
     landmark: torch.Tensor  # the landmark it is (last) localised at, -1 if none yet
     localized: torch.Tensor  # bool, localised at this step
     previous: torch.Tensor  # the last localised landmark before this step
+    nearest: torch.Tensor | None = None  # the argmax landmark of this step, -1 with no graph
+    sfs: torch.Tensor | None = None  # (B, C) windowed SFS to every landmark slot
 
 
 @dataclass
@@ -161,6 +163,15 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
             so it tries the next best one. When every action is masked none is. Observations are
             compared through a fixed random hash of their values (exact for the integer grids of
             MiniGrid; continuous observations rarely repeat, so it seldom fires there).
+        traversal: how a path is followed. ``"localized"`` (ours, the default): the rules above.
+            ``"sfs"`` (the authors' code): a plan starts at the landmark most similar to the
+            current state (localised or not), whose SFS the agent first raises above
+            ``reach_sfs``; a waypoint is reached when its (window-median) SFS exceeds
+            ``reach_sfs``, and the path is then followed as planned; a hop not reached within
+            ``n_land`` steps is reported as failed and the agent re-plans from its most similar
+            landmark to the same target, with no random steps (``unstick`` is ignored); in
+            evaluation goal mode re-plans the same way after ``n_land`` steps.
+        reach_sfs: the SFS a waypoint must exceed under ``traversal="sfs"`` (the authors: 0.9).
         generator: optional torch generator (actions and frontier sampling).
 
     Example:
@@ -196,11 +207,17 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
         replan: bool = False,
         replan_max_landmarks: int = 1024,
         avoid_loops: int = 0,
+        traversal: str = "localized",
+        reach_sfs: float = 0.9,
         generator: torch.Generator | None = None,
     ) -> None:
         super().__init__()
         if mode not in ("train", "eval"):
             raise ValueError(f"mode={mode!r}: use 'train' or 'eval'")
+        if traversal not in ("localized", "sfs"):
+            raise ValueError(f"traversal={traversal!r}: use 'localized' or 'sfs'")
+        if not -1.0 <= reach_sfs <= 1.0:
+            raise ValueError(f"reach_sfs={reach_sfs} must be a cosine similarity in [-1, 1]")
         if goal_link not in ("reachable", "nearest"):
             raise ValueError(f"goal_link={goal_link!r}: use 'reachable' or 'nearest'")
         for name, value in (("n_land", n_land), ("n_front", n_front), ("n_explore", n_explore),
@@ -228,6 +245,8 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
         self.replan = replan
         self.replan_max_landmarks = replan_max_landmarks
         self.avoid_loops = int(avoid_loops)
+        self.traversal = traversal
+        self.reach_sfs = float(reach_sfs)
         self.generator = generator
         self._hash_weights: torch.Tensor | None = None
         self._episode: dict | None = None  # eval: per-env banned hops and their tables
@@ -307,6 +326,8 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
             landmark=td.get("landmark_last"),
             localized=td.get("localized"),
             previous=td.get("landmark_from").reshape(batch),
+            nearest=td.get("landmark").reshape(batch),
+            sfs=td.get("sfs").reshape(batch, -1),
         )
 
     @staticmethod
@@ -471,6 +492,87 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
         state.hop_steps = torch.where(mode == EXPLORE, torch.zeros_like(state.hop_steps), state.hop_steps)
         state.waypoint = torch.where(mode == LANDMARK, hop.next_waypoint, torch.full_like(hop.next_waypoint, -1))
 
+    def _follow_path(self, state: _EnvState, where: _Location, tables: _PlanningTables) -> _HopUpdate:
+        """``traversal="sfs"``: keep or advance the waypoint along the planned path.
+
+        A fresh plan (no waypoint) heads first for the landmark most similar to the current
+        state; a waypoint whose windowed SFS exceeds ``reach_sfs`` is reached, and the next one
+        is the next hop from it to the target. The target itself is reached the same way.
+
+        Returns:
+            arrival, new hops, no path and the waypoint to head for, per env (:class:`_HopUpdate`).
+        """
+        navigating = state.mode == LANDMARK
+        target = state.target
+        has_target = target >= 0
+        none = torch.full_like(target, -1)
+        fresh = navigating & (state.waypoint < 0)
+        waypoint = torch.where(fresh, where.nearest, state.waypoint)
+        hop_from = torch.where(fresh, none, state.hop_from)
+        rows = torch.arange(waypoint.shape[0])
+        sfs_at = where.sfs[rows, waypoint.clamp_min(0)]
+        reached = navigating & (waypoint >= 0) & (sfs_at > self.reach_sfs)
+        arrived = reached & has_target & (waypoint == target)
+        on_path = (waypoint >= 0) & has_target
+        following = torch.where(on_path, tables.next_hop(waypoint.clamp_min(0), target.clamp_min(0)), none)
+        advanced = reached & ~arrived
+        state.hop_from = torch.where(advanced, waypoint, hop_from)
+        next_waypoint = torch.where(advanced, following, waypoint)
+        hops_left = torch.where((next_waypoint >= 0) & has_target,
+                                tables.hops(next_waypoint.clamp_min(0), target.clamp_min(0)), none)
+        stuck = navigating & ~arrived & (hops_left < 0)
+        return _HopUpdate(arrived=arrived, advanced=advanced | fresh, stuck=stuck, next_waypoint=next_waypoint)
+
+    def _count_path_steps(self, state: _EnvState, hop: _HopUpdate) -> tuple[torch.Tensor, torch.Tensor]:
+        """``traversal="sfs"``: a hop fails after ``n_land`` steps without reaching its waypoint.
+
+        Returns:
+            ``failed`` (``(B,)`` bool) and ``failed_edge`` (``(B, 2)``: the failed hop's start
+            and waypoint, -1 where none failed or the hop had no start, i.e. the first one).
+        """
+        navigating = state.mode == LANDMARK
+        state.hop_steps = torch.where(navigating & ~hop.advanced, state.hop_steps + 1,
+                                      torch.zeros_like(state.hop_steps))
+        failed = navigating & ~hop.arrived & ~hop.stuck & (state.hop_steps >= self.n_land)
+        failed_edge = torch.full((failed.shape[0], 2), -1, dtype=torch.long)
+        edge = failed & (state.hop_from >= 0)
+        failed_edge[edge, 0] = state.hop_from[edge]
+        failed_edge[edge, 1] = hop.next_waypoint[edge]
+        state.budget = torch.where(navigating, state.budget - 1, state.budget)
+        return failed, failed_edge
+
+    def _transition_modes_sfs(self, state: _EnvState, hop: _HopUpdate, failed: torch.Tensor,
+                              nearest: torch.Tensor) -> None:
+        """``traversal="sfs"``: mode switches of the authors' traversal.
+
+        A failed hop re-plans in both modes: the agent heads at once for ``nearest``, the
+        landmark most similar to its state, as the start of a new path to the same target. Training: arriving, no path or an exhausted budget start ``n_explore``
+        random steps. Evaluation: arriving or no path lead to goal mode, which re-plans to the
+        goal's landmark after ``n_land`` steps.
+        """
+        navigating = state.mode == LANDMARK
+        in_goal_mode = state.mode == GOAL
+        mode, explore_left = state.mode, state.explore_left
+        waypoint = torch.where(failed, nearest, hop.next_waypoint)
+        state.hop_from = torch.where(failed, torch.full_like(state.hop_from, -1), state.hop_from)
+        if self.mode == "eval":
+            mode = torch.where(navigating & (hop.arrived | hop.stuck), torch.full_like(mode, GOAL), mode)
+            state.goal_steps = torch.where(in_goal_mode, state.goal_steps + 1, torch.zeros_like(state.goal_steps))
+            replan = in_goal_mode & (state.goal_steps >= self.n_land)
+            mode = torch.where(replan, torch.full_like(mode, LANDMARK), mode)
+            state.goal_steps = torch.where(replan, torch.zeros_like(state.goal_steps), state.goal_steps)
+            waypoint = torch.where(replan, nearest, waypoint)
+            state.hop_from = torch.where(replan, torch.full_like(state.hop_from, -1), state.hop_from)
+            state.target = torch.where(replan, state.goal_landmark, state.target)
+        else:
+            done = navigating & (hop.arrived | hop.stuck | (state.budget < 0))
+            mode = torch.where(done, torch.full_like(mode, EXPLORE), mode)
+            explore_left = torch.where(done, torch.full_like(explore_left, self.n_explore), explore_left)
+        state.mode, state.explore_left = mode, explore_left
+        state.hop_steps = torch.where(failed | (mode != LANDMARK), torch.zeros_like(state.hop_steps),
+                                      state.hop_steps)
+        state.waypoint = torch.where(mode == LANDMARK, waypoint, torch.full_like(waypoint, -1))
+
     def _act(self, td: TensorDictBase, state: _EnvState,
              init: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, dict[str, torch.Tensor]]:
         """Choose the actions: epsilon-greedy SF navigation, or random in explore mode.
@@ -588,10 +690,16 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
         init = torch.ones(batch, dtype=torch.bool) if is_init is None else is_init.reshape(batch)
         state = self._read_state(td, init)
         tables = self._planning_tables(init, batch)
-        self._plan(state, where.landmark, init, tables)
-        hop = self._advance_waypoint(state, where, tables)
-        failed, failed_edge = self._count_hop_steps(state, where, hop)
-        self._transition_modes(state, hop, failed)
+        if self.traversal == "sfs":
+            self._plan(state, where.nearest, init, tables)
+            hop = self._follow_path(state, where, tables)
+            failed, failed_edge = self._count_path_steps(state, hop)
+            self._transition_modes_sfs(state, hop, failed, where.nearest)
+        else:
+            self._plan(state, where.landmark, init, tables)
+            hop = self._advance_waypoint(state, where, tables)
+            failed, failed_edge = self._count_hop_steps(state, where, hop)
+            self._transition_modes(state, hop, failed)
         action, exploring, memory = self._act(td, state, init)
         if tables.episode is not None and failed.any():
             self._ban(tables.episode, failed_edge[failed], failed.nonzero().squeeze(1))

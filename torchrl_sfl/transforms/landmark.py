@@ -25,6 +25,8 @@ class LandmarkGraphTransform(Transform):
     * ``"state_sf"``: the normalised state SF ``psi(s) / |psi(s)|``,
     * ``"landmark"``: ``argmax_l S_l`` where ``S`` is the SFS to every landmark, or its
       median over the last ``window`` steps (supplement D.1; W=8 in ViZDoom, 1 in MiniGrid),
+    * ``"sfs"``: ``S`` itself, ``(C,)`` per environment (-1 in unused slots), which the
+      frontier policy's SFS reach rule reads,
     * ``"landmark_sfs"``: ``max_l S_l``; ``"localized"``: ``max_l S_l > delta_local``
       (``delta_local=None`` localises every step to the argmax, our reading of the
       MiniGrid setting ``delta_local = 1``),
@@ -54,6 +56,8 @@ class LandmarkGraphTransform(Transform):
         sf_key: key of ``psi(s, .)``.
         window: SFS median window W.
         delta_local: localisation threshold (``None``: always localise).
+        median_rule: how the window's median is taken (:func:`~torchrl_sfl.landmarks.sfs.window_median`):
+            ``"lower"`` (ours) or ``"authors"`` (true median, the last value while the window fills).
 
     Example:
         >>> import torch
@@ -66,7 +70,7 @@ class LandmarkGraphTransform(Transform):
         >>> t(td)["landmark"]
         tensor([0])
         >>> sorted(t.output_spec_dict())
-        ['landmark', 'landmark_from', 'landmark_last', 'landmark_sfs', 'localized', 'state_sf']
+        ['landmark', 'landmark_from', 'landmark_last', 'landmark_sfs', 'localized', 'sfs', 'state_sf']
     """
 
     def __init__(
@@ -78,6 +82,7 @@ class LandmarkGraphTransform(Transform):
         sf_key: str = "sf",
         window: int = 1,
         delta_local: float | None = None,
+        median_rule: str = "lower",
     ) -> None:
         if window < 1:
             raise ValueError(f"window={window} must be >= 1")
@@ -90,6 +95,9 @@ class LandmarkGraphTransform(Transform):
         self.sf_key = sf_key
         self.window = window
         self.delta_local = delta_local
+        if median_rule not in ("lower", "authors"):
+            raise ValueError(f"median_rule={median_rule!r}: use 'lower' or 'authors'")
+        self.median_rule = median_rule
 
     # ------------------------------------------------------------------ core
     def _compute(self, obs_td: TensorDictBase, prev: TensorDictBase | None, fresh: torch.Tensor | None) -> dict:
@@ -127,7 +135,7 @@ class LandmarkGraphTransform(Transform):
                 count = torch.zeros(B, dtype=torch.long)
             hist = torch.cat([hist[:, 1:], S.clamp_min(-1.0).unsqueeze(1)], dim=1)
             count = torch.where(fresh, torch.ones_like(count.reshape(B)), (count.reshape(B) + 1).clamp_max(self.window))
-            agg = window_median(hist, count).masked_fill(~graph.valid, float("-inf"))
+            agg = window_median(hist, count, rule=self.median_rule).masked_fill(~graph.valid, float("-inf"))
             out["sfs_history"] = hist
             out["sfs_count"] = count
         else:
@@ -141,6 +149,7 @@ class LandmarkGraphTransform(Transform):
         idx = torch.where(torch.isfinite(best), idx, torch.full_like(idx, -1))
         best = torch.where(torch.isfinite(best), best, torch.full_like(best, -1.0))
         localized &= idx >= 0
+        out["sfs"] = torch.where(torch.isfinite(agg), agg, torch.full_like(agg, -1.0))
         out["landmark"] = idx
         out["landmark_sfs"] = best
         out["localized"] = localized
@@ -211,6 +220,7 @@ class LandmarkGraphTransform(Transform):
             "landmark": Bounded(-1, C - 1, shape=batch_shape, dtype=torch.long),
             "landmark_from": Bounded(-1, C - 1, shape=batch_shape, dtype=torch.long),
             "landmark_sfs": Unbounded(shape=batch_shape),
+            "sfs": Unbounded(shape=(*batch_shape, C)),
             "localized": Categorical(2, shape=batch_shape, dtype=torch.bool),
         }
         if self.sf_model is not None:
