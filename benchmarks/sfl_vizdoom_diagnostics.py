@@ -12,13 +12,20 @@ localised to, the landmark the goal is linked to and the policy's mode. Per leve
 * ``loc err``: over all localised evaluation steps, distance of the agent to its landmark;
 * ``near goal lm``: fraction of episodes in which the agent came within 96 units of the goal
   landmark's true position (the graph part of the plan worked), and ``success``;
-* ``goal mode``: fraction of steps spent heading for the goal's own SF.
+* ``goal mode``: fraction of steps spent heading for the goal's own SF;
+* the failure trace: ``path``, the fraction of episodes whose first plan found a path from
+  the start's landmark to the goal's; ``hops``, the fraction of hops (waypoints set by the
+  policy) reached rather than failed; ``near goal lm`` and ``success`` as above.
+
+It also prints the SFS of landmark pairs against their true distance (median SFS per
+distance bin), which shows how local the SFS is.
 
 It also measures how well other ways of linking the goal would have done (the same median
 error and fraction within 96 units; the policy itself is not changed): ``features``, the
 landmark whose encoder features are most cosine-similar to the goal's; ``frame``, the
 landmark with one frame of its stack most similar to the goal frame (per-frame features);
-``oracle``, the landmark truly nearest the goal (the graph's coverage bound).
+``oracle``, the landmark truly nearest the goal (the graph's coverage bound). With the oracle
+encoder (``--encoder oracle``) only the last is measured (its features are the pose).
 
 Usage (a finished run; about as long as its evaluation), then one table over several runs:
     python benchmarks/sfl_vizdoom_diagnostics.py runs/sfl_vizdoom_bench/test1-fixed@500k --seed 0 \
@@ -87,25 +94,42 @@ def diagnose(run_dir: Path, seed: int) -> dict:
 
     args = parse_run_args(run_args(run_dir))
     start = None if args.start is None else tuple(float(v) for v in args.start.split(","))
-    env_kwargs, tasks, _, name, preset, encoder_preset = vizdoom_protocol(
+    env_kwargs, tasks, geometry, name, preset, encoder_preset = vizdoom_protocol(
         protocol=args.protocol, wad=args.wad, map_name=args.map, maze=args.maze, maze_seed=args.maze_seed,
         start=start, preset=args.preset, encoder=args.encoder, pairs=args.pairs)
     trainer, eval_policy = build_vizdoom_agent(
         preset=preset, encoder_preset=encoder_preset, env_kwargs=env_kwargs, seed=seed,
         out_dir=Path(args.out) / f"seed{seed}", num_envs=args.num_envs, total_frames=args.frames,
-        overrides=parse_overrides(args.set), progress=False)
+        overrides=parse_overrides(args.set), progress=False, geometry=geometry)
     last_batch = trainer.config.total_frames - trainer.config.frames_per_batch
     if not trainer.checkpoint_path.exists() or trainer.frames < last_batch:
         raise ValueError(f"{trainer.checkpoint_path}: not a finished run ({trainer.frames} env steps)")
     lm_xy = trainer.landmark_pose  # (C, 2) true positions of the landmarks (NaN: unknown)
     g = trainer.graph
     model = trainer.sf_model
-    k = model.encoder.frame_stack
-    with torch.no_grad():
-        lm_feat = torch.nn.functional.normalize(model.features(g.obs), dim=-1)  # (C, D)
-        lm_frames = torch.nn.functional.normalize(lm_feat.reshape(len(g.obs), k, -1), dim=-1)  # (C, k, D/k)
+    k = getattr(model.encoder, "frame_stack", None)  # None: the oracle encoder (no image features)
+    goal_key = ViZDoomGoalEnv.goal_key if k is None else "goal_pixels"
+    if k is not None:
+        with torch.no_grad():
+            lm_feat = torch.nn.functional.normalize(model.features(g.obs), dim=-1)  # (C, D)
+            lm_frames = torch.nn.functional.normalize(lm_feat.reshape(len(g.obs), k, -1), dim=-1)  # (C, k, D/k)
     usable = g.valid & torch.isfinite(lm_xy).all(1)
     rows: dict[str, dict[str, list]] = defaultdict(lambda: defaultdict(list))
+
+    def feature_links(rollout):
+        """The landmarks the goal's features and its frame are most similar to (-1: oracle encoder)."""
+        n = rollout.shape[0]
+        if k is None:
+            return torch.full((n,), -1), torch.full((n,), -1)
+        with torch.no_grad():
+            gf = torch.nn.functional.normalize(model.features(rollout.get(goal_key)[:, 0]), dim=-1)
+        by_feat = (gf @ lm_feat.T).masked_fill(~g.valid, float("-inf")).argmax(1)
+        gfr = torch.nn.functional.normalize(gf.reshape(len(gf), k, -1)[:, -1], dim=-1)  # the goal frame's block
+        by_frame = torch.einsum("bd,cjd->bcj", gfr, lm_frames).amax(-1).masked_fill(~g.valid, float("-inf")).argmax(1)
+        return by_feat, by_frame
+
+    def dist(slot, goal):
+        return float((lm_xy[slot] - goal).norm()) if slot >= 0 else float("nan")
 
     def record(batch_tasks, rollout, mask):
         pose = rollout.get("pose")[..., :2]  # (n, T, 2) true position at each step
@@ -113,11 +137,11 @@ def diagnose(run_dir: Path, seed: int) -> dict:
         loc = rollout.get("localized").reshape(lm.shape) & (lm >= 0) & mask
         goal_lm = rollout.get("sfl_goal_landmark")[:, 0]
         mode = rollout.get("sfl_mode")
-        with torch.no_grad():
-            gf = torch.nn.functional.normalize(model.features(rollout.get("goal_pixels")[:, 0]), dim=-1)
-        by_feat = (gf @ lm_feat.T).masked_fill(~g.valid, float("-inf")).argmax(1)
-        gfr = torch.nn.functional.normalize(gf.reshape(len(gf), k, -1)[:, -1], dim=-1)  # the goal frame's block
-        by_frame = torch.einsum("bd,cjd->bcj", gfr, lm_frames).amax(-1).masked_fill(~g.valid, float("-inf")).argmax(1)
+        by_feat, by_frame = feature_links(rollout)
+        hop_from = rollout.get("sfl_hop_from")
+        failed = rollout.get("failed_edge")[..., 0] >= 0
+        new_hop = torch.zeros_like(failed)
+        new_hop[:, 1:] = (hop_from[:, 1:] != hop_from[:, :-1]) & (hop_from[:, 1:] >= 0)
         for i, t in enumerate(batch_tasks):
             if t is None:  # a padding env of the last batch
                 continue
@@ -126,8 +150,12 @@ def diagnose(run_dir: Path, seed: int) -> dict:
             start = torch.as_tensor(t.start[:2], dtype=torch.float32)
             g_xy = lm_xy[goal_lm[i]] if goal_lm[i] >= 0 else torch.full((2,), float("nan"))
             r["goal_link"].append(float((g_xy - goal).norm()))
-            r["link_features"].append(float((lm_xy[by_feat[i]] - goal).norm()))
-            r["link_frame"].append(float((lm_xy[by_frame[i]] - goal).norm()))
+            r["link_features"].append(dist(by_feat[i], goal))
+            r["link_frame"].append(dist(by_frame[i], goal))
+            first = int(lm[i, 0])
+            r["path"].append(bool(first >= 0 and goal_lm[i] >= 0 and g.hops[first, goal_lm[i]] >= 0))
+            r["hops_reached"].append(int(new_hop[i][mask[i]].sum()))
+            r["hops_failed"].append(int(failed[i][mask[i]].sum()))
             r["link_oracle"].append(float((lm_xy[usable] - goal).norm(dim=-1).min()))
             s_xy = lm_xy[lm[i, 0]] if loc[i, 0] else torch.full((2,), float("nan"))
             r["start_loc"].append(float((s_xy - start).norm()))
@@ -140,7 +168,7 @@ def diagnose(run_dir: Path, seed: int) -> dict:
             r["goal_mode"].append(float((mode[i][mask[i]] == GOAL).float().mean()))
 
     eval_env = make_vizdoom_eval_env(env_kwargs=env_kwargs, seed=seed, eval_policy=eval_policy,
-                                     num_envs=args.eval_envs)
+                                     num_envs=args.eval_envs, frame_stack=4 if k is not None else 1)
     ev = Evaluator(eval_env, tasks, episodes_per_task=1, pack_tasks=args.eval_envs > 1,
                    start_key=ViZDoomGoalEnv.start_key, goal_key=ViZDoomGoalEnv.goal_key)
     ev.run(eval_policy, seed=seed, callback=record)
@@ -168,8 +196,29 @@ def diagnose(run_dir: Path, seed: int) -> dict:
             "near_goal_landmark": sum(r["near_goal_lm"]) / len(r["near_goal_lm"]),
             "success": sum(r["success"]) / len(r["success"]),
             "goal_mode_frac": sum(r["goal_mode"]) / len(r["goal_mode"]),
+            "path_found": sum(r["path"]) / len(r["path"]),
+            "hop_success": sum(r["hops_reached"]) / max(sum(r["hops_reached"]) + sum(r["hops_failed"]), 1),
         }
+    out["sfs_by_distance"] = sfs_by_distance(g, lm_xy)
     return out
+
+
+BINS = (0, 100, 200, 400, 800, 1600, float("inf"))
+
+
+def sfs_by_distance(graph, lm_xy: torch.Tensor) -> list[dict]:
+    """Median SFS of landmark pairs per bin of their true (straight-line) distance."""
+    ok = graph.valid & torch.isfinite(lm_xy).all(1)
+    sf, xy = graph.sf[ok], lm_xy[ok]
+    off = ~torch.eye(len(sf), dtype=torch.bool)
+    sim, d = (sf @ sf.T)[off], torch.cdist(xy, xy)[off]
+    rows = []
+    for lo, hi in zip(BINS[:-1], BINS[1:]):
+        m = (d >= lo) & (d < hi)
+        if m.any():
+            rows.append({"from": lo, "to": hi, "pairs": int(m.sum()), "sfs_median": float(sim[m].median()),
+                         "sfs_above_0.9": float((sim[m] > 0.9).float().mean())})
+    return rows
 
 
 def to_markdown(d: dict) -> str:
@@ -183,6 +232,15 @@ def to_markdown(d: dict) -> str:
             f"{v['loc_err_median']:.0f} ({100 * v['loc_within']:.0f}%) | {100 * v['near_goal_landmark']:.0f}% | "
             f"{100 * v['success']:.0f}% | {100 * v['goal_mode_frac']:.0f}% |"
         )
+    lines += ["", "| level | first plan has a path | hops reached | near goal landmark | success |",
+              "|---|---|---|---|---|"]
+    for level, v in d["levels"].items():
+        lines.append(f"| {level} | {100 * v['path_found']:.0f}% | {100 * v['hop_success']:.0f}% | "
+                     f"{100 * v['near_goal_landmark']:.0f}% | {100 * v['success']:.0f}% |")
+    lines += ["", "| landmark pairs' distance | pairs | median SFS | SFS > 0.9 |", "|---|---|---|---|"]
+    for b in d.get("sfs_by_distance", []):
+        lines.append(f"| {b['from']:.0f}-{b['to']:.0f} | {b['pairs']} | {b['sfs_median']:.2f} | "
+                     f"{100 * b['sfs_above_0.9']:.0f}% |")
     lines += ["", "| level | goal link: policy (SFS) | by features | by one frame | oracle (nearest landmark) |",
               "|---|---|---|---|---|"]
     for level, v in d["levels"].items():
