@@ -44,7 +44,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--fresh", action="store_true", help="ignore an existing checkpoint")
     p.add_argument("--rebuild-graph", action="store_true",
                    help="form the graph's edges again with this run's config before the final evaluation "
-                        "(evaluate a trained checkpoint under other edge filters, e.g. --set top_k=5). "
+                        "(evaluate a trained checkpoint under other edge filters, e.g. --set edge_filter=5). "
                         "The rebuild also re-applies the failure filter to the failures recorded since the last "
                         "training rebuild, so it changes the edges even with no --set: compare against a "
                         "--rebuild-graph run of the unchanged config")

@@ -68,8 +68,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--eval-envs", type=int, default=8,
                    help="envs evaluating start-goal pairs side by side (1: one episode at a time)")
     p.add_argument("--threads", type=int, default=1, help="torch threads of the learner")
-    p.add_argument("--random-baseline", action="store_true",
-                   help="also evaluate uniform random actions on the same tasks (same env, budgets)")
+    p.add_argument("--random-baseline", action=argparse.BooleanOptionalAction, default=True,
+                   help="also evaluate uniform random actions on the same tasks (same env, budgets) and print "
+                   "them beside SFL (default: on)")
     p.add_argument("--out", default="runs/sfl_vizdoom")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--fresh", action="store_true", help="ignore existing checkpoints")
@@ -139,9 +140,10 @@ def run_seed(args, seed: int, env_kwargs: dict, tasks, encoder_preset: str, pres
                           start_key=ViZDoomGoalEnv.start_key, goal_key=ViZDoomGoalEnv.goal_key)
     res = evaluator.run(eval_policy, seed=seed)
     eval_time = time.perf_counter() - t1
-    random_success = None
+    random_success = random_res = None
     if args.random_baseline:  # policy=None: uniform random actions from the action spec
-        random_success = evaluator.run(None, seed=seed).difficulty_success_rates()
+        random_res = evaluator.run(None, seed=seed)
+        random_success = random_res.difficulty_success_rates()
     eval_env.close()
     torch.set_num_threads(args.threads)  # as after training: for the next seed
     result = {
@@ -170,7 +172,18 @@ def run_seed(args, seed: int, env_kwargs: dict, tasks, encoder_preset: str, pres
     out.mkdir(parents=True, exist_ok=True)
     (out / "result.json").write_text(json.dumps(result, indent=2))
     print(json.dumps({k: v for k, v in result.items() if k not in ("last", "graph")}))
-    return {"result": result, "eval": res}
+    return {"result": result, "eval": res, "random_eval": random_res}
+
+
+def side_by_side(table, random_table) -> str:
+    """SFL's success per difficulty beside uniform random actions on the same tasks."""
+    if random_table is None:
+        return table.to_markdown()
+    lines = ["| difficulty | tasks | seeds | SFL success % | random actions % |", "|---|---|---|---|---|"]
+    for diff in table.difficulties:
+        n_tasks = sum(t.difficulty == diff for t in table.tasks)
+        lines.append(f"| {diff} | {n_tasks} | {len(table.seeds)} | {table.cell(diff)} | {random_table.cell(diff)} |")
+    return "\n".join(lines)
 
 
 def main(argv=None) -> dict:
@@ -180,14 +193,17 @@ def main(argv=None) -> dict:
     runs = [run_seed(args, s, env_kwargs, tasks, encoder_preset, preset, geometry)
             for s in range(args.seed, args.seed + args.seeds)]
     table = aggregate([r["eval"] for r in runs])
+    random_table = aggregate([r["random_eval"] for r in runs]) if args.random_baseline else None
     print(f"\n{name}, {args.protocol} spawn, preset {preset}, encoder {encoder_preset}: "
           f"{features_label(encoder_preset)}")
-    print(table.to_markdown())
+    print(side_by_side(table, random_table))
     summary = {
         "command": "python examples/sfl_vizdoom.py " + shlex.join(sys.argv[1:] if argv is None else argv),
         "map": name, "protocol": args.protocol, "preset": preset, "encoder": encoder_preset,
         "features": features_label(encoder_preset),
         "seeds": table.seeds, "success_mean": table.mean, "success_se": table.se,
+        "random_actions_mean": random_table.mean if random_table else None,
+        "random_actions_se": random_table.se if random_table else None,
         "env_steps": [r["result"]["env_steps"] for r in runs],
         "train_wall_s": [r["result"]["train_wall_s"] for r in runs],
         "runs": [r["result"] for r in runs],

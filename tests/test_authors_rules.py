@@ -74,8 +74,6 @@ def test_sfs_traversal_is_validated():
         _setup(traversal="nearest")
     with pytest.raises(ValueError, match="reach_sfs"):
         _setup(traversal="sfs", reach_sfs=1.5)
-    with pytest.raises(ValueError, match="traversal"):
-        SFLConfig(traversal="argmax")
 
 
 def test_inclusive_threshold_keeps_edges_at_the_median():
@@ -187,11 +185,33 @@ def test_authors_window_median_is_the_true_median_and_the_last_value_while_filli
         window_median(h, count, rule="upper")
 
 
-def test_config_graph_rules_and_temporal_filter_are_validated():
-    assert SFLConfig(graph_rules="authors", temporal_filter="slot").graph_rules == "authors"
-    with pytest.raises(ValueError, match="graph_rules"):
-        SFLConfig(graph_rules="paper")
-    with pytest.raises(ValueError, match="temporal_filter"):
-        SFLConfig(temporal_filter="order")
-    with pytest.raises(ValueError, match="graph_rules"):
+def test_config_rules_and_edge_filter_are_validated_and_built():
+    from torchrl_sfl.agents.build import build_sfl_modules, edge_filter_kwargs
+    from torchrl_sfl.modules import MiniGridEncoder
+
+    assert SFLConfig(rules="authors", edge_filter="temporal-slot").rules == "authors"
+    with pytest.raises(ValueError, match="rules"):
+        SFLConfig(rules="paper")
+    for bad in ("order", 0, True):
+        with pytest.raises(ValueError, match="edge_filter"):
+            SFLConfig(edge_filter=bad)
+    with pytest.raises(ValueError, match="rules"):
         graph_rule_kwargs("paper")
+    assert edge_filter_kwargs(None) == {}
+    assert edge_filter_kwargs("temporal") == {"temporal_filter": True, "temporal_order": "insertion"}
+    assert SFLConfig.preset("vizdoom-random").edge_filter == 5
+    assert SFLConfig.preset("vizdoom-fixed").edge_filter == "temporal"
+    assert SFLConfig.preset("vizdoom-cpu-fixed").edge_filter is None
+
+    def build(**kw):
+        cfg = SFLConfig.preset("minigrid-fourroom", **kw)
+        return build_sfl_modules(cfg, encoder=MiniGridEncoder(grid_size=9), obs_shape=(9, 9, 3), num_actions=4)
+
+    _, g, train, ev = build(rules="authors", edge_filter="temporal-slot", delta_local=0.8)
+    assert (g.failure_rule, g.weight_rule, g.inclusive_threshold) == ("penalty", "inverse", True)
+    assert g.temporal_filter and g.temporal_order == "slot" and g.top_k is None
+    assert train.traversal == ev.traversal == "sfs" and train.reach_sfs == pytest.approx(0.8)
+    assert train.localizer.median_rule == "authors"
+    _, g, train, _ = build(edge_filter=3)
+    assert (g.failure_rule, g.top_k, g.temporal_filter) == ("remove", 3, False)
+    assert train.traversal == "localized" and train.localizer.median_rule == "lower"

@@ -272,7 +272,11 @@ def test_example_resumes_a_finished_run_with_its_training_stats(tmp_path, monkey
             "--eval-envs", "2", "--out", str(tmp_path / "run"), "--no-progress",
             "--set", "init_random_frames=64", "--set", "n_add=64", "--set", "n_update=64",
             "--set", "n_form_edges=64", "--set", "frames_per_update=32", "--set", "replay_size=512"]
-    first = _example(argv)["runs"][0]
+    summary = _example(argv)
+    first = summary["runs"][0]
+    # random actions are evaluated on the same tasks by default, and printed beside SFL
+    assert set(summary["random_actions_mean"]) == set(summary["success_mean"])
+    assert first["random_actions_success"] is not None
     seed_dir = tmp_path / "run" / "seed0"
     (seed_dir / "result.json").unlink()  # the checkpoint alone must carry the training figures
     assert (seed_dir / "checkpoint.pt").exists()

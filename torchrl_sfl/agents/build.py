@@ -33,7 +33,8 @@ FEATURE_LR = 5e-4
 
 
 def graph_rule_kwargs(rules: str) -> dict:
-    """The :class:`LandmarkGraph` arguments of ``SFLConfig.graph_rules``.
+    """The :class:`LandmarkGraph` arguments of ``SFLConfig.rules`` (its traversal and window
+    median are the policy's and the transform's, set by :func:`build_sfl_modules`).
 
     ``"ours"``: more than ``delta_edge`` transitions, ``-log`` probability weights, failed edges
     removed while their count, decayed by 0.25 per rebuild, is at least 1. ``"authors"`` (their
@@ -49,7 +50,23 @@ def graph_rule_kwargs(rules: str) -> dict:
         return {"inclusive_threshold": True, "weight_rule": "inverse", "failure_rule": "penalty"}
     if rules == "ours":
         return {}
-    raise ValueError(f"graph_rules={rules!r}: use 'ours' or 'authors'")
+    raise ValueError(f"rules={rules!r}: use 'ours' or 'authors'")
+
+
+def edge_filter_kwargs(edge_filter: int | str | None) -> dict:
+    """The :class:`LandmarkGraph` arguments of ``SFLConfig.edge_filter`` (supplement D.3).
+
+    Example:
+        >>> edge_filter_kwargs(5), edge_filter_kwargs("temporal-slot")["temporal_order"]
+        ({'top_k': 5}, 'slot')
+    """
+    if edge_filter is None:
+        return {}
+    if edge_filter in ("temporal", "temporal-slot"):
+        return {"temporal_filter": True, "temporal_order": "slot" if edge_filter == "temporal-slot" else "insertion"}
+    if isinstance(edge_filter, int) and not isinstance(edge_filter, bool) and edge_filter >= 1:
+        return {"top_k": edge_filter}
+    raise ValueError(f"edge_filter={edge_filter!r}: use None, k >= 1, 'temporal' or 'temporal-slot'")
 
 
 def build_sfl_modules(
@@ -90,10 +107,8 @@ def build_sfl_modules(
         delta_add=config.delta_add,
         delta_edge=config.delta_edge,
         n_cand=config.n_cand,
-        top_k=config.top_k,
-        temporal_filter=bool(config.temporal_filter),
-        temporal_order="slot" if config.temporal_filter == "slot" else "insertion",
-        **graph_rule_kwargs(config.graph_rules),
+        **edge_filter_kwargs(config.edge_filter),
+        **graph_rule_kwargs(config.rules),
         symmetric=config.symmetric_counts,
         replace=config.replace,
         candidate_order=config.candidate_order,
@@ -108,7 +123,7 @@ def build_sfl_modules(
         )
         loc = LandmarkGraphTransform(
             graph, sf_model, in_key=obs_key, window=config.window, delta_local=config.delta_local,
-            median_rule="authors" if config.graph_rules == "authors" else "lower",
+            median_rule="authors" if config.rules == "authors" else "lower",
         )
         return FrontierExplorationPolicy(
             loc,
@@ -119,8 +134,8 @@ def build_sfl_modules(
             n_explore=config.n_explore,
             epsilon=eps,
             goal_key=goal_key,
-            traversal=config.traversal,
-            reach_sfs=config.reach_sfs,
+            traversal="sfs" if config.rules == "authors" else "localized",
+            reach_sfs=0.9 if config.delta_local is None else config.delta_local,
             **extra,
         )
 

@@ -21,8 +21,8 @@ def parse_overrides(items: Sequence[str]) -> dict:
     Values are read as Python literals where possible, else kept as strings.
 
     Example:
-        >>> parse_overrides(["n_add=4000", "delta_edge=median", "top_k=None", "sf_center=false"])
-        {'n_add': 4000, 'delta_edge': 'median', 'top_k': None, 'sf_center': False}
+        >>> parse_overrides(["n_add=4000", "delta_edge=median", "edge_filter=None", "sf_center=false"])
+        {'n_add': 4000, 'delta_edge': 'median', 'edge_filter': None, 'sf_center': False}
     """
     out = {}
     for item in items:
@@ -77,9 +77,13 @@ class SFLConfig:
     n_update: int = 1_000
     n_form_edges: int = 1_000
     window: int = 1
-    top_k: int | None = None
-    temporal_filter: bool | str = False  # True / "insertion": ours (insertion order); "slot": the authors' code
-    graph_rules: str = "ours"  # "authors": >= median, 1/N weights, failure penalty, true median, one rebuild
+    # D.3: k (keep each vertex's k most travelled edges, random spawn), "temporal" (edges between
+    # landmarks at most max(|L|/10, 10) insertions apart, fixed spawn), "temporal-slot" (the authors'
+    # code: storage indices instead of insertion order), or None
+    edge_filter: int | str | None = None
+    # "authors" (their ViZDoom code): SFS traversal (reach a waypoint when its SFS exceeds delta_local,
+    # re-plan on failure), >= median edges, 1/N weights, failure penalty, true window median, one rebuild
+    rules: str = "ours"
     symmetric_counts: bool = False
     replace: str = "least_visited"  # the authors' code; "redundant" is ours (see LandmarkGraph)
     candidate_order: str = "newest"  # "novel" is ours: farthest-point choice among buffered candidates
@@ -89,8 +93,6 @@ class SFLConfig:
     n_explore: int = 40
     n_land: int = 8
     eps_train: float = 0.1
-    traversal: str = "localized"  # "sfs": the authors' code (reach by SFS, re-plan on failure)
-    reach_sfs: float = 0.9  # the SFS a waypoint must exceed under traversal="sfs" (the authors' code)
     # --- evaluation (ours unless noted; FrontierExplorationPolicy)
     eps_eval: float = 0.05
     eval_goal_link: str = "nearest"  # the code: the goal joins its most similar landmark; "reachable" is ours
@@ -149,12 +151,13 @@ class SFLConfig:
                                                       or self.feature_train_frames < 0):
             raise ValueError(f"SFLConfig.feature_train_frames={self.feature_train_frames!r}: a number of frames >= 0 "
                              "(0: a fixed encoder), or None (train the encoder throughout)")
-        choices = {"graph_rules": ("ours", "authors"), "traversal": ("localized", "sfs"),
-                   "temporal_filter": (False, True, "insertion", "slot")}
-        for name, allowed in choices.items():
-            value = getattr(self, name)
-            if not any(value is a if isinstance(a, bool) else value == a for a in allowed):
-                raise ValueError(f"SFLConfig.{name}={value!r}: use one of {', '.join(map(repr, allowed))}")
+        if self.rules not in ("ours", "authors"):
+            raise ValueError(f"SFLConfig.rules={self.rules!r}: use 'ours' or 'authors'")
+        f = self.edge_filter
+        if not (f is None or f in ("temporal", "temporal-slot")
+                or (isinstance(f, int) and not isinstance(f, bool) and f >= 1)):
+            raise ValueError(f"SFLConfig.edge_filter={f!r}: use None, a number k >= 1 (top-k edges), "
+                             "'temporal' or 'temporal-slot'")
         if self.delta_edge != "median" and (isinstance(self.delta_edge, str) or self.delta_edge < 0):
             raise ValueError(f"SFLConfig.delta_edge={self.delta_edge!r}: use a number >= 0 or 'median'")
 
@@ -192,9 +195,9 @@ PRESETS: dict[str, dict] = {
     "minigrid-multiroom": dict(_MINIGRID, max_landmarks=30, frames_per_update=4, train_terminate_on_goal=False,
                                eval_n_land=4),
     # fixed spawn: the temporal edge filter of D.3 (docs/ablations.md)
-    "vizdoom-fixed": dict(_VIZDOOM, max_landmarks=2500, temporal_filter=True),
+    "vizdoom-fixed": dict(_VIZDOOM, max_landmarks=2500, edge_filter="temporal"),
     # random spawn: the top-5 edge filter and a larger graph of D.3 (docs/ablations.md)
-    "vizdoom-random": dict(_VIZDOOM, max_landmarks=5000, top_k=5),
+    "vizdoom-random": dict(_VIZDOOM, max_landmarks=5000, edge_filter=5),
 }
 
 # the paper's ViZDoom settings with sizes scaled to a 2-core CPU and ~100K env steps (docs/ablations.md)
@@ -203,7 +206,8 @@ _VIZDOOM_CPU = dict(
     n_cand=10, n_add=2_000, n_update=1_000, n_form_edges=2_000, frames_per_update=128,
     tcl_triplets_per_slice=4, init_random_frames=2_000, total_frames=100_000,
 )
-# a 2-core CPU budget: 300 landmarks (docs/ablations.md)
-PRESETS["vizdoom-cpu-fixed"] = dict(PRESETS["vizdoom-fixed"], **_VIZDOOM_CPU, max_landmarks=300)
+# a 2-core CPU budget: 300 landmarks, no temporal edge filter (it cut the graph into pieces at this
+# scale: docs/sfl_vizdoom.md, "Graph and traversal rules") (docs/ablations.md)
+PRESETS["vizdoom-cpu-fixed"] = dict(PRESETS["vizdoom-fixed"], **_VIZDOOM_CPU, max_landmarks=300, edge_filter=None)
 # a 2-core CPU budget: 500 landmarks (docs/ablations.md)
 PRESETS["vizdoom-cpu-random"] = dict(PRESETS["vizdoom-random"], **_VIZDOOM_CPU, max_landmarks=500)

@@ -106,7 +106,7 @@ class LandmarkGraphUpkeep:
             delta_add=config.delta_add, obs_key=obs_key,
             center_model=sf_model if config.sf_center else None, center_min_samples=config.slice_len,
             generator=generator if generator is not None else torch.Generator().manual_seed(config.seed),
-            rebuild_once=config.graph_rules == "authors",
+            rebuild_once=config.rules == "authors",
         )
 
     @staticmethod

@@ -6,97 +6,28 @@ whose state lives in the tensordict; :meth:`FrontierExplorationPolicy.forward` l
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs import TensorDictPrimer
 
-from torchrl_sfl.landmarks.graph import LandmarkGraph
 from torchrl_sfl.landmarks.planning import sample_frontier
 from torchrl_sfl.landmarks.sfs import masked_sfs, normalize
+from torchrl_sfl.policies import sfs_traversal
+from torchrl_sfl.policies.frontier_state import (
+    _STATE_KEYS,
+    EXPLORE,
+    GOAL,
+    LANDMARK,
+    _EnvState,
+    _HopUpdate,
+    _Location,
+    _PlanningTables,
+)
 from torchrl_sfl.transforms.landmark import LandmarkGraphTransform
 
 __all__ = ["FrontierExplorationPolicy", "LANDMARK", "EXPLORE", "GOAL"]
-
-LANDMARK, EXPLORE, GOAL = 0, 1, 2
-
-_STATE_KEYS = ("sfl_mode", "sfl_target", "sfl_waypoint", "sfl_hop_from", "sfl_hop_steps", "sfl_budget",
-               "sfl_explore_left")
-
-
-@dataclass
-class _EnvState:
-    """The per-env state of the mode machine in one step: the ``sfl_*`` keys, ``(B,)`` each
-    (the goal fields only in evaluation, ``None`` in training)."""
-
-    mode: torch.Tensor
-    target: torch.Tensor
-    waypoint: torch.Tensor
-    hop_from: torch.Tensor
-    hop_steps: torch.Tensor
-    budget: torch.Tensor
-    explore_left: torch.Tensor
-    goal_sf: torch.Tensor | None = None
-    goal_landmark: torch.Tensor | None = None
-    goal_steps: torch.Tensor | None = None
-
-
-@dataclass
-class _Location:
-    """Where the agent is: the localisation transform's outputs, ``(B,)`` each."""
-
-    landmark: torch.Tensor  # the landmark it is (last) localised at, -1 if none yet
-    localized: torch.Tensor  # bool, localised at this step
-    previous: torch.Tensor  # the last localised landmark before this step
-    nearest: torch.Tensor | None = None  # the argmax landmark of this step, -1 with no graph
-    sfs: torch.Tensor | None = None  # (B, C) windowed SFS to every landmark slot
-
-
-@dataclass
-class _HopUpdate:
-    """What :meth:`FrontierExplorationPolicy._advance_waypoint` found, ``(B,)`` each."""
-
-    arrived: torch.Tensor  # landmark mode, localised at the target
-    advanced: torch.Tensor  # a new hop begins at the agent's landmark
-    stuck: torch.Tensor  # landmark mode, not arrived, and no path to follow
-    next_waypoint: torch.Tensor  # the waypoint to head for, -1 where none
-
-
-class _PlanningTables:
-    """Shortest-path tables a step plans with: the graph's, or this episode's copy per env.
-
-    Args:
-        graph: the landmark graph.
-        episode: per-env tables of the current evaluation episodes (``replan``), or ``None``.
-        batch: number of envs.
-    """
-
-    def __init__(self, graph: LandmarkGraph, episode: dict | None, batch: int) -> None:
-        self.graph = graph
-        self.episode = episode
-        self.rows = torch.arange(batch)
-
-    def next_hop(self, source: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-        """The next landmark on the shortest path from ``source`` to ``target`` (-1: none)."""
-        if self.episode is None:
-            return self.graph.next_hop[source, target]
-        return self.episode["next_hop"][self.rows, source, target]
-
-    def hops(self, source: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-        """The number of hops from ``source`` to ``target`` (-1: unreachable)."""
-        if self.episode is None:
-            return self.graph.hops[source, target]
-        return self.episode["hops"][self.rows, source, target]
-
-    def reachable(self, source: torch.Tensor) -> torch.Tensor:
-        """``(B, C)`` bool: the landmarks reachable from each env's ``source`` (-1: none)."""
-        if self.episode is None:
-            return self.graph.reachable(source)
-        reach = self.episode["hops"][self.rows, source.clamp_min(0)] >= 0
-        return reach & (source >= 0).unsqueeze(1) & self.graph.valid.unsqueeze(0)
 
 
 class FrontierExplorationPolicy(TensorDictModuleBase):
@@ -492,87 +423,6 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
         state.hop_steps = torch.where(mode == EXPLORE, torch.zeros_like(state.hop_steps), state.hop_steps)
         state.waypoint = torch.where(mode == LANDMARK, hop.next_waypoint, torch.full_like(hop.next_waypoint, -1))
 
-    def _follow_path(self, state: _EnvState, where: _Location, tables: _PlanningTables) -> _HopUpdate:
-        """``traversal="sfs"``: keep or advance the waypoint along the planned path.
-
-        A fresh plan (no waypoint) heads first for the landmark most similar to the current
-        state; a waypoint whose windowed SFS exceeds ``reach_sfs`` is reached, and the next one
-        is the next hop from it to the target. The target itself is reached the same way.
-
-        Returns:
-            arrival, new hops, no path and the waypoint to head for, per env (:class:`_HopUpdate`).
-        """
-        navigating = state.mode == LANDMARK
-        target = state.target
-        has_target = target >= 0
-        none = torch.full_like(target, -1)
-        fresh = navigating & (state.waypoint < 0)
-        waypoint = torch.where(fresh, where.nearest, state.waypoint)
-        hop_from = torch.where(fresh, none, state.hop_from)
-        rows = torch.arange(waypoint.shape[0])
-        sfs_at = where.sfs[rows, waypoint.clamp_min(0)]
-        reached = navigating & (waypoint >= 0) & (sfs_at > self.reach_sfs)
-        arrived = reached & has_target & (waypoint == target)
-        on_path = (waypoint >= 0) & has_target
-        following = torch.where(on_path, tables.next_hop(waypoint.clamp_min(0), target.clamp_min(0)), none)
-        advanced = reached & ~arrived
-        state.hop_from = torch.where(advanced, waypoint, hop_from)
-        next_waypoint = torch.where(advanced, following, waypoint)
-        hops_left = torch.where((next_waypoint >= 0) & has_target,
-                                tables.hops(next_waypoint.clamp_min(0), target.clamp_min(0)), none)
-        stuck = navigating & ~arrived & (hops_left < 0)
-        return _HopUpdate(arrived=arrived, advanced=advanced | fresh, stuck=stuck, next_waypoint=next_waypoint)
-
-    def _count_path_steps(self, state: _EnvState, hop: _HopUpdate) -> tuple[torch.Tensor, torch.Tensor]:
-        """``traversal="sfs"``: a hop fails after ``n_land`` steps without reaching its waypoint.
-
-        Returns:
-            ``failed`` (``(B,)`` bool) and ``failed_edge`` (``(B, 2)``: the failed hop's start
-            and waypoint, -1 where none failed or the hop had no start, i.e. the first one).
-        """
-        navigating = state.mode == LANDMARK
-        state.hop_steps = torch.where(navigating & ~hop.advanced, state.hop_steps + 1,
-                                      torch.zeros_like(state.hop_steps))
-        failed = navigating & ~hop.arrived & ~hop.stuck & (state.hop_steps >= self.n_land)
-        failed_edge = torch.full((failed.shape[0], 2), -1, dtype=torch.long)
-        edge = failed & (state.hop_from >= 0)
-        failed_edge[edge, 0] = state.hop_from[edge]
-        failed_edge[edge, 1] = hop.next_waypoint[edge]
-        state.budget = torch.where(navigating, state.budget - 1, state.budget)
-        return failed, failed_edge
-
-    def _transition_modes_sfs(self, state: _EnvState, hop: _HopUpdate, failed: torch.Tensor,
-                              nearest: torch.Tensor) -> None:
-        """``traversal="sfs"``: mode switches of the authors' traversal.
-
-        A failed hop re-plans in both modes: the agent heads at once for ``nearest``, the
-        landmark most similar to its state, as the start of a new path to the same target. Training: arriving, no path or an exhausted budget start ``n_explore``
-        random steps. Evaluation: arriving or no path lead to goal mode, which re-plans to the
-        goal's landmark after ``n_land`` steps.
-        """
-        navigating = state.mode == LANDMARK
-        in_goal_mode = state.mode == GOAL
-        mode, explore_left = state.mode, state.explore_left
-        waypoint = torch.where(failed, nearest, hop.next_waypoint)
-        state.hop_from = torch.where(failed, torch.full_like(state.hop_from, -1), state.hop_from)
-        if self.mode == "eval":
-            mode = torch.where(navigating & (hop.arrived | hop.stuck), torch.full_like(mode, GOAL), mode)
-            state.goal_steps = torch.where(in_goal_mode, state.goal_steps + 1, torch.zeros_like(state.goal_steps))
-            replan = in_goal_mode & (state.goal_steps >= self.n_land)
-            mode = torch.where(replan, torch.full_like(mode, LANDMARK), mode)
-            state.goal_steps = torch.where(replan, torch.zeros_like(state.goal_steps), state.goal_steps)
-            waypoint = torch.where(replan, nearest, waypoint)
-            state.hop_from = torch.where(replan, torch.full_like(state.hop_from, -1), state.hop_from)
-            state.target = torch.where(replan, state.goal_landmark, state.target)
-        else:
-            done = navigating & (hop.arrived | hop.stuck | (state.budget < 0))
-            mode = torch.where(done, torch.full_like(mode, EXPLORE), mode)
-            explore_left = torch.where(done, torch.full_like(explore_left, self.n_explore), explore_left)
-        state.mode, state.explore_left = mode, explore_left
-        state.hop_steps = torch.where(failed | (mode != LANDMARK), torch.zeros_like(state.hop_steps),
-                                      state.hop_steps)
-        state.waypoint = torch.where(mode == LANDMARK, waypoint, torch.full_like(waypoint, -1))
-
     def _act(self, td: TensorDictBase, state: _EnvState,
              init: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, dict[str, torch.Tensor]]:
         """Choose the actions: epsilon-greedy SF navigation, or random in explore mode.
@@ -692,9 +542,10 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
         tables = self._planning_tables(init, batch)
         if self.traversal == "sfs":
             self._plan(state, where.nearest, init, tables)
-            hop = self._follow_path(state, where, tables)
-            failed, failed_edge = self._count_path_steps(state, hop)
-            self._transition_modes_sfs(state, hop, failed, where.nearest)
+            hop = sfs_traversal.follow_path(state, where, tables, reach_sfs=self.reach_sfs)
+            failed, failed_edge = sfs_traversal.count_path_steps(state, hop, n_land=self.n_land)
+            sfs_traversal.transition_modes(state, hop, failed, where.nearest, evaluating=self.mode == "eval",
+                                           n_land=self.n_land, n_explore=self.n_explore)
         else:
             self._plan(state, where.landmark, init, tables)
             hop = self._advance_waypoint(state, where, tables)
