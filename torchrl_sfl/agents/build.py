@@ -148,14 +148,17 @@ def build_sfl_losses(
     """The SF loss and the time-contrastive feature loss as the trainer configures them.
 
     The SF loss bootstraps over ``config.n_steps`` steps with ``config.gamma``, ignores goal
-    termination when ``config.sf_ignore_terminal`` and trains on random-policy steps only
+    termination (ours: it is a task artefact, not dynamics; the ViZDoom
+    training episodes have no goal and never terminate), uses the Huber threshold
+    ``config.sf_delta_clip`` and trains on random-policy steps only
     (the paper); the feature loss draws ``config.tcl_triplets_per_slice`` anchors per slice
     (``slice_len`` when None). The feature loss is ``None`` when
     ``config.feature_train_frames == 0`` (a fixed encoder). Both read ``obs_key``.
     Batches are ``[B, T]`` trajectory slices (see :func:`build_sfl_replay`).
     """
     sf_loss = SuccessorFeatureLoss(
-        sf_model, gamma=config.gamma, n_steps=config.n_steps, ignore_terminal=config.sf_ignore_terminal,
+        sf_model, gamma=config.gamma, n_steps=config.n_steps, ignore_terminal=True,
+        delta_clip=config.sf_delta_clip,
     )
     sf_loss.set_keys(observation=obs_key, next_observation=("next", obs_key))
     tcl_loss = None

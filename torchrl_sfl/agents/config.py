@@ -60,7 +60,7 @@ class SFLConfig:
     replay_size: int = 20_000
     target_update: int = 250
     grad_clip: float = 1.0
-    sf_ignore_terminal: bool = True  # ours: goal termination is a task artefact, not dynamics
+    sf_delta_clip: float = 1.0  # Huber threshold of the SF loss (the authors' delta_clip; table 5's "gradient clip")
     sf_output_scale: float | str = 1.0  # ours: "horizon" = 1 / (1 - gamma) (SuccessorFeatureNetwork)
     sf_center: bool = False  # ours: SFS/navigation on psi minus the replay's mean state SF
     # --- features (supplement C.2)
@@ -151,6 +151,10 @@ class SFLConfig:
                                                       or self.feature_train_frames < 0):
             raise ValueError(f"SFLConfig.feature_train_frames={self.feature_train_frames!r}: a number of frames >= 0 "
                              "(0: a fixed encoder), or None (train the encoder throughout)")
+        if isinstance(self.sf_delta_clip, bool) or not isinstance(self.sf_delta_clip, (int, float)) \
+                or not self.sf_delta_clip > 0:
+            raise ValueError(f"SFLConfig.sf_delta_clip={self.sf_delta_clip!r}: the SF loss's Huber threshold, "
+                             "a number > 0")
         if self.rules not in ("ours", "authors"):
             raise ValueError(f"SFLConfig.rules={self.rules!r}: use 'ours' or 'authors'")
         f = self.edge_filter
@@ -186,7 +190,7 @@ _VIZDOOM = dict(
     replay_size=100_000, target_update=1000, grad_clip=5.0, delta_add=0.8, delta_local=0.9,
     delta_edge="median", n_front=1000, n_explore=500, eps_train=0.05, eps_eval=0.05,
     n_cand=50, n_add=20_000, n_update=10_000, n_form_edges=20_000, n_land=30,
-    window=8, symmetric_counts=True, sf_ignore_terminal=False, total_frames=2_000_000,
+    window=8, symmetric_counts=True, total_frames=2_000_000,
 )
 PRESETS: dict[str, dict] = {
     # 20 landmarks, 240K env steps, the encoder frozen at 120K: the budget that reaches the table (docs/ablations.md)

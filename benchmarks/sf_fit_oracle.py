@@ -1,0 +1,163 @@
+"""How well does the SF network fit the true successor features? An offline check with oracle
+features, no RL: the SF learner of a preset, run on uniform-random-action data of a ViZDoom map,
+against Monte-Carlo SFs of the same data.
+
+With oracle features (:class:`~torchrl_sfl.modules.OraclePoseEncoder`, a fixed function of the
+true pose) the SF of the uniform random policy is a fixed target: its Monte-Carlo estimate on a
+random-action trajectory, ``sum_k gamma^k phi(s_{t+k})`` over the next 150 steps, is local (the
+SFS of two states falls with their distance). This script collects ``--steps`` random-action
+steps (episodes of 2,500 steps from random free starts, seed 0), fits the preset's SF network
+with the trainer's own loss, optimiser and target updates (:mod:`torchrl_sfl.agents.build`) on
+slices sampled uniformly from that data, and prints, after several update counts:
+
+* ``|psi|``: the median norm of the fitted state SF ``mean_a psi(s, a)`` at 600 held states,
+  beside the Monte-Carlo SF's;
+* ``rel err``: the median of ``|psi_hat - psi_MC| / |psi_MC|`` (the MC estimate is one sample,
+  so this has a floor above 0);
+* for pairs of the 600 states by true distance (map units, walls ignored): the median SFS and
+  the fraction above 0.9 (the presets' localisation threshold ``delta_local``).
+
+A first row gives the same for the Monte-Carlo SFs themselves: what a well-fitted SF looks like.
+
+Usage (about 2 minutes per 4,000 updates on a 2-core CPU; overrides as the examples' --set):
+    python benchmarks/sf_fit_oracle.py --map test1 --updates 4000
+    python benchmarks/sf_fit_oracle.py --map test1 --updates 4000 --set lr=0.001 --set sf_delta_clip=1000.0
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+
+from torchrl_sfl.agents.build import (
+    build_sfl_losses,
+    build_sfl_modules,
+    build_sfl_optimizers,
+    build_sfl_target_updater,
+)
+from torchrl_sfl.agents.config import SFLConfig, parse_overrides
+from torchrl_sfl.envs.vizdoom import ACTION_NAMES, ViZDoomGoalEnv
+from torchrl_sfl.modules.oracle import OraclePoseEncoder
+
+SPTM = Path(__file__).resolve().parents[1].parent / "shared" / "maps" / "sptm"
+MAPS = {
+    "test1": dict(wad=str(SPTM / "deepmind_small.wad_manymaps_test.wad"), map="map05"),
+    "maze": dict(maze_kwargs=dict(rows=5, cols=5, seed=0)),
+}
+BINS = ((0, 100), (100, 200), (200, 400), (400, 800), (800, 1600))
+HORIZON = 150  # Monte-Carlo SF truncation (gamma^150 < 1e-3 for gamma = 0.95)
+
+
+def collect(env_kwargs: dict, steps: int, seed: int = 0) -> dict[str, np.ndarray]:
+    """``steps`` uniform-random-action steps: poses ``(N, 3)``, actions (-1 marks the last
+    pose of an episode, which has no action) and episode ids."""
+    env = ViZDoomGoalEnv(**env_kwargs, max_steps=2500, seed=seed, random_start=True)
+    try:
+        td = env.reset()
+        poses, acts, eps = [], [], []
+        g, ep = torch.Generator().manual_seed(seed), 0
+        for _ in range(steps):
+            a = torch.randint(0, len(ACTION_NAMES), (), generator=g)
+            poses.append(td["pose"].clone())
+            acts.append(int(a))
+            eps.append(ep)
+            td["action"] = a
+            td = env.step(td)["next"]
+            if td["done"].any():
+                poses.append(td["pose"].clone())
+                acts.append(-1)
+                eps.append(ep)
+                td, ep = env.reset(), ep + 1
+        return dict(pose=torch.stack(poses).numpy(), act=np.array(acts), ep=np.array(eps)), env.geometry
+    finally:
+        env.close()
+
+
+def locality(sf: torch.Tensor, xy: torch.Tensor) -> dict[str, tuple[float, float]]:
+    """Median SFS and fraction above 0.9 of all pairs of ``sf`` rows, per distance bin."""
+    s = torch.nn.functional.normalize(sf, dim=-1)
+    cos, dist = (s @ s.T).numpy(), torch.cdist(xy, xy).numpy()
+    iu = np.triu_indices(len(s), 1)
+    cos, dist = cos[iu], dist[iu]
+    out = {}
+    for lo, hi in BINS:
+        m = (dist >= lo) & (dist < hi)
+        out[f"{lo}-{hi}"] = (float(np.median(cos[m])), float((cos[m] > 0.9).mean())) if m.any() else (np.nan, np.nan)
+    return out
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--map", default="test1", choices=sorted(MAPS))
+    p.add_argument("--preset", default="vizdoom-cpu-fixed")
+    p.add_argument("--steps", type=int, default=25_000, help="random-action steps (the CPU preset's replay size)")
+    p.add_argument("--updates", type=int, default=4000)
+    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE")
+    p.add_argument("--json", default=None, help="also write the rows to this JSON file")
+    args = p.parse_args(argv)
+    torch.manual_seed(0)
+    torch.set_num_threads(2)
+    data, geometry = collect(MAPS[args.map], args.steps)
+    enc = OraclePoseEncoder.from_geometry(geometry)
+    cfg = SFLConfig.preset(args.preset, **{**parse_overrides(args.set), "feature_dim": enc.feature_dim,
+                                          "feature_train_frames": 0})
+    sf_model, _, _, _ = build_sfl_modules(cfg, encoder=enc, num_actions=len(ACTION_NAMES), obs_shape=(3,),
+                                          obs_dtype=torch.float32, obs_key="pose", goal_key="goal_pose")
+    sf_loss, _ = build_sfl_losses(cfg, sf_model, obs_key="pose")
+    optim, _ = build_sfl_optimizers(cfg, sf_model)
+    target = build_sfl_target_updater(cfg, sf_loss)
+
+    pose, act, ep = torch.as_tensor(data["pose"]), torch.as_tensor(data["act"]), data["ep"]
+    with torch.no_grad():
+        phi = enc(pose)
+    T, B = cfg.slice_len, cfg.batch_size // cfg.slice_len
+    ok = [(ep[i] == ep[i + T]) and bool((act[i:i + T] >= 0).all()) for i in range(len(ep) - T - 1)]
+    starts = torch.as_tensor(np.nonzero(ok)[0])
+    n = len(phi) - HORIZON
+    mc = sum(cfg.gamma**k * phi[k:k + n] for k in range(HORIZON))
+    held = torch.as_tensor(np.random.default_rng(1).choice(n, 600, replace=False))
+    xy, mc_held = pose[held, :2], mc[held]
+    rows = [dict(updates=0, label="Monte-Carlo SF", psi_norm=float(mc_held.norm(dim=-1).median()),
+                 rel_err=0.0, sfs=locality(mc_held, xy))]
+    g = torch.Generator().manual_seed(0)
+    checkpoints = sorted({c for c in (500, 1500, 4000, 10_000, 20_000) if c < args.updates} | {args.updates})
+    t0 = time.time()
+    for u in range(1, args.updates + 1):
+        idx = starts[torch.randint(0, len(starts), (B,), generator=g)][:, None] + torch.arange(T)[None]
+        batch = TensorDict({"features": phi[idx], "next_features": phi[idx + 1], "pose": pose[idx],
+                            ("next", "pose"): pose[idx + 1], "action": act[idx],
+                            "exploring": torch.ones(B, T, 1, dtype=torch.bool),
+                            ("next", "terminated"): torch.zeros(B, T, 1, dtype=torch.bool)}, [B, T])
+        loss = sf_loss(batch)["loss_sf"]
+        optim.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(sf_model.sf_net.parameters(), cfg.grad_clip)
+        optim.step()
+        target.step()
+        if u in checkpoints:
+            sf_model.eval()
+            with torch.no_grad():
+                est = sf_model.sf_net(phi[held]).mean(dim=-2)
+            sf_model.train()
+            rel = ((est - mc_held).norm(dim=-1) / mc_held.norm(dim=-1)).median()
+            rows.append(dict(updates=u, label=f"fitted, {u} updates", psi_norm=float(est.norm(dim=-1).median()),
+                             rel_err=float(rel), sfs=locality(est, xy), wall_s=time.time() - t0))
+    head = " | ".join(f"{lo}-{hi}" for lo, hi in BINS)
+    print(f"{args.map}, preset {args.preset}, overrides {args.set or 'none'}, {args.steps} random-action steps")
+    print(f"| SF | abs psi | rel err | {head} (median SFS / > 0.9) |")
+    print("|---|---|---|" + "---|" * len(BINS))
+    for r in rows:
+        cells = " | ".join(f"{m:.2f} / {100 * f:.0f}%" for m, f in r["sfs"].values())
+        print(f"| {r['label']} | {r['psi_norm']:.0f} | {r['rel_err']:.2f} | {cells} |")
+    if args.json:
+        Path(args.json).write_text(json.dumps(dict(args=vars(args), rows=rows), indent=1))
+
+
+if __name__ == "__main__":
+    main()
