@@ -301,11 +301,12 @@ def test_a_fixed_encoder_builds_no_feature_loss():
     assert tcl_loss is None and build_sfl_optimizers(cfg, sf_model)[1] is None
     # the trainer's SF loss is configured from the config (not the loss's defaults)
     assert (sf_loss.gamma, sf_loss.n_steps, sf_loss.ignore_terminal, sf_loss.delta_clip) == (0.95, 1, True, 1.0)
-    vz = SFLConfig.preset("vizdoom-cpu-fixed", sf_delta_clip=5.0)
+    vz = SFLConfig.preset("vizdoom-cpu-fixed")  # lr 1e-3 and a squared-error SF loss (docs/sfl_vizdoom.md)
+    assert vz.lr == 1e-3
     sf_model, _, _, _ = build_sfl_modules(vz, encoder=MiniGridEncoder(grid_size=9, feature_dim=128),
                                           obs_shape=(9, 9, 3), num_actions=4)
     sf_loss, tcl_loss = build_sfl_losses(vz, sf_model)
-    assert (sf_loss.n_steps, sf_loss.delta_clip, tcl_loss.triplets_per_slice) == (5, 5.0, 4)
+    assert (sf_loss.n_steps, sf_loss.delta_clip, tcl_loss.triplets_per_slice) == (5, 1000.0, 4)
 
 
 @pytest.mark.parametrize("bad", [0.0, -1.0, "5", True, None])

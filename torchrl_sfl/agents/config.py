@@ -211,7 +211,10 @@ _VIZDOOM_CPU = dict(
     tcl_triplets_per_slice=4, init_random_frames=2_000, total_frames=100_000,
 )
 # a 2-core CPU budget: 300 landmarks, no temporal edge filter (it cut the graph into pieces at this
-# scale: docs/sfl_vizdoom.md, "Graph and traversal rules") (docs/ablations.md)
-PRESETS["vizdoom-cpu-fixed"] = dict(PRESETS["vizdoom-fixed"], **_VIZDOOM_CPU, max_landmarks=300, edge_filter=None)
+# scale: docs/sfl_vizdoom.md, "Graph and traversal rules"), and an SF learner that fits in the ~1.5K
+# updates of a 200K-step run: lr 1e-3 and a squared-error loss (Huber 1 fits medians of sparse
+# features; docs/sfl_vizdoom.md, "The SF fit") (docs/ablations.md)
+PRESETS["vizdoom-cpu-fixed"] = dict(PRESETS["vizdoom-fixed"], **_VIZDOOM_CPU, max_landmarks=300, edge_filter=None,
+                                    lr=1e-3, sf_delta_clip=1000.0)
 # a 2-core CPU budget: 500 landmarks (docs/ablations.md)
 PRESETS["vizdoom-cpu-random"] = dict(PRESETS["vizdoom-random"], **_VIZDOOM_CPU, max_landmarks=500)
