@@ -377,6 +377,9 @@ def test_the_readme_loop_assembled_from_the_pieces_learns_exactly_as_the_trainer
         torch.manual_seed(0)
         scope: dict = {}
         exec(compile(_readme_snippet(), "README.md", "exec"), scope)
+        # torchrl's SerialEnv.close() (the collector's shutdown) raises torch's thread count: the
+        # trainer must run single-threaded too, or float sums run in another order
+        torch.set_num_threads(1)
         config = scope["config"]
         torch.manual_seed(0)
         m, g, p, _ = build_sfl_modules(config, encoder=MiniGridEncoder(grid_size=9), obs_shape=(9, 9, 3),
