@@ -54,9 +54,10 @@ BINS = ((0, 100), (100, 200), (200, 400), (400, 800), (800, 1600))
 HORIZON = 150  # Monte-Carlo SF truncation (gamma^150 < 1e-3 for gamma = 0.95)
 
 
-def collect(env_kwargs: dict, steps: int, seed: int = 0) -> dict[str, np.ndarray]:
-    """``steps`` uniform-random-action steps: poses ``(N, 3)``, actions (-1 marks the last
-    pose of an episode, which has no action) and episode ids."""
+def collect(env_kwargs: dict, steps: int, seed: int = 0) -> tuple[dict[str, np.ndarray], object]:
+    """``steps`` uniform-random-action steps: ``(data, geometry)``, ``data`` holding poses
+    ``(N, 3)``, actions (-1 marks the last pose of an episode, which has no action) and
+    episode ids, and ``geometry`` the map's :class:`~torchrl_sfl.envs.geometry.MapGeometry`."""
     env = ViZDoomGoalEnv(**env_kwargs, max_steps=2500, seed=seed, random_start=True)
     try:
         td = env.reset()
