@@ -19,9 +19,17 @@ slices sampled uniformly from that data, and prints, after several update counts
 
 A first row gives the same for the Monte-Carlo SFs themselves: what a well-fitted SF looks like.
 
+With ``--hops N`` it then tests the fitted SF as the navigation policy of a hop, the way
+landmark mode uses it: from a start pose of the data, head for a target pose of the data
+with the epsilon-greedy policy ``argmax_a <psi(s,a)/|psi(s,a)|, psi_hat(target)>`` (epsilon
+0.05, the target's normalised state SF as the heading) for ``n_land`` steps; a hop succeeds
+when the agent comes within 48 map units of the target's position. ``N`` (start, target)
+pairs per bin of their geodesic distance, beside uniform random actions on the same pairs.
+
 Usage (about 2 minutes per 4,000 updates on a 2-core CPU; overrides as the examples' --set):
     python benchmarks/sf_fit_oracle.py --map test1 --updates 4000
     python benchmarks/sf_fit_oracle.py --map test1 --updates 4000 --set lr=0.001 --set sf_delta_clip=1000.0
+    python benchmarks/sf_fit_oracle.py --map test1 --updates 4000 --hops 40
 """
 
 from __future__ import annotations
@@ -51,6 +59,8 @@ MAPS = {
     "maze": dict(maze_kwargs=dict(rows=5, cols=5, seed=0)),
 }
 BINS = ((0, 100), (100, 200), (200, 400), (400, 800), (800, 1600))
+HOP_BINS = ((25, 75), (75, 150), (150, 250))
+HOP_RADIUS = 48.0
 HORIZON = 150  # Monte-Carlo SF truncation (gamma^150 < 1e-3 for gamma = 0.95)
 
 
@@ -93,6 +103,48 @@ def locality(sf: torch.Tensor, xy: torch.Tensor) -> dict[str, tuple[float, float
     return out
 
 
+def hop_pairs(geometry, pose: np.ndarray, per_bin: int, seed: int = 0) -> list[tuple[int, np.ndarray, np.ndarray]]:
+    """``per_bin`` (start, target) pose pairs of ``pose`` per :data:`HOP_BINS` geodesic-distance bin:
+    ``(bin, start, target)`` tuples, starts and targets drawn uniformly from the poses."""
+    rng = np.random.default_rng(seed)
+    out, need = [], {b: per_bin for b in range(len(HOP_BINS))}
+    for i in rng.permutation(len(pose)):
+        if not any(need.values()):
+            break
+        field = geometry.distance_field(pose[i, :2].tolist(), resolution=16.0)
+        cand = rng.choice(len(pose), 400, replace=False)
+        d = geometry.lookup(field, pose[cand, :2], resolution=16.0)
+        for b, (lo, hi) in enumerate(HOP_BINS):
+            ok = cand[(d >= lo) & (d < hi)]
+            if need[b] and len(ok):
+                out.append((b, pose[i], pose[ok[0]]))
+                need[b] -= 1
+    return out
+
+
+def hop_test(env_kwargs: dict, pairs, act_fn, *, n_land: int, seed: int = 0) -> list[bool]:
+    """Run one hop per pair with ``act_fn(pose, target, generator) -> action``: whether the
+    agent came within :data:`HOP_RADIUS` of the target's position within ``n_land`` steps."""
+    env = ViZDoomGoalEnv(**env_kwargs, max_steps=n_land, seed=seed)
+    g = torch.Generator().manual_seed(seed)
+    out = []
+    try:
+        for _, start, target in pairs:
+            td = env.reset(TensorDict({"start_pose": torch.as_tensor(start)}, []))
+            goal = torch.as_tensor(target)
+            ok = False
+            for _ in range(n_land):
+                td["action"] = act_fn(td["pose"], goal, g)
+                td = env.step(td)["next"]
+                if (td["pose"][:2] - goal[:2]).norm() <= HOP_RADIUS:
+                    ok = True
+                    break
+            out.append(ok)
+    finally:
+        env.close()
+    return out
+
+
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--map", default="test1", choices=sorted(MAPS))
@@ -100,12 +152,18 @@ def main(argv=None) -> None:
     p.add_argument("--steps", type=int, default=25_000, help="random-action steps (the CPU preset's replay size)")
     p.add_argument("--updates", type=int, default=4000)
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE")
+    p.add_argument("--oracle-spacing", type=float, default=40.0,
+                   help="RBF grid spacing of the oracle features (map units; sigma = spacing / 2)")
+    p.add_argument("--oracle-gaze", type=float, default=0.0,
+                   help="gaze-point distance of the oracle features (map units; 0: none; OraclePoseEncoder)")
+    p.add_argument("--hops", type=int, default=0, help="(start, target) pairs per distance bin of the hop test")
+    p.add_argument("--save", default=None, help="also save the fitted SF network's state_dict here")
     p.add_argument("--json", default=None, help="also write the rows to this JSON file")
     args = p.parse_args(argv)
     torch.manual_seed(0)
     torch.set_num_threads(2)
     data, geometry = collect(MAPS[args.map], args.steps)
-    enc = OraclePoseEncoder.from_geometry(geometry)
+    enc = OraclePoseEncoder.from_geometry(geometry, spacing=args.oracle_spacing, gaze=args.oracle_gaze)
     cfg = SFLConfig.preset(args.preset, **{**parse_overrides(args.set), "feature_dim": enc.feature_dim,
                                           "feature_train_frames": 0})
     sf_model, _, _, _ = build_sfl_modules(cfg, encoder=enc, num_actions=len(ACTION_NAMES), obs_shape=(3,),
@@ -126,6 +184,23 @@ def main(argv=None) -> None:
     xy, mc_held = pose[held, :2], mc[held]
     rows = [dict(updates=0, label="Monte-Carlo SF", psi_norm=float(mc_held.norm(dim=-1).median()),
                  rel_err=0.0, sfs=locality(mc_held, xy))]
+    hops, pairs = [], hop_pairs(geometry, data["pose"], args.hops) if args.hops else []
+
+    def greedy(pose, goal, gen, eps=0.05):
+        with torch.no_grad():
+            psi = torch.nn.functional.normalize(sf_model.sf_net(enc(pose[None]))[0], dim=-1)  # (A, D)
+            w = torch.nn.functional.normalize(sf_model.sf_net(enc(goal[None]))[0].mean(0), dim=-1)
+        if torch.rand((), generator=gen) < eps:
+            return torch.randint(0, len(ACTION_NAMES), (), generator=gen)
+        return (psi @ w).argmax()
+
+    def hop_row(name, fn):
+        res = hop_test(MAPS[args.map], pairs, fn, n_land=cfg.n_land)
+        rates = [float(np.mean([r for (b, _, _), r in zip(pairs, res) if b == k])) for k in range(len(HOP_BINS))]
+        hops.append(dict(policy=name, success={f"{lo}-{hi}": v for (lo, hi), v in zip(HOP_BINS, rates)}))
+
+    if pairs:
+        hop_row("random actions", lambda pose, goal, gen: torch.randint(0, len(ACTION_NAMES), (), generator=gen))
     g = torch.Generator().manual_seed(0)
     checkpoints = sorted({c for c in (500, 1500, 4000, 10_000, 20_000) if c < args.updates} | {args.updates})
     t0 = time.time()
@@ -145,6 +220,8 @@ def main(argv=None) -> None:
             sf_model.eval()
             with torch.no_grad():
                 est = sf_model.sf_net(phi[held]).mean(dim=-2)
+            if pairs:
+                hop_row(f"SF policy, {u} updates", greedy)
             sf_model.train()
             rel = ((est - mc_held).norm(dim=-1) / mc_held.norm(dim=-1)).median()
             rows.append(dict(updates=u, label=f"fitted, {u} updates", psi_norm=float(est.norm(dim=-1).median()),
@@ -156,8 +233,17 @@ def main(argv=None) -> None:
     for r in rows:
         cells = " | ".join(f"{m:.2f} / {100 * f:.0f}%" for m, f in r["sfs"].values())
         print(f"| {r['label']} | {r['psi_norm']:.0f} | {r['rel_err']:.2f} | {cells} |")
+    if args.hops:
+        print(f"\nhop test: within {HOP_RADIUS:.0f} units of the target in n_land={cfg.n_land} steps "
+              f"({args.hops} pairs per bin of geodesic distance)")
+        print("| policy | " + " | ".join(f"{lo}-{hi}" for lo, hi in HOP_BINS) + " |")
+        print("|---|" + "---|" * len(HOP_BINS))
+        for h in hops:
+            print(f"| {h['policy']} | " + " | ".join(f"{100 * v:.0f}%" for v in h["success"].values()) + " |")
+    if args.save:
+        torch.save(sf_model.state_dict(), args.save)
     if args.json:
-        Path(args.json).write_text(json.dumps(dict(args=vars(args), rows=rows), indent=1))
+        Path(args.json).write_text(json.dumps(dict(args=vars(args), rows=rows, hops=hops), indent=1))
 
 
 if __name__ == "__main__":

@@ -43,6 +43,8 @@ from pathlib import Path
 
 import torch
 
+from torchrl_sfl.policies.frontier import LANDMARK
+
 R = 96.0  # the ground-truth diagnostics' radius (map units)
 
 
@@ -128,6 +130,14 @@ def diagnose(run_dir: Path, seed: int) -> dict:
         by_frame = torch.einsum("bd,cjd->bcj", gfr, lm_frames).amax(-1).masked_fill(~g.valid, float("-inf")).argmax(1)
         return by_feat, by_frame
 
+    fields: dict[int, object] = {}
+
+    def geodesic(slot: int, xy: torch.Tensor) -> float:
+        """Geodesic distance from landmark ``slot``'s true position to ``xy`` (16-unit grid)."""
+        if slot not in fields:
+            fields[slot] = geometry.distance_field(lm_xy[slot].tolist(), resolution=16.0)
+        return float(geometry.lookup(fields[slot], xy.numpy(), resolution=16.0))
+
     def dist(slot, goal):
         return float((lm_xy[slot] - goal).norm()) if slot >= 0 else float("nan")
 
@@ -142,6 +152,7 @@ def diagnose(run_dir: Path, seed: int) -> dict:
         failed = rollout.get("failed_edge")[..., 0] >= 0
         new_hop = torch.zeros_like(failed)
         new_hop[:, 1:] = (hop_from[:, 1:] != hop_from[:, :-1]) & (hop_from[:, 1:] >= 0)
+        waypoint = rollout.get("sfl_waypoint")
         for i, t in enumerate(batch_tasks):
             if t is None:  # a padding env of the last batch
                 continue
@@ -166,6 +177,8 @@ def diagnose(run_dir: Path, seed: int) -> dict:
             r["near_goal_lm"].append(near)
             r["success"].append(bool(rollout.get(("next", "success")).reshape(mask.shape)[i][mask[i]].any()))
             r["goal_mode"].append(float((mode[i][mask[i]] == GOAL).float().mean()))
+            r["hop"].extend(trace_hops(pose[i], mode[i], hop_from[i], waypoint[i], failed[i], int(mask[i].sum()),
+                                      lm_xy, geodesic, g.sf))
 
     eval_env = make_vizdoom_eval_env(env_kwargs=env_kwargs, seed=seed, eval_policy=eval_policy,
                                      num_envs=args.eval_envs, frame_stack=4 if k is not None else 1)
@@ -200,10 +213,97 @@ def diagnose(run_dir: Path, seed: int) -> dict:
             "hop_success": sum(r["hops_reached"]) / max(sum(r["hops_reached"]) + sum(r["hops_failed"]), 1),
         }
     out["sfs_by_distance"] = sfs_by_distance(g, lm_xy)
+    out["hops_by_distance"] = hops_by_distance([h for r in rows.values() for h in r["hop"]])
+    out["hops_by_sfs"] = hops_by_sfs([h for r in rows.values() for h in r["hop"]])
     return out
 
 
 BINS = (0, 100, 200, 400, 800, 1600, float("inf"))
+
+
+def trace_hops(pose, mode, hop_from, waypoint, failed, n: int, lm_xy: torch.Tensor, geodesic,
+               lm_sf: torch.Tensor | None = None) -> list[dict]:
+    """One record per hop of an episode's first ``n`` steps: a run of landmark-mode steps with
+    one (start landmark, waypoint) pair. A hop ``failed`` if the step after it reports a failed
+    edge, was ``reached`` if that step starts a hop from another landmark, else ``other``
+    (arrival at the target, goal mode, the episode's end). ``geo``: geodesic distance from the
+    hop's first pose to the waypoint's true position (``geodesic(slot, xy)``), ``euclid`` the
+    straight-line one, ``closest`` the agent's closest approach, ``edge`` the start landmark's
+    geodesic distance to the waypoint, ``off`` the first pose's distance to the start
+    landmark and ``sfs`` the SFS of the start landmark and the waypoint (rows of ``lm_sf``,
+    the landmarks' normalised SFs; NaN without them)."""
+    out, t0 = [], None
+    for t in range(n + 1):
+        if (t < n and t0 is not None and mode[t] == LANDMARK and waypoint[t] == waypoint[t0]
+                and hop_from[t] == hop_from[t0]):
+            continue
+        if t0 is not None and waypoint[t0] >= 0 and torch.isfinite(lm_xy[waypoint[t0]]).all():
+            w, h = int(waypoint[t0]), int(hop_from[t0])
+            if t < n and bool(failed[t]):
+                outcome = "failed"
+            elif t < n and hop_from[t] >= 0 and hop_from[t] != hop_from[t0]:
+                outcome = "reached"
+            else:
+                outcome = "other"
+            seg = pose[t0:t]
+            known = h >= 0 and bool(torch.isfinite(lm_xy[h]).all())
+            out.append(dict(outcome=outcome, steps=t - t0, geo=geodesic(w, seg[0]),
+                            edge=geodesic(w, lm_xy[h]) if known else float("nan"),
+                            off=float((seg[0] - lm_xy[h]).norm()) if known else float("nan"),
+                            euclid=float((seg[0] - lm_xy[w]).norm()),
+                            sfs=float(lm_sf[h] @ lm_sf[w]) if h >= 0 and lm_sf is not None else float("nan"),
+                            closest=float((seg - lm_xy[w]).norm(dim=-1).min())))
+        t0 = t if t < n and mode[t] == LANDMARK else None
+    return out
+
+
+HOP_BINS = (0, 50, 100, 150, 200, 300, float("inf"))
+
+
+def hops_by_distance(hops: list[dict]) -> list[dict]:
+    """Hop outcomes per bin of the geodesic distance from the hop's first pose to its waypoint.
+
+    ``reached``: the fraction of decided hops (reached or failed) that reached the waypoint;
+    ``failed_near``: the fraction of failed hops that came within 48 units of the waypoint's
+    true position (the agent got there but was not localised at it, against navigation
+    failures that never got close); ``steps``: the median steps of the reached hops;
+    ``edge``: the median geodesic length of the hops' edges (start landmark to waypoint), and
+    ``off``: the median distance from the hop's first pose to its start landmark.
+    """
+
+    def median(v):
+        t = torch.tensor(v, dtype=torch.float32)
+        t = t[torch.isfinite(t)]
+        return float(t.median()) if t.numel() else float("nan")
+
+    rows = []
+    for lo, hi in zip(HOP_BINS[:-1], HOP_BINS[1:]):
+        hs = [h for h in hops if lo <= h["geo"] < hi and h["outcome"] != "other"]
+        if not hs:
+            continue
+        ok = [h for h in hs if h["outcome"] == "reached"]
+        bad = [h for h in hs if h["outcome"] == "failed"]
+        rows.append({"from": lo, "to": hi, "hops": len(hs), "reached": len(ok) / len(hs),
+                     "failed_near": sum(h["closest"] <= 48 for h in bad) / max(len(bad), 1),
+                     "steps": median([h["steps"] for h in ok]), "edge": median([h["edge"] for h in hs]),
+                     "off": median([h["off"] for h in hs])})
+    return rows
+
+
+SFS_BINS = (-1.0, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 1.01)
+
+
+def hops_by_sfs(hops: list[dict]) -> list[dict]:
+    """Decided hops (reached or failed) per bin of their edge's SFS (start landmark, waypoint):
+    how well the SFS of an edge predicts that its hop succeeds."""
+    rows = []
+    for lo, hi in zip(SFS_BINS[:-1], SFS_BINS[1:]):
+        hs = [h for h in hops if lo <= h.get("sfs", float("nan")) < hi and h["outcome"] != "other"]
+        if hs:
+            rows.append({"from": lo, "to": hi, "hops": len(hs),
+                         "reached": sum(h["outcome"] == "reached" for h in hs) / len(hs),
+                         "edge": float(torch.tensor([h["edge"] for h in hs]).nanmedian())})
+    return rows
 
 
 def sfs_by_distance(graph, lm_xy: torch.Tensor) -> list[dict]:
@@ -241,6 +341,15 @@ def to_markdown(d: dict) -> str:
     for b in d.get("sfs_by_distance", []):
         lines.append(f"| {b['from']:.0f}-{b['to']:.0f} | {b['pairs']} | {b['sfs_median']:.2f} | "
                      f"{100 * b['sfs_above_0.9']:.0f}% |")
+    lines += ["", "| hop start's geodesic distance to its waypoint | hops | reached | failed hops within 48 "
+              "| steps of reached hops | edge length | start off its landmark |", "|---|---|---|---|---|---|---|"]
+    for b in d.get("hops_by_distance", []):
+        lines.append(f"| {b['from']:.0f}-{b['to']:.0f} | {b['hops']} | {100 * b['reached']:.0f}% | "
+                     f"{100 * b['failed_near']:.0f}% | {b['steps']:.0f} | {b['edge']:.0f} | {b['off']:.0f} |")
+    lines += ["", "| edge SFS (start landmark, waypoint) | hops | reached | edge length |", "|---|---|---|---|"]
+    for b in d.get("hops_by_sfs", []):
+        lines.append(f"| {max(b['from'], 0):.1f}-{min(b['to'], 1):.1f} | {b['hops']} | {100 * b['reached']:.0f}% | "
+                     f"{b['edge']:.0f} |")
     lines += ["", "| level | goal link: policy (SFS) | by features | by one frame | oracle (nearest landmark) |",
               "|---|---|---|---|---|"]
     for level, v in d["levels"].items():

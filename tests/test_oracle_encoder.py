@@ -61,6 +61,50 @@ def test_oracle_features_are_local_in_position_and_heading(geometry):
     assert torch.isnan(enc(torch.full((3,), float("nan")))).all()
 
 
+def test_oracle_gaze_block_is_the_position_code_of_the_point_ahead(geometry):
+    enc = OraclePoseEncoder.from_geometry(geometry, spacing=40.0, gaze=48.0)
+    k = enc.centers.shape[0]
+    assert enc.feature_dim == 2 * k + 8
+    p = torch.tensor([[48.0, 48.0, 0.0], [48.0, 48.0, 90.0]])
+    f = enc(p)
+    torch.testing.assert_close(f.norm(dim=-1), torch.full((2,), 10.0))
+    ahead = enc(torch.tensor([[96.0, 48.0, 0.0], [48.0, 96.0, 90.0]]))  # 48 units forward
+    # the gaze block of a pose is the position block of the pose `gaze` units ahead
+    torch.testing.assert_close(f[:, k:2 * k], ahead[:, :k], atol=1e-5, rtol=0)
+    # the two blocks share the position weight equally: each has squared norm (1 - w) / 2 of 100
+    w = enc.heading_weight
+    torch.testing.assert_close(f[:, :k].norm(dim=-1) ** 2, torch.full((2,), 50.0 * (1 - w)))
+    # turning in place now changes the position part too (what the agent faces)
+    assert _cos(f[0], f[1]) < _cos(OraclePoseEncoder.from_geometry(geometry, spacing=40.0)(p[0]),
+                                   OraclePoseEncoder.from_geometry(geometry, spacing=40.0)(p[1]))
+    with pytest.raises(ValueError, match="gaze"):
+        OraclePoseEncoder(torch.zeros(2, 2), gaze=-1.0)
+
+
+def test_geodesic_oracle_features_tell_the_two_sides_of_a_wall_apart(geometry):
+    # (48, 144) and (48, 240) are 96 units apart through a wall, 534 around it;
+    # (48, 48) and (48, 144) are 96 units apart in the open
+    geo_enc = OraclePoseEncoder.from_geometry(geometry, spacing=80.0, geodesic=True)
+    flat = OraclePoseEncoder.from_geometry(geometry, spacing=80.0)
+    assert geo_enc.feature_dim == flat.feature_dim and "table" not in geo_enc.state_dict()
+
+    def pos_cos(enc, a, b):  # the position part only (same heading)
+        return _cos(enc(torch.tensor([*a, 0.0])), enc(torch.tensor([*b, 0.0])))
+
+    wall, open_ = ((48.0, 144.0), (48.0, 240.0)), ((48.0, 48.0), (48.0, 144.0))
+    assert pos_cos(flat, *wall) > 0.2 and pos_cos(flat, *open_) > 0.2  # straight-line RBFs: walls unseen
+    assert pos_cos(geo_enc, *wall) < geo_enc.heading_weight + 0.01 < 0.2 < pos_cos(geo_enc, *open_)
+    torch.testing.assert_close(geo_enc(torch.tensor([48.0, 48.0, 0.0])).norm(), torch.tensor(10.0))
+    assert torch.isnan(geo_enc(torch.full((3,), float("nan")))).all()
+    # the gaze point stops at the first wall: facing the wall from (48, 144) (heading +y), a gaze
+    # of 96 units sees the point before the wall, not the cell behind it
+    g = OraclePoseEncoder.from_geometry(geometry, spacing=40.0, gaze=96.0, geodesic=True)
+    pt = g._gaze_point(torch.tensor([[48.0, 144.0]]), torch.tensor([[math.pi / 2]]))[0]
+    assert 144.0 < float(pt[1]) < 192.0 and geometry.is_free(float(pt[0]), float(pt[1]), 0.0)
+    pt_open = g._gaze_point(torch.tensor([[48.0, 48.0]]), torch.tensor([[math.pi / 2]]))[0]
+    torch.testing.assert_close(pt_open, torch.tensor([48.0, 144.0]), atol=1e-4, rtol=0)
+
+
 def test_oracle_centres_cover_every_free_position(geometry):
     centers = oracle_centers(geometry, 40.0).numpy()
     grid = geometry.occupancy(8.0, 16.0)

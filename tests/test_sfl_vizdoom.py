@@ -426,3 +426,47 @@ def test_vizdoom_diagnostics_reads_a_run_command_as_the_example_does(tmp_path):
                               capture_output=True, text=True, check=True).stdout
     flags = [a.option_strings[0] for a in diag.run_parser()._actions if a.option_strings[0].startswith("--")]
     assert flags and all(f in helptext for f in flags)
+
+
+def test_diagnostics_hops_by_distance_bins_decided_hops():
+    import benchmarks.sfl_vizdoom_diagnostics as diag
+
+    def hop(outcome, geo, closest=200.0, steps=5):
+        return dict(outcome=outcome, geo=geo, closest=closest, steps=steps, edge=geo + 10.0, off=20.0)
+
+    hops = [hop("reached", 30.0, steps=4), hop("reached", 40.0, steps=8), hop("failed", 45.0, closest=30.0),
+            hop("failed", 120.0, closest=100.0), hop("reached", 130.0, steps=12), hop("other", 10.0)]
+    rows = diag.hops_by_distance(hops)
+    # "other" hops (arrived at the target, episode over) are not decided: not counted
+    assert [(r["from"], r["to"], r["hops"]) for r in rows] == [(0, 50, 3), (100, 150, 2)]
+    assert rows[0]["reached"] == pytest.approx(2 / 3) and rows[0]["failed_near"] == 1.0
+    assert rows[0]["steps"] == 4.0  # torch's median of an even count is the lower one
+    assert rows[1]["reached"] == 0.5 and rows[1]["failed_near"] == 0.0 and rows[1]["steps"] == 12.0
+    assert rows[1]["edge"] == 130.0 and rows[1]["off"] == 20.0  # edges 130 and 140: the lower median
+
+
+def test_diagnostics_trace_hops_splits_an_episode_into_hops():
+    import torch
+
+    import benchmarks.sfl_vizdoom_diagnostics as diag
+    from torchrl_sfl.policies.frontier import EXPLORE, LANDMARK
+
+    lm_xy = torch.tensor([[0.0, 0.0], [100.0, 0.0], [200.0, 0.0]])
+    pose = torch.tensor([[0.0, 0.0], [40.0, 0.0], [80.0, 0.0], [100.0, 0.0], [120.0, 0.0], [110.0, 0.0],
+                         [100.0, 0.0], [90.0, 0.0]])
+    L, E = LANDMARK, EXPLORE
+    mode = torch.tensor([L, L, L, L, L, E, E, E])
+    hop_from = torch.tensor([0, 0, 0, 1, 1, -1, -1, -1])
+    waypoint = torch.tensor([1, 1, 1, 2, 2, -1, -1, -1])
+    failed = torch.tensor([False] * 5 + [True] + [False] * 2)
+
+    def euclid(slot, xy):
+        return float((lm_xy[slot] - xy).norm())
+
+    hops = diag.trace_hops(pose, mode, hop_from, waypoint, failed, 8, lm_xy, euclid)
+    assert [(h["outcome"], h["steps"]) for h in hops] == [("reached", 3), ("failed", 2)]
+    assert (hops[0]["geo"], hops[0]["edge"], hops[0]["off"], hops[0]["closest"]) == (100.0, 100.0, 0.0, 20.0)
+    assert (hops[1]["geo"], hops[1]["closest"], hops[1]["off"]) == (100.0, 80.0, 0.0)
+    # cut off before the failure step: the second hop is undecided
+    assert [h["outcome"] for h in diag.trace_hops(pose, mode, hop_from, waypoint, failed, 5, lm_xy, euclid)] == [
+        "reached", "other"]

@@ -160,13 +160,13 @@ def vizdoom_encoder(encoder_preset: str, geometry=None) -> VizdoomEncoderChoice:
         >>> choice.obs_key, choice.goal_key, choice.frame_stack, choice.encoder.feature_dim
         ('pose', 'goal_pose', 1, 72)
     """
-    from torchrl_sfl.modules.oracle import ORACLE_ENCODER, OraclePoseEncoder
+    from torchrl_sfl.modules.oracle import ORACLE_ENCODER, ORACLE_SETTINGS, OraclePoseEncoder
     from torchrl_sfl.modules.vizdoom_encoder import ViZDoomEncoder
 
     if encoder_preset == ORACLE_ENCODER:
         if geometry is None:
             raise ValueError("the oracle encoder needs the map's geometry (vizdoom_protocol(...).geometry)")
-        return VizdoomEncoderChoice(OraclePoseEncoder.from_geometry(geometry), "pose", "goal_pose",
+        return VizdoomEncoderChoice(OraclePoseEncoder.from_geometry(geometry, **ORACLE_SETTINGS), "pose", "goal_pose",
                                     torch.float32, 1, True)
     return VizdoomEncoderChoice(ViZDoomEncoder.preset(encoder_preset), "pixels", "goal_pixels", torch.uint8, 4, False)
 
