@@ -29,7 +29,8 @@ pairs per bin of their geodesic distance, beside uniform random actions on the s
 Usage (about 2 minutes per 4,000 updates on a 2-core CPU; overrides as the examples' --set):
     python benchmarks/sf_fit_oracle.py --map test1 --updates 4000
     python benchmarks/sf_fit_oracle.py --map test1 --updates 4000 --set lr=0.001 --set sf_delta_clip=1000.0
-    python benchmarks/sf_fit_oracle.py --map test1 --updates 4000 --hops 40
+    python benchmarks/sf_fit_oracle.py --map test1 --updates 4000 --hops 30 --oracle-spacing 80 --oracle-gaze 80 \
+        --oracle-geodesic
 """
 
 from __future__ import annotations
@@ -156,6 +157,8 @@ def main(argv=None) -> None:
                    help="RBF grid spacing of the oracle features (map units; sigma = spacing / 2)")
     p.add_argument("--oracle-gaze", type=float, default=0.0,
                    help="gaze-point distance of the oracle features (map units; 0: none; OraclePoseEncoder)")
+    p.add_argument("--oracle-geodesic", action="store_true",
+                   help="RBFs of the geodesic distance around walls (OraclePoseEncoder geometry=)")
     p.add_argument("--hops", type=int, default=0, help="(start, target) pairs per distance bin of the hop test")
     p.add_argument("--save", default=None, help="also save the fitted SF network's state_dict here")
     p.add_argument("--json", default=None, help="also write the rows to this JSON file")
@@ -163,7 +166,8 @@ def main(argv=None) -> None:
     torch.manual_seed(0)
     torch.set_num_threads(2)
     data, geometry = collect(MAPS[args.map], args.steps)
-    enc = OraclePoseEncoder.from_geometry(geometry, spacing=args.oracle_spacing, gaze=args.oracle_gaze)
+    enc = OraclePoseEncoder.from_geometry(geometry, spacing=args.oracle_spacing, gaze=args.oracle_gaze,
+                                         geodesic=args.oracle_geodesic)
     cfg = SFLConfig.preset(args.preset, **{**parse_overrides(args.set), "feature_dim": enc.feature_dim,
                                           "feature_train_frames": 0})
     sf_model, _, _, _ = build_sfl_modules(cfg, encoder=enc, num_actions=len(ACTION_NAMES), obs_shape=(3,),

@@ -89,6 +89,39 @@ def test_random_step_transitions_only():
     assert g.visits[:3].tolist() == [2.0, 2.0, 1.0]
 
 
+def test_transition_gaps_carry_over_batches():
+    from torchrl_sfl.landmarks.upkeep import transition_gaps
+
+    loc = torch.tensor([[True, False, False, True], [False, False, False, False]])
+    gap, nxt = transition_gaps(loc, torch.tensor([0, 3]))
+    assert gap.tolist() == [[0, 0, 1, 2], [3, 4, 5, 6]] and nxt.tolist() == [0, 7]
+    gap, nxt = transition_gaps(torch.tensor([[False, True], [True, True]]), nxt)
+    assert gap.tolist() == [[0, 1], [7, 0]] and nxt.tolist() == [0, 0]
+
+
+def test_max_transition_gap_drops_transitions_after_unlocalised_stretches():
+    def counts(max_gap):
+        g = SpyGraph()
+        g.add(torch.zeros(3, 1), torch.eye(3, 2))
+        upkeep = LandmarkGraphUpkeep(g, n_add=10**9, n_update=10**9, n_form_edges=10**9,
+                                     max_transition_gap=max_gap)
+        # env 0: at 0, unlocalised for 2 steps, then at 1 (gap 2), then at 2 (gap 0)
+        # env 1: at 0, unlocalised for the last step of batch 1 and the first of batch 2, then at 2 (gap 2)
+        upkeep.step(_batch([[0.0] * 5, [0.0] * 5], exploring=[[True] * 5] * 2, sfs=[[1.0] * 5] * 2,
+                           landmark=[[0, -1, -1, 1, 2], [0, 0, 0, 0, -1]],
+                           landmark_from=[[-1, 0, 0, 0, 1], [-1, 0, 0, 0, 0]]), frames=10, state_sf_fn=_sf)
+        upkeep.step(_batch([[0.0] * 2] * 2, exploring=[[True] * 2] * 2, sfs=[[1.0] * 2] * 2,
+                           landmark=[[2, 2], [-1, 2]], landmark_from=[[2, 2], [0, 0]]), frames=14, state_sf_fn=_sf)
+        return {(i, j): int(g.counts[i, j]) for i, j in g.counts.nonzero().tolist()}
+
+    assert counts(None) == {(0, 1): 1, (1, 2): 1, (0, 2): 1}
+    assert counts(2) == {(0, 1): 1, (1, 2): 1, (0, 2): 1}
+    assert counts(1) == {(1, 2): 1}
+    assert counts(0) == {(1, 2): 1}
+    with pytest.raises(ValueError, match="max_transition_gap"):
+        LandmarkGraphUpkeep(SpyGraph(), n_add=1, n_update=1, n_form_edges=1, max_transition_gap=-1)
+
+
 def test_schedule_of_additions_refreshes_and_edge_formations_and_its_state():
     g = SpyGraph(delta_add=0.5)
     upkeep = LandmarkGraphUpkeep(g, n_add=4, n_update=6, n_form_edges=4)

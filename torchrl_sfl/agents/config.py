@@ -85,6 +85,7 @@ class SFLConfig:
     # re-plan on failure), >= median edges, 1/N weights, failure penalty, true window median, one rebuild
     rules: str = "ours"
     symmetric_counts: bool = False
+    max_transition_gap: int | None = None  # ours: count a transition only this many unlocalised steps after the last
     replace: str = "least_visited"  # the authors' code; "redundant" is ours (see LandmarkGraph)
     candidate_order: str = "newest"  # "novel" is ours: farthest-point choice among buffered candidates
     candidate_capacity: int = 256  # candidates kept between additions (ring buffer)
@@ -155,6 +156,9 @@ class SFLConfig:
                 or not self.sf_delta_clip > 0:
             raise ValueError(f"SFLConfig.sf_delta_clip={self.sf_delta_clip!r}: the SF loss's Huber threshold, "
                              "a number > 0")
+        g = self.max_transition_gap
+        if g is not None and (isinstance(g, bool) or not isinstance(g, int) or g < 0):
+            raise ValueError(f"SFLConfig.max_transition_gap={g!r}: a number of steps >= 0, or None (no limit)")
         if self.rules not in ("ours", "authors"):
             raise ValueError(f"SFLConfig.rules={self.rules!r}: use 'ours' or 'authors'")
         f = self.edge_filter

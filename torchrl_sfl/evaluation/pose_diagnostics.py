@@ -150,7 +150,8 @@ class VizdoomEncoderChoice(NamedTuple):
 def vizdoom_encoder(encoder_preset: str, geometry=None) -> VizdoomEncoderChoice:
     """The encoder of a preset name: a :class:`~torchrl_sfl.modules.vizdoom_encoder.ViZDoomEncoder`
     preset on 4 stacked frames, or ``"oracle"`` (:data:`~torchrl_sfl.modules.ORACLE_ENCODER`):
-    :class:`~torchrl_sfl.modules.OraclePoseEncoder` centres every 40 units over ``geometry``,
+    :class:`~torchrl_sfl.modules.OraclePoseEncoder` with the settings of
+    :data:`~torchrl_sfl.modules.oracle.ORACLE_SETTINGS` over ``geometry``,
     reading the env's true ``"pose"`` and the task's ``"goal_pose"`` (privileged information: a
     diagnostic, reported as "oracle features", never as SFL).
 
@@ -158,7 +159,7 @@ def vizdoom_encoder(encoder_preset: str, geometry=None) -> VizdoomEncoderChoice:
         >>> from torchrl_sfl.envs.mazes import generate_maze
         >>> choice = vizdoom_encoder("oracle", generate_maze(rows=3, cols=3, seed=1).geometry)
         >>> choice.obs_key, choice.goal_key, choice.frame_stack, choice.encoder.feature_dim
-        ('pose', 'goal_pose', 1, 72)
+        ('pose', 'goal_pose', 1, 40)
     """
     from torchrl_sfl.modules.oracle import ORACLE_ENCODER, ORACLE_SETTINGS, OraclePoseEncoder
     from torchrl_sfl.modules.vizdoom_encoder import ViZDoomEncoder

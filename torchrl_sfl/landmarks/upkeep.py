@@ -5,7 +5,9 @@ training (Algorithm 1 of Hoang et al., 2021, with the authors' code's choices):
 
 1. count visits, failures and landmark transitions; a transition into step ``t`` counts only
    when the action that led to it (the one at step ``t - 1``) was random, i.e. the batch's
-   ``exploring`` mask shifted by one step (the authors' random-step edges);
+   ``exploring`` mask shifted by one step (the authors' random-step edges), and, with
+   ``max_transition_gap``, only when the agent was localised at most that many steps before
+   ``t`` (:func:`transition_gaps`);
 2. on an empty graph, the batch's first observation becomes landmark 0 and edges are formed;
 3. steps whose best SFS to the landmarks is below ``delta_add`` are offered as candidates,
    time-major (so the candidate ring buffer's newest entries are the latest steps);
@@ -37,10 +39,38 @@ from tensordict import TensorDictBase
 
 from torchrl_sfl.landmarks.graph import LandmarkGraph
 
-__all__ = ["LandmarkGraphUpkeep", "SF_CENTER_SAMPLES"]
+__all__ = ["LandmarkGraphUpkeep", "SF_CENTER_SAMPLES", "transition_gaps"]
 
 #: replay states averaged for the mean state SF that centring subtracts (at every SF refresh)
 SF_CENTER_SAMPLES = 2048
+
+
+def transition_gaps(localized: torch.Tensor, carried: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Unlocalised steps between each step and the last localised step before it.
+
+    Args:
+        localized: ``(B, T)`` bool, whether each step was localised.
+        carried: ``(B,)`` the gap of step 0: unlocalised steps at the end of the previous batch
+            (0 when its last step was localised).
+
+    Returns:
+        ``gap`` ``(B, T)`` (0: the step before was localised) and the ``carried`` of the next
+        batch.
+
+    Example:
+        >>> import torch
+        >>> loc = torch.tensor([[True, False, False, True, True]])
+        >>> gap, nxt = transition_gaps(loc, torch.tensor([5]))
+        >>> gap.tolist(), nxt.tolist()
+        ([[5, 0, 1, 2, 0]], [0])
+    """
+    B, T = localized.shape
+    t = torch.arange(T, device=localized.device).expand(B, T)
+    last = torch.where(localized, t, torch.full_like(t, -1)).cummax(dim=1).values  # last localised <= t
+    before = torch.cat([torch.full((B, 1), -1, dtype=last.dtype, device=last.device), last[:, :-1]], dim=1)
+    gap = torch.where(before >= 0, t - 1 - before, carried.reshape(B, 1) + t)
+    nxt = torch.where(last[:, -1] >= 0, T - 1 - last[:, -1], carried.reshape(B) + T)
+    return gap, nxt
 
 
 class LandmarkGraphUpkeep:
@@ -62,6 +92,10 @@ class LandmarkGraphUpkeep:
         rebuild_once: form the edges at most once per call: an edge formation due in the same
             call as an addition (which already rebuilt) is skipped. ``False`` keeps both, which
             with ``n_add == n_form_edges`` rebuilds twice and decays the failures twice.
+        max_transition_gap: count a transition ``landmark_from -> landmark`` only when the agent
+            was localised at most this many steps before (0: at the step before); ``None``
+            counts it after any gap (the authors' code). Batches must keep one env per row
+            from one call to the next (the collectors do); the gap carries over between them.
 
     Counters (the frames of the last addition, refresh and edge formation) are in
     :meth:`state_dict`, so a resumed run keeps the schedule.
@@ -80,6 +114,7 @@ class LandmarkGraphUpkeep:
         center_min_samples: int = 1,
         generator: torch.Generator | None = None,
         rebuild_once: bool = False,
+        max_transition_gap: int | None = None,
     ) -> None:
         for name, value in (("n_add", n_add), ("n_update", n_update), ("n_form_edges", n_form_edges)):
             if value < 1:
@@ -92,6 +127,11 @@ class LandmarkGraphUpkeep:
         self.center_min_samples = center_min_samples
         self.generator = generator if generator is not None else torch.Generator().manual_seed(0)
         self.rebuild_once = rebuild_once
+        if max_transition_gap is not None and (isinstance(max_transition_gap, bool)
+                                               or not isinstance(max_transition_gap, int) or max_transition_gap < 0):
+            raise ValueError(f"max_transition_gap={max_transition_gap!r}: a number of steps >= 0, or None (no limit)")
+        self.max_transition_gap = max_transition_gap
+        self._gap: torch.Tensor | None = None  # (B,) unlocalised steps at the end of the last batch
         self.last = {"add": 0, "update": 0, "edges": 0}
 
     @classmethod
@@ -106,7 +146,7 @@ class LandmarkGraphUpkeep:
             delta_add=config.delta_add, obs_key=obs_key,
             center_model=sf_model if config.sf_center else None, center_min_samples=config.slice_len,
             generator=generator if generator is not None else torch.Generator().manual_seed(config.seed),
-            rebuild_once=config.rules == "authors",
+            rebuild_once=config.rules == "authors", max_transition_gap=config.max_transition_gap,
         )
 
     @staticmethod
@@ -119,11 +159,20 @@ class LandmarkGraphUpkeep:
 
     def record(self, batch: TensorDictBase) -> None:
         """Step 1: visits, failures and random-step transitions of a ``[B, T]`` batch."""
+        localized = batch.get("localized")
+        mask = self.transition_mask(batch.get("exploring"))
+        if self.max_transition_gap is not None:
+            B, T = batch.batch_size[:2]
+            loc = localized.reshape(B, T) & (batch.get("landmark").reshape(B, T) >= 0)
+            if self._gap is None or self._gap.shape[0] != B:
+                self._gap = torch.full((B,), 1 << 30, dtype=torch.long)
+            gap, self._gap = transition_gaps(loc, self._gap)
+            mask = mask & (gap <= self.max_transition_gap).reshape(mask.shape)
         self.graph.record(
             landmark=batch.get("landmark"),
-            localized=batch.get("localized"),
+            localized=localized,
             transition_from=batch.get("landmark_from"),
-            transition_mask=self.transition_mask(batch.get("exploring")),
+            transition_mask=mask,
             failed_edges=batch.get("failed_edge"),
         )
 
