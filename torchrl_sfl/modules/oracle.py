@@ -26,9 +26,10 @@ __all__ = ["ORACLE_ENCODER", "ORACLE_SETTINGS", "OraclePoseEncoder", "geodesic_r
 ORACLE_ENCODER = "oracle"
 
 #: The settings of the ``"oracle"`` encoder preset (:meth:`OraclePoseEncoder.from_geometry`
-#: arguments): RBF centres every 80 units and a gaze block 80 units ahead; docs/ablations.md
-#: has the position-and-heading code it replaced (centres every 40 units, no gaze block).
-ORACLE_SETTINGS = dict(spacing=80.0, gaze=80.0)
+#: arguments): RBF centres every 80 units, a gaze block 80 units ahead and geodesic distances;
+#: docs/ablations.md has the position-and-heading code it replaced (centres every 40 units,
+#: straight-line distances, no gaze block).
+ORACLE_SETTINGS = dict(spacing=80.0, gaze=80.0, geodesic=True)
 
 
 def oracle_centers(geometry, spacing: float = 40.0) -> torch.Tensor:
