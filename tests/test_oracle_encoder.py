@@ -1,4 +1,4 @@
-"""The oracle encoder (issue 19, deliverable 2): fixed features of the true ViZDoom pose."""
+"""The oracle encoder: fixed features of the true ViZDoom pose (a privileged diagnostic)."""
 
 from __future__ import annotations
 
