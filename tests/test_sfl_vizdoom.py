@@ -1,4 +1,4 @@
-"""SFL on ViZDoom (issue 6): learned per-frame encoder, median localisation, end-to-end agent."""
+"""SFL on ViZDoom: learned per-frame encoder, median localisation, end-to-end agent."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The SF target's hard update copies BatchNorm buffers (issue 19, deliverable 1)."""
+"""The SF target's hard update copies BatchNorm buffers."""
 
 from __future__ import annotations
 

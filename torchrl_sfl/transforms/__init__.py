@@ -1,5 +1,5 @@
 """transforms"""
-from torchrl_sfl.transforms.her import (  # noqa: F401  (issue 4, MSS/HER)
+from torchrl_sfl.transforms.her import (  # noqa: F401  (MSS/HER)
     ExactGoalReward,
     FeatureCosineGoalReward,
     GoalReward,
