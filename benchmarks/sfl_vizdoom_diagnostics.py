@@ -187,11 +187,6 @@ def diagnose(run_dir: Path, seed: int) -> dict:
     ev.run(eval_policy, seed=seed, callback=record)
     eval_env.close()
 
-    def med(v):
-        t = torch.tensor(v)
-        t = t[torch.isfinite(t)]
-        return float(t.median()) if t.numel() else float("nan")
-
     def within(v):
         t = torch.tensor(v)
         return float((t <= R).float().mean()) if t.numel() else float("nan")
@@ -201,10 +196,10 @@ def diagnose(run_dir: Path, seed: int) -> dict:
     for level, r in rows.items():
         out["levels"][level] = {
             "episodes": len(r["success"]),
-            "goal_link_err_median": med(r["goal_link"]), "goal_link_within": within(r["goal_link"]),
-            "start_loc_err_median": med(r["start_loc"]), "start_loc_within": within(r["start_loc"]),
-            "loc_err_median": med(r["loc"]), "loc_within": within(r["loc"]),
-            **{f"link_{m}_err_median": med(r[f"link_{m}"]) for m in ("features", "frame", "oracle")},
+            "goal_link_err_median": _finite_median(r["goal_link"]), "goal_link_within": within(r["goal_link"]),
+            "start_loc_err_median": _finite_median(r["start_loc"]), "start_loc_within": within(r["start_loc"]),
+            "loc_err_median": _finite_median(r["loc"]), "loc_within": within(r["loc"]),
+            **{f"link_{m}_err_median": _finite_median(r[f"link_{m}"]) for m in ("features", "frame", "oracle")},
             **{f"link_{m}_within": within(r[f"link_{m}"]) for m in ("features", "frame", "oracle")},
             "near_goal_landmark": sum(r["near_goal_lm"]) / len(r["near_goal_lm"]),
             "success": sum(r["success"]) / len(r["success"]),
@@ -260,6 +255,13 @@ def trace_hops(pose, mode, hop_from, waypoint, failed, n: int, lm_xy: torch.Tens
 HOP_BINS = (0, 50, 100, 150, 200, 300, float("inf"))
 
 
+def _finite_median(values: list[float]) -> float:
+    """torch's (lower) median of the finite values, NaN if none."""
+    t = torch.tensor(values, dtype=torch.float32)
+    t = t[torch.isfinite(t)]
+    return float(t.median()) if t.numel() else float("nan")
+
+
 def hops_by_distance(hops: list[dict]) -> list[dict]:
     """Hop outcomes per bin of the geodesic distance from the hop's first pose to its waypoint.
 
@@ -270,12 +272,6 @@ def hops_by_distance(hops: list[dict]) -> list[dict]:
     ``edge``: the median geodesic length of the hops' edges (start landmark to waypoint), and
     ``off``: the median distance from the hop's first pose to its start landmark.
     """
-
-    def median(v):
-        t = torch.tensor(v, dtype=torch.float32)
-        t = t[torch.isfinite(t)]
-        return float(t.median()) if t.numel() else float("nan")
-
     rows = []
     for lo, hi in zip(HOP_BINS[:-1], HOP_BINS[1:]):
         hs = [h for h in hops if lo <= h["geo"] < hi and h["outcome"] != "other"]
@@ -285,8 +281,8 @@ def hops_by_distance(hops: list[dict]) -> list[dict]:
         bad = [h for h in hs if h["outcome"] == "failed"]
         rows.append({"from": lo, "to": hi, "hops": len(hs), "reached": len(ok) / len(hs),
                      "failed_near": sum(h["closest"] <= 48 for h in bad) / max(len(bad), 1),
-                     "steps": median([h["steps"] for h in ok]), "edge": median([h["edge"] for h in hs]),
-                     "off": median([h["off"] for h in hs])})
+                     "steps": _finite_median([h["steps"] for h in ok]),
+                     "edge": _finite_median([h["edge"] for h in hs]), "off": _finite_median([h["off"] for h in hs])})
     return rows
 
 
@@ -302,7 +298,7 @@ def hops_by_sfs(hops: list[dict]) -> list[dict]:
         if hs:
             rows.append({"from": lo, "to": hi, "hops": len(hs),
                          "reached": sum(h["outcome"] == "reached" for h in hs) / len(hs),
-                         "edge": float(torch.tensor([h["edge"] for h in hs]).nanmedian())})
+                         "edge": _finite_median([h["edge"] for h in hs])})
     return rows
 
 

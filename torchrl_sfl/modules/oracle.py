@@ -271,9 +271,8 @@ class OraclePoseEncoder(nn.Module):
         angle = torch.deg2rad(flat[:, 2:3])
         head = torch.exp(self.kappa * (torch.cos(angle - self.headings[None]) - 1.0))
         w = self.heading_weight
-        parts = [fixed_norm(pos, 1.0)]
-        if self.gaze > 0:
-            parts.append(self._rbf(self._gaze_point(flat[:, :2], angle)))
-            parts = [math.sqrt(0.5) * fixed_norm(parts[0], 1.0), math.sqrt(0.5) * fixed_norm(parts[1], 1.0)]
-        feats = torch.cat([math.sqrt(1.0 - w) * torch.cat(parts, dim=-1), math.sqrt(w) * fixed_norm(head, 1.0)], dim=-1)
+        blocks = [pos] + ([self._rbf(self._gaze_point(flat[:, :2], angle))] if self.gaze > 0 else [])
+        share = math.sqrt(1.0 / len(blocks))  # the position blocks split the position weight equally
+        position = torch.cat([share * fixed_norm(b, 1.0) for b in blocks], dim=-1)
+        feats = torch.cat([math.sqrt(1.0 - w) * position, math.sqrt(w) * fixed_norm(head, 1.0)], dim=-1)
         return (self.out_norm * feats).reshape(*batch, self.feature_dim)
