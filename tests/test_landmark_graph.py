@@ -8,6 +8,7 @@ import torch
 
 from torchrl_sfl.landmarks.graph import LandmarkGraph, edge_threshold, edge_weights, filter_edges
 from torchrl_sfl.landmarks.sfs import normalize
+from torchrl_sfl.agents.config import SFLConfig
 
 T, F = True, False
 
@@ -491,3 +492,32 @@ def test_planning_tables_with_a_ban_are_the_rebuilt_tables_minus_that_edge():
     banned[1, 2] = True
     nh_c, hops_c = g.planning_tables(banned)
     assert nh_c[0, 3] == -1 and hops_c[0, 3] == -1 and nh_c[3, 0] == 2
+
+
+def test_sfs_floor_drops_edges_between_dissimilar_landmarks():
+    """``min_sfs`` keeps an edge only when its landmarks' SFS is at least the floor."""
+    counts = torch.tensor([[0.0, 5.0, 5.0], [5.0, 0.0, 5.0], [5.0, 5.0, 0.0]])
+    valid = torch.ones(3, dtype=torch.bool)
+    sim = torch.tensor([[1.0, 0.6, 0.1], [0.6, 1.0, 0.3], [0.1, 0.3, 1.0]])
+    adj = filter_edges(counts, valid, threshold=0.0, sfs=sim, min_sfs=0.3)
+    assert adj.tolist() == [[False, True, False], [True, False, True], [False, True, False]]
+    assert filter_edges(counts, valid, threshold=0.0).sum() == 6  # no floor: every edge
+    with pytest.raises(ValueError, match="min_sfs needs"):
+        filter_edges(counts, valid, threshold=0.0, min_sfs=0.3)
+
+
+def test_graph_rebuild_applies_the_sfs_floor():
+    """A counted transition between two orthogonal landmarks forms no edge under a floor."""
+    sf = torch.tensor([[1.0, 0.0], [0.0, 1.0], [0.8, 0.6]])
+    for floor, expected in ((None, 2), (0.5, 1)):
+        g = LandmarkGraph(capacity=3, obs_shape=(1,), sf_dim=2, delta_edge=0, min_edge_sfs=floor)
+        g.add(torch.zeros(3, 1, dtype=torch.uint8), sf)
+        g.record(landmark=torch.tensor([1, 2]), localized=torch.tensor([True, True]),
+                 transition_from=torch.tensor([0, 0]))
+        g.rebuild()
+        assert int(g.adjacency.sum()) == expected
+        assert bool(g.adjacency[0, 2])  # SFS 0.8: kept either way
+    with pytest.raises(ValueError, match="min_edge_sfs=2.0"):
+        LandmarkGraph(capacity=3, obs_shape=(1,), sf_dim=2, min_edge_sfs=2.0)
+    with pytest.raises(ValueError, match="edge_min_sfs=1.5"):
+        SFLConfig(edge_min_sfs=1.5)

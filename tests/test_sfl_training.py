@@ -287,7 +287,7 @@ def test_removed_options_are_refused_by_name():
             SFLConfig.preset("minigrid-fourroom", **{name: 1})
     import dataclasses
 
-    assert len(dataclasses.fields(SFLConfig)) <= 51
+    assert len(dataclasses.fields(SFLConfig)) <= 52
     with pytest.raises(ValueError, match="max_transition_gap=-1.*or None"):
         SFLConfig(max_transition_gap=-1)
     with pytest.raises(ValueError, match="feature_train_frames=-1.*0: a fixed encoder"):

@@ -113,6 +113,7 @@ def build_sfl_modules(
         replace=config.replace,
         candidate_order=config.candidate_order,
         candidate_capacity=config.candidate_capacity,
+        min_edge_sfs=config.edge_min_sfs,
     )
 
     def policy(mode: str, eps: float) -> FrontierExplorationPolicy:

@@ -86,6 +86,7 @@ class SFLConfig:
     rules: str = "ours"
     symmetric_counts: bool = False
     max_transition_gap: int | None = None  # ours: count a transition only this many unlocalised steps after the last
+    edge_min_sfs: float | None = None  # ours: an edge also needs its landmarks' SFS >= this (None: no floor)
     replace: str = "least_visited"  # the authors' code; "redundant" is ours (see LandmarkGraph)
     candidate_order: str = "newest"  # "novel" is ours: farthest-point choice among buffered candidates
     candidate_capacity: int = 256  # candidates kept between additions (ring buffer)
@@ -159,6 +160,9 @@ class SFLConfig:
         g = self.max_transition_gap
         if g is not None and (isinstance(g, bool) or not isinstance(g, int) or g < 0):
             raise ValueError(f"SFLConfig.max_transition_gap={g!r}: a number of steps >= 0, or None (no limit)")
+        m = self.edge_min_sfs
+        if m is not None and (isinstance(m, bool) or not isinstance(m, (int, float)) or not -1.0 <= m <= 1.0):
+            raise ValueError(f"SFLConfig.edge_min_sfs={m!r}: an SFS (cosine) in [-1, 1], or None (no floor)")
         if self.rules not in ("ours", "authors"):
             raise ValueError(f"SFLConfig.rules={self.rules!r}: use 'ours' or 'authors'")
         f = self.edge_filter

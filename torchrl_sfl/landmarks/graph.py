@@ -19,7 +19,7 @@ import torch
 from torch import nn
 
 from torchrl_sfl.landmarks.planning import shortest_path_tables
-from torchrl_sfl.landmarks.sfs import masked_sfs
+from torchrl_sfl.landmarks.sfs import masked_sfs, sfs
 
 __all__ = [
     "LandmarkGraph",
@@ -56,6 +56,8 @@ def filter_edges(
     failures: torch.Tensor | None = None,
     max_failures: float = 1.0,
     inclusive: bool = False,
+    sfs: torch.Tensor | None = None,
+    min_sfs: float | None = None,
 ) -> torch.Tensor:
     """Boolean adjacency ``i -> j`` from transition counts and the paper's filters.
 
@@ -66,7 +68,10 @@ def filter_edges(
       (SGM's k-nearest filter, random spawn);
     * ``temporal_window``: keep only edges with ``|order[i] - order[j]| < temporal_window``
       where ``order`` is the landmarks' insertion order (fixed spawn, supplement D.3);
-    * ``failures``: drop edges whose (decayed) failure count is ``>= max_failures``.
+    * ``failures``: drop edges whose (decayed) failure count is ``>= max_failures``;
+    * ``min_sfs`` (ours): drop edges whose landmarks' SFS ``sfs[i, j]`` is below it, i.e.
+      transitions between places the SF says are far apart (counted after the agent was
+      localised at one, lost its way, and re-localised at the other).
 
     Args:
         counts: ``(L, L)`` landmark transition counts.
@@ -78,6 +83,8 @@ def filter_edges(
         failures: ``(L, L)`` decayed failure counts (``None``: no failure filter).
         max_failures: an edge is dropped while its failure count is at least this.
         inclusive: keep counts equal to the threshold (the authors' code: at least the median).
+        sfs: ``(L, L)`` SFS between the landmarks (needed by ``min_sfs``).
+        min_sfs: an edge needs ``sfs[i, j] >= min_sfs`` (``None``: no SFS floor).
 
     Returns:
         ``(L, L)`` bool adjacency.
@@ -99,6 +106,12 @@ def filter_edges(
         adj &= gap < temporal_window
     if failures is not None:
         adj &= failures < max_failures
+    if min_sfs is not None:
+        if sfs is None:
+            raise ValueError("min_sfs needs the landmarks' SFS matrix (sfs=)")
+        if sfs.shape != counts.shape:
+            raise ValueError(f"sfs has shape {tuple(sfs.shape)}; expected the counts' {tuple(counts.shape)}")
+        adj &= sfs >= min_sfs
     if top_k is not None and top_k < L:
         masked = torch.where(adj, counts.float(), torch.full_like(counts.float(), -1.0))
         kth = masked.topk(top_k, dim=1).indices
@@ -218,6 +231,8 @@ class LandmarkGraph(nn.Module):
             landmarks' storage indices, inclusive window; a replaced landmark keeps its slot).
         weight_rule: ``"neglog"`` (``-log`` transition probability) or ``"inverse"`` (``1 / N``,
             the authors' ViZDoom code); see :func:`edge_weights`.
+        min_edge_sfs: ours: an edge also needs its two landmarks' SFS to be at least this
+            (``None``: no floor, the paper and the authors' configs); see :func:`filter_edges`.
         replace: which landmark a new one replaces when the graph is full:
             ``"least_visited"`` (the authors' code) or ``"redundant"`` (ours: the landmark
             with the highest SFS to another landmark, so that frontier landmarks, which are
@@ -265,8 +280,13 @@ class LandmarkGraph(nn.Module):
         inclusive_threshold: bool = False,
         temporal_order: str = "insertion",
         weight_rule: str = "neglog",
+        min_edge_sfs: float | None = None,
     ) -> None:
         super().__init__()
+        if min_edge_sfs is not None and (isinstance(min_edge_sfs, bool) or not isinstance(min_edge_sfs, (int, float))
+                                         or not -1.0 <= min_edge_sfs <= 1.0):
+            raise ValueError(f"min_edge_sfs={min_edge_sfs!r}: an SFS (cosine) in [-1, 1], or None (no floor)")
+        self.min_edge_sfs = min_edge_sfs
         _check_options(capacity=capacity, delta_add=delta_add, delta_edge=delta_edge, n_cand=n_cand,
                        replace=replace, candidate_order=candidate_order, failure_rule=failure_rule,
                        temporal_order=temporal_order, weight_rule=weight_rule)
@@ -519,6 +539,8 @@ class LandmarkGraph(nn.Module):
             failures=self.failures if removing else None,
             max_failures=self.max_failures,
             inclusive=self.inclusive_threshold,
+            sfs=sfs(self.sf, self.sf) if self.min_edge_sfs is not None else None,
+            min_sfs=self.min_edge_sfs,
         )
         self.adjacency.copy_(adj)
         self._weights = self._edge_weights(counts, adj)
