@@ -12,17 +12,29 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Sequence
 
-__all__ = ["SFLConfig", "PRESETS", "parse_overrides"]
+from torchrl_sfl.agents._validation import BOOL, FLOAT, INT, INTS, NONE, STR, CrossRule, Rule, check_types, validate
+
+__all__ = ["SFLConfig", "PRESETS", "SFL_RULES", "SFL_CROSS_RULES", "parse_overrides"]
 
 
 def parse_overrides(items: Sequence[str]) -> dict:
     """Command-line ``FIELD=VALUE`` strings to typed :class:`SFLConfig` overrides.
 
-    Values are read as Python literals where possible, else kept as strings.
+    Values are read as Python literals where possible, else kept as strings; ``true`` /
+    ``false`` and ``none`` / ``null`` are read in any case (a string ``"false"`` would be
+    truthy). A value of a kind its field does not take (``lr=abc``, ``n_add=4e3``) is refused
+    here, with the field's rule; ranges and unknown names are checked by :class:`SFLConfig`.
+
+    Raises:
+        ValueError: an item without ``=``, or a value of the wrong kind for its field.
 
     Example:
-        >>> parse_overrides(["n_add=4000", "delta_edge=median", "edge_filter=None", "sf_center=false"])
+        >>> parse_overrides(["n_add=4000", "delta_edge=median", "edge_filter=none", "sf_center=false"])
         {'n_add': 4000, 'delta_edge': 'median', 'edge_filter': None, 'sf_center': False}
+        >>> parse_overrides(["lr=abc"])
+        Traceback (most recent call last):
+        ...
+        ValueError: --set lr=abc: SFLConfig.lr='abc' must be a number; expected a learning rate > 0, e.g. 5e-4
     """
     out = {}
     for item in items:
@@ -30,19 +42,29 @@ def parse_overrides(items: Sequence[str]) -> dict:
             raise ValueError(f"--set {item!r}: expected FIELD=VALUE, e.g. --set n_add=4000")
         k, v = item.split("=", 1)
         k, v = k.strip(), v.strip()
-        if v.lower() in ("true", "false"):  # shell habit: a string "false" would be truthy
-            out[k] = v.lower() == "true"
+        words = {"true": True, "false": False, "none": None, "null": None}  # shell habits, any case
+        if v.lower() in words:
+            out[k] = words[v.lower()]
             continue
         try:
             out[k] = ast.literal_eval(v)
         except (ValueError, SyntaxError):
             out[k] = v  # plain strings such as 'median'
+        try:
+            check_types("SFLConfig", {k: out[k]}, SFL_RULES)
+        except ValueError as e:
+            raise ValueError(f"--set {item}: {e}") from None
     return out
 
 
 @dataclass(kw_only=True)
 class SFLConfig:
     """All SFL hyperparameters. Use :meth:`preset` for the paper's settings.
+
+    Every field is checked when the config is made against its rule in :data:`SFL_RULES`
+    (the kinds of value it takes and its range) and the rules between fields in
+    :data:`SFL_CROSS_RULES`; a bad value raises ``ValueError`` naming the field, the value
+    and what is allowed (``docs/reliability.md``).
 
     Example:
         >>> cfg = SFLConfig.preset("minigrid-fourroom", total_frames=5_000)
@@ -114,60 +136,7 @@ class SFLConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        checks = {
-            "num_envs": self.num_envs >= 1,
-            "frames_per_batch": self.frames_per_batch >= self.num_envs and self.frames_per_batch % self.num_envs == 0,
-            "total_frames": self.total_frames >= self.frames_per_batch,
-            "batch_size": self.batch_size >= self.slice_len and self.batch_size % self.slice_len == 0,
-            "slice_len": self.slice_len > max(self.n_steps, 10),
-            "max_landmarks": self.max_landmarks >= 1,
-            "lr": self.lr > 0,
-            "window": self.window >= 1,
-            "frames_per_update": self.frames_per_update >= 1,
-        }
-        hints = {
-            "frames_per_batch": f"a positive multiple of num_envs={self.num_envs}",
-            "total_frames": f">= frames_per_batch={self.frames_per_batch}",
-            "batch_size": f"a multiple of slice_len={self.slice_len}",
-            "slice_len": f"> max(n_steps={self.n_steps}, 10) so that time-contrastive negatives exist",
-        }
-        for f in dataclasses.fields(self):  # a flag given a string or a number is a typo, not a choice
-            if f.type in (bool, "bool") and not isinstance(getattr(self, f.name), bool):
-                raise ValueError(
-                    f"SFLConfig.{f.name}={getattr(self, f.name)!r} must be True or False "
-                    f"(on the command line: --set {f.name}=False)"
-                )
-        for name, ok in checks.items():
-            if not ok:
-                raise ValueError(
-                    f"SFLConfig.{name}={getattr(self, name)!r} is invalid; "
-                    f"expected {hints.get(name, 'a positive value')}"
-                )
-        if self.eval_n_land is not None and (isinstance(self.eval_n_land, bool) or not isinstance(self.eval_n_land, int)
-                                             or self.eval_n_land < 1):
-            raise ValueError(f"SFLConfig.eval_n_land={self.eval_n_land!r}: a positive number of steps, "
-                             "or None (n_land)")
-        if self.feature_train_frames is not None and (isinstance(self.feature_train_frames, bool)
-                                                      or not isinstance(self.feature_train_frames, int)
-                                                      or self.feature_train_frames < 0):
-            raise ValueError(f"SFLConfig.feature_train_frames={self.feature_train_frames!r}: a number of frames >= 0 "
-                             "(0: a fixed encoder), or None (train the encoder throughout)")
-        if isinstance(self.sf_delta_clip, bool) or not isinstance(self.sf_delta_clip, (int, float)) \
-                or not self.sf_delta_clip > 0:
-            raise ValueError(f"SFLConfig.sf_delta_clip={self.sf_delta_clip!r}: the SF loss's Huber threshold, "
-                             "a number > 0")
-        g = self.max_transition_gap
-        if g is not None and (isinstance(g, bool) or not isinstance(g, int) or g < 0):
-            raise ValueError(f"SFLConfig.max_transition_gap={g!r}: a number of steps >= 0, or None (no limit)")
-        if self.rules not in ("ours", "authors"):
-            raise ValueError(f"SFLConfig.rules={self.rules!r}: use 'ours' or 'authors'")
-        f = self.edge_filter
-        if not (f is None or f in ("temporal", "temporal-slot")
-                or (isinstance(f, int) and not isinstance(f, bool) and f >= 1)):
-            raise ValueError(f"SFLConfig.edge_filter={f!r}: use None, a number k >= 1 (top-k edges), "
-                             "'temporal' or 'temporal-slot'")
-        if self.delta_edge != "median" and (isinstance(self.delta_edge, str) or self.delta_edge < 0):
-            raise ValueError(f"SFLConfig.delta_edge={self.delta_edge!r}: use a number >= 0 or 'median'")
+        validate(self, SFL_RULES, SFL_CROSS_RULES)
 
     @classmethod
     def preset(cls, name: str, **overrides) -> "SFLConfig":
@@ -181,6 +150,101 @@ class SFLConfig:
                              "lists the options that were removed)")
         return cls(**{**PRESETS[name], **overrides})
 
+
+def _cosine(v: float) -> bool:
+    return -1.0 <= v <= 1.0
+
+
+def _prob(v: float) -> bool:
+    return 0.0 <= v <= 1.0
+
+
+_FLAG = Rule((BOOL,), None, "on the command line: --set {name}=False")
+
+#: One rule per :class:`SFLConfig` field: accepted kinds, range and what to write instead
+#: (``tests/test_config_validation.py`` checks that every field has one).
+SFL_RULES: dict[str, Rule] = {
+    # --- SF learning
+    "sf_hidden": Rule((INTS,), lambda v: all(h >= 1 for h in v),
+                      "a tuple of layer widths >= 1 (empty: no hidden layer), e.g. --set 'sf_hidden=(512, 256)'"),
+    "sf_batch_norm": _FLAG,
+    "lr": Rule((FLOAT,), lambda v: v > 0, "a learning rate > 0, e.g. 5e-4"),
+    "batch_size": Rule((INT,), lambda v: v >= 1, "a positive multiple of slice_len={c.slice_len}"),
+    "n_steps": Rule((INT,), lambda v: v >= 1, "a number of bootstrap steps >= 1 (1: one-step TD)"),
+    "gamma": Rule((FLOAT,), lambda v: 0.0 < v < 1.0, "a discount with 0 < gamma < 1, e.g. 0.95"),
+    "replay_size": Rule((INT,), lambda v: v >= 1, "a number of transitions >= batch_size={c.batch_size}"),
+    "target_update": Rule((INT,), lambda v: v >= 1, "a number of SF steps >= 1 between target-network copies"),
+    "grad_clip": Rule((FLOAT,), lambda v: v > 0, "a gradient-norm bound > 0"),
+    "sf_delta_clip": Rule((FLOAT,), lambda v: v > 0, "the SF loss's Huber threshold, a number > 0"),
+    "sf_output_scale": Rule((FLOAT, STR), lambda v: v == "horizon" if isinstance(v, str) else v > 0,
+                            "a positive number or 'horizon' (1 / (1 - gamma))"),
+    "sf_center": _FLAG,
+    # --- features
+    "feature_dim": Rule((INT,), lambda v: v >= 1, "a number of features >= 1 (the encoder's output size)"),
+    "tcl_triplets_per_slice": Rule((INT, NONE), lambda v: v >= 1,
+                                   "a number of anchors per slice >= 1, or None (slice_len)"),
+    "feature_train_frames": Rule((INT, NONE), lambda v: v >= 0, "a number of frames >= 0 (0: a fixed encoder), "
+                                 "or None (train the encoder throughout)"),
+    # --- landmark graph
+    "max_landmarks": Rule((INT,), lambda v: v >= 1, "a number of landmarks >= 1"),
+    "delta_add": Rule((FLOAT,), _cosine, "an SFS (cosine similarity) threshold in [-1, 1]"),
+    "delta_local": Rule((FLOAT, NONE), _cosine,
+                        "an SFS (cosine similarity) threshold in [-1, 1], or None (always localise)"),
+    "delta_edge": Rule((FLOAT, STR), lambda v: v == "median" if isinstance(v, str) else v >= 0,
+                       "a number >= 0 or 'median'"),
+    "n_cand": Rule((INT,), lambda v: v >= 1, "a number of candidates >= 1 added per step"),
+    "n_add": Rule((INT,), lambda v: v >= 1, "a number of frames >= 1 between landmark additions"),
+    "n_update": Rule((INT,), lambda v: v >= 1, "a number of frames >= 1 between landmark SF updates"),
+    "n_form_edges": Rule((INT,), lambda v: v >= 1, "a number of frames >= 1 between edge rebuilds"),
+    "window": Rule((INT,), lambda v: v >= 1, "a number of steps >= 1 (the SFS median window)"),
+    "edge_filter": Rule((INT, STR, NONE), lambda v: v in ("temporal", "temporal-slot") if isinstance(v, str)
+                        else v >= 1, "None, a number k >= 1 (top-k edges), 'temporal' or 'temporal-slot'"),
+    "rules": Rule((STR,), lambda v: v in ("ours", "authors"), "'ours' or 'authors'"),
+    "symmetric_counts": _FLAG,
+    "max_transition_gap": Rule((INT, NONE), lambda v: v >= 0, "a number of steps >= 0, or None (no limit)"),
+    "replace": Rule((STR,), lambda v: v in ("least_visited", "redundant"), "'least_visited' or 'redundant'"),
+    "candidate_order": Rule((STR,), lambda v: v in ("newest", "novel"), "'newest' or 'novel'"),
+    "candidate_capacity": Rule((INT,), lambda v: v >= 1, "a number of candidates >= 1 (the ring buffer's size)"),
+    # --- navigation
+    "n_front": Rule((INT,), lambda v: v >= 1, "a number of steps >= 1"),
+    "n_explore": Rule((INT,), lambda v: v >= 1, "a number of steps >= 1"),
+    "n_land": Rule((INT,), lambda v: v >= 1, "a number of steps >= 1 per hop"),
+    "eps_train": Rule((FLOAT,), _prob, "a probability in [0, 1]"),
+    # --- evaluation
+    "eps_eval": Rule((FLOAT,), _prob, "a probability in [0, 1]"),
+    "eval_goal_link": Rule((STR,), lambda v: v in ("nearest", "reachable"), "'nearest' or 'reachable'"),
+    "eval_replan": _FLAG,
+    "eval_goal_steps": Rule((INT, NONE), lambda v: v >= 1,
+                            "a number of steps >= 1, or None (2 n_land without progress)"),
+    "eval_n_land": Rule((INT, NONE), lambda v: v >= 1, "a positive number of steps, or None (n_land)"),
+    "eval_avoid_loops": Rule((INT,), lambda v: v >= 0, "a number of steps >= 0 (0: off)"),
+    # --- run
+    "train_terminate_on_goal": _FLAG,
+    "num_envs": Rule((INT,), lambda v: v >= 1, "a number of envs >= 1"),
+    "frames_per_batch": Rule((INT,), lambda v: v >= 1, "a positive multiple of num_envs={c.num_envs}"),
+    "total_frames": Rule((INT,), lambda v: v >= 1, ">= frames_per_batch={c.frames_per_batch}"),
+    "frames_per_update": Rule((INT,), lambda v: v >= 1, "a number of env steps >= 1 per gradient step"),
+    "init_random_frames": Rule((INT,), lambda v: v >= 0, "a number of frames >= 0 before learning starts"),
+    "slice_len": Rule((INT,), lambda v: v > 10, "> max(n_steps={c.n_steps}, 10) so that time-contrastive "
+                      "negatives exist"),
+    "eval_interval": Rule((INT,), lambda v: v >= 0, "a number of frames >= 0 (0: only at the end)"),
+    "checkpoint_interval": Rule((INT,), lambda v: v >= 0, "a number of frames >= 0 (0: only at the end)"),
+    "seed": Rule((INT,), lambda v: v >= 0, "an integer >= 0"),
+}
+
+#: Rules between :class:`SFLConfig` fields, checked once every field passes its own rule.
+SFL_CROSS_RULES: tuple[CrossRule, ...] = (
+    CrossRule("frames_per_batch", lambda c: c.frames_per_batch % c.num_envs == 0,
+              "a positive multiple of num_envs={c.num_envs}"),
+    CrossRule("total_frames", lambda c: c.total_frames >= c.frames_per_batch,
+              ">= frames_per_batch={c.frames_per_batch}"),
+    CrossRule("slice_len", lambda c: c.slice_len > c.n_steps,
+              "> max(n_steps={c.n_steps}, 10) so that time-contrastive negatives exist"),
+    CrossRule("batch_size", lambda c: c.batch_size % c.slice_len == 0, "a multiple of slice_len={c.slice_len}"),
+    CrossRule("replay_size", lambda c: c.replay_size >= c.batch_size and c.replay_size > 4 * c.slice_len,
+              ">= batch_size={c.batch_size} and > 4 * slice_len={c.slice_len} (learning starts once the replay "
+              "holds more than four slices)"),
+)
 
 # MiniGrid: tables 5/6 right column with our measured changes, each one a row of (docs/ablations.md)
 _MINIGRID = dict(

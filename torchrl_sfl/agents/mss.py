@@ -25,12 +25,13 @@ from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.envs import Compose, EnvBase, InitTracker, TensorDictPrimer, TransformedEnv
 from torchrl.objectives import DQNLoss, HardUpdate
 
+from torchrl_sfl.agents._validation import FLOAT, INT, STR, CrossRule, Rule, validate
 from torchrl_sfl.landmarks.fps import farthest_point_sampling
 from torchrl_sfl.modules.uvfa import UVFANetwork, make_uvfa_actor
 from torchrl_sfl.policies.mss import MSSPlanner, MSSPolicy
 from torchrl_sfl.transforms.her import ExactGoalReward, HERTransform
 
-__all__ = ["MSSConfig", "MSS_PRESETS", "MSSTrainer", "make_mss_env", "evaluate_mss"]
+__all__ = ["MSSConfig", "MSS_PRESETS", "MSS_RULES", "MSS_CROSS_RULES", "MSSTrainer", "make_mss_env", "evaluate_mss"]
 
 
 @dataclass(frozen=True)
@@ -38,7 +39,9 @@ class MSSConfig:
     """MSS hyperparameters. The first block is supplement table 8; the rest are ours.
 
     Use the presets :meth:`fourroom` / :meth:`multiroom` (or ``MSS_PRESETS[name]``) and
-    ``dataclasses.replace(cfg, ...)`` to change a field.
+    ``dataclasses.replace(cfg, ...)`` to change a field. Every field is checked against its
+    rule in :data:`MSS_RULES` (and :data:`MSS_CROSS_RULES`); a bad value raises ``ValueError``
+    naming the field, the value and what is allowed.
     """
 
     # --- supplement table 8 (MiniGrid columns)
@@ -67,32 +70,7 @@ class MSSConfig:
     reach_distance: float = 1.0
 
     def __post_init__(self) -> None:
-        checks = {
-            "lr": self.lr > 0,
-            "batch_size": self.batch_size >= 1,
-            "buffer_size": self.buffer_size >= self.batch_size,
-            "gamma": 0 < self.gamma < 1,
-            "target_update_interval": self.target_update_interval >= 1,
-            "clip_threshold": self.clip_threshold < 0,
-            "max_landmarks": self.max_landmarks >= 1,
-            "her_future_limit": self.her_future_limit >= 1,
-            "her_relabel_ratio": 0 <= self.her_relabel_ratio <= 1,
-            "landmark_pool_size": self.landmark_pool_size >= self.max_landmarks,
-            "landmark_interval": self.landmark_interval >= 1,
-            "warmup_steps": self.warmup_steps >= 0,
-            "frames_per_batch": self.frames_per_batch >= 1,
-            "updates_per_step": self.updates_per_step >= 0,
-        }
-        for name in ("eps_plan", "eps_explore", "eps_eval"):
-            checks[name] = 0 <= getattr(self, name) <= 1
-        bad = [k for k, ok in checks.items() if not ok]
-        if bad:
-            k = bad[0]
-            raise ValueError(
-                f"MSSConfig.{k}={getattr(self, k)!r} is out of range (lr>0, 0<gamma<1, "
-                "clip_threshold<0, probabilities in [0,1], buffer_size>=batch_size, "
-                "landmark_pool_size>=max_landmarks, counts>=1)"
-            )
+        validate(self, MSS_RULES, MSS_CROSS_RULES)
 
     @classmethod
     def fourroom(cls, **overrides) -> "MSSConfig":
@@ -109,6 +87,45 @@ class MSSConfig:
         base.update(overrides)
         return cls(**base)
 
+
+
+def _prob(v: float) -> bool:
+    return 0.0 <= v <= 1.0
+
+
+#: One rule per :class:`MSSConfig` field: accepted kinds, range and what to write instead
+#: (``tests/test_config_validation.py`` checks that every field has one).
+MSS_RULES: dict[str, Rule] = {
+    "lr": Rule((FLOAT,), lambda v: v > 0, "a learning rate > 0, e.g. 1e-4"),
+    "batch_size": Rule((INT,), lambda v: v >= 1, "a number of transitions >= 1"),
+    "buffer_size": Rule((INT,), lambda v: v >= 1, "a number of transitions >= batch_size={c.batch_size}"),
+    "gamma": Rule((FLOAT,), lambda v: 0.0 < v < 1.0, "a discount with 0 < gamma < 1, e.g. 0.99"),
+    "target_update_interval": Rule((INT,), lambda v: v >= 1, "a number of updates >= 1 between target copies"),
+    "clip_threshold": Rule((FLOAT,), lambda v: v < 0, "a Q-value threshold < 0, e.g. -3"),
+    "max_landmarks": Rule((INT,), lambda v: v >= 1, "a number of landmarks >= 1"),
+    "her_future_limit": Rule((INT,), lambda v: v >= 1, "a number of steps >= 1"),
+    "eps_plan": Rule((FLOAT,), _prob, "a probability in [0, 1]"),
+    "eps_explore": Rule((FLOAT,), _prob, "a probability in [0, 1]"),
+    "eps_eval": Rule((FLOAT,), _prob, "a probability in [0, 1]"),
+    "her_relabel_ratio": Rule((FLOAT,), _prob, "a fraction in [0, 1]"),
+    "landmark_pool_size": Rule((INT,), lambda v: v >= 1, "a number of states >= max_landmarks={c.max_landmarks}"),
+    "landmark_interval": Rule((INT,), lambda v: v >= 1, "a number of env steps >= 1"),
+    "warmup_steps": Rule((INT,), lambda v: v >= 0, "a number of env steps >= 0"),
+    "frames_per_batch": Rule((INT,), lambda v: v >= 1, "a number of env steps >= 1"),
+    "updates_per_step": Rule((FLOAT,), lambda v: v >= 0, "a number of updates per env step >= 0"),
+    "loss_function": Rule((STR,), lambda v: v in ("l2", "l1", "smooth_l1"), "'l2', 'l1' or 'smooth_l1'"),
+    "grad_clip": Rule((FLOAT,), lambda v: v > 0, "a gradient-norm bound > 0"),
+    "feature_dim": Rule((INT,), lambda v: v >= 1, "a number of features >= 1"),
+    "hidden": Rule((INT,), lambda v: v >= 1, "a layer width >= 1"),
+    "reach_distance": Rule((FLOAT,), lambda v: v >= 0, "a UVFA distance >= 0"),
+}
+
+#: Rules between :class:`MSSConfig` fields, checked once every field passes its own rule.
+MSS_CROSS_RULES: tuple[CrossRule, ...] = (
+    CrossRule("buffer_size", lambda c: c.buffer_size >= c.batch_size, ">= batch_size={c.batch_size}"),
+    CrossRule("landmark_pool_size", lambda c: c.landmark_pool_size >= c.max_landmarks,
+              ">= max_landmarks={c.max_landmarks}"),
+)
 
 MSS_PRESETS: dict[str, MSSConfig] = {
     "fourroom": MSSConfig.fourroom(),
