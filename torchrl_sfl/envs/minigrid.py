@@ -15,6 +15,7 @@ the result bit for bit against ``FullyObsWrapper`` on thousands of random steps.
 
 from __future__ import annotations
 
+import numbers
 from collections import deque
 from collections.abc import Sequence
 
@@ -67,7 +68,8 @@ class MiniGridGoalEnv(EnvBase):
 
     Actions (``"action"``, int64 in 0..3): turn left, turn right, forward, toggle (minigrid
     actions 0, 1, 2, 5). Moving into a wall or a closed door leaves the agent in place;
-    toggle opens or closes a door in front of the agent.
+    toggle opens or closes a door in front of the agent. A float or out-of-range action
+    raises ``ValueError``; stepping or resetting after :meth:`close` raises ``RuntimeError``.
 
     Outputs:
 
@@ -104,7 +106,7 @@ class MiniGridGoalEnv(EnvBase):
         start_pose: default ``(x, y, dir)``; ``None`` takes the layout's.
         goal_pos: default ``(x, y)``; ``None`` takes the layout's.
         goal_dir: heading drawn for the agent in ``"goal_pixels"`` (0..3).
-        max_steps: episode limit; ``None`` takes 100 (FourRoom) or 40 x ``num_rooms``.
+        max_steps: episode limit, an int >= 1; ``None`` takes 100 (FourRoom) or 40 x ``num_rooms``.
         random_start: sample the start pose at each reset unless one is given.
         terminate_on_goal: end the episode when the agent steps on the goal (minigrid's
             rule, the default). ``False`` (for reward-free training) reports ``"success"``
@@ -153,8 +155,8 @@ class MiniGridGoalEnv(EnvBase):
             raise ValueError(f"goal_dir={goal_dir!r} is out of range; allowed 0..3")
         if max_steps is None:
             max_steps = default_limit
-        if int(max_steps) < 1:
-            raise ValueError(f"max_steps={max_steps} must be >= 1")
+        if isinstance(max_steps, bool) or not isinstance(max_steps, numbers.Integral) or max_steps < 1:
+            raise ValueError(f"max_steps={max_steps!r} must be an int >= 1 (an episode limit in steps)")
 
         super().__init__(device=device, batch_size=torch.Size([]))
         self.layout = layout
@@ -193,6 +195,7 @@ class MiniGridGoalEnv(EnvBase):
         self._goal = self._default_goal
         self._goal_pixels = self._goal_image(self._goal)
         self._t = 0
+        self._closed = False
         self._make_specs()
 
     def _index_static_cells(self, grid: Grid) -> None:
@@ -421,7 +424,17 @@ class MiniGridGoalEnv(EnvBase):
         arr[x, y, 2] = self._dir
         return torch.from_numpy(arr)
 
+    def close(self, *, raise_if_closed: bool = True) -> None:
+        """Mark the env closed: a later :meth:`reset` or :meth:`step` raises ``RuntimeError``."""
+        self._closed = True
+        super().close(raise_if_closed=raise_if_closed)
+
+    def _closed_error(self) -> RuntimeError:
+        return RuntimeError(f"this {type(self).__name__} is closed; make a new env to step or reset")
+
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        if self._closed:
+            raise self._closed_error()
         start = kwargs.pop(self.start_key, None)
         goal = kwargs.pop(self.goal_key, None)
         kwargs.pop("set_state", None)  # TorchRL-internal flag, nothing to restore here
@@ -497,7 +510,13 @@ class MiniGridGoalEnv(EnvBase):
         return next_tensordict_out
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        a = int(tensordict.get("action"))
+        if self._closed:
+            raise self._closed_error()
+        action = tensordict.get("action")
+        if action.dtype.is_floating_point or action.dtype is torch.bool:  # 2.7 would step as 2
+            raise ValueError(f"action={action.tolist()!r} must be an integer tensor (int64) in "
+                             f"0..{self.num_actions - 1}")
+        a = int(action)
         d = self._dir
         if a == 0:
             self._dir = (d - 1) % 4

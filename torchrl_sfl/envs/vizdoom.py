@@ -171,7 +171,9 @@ class ViZDoomGoalEnv(EnvBase):
 
     Raises:
         FileNotFoundError: ``wad`` does not exist.
-        ValueError: unknown map name or bad argument values.
+        ValueError: unknown map name, a truncated or corrupt WAD, or bad argument values; at
+            :meth:`step`, an action that is not an integer in ``0..6``.
+        RuntimeError: :meth:`step` or :meth:`reset` after :meth:`close`.
 
     Example:
         >>> env = ViZDoomGoalEnv(maze_kwargs=dict(rows=3, cols=3, seed=1))
@@ -404,6 +406,8 @@ class ViZDoomGoalEnv(EnvBase):
 
     # -- EnvBase API ---------------------------------------------------------------------------
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        if self._game is None:
+            raise self._closed_error()
         start = self._poses_from(tensordict, self.start_key)
         goal = self._poses_from(tensordict, self.goal_key)
         if start is not None:
@@ -465,9 +469,23 @@ class ViZDoomGoalEnv(EnvBase):
             device=self.device,
         )
 
+    def _closed_error(self) -> RuntimeError:
+        return RuntimeError(f"this {type(self).__name__} is closed (its engine stopped); make a new env to "
+                            "step or reset")
+
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         g, ep = self._game, self._ep
-        g.set_action(self._action_table[int(tensordict.get("action"))])
+        if g is None:
+            raise self._closed_error()
+        action = tensordict.get("action")
+        if action.dtype.is_floating_point or action.dtype is torch.bool:
+            raise ValueError(f"action={action.tolist()!r} must be an integer tensor (int64) in "
+                             f"0..{len(ACTION_NAMES) - 1} ({', '.join(ACTION_NAMES)})")
+        a = int(action)
+        if not 0 <= a < len(ACTION_NAMES):  # -1 would index the last action (turn right)
+            raise ValueError(f"action={a} is out of range; allowed 0..{len(ACTION_NAMES) - 1} "
+                             f"({', '.join(ACTION_NAMES)})")
+        g.set_action(self._action_table[a])
         g.advance_action(self.frame_skip, True)
         ep.t += 1
         success = False

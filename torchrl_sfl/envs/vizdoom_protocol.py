@@ -84,21 +84,40 @@ def vizdoom_env_settings(
         ``(env_kwargs, name, preset, encoder_preset)``: the frames follow the encoder preset
         (grayscale for one channel, downsampled from 120 rows to its frame size).
 
+    Raises:
+        ValueError: an unknown protocol or encoder preset, a preset that is not an SFL preset
+            or is a MiniGrid one, or a maze size that is not ``ROWSxCOLS``.
+
     Example:
         >>> env_kwargs, name, preset, encoder = vizdoom_env_settings(maze="3x4", maze_seed=2)
         >>> env_kwargs["maze_kwargs"], name, preset, encoder
         ({'rows': 3, 'cols': 4, 'seed': 2}, 'maze3x4-s2', 'vizdoom-cpu-fixed', 'cpu')
     """
+    from torchrl_sfl.agents.config import PRESETS
     from torchrl_sfl.modules.oracle import ORACLE_ENCODER
     from torchrl_sfl.modules.vizdoom_encoder import VIZDOOM_ENCODER_PRESETS
 
+    if protocol not in ("fixed", "random"):
+        raise ValueError(f"protocol={protocol!r}: use 'fixed' or 'random'")
     preset = preset or f"vizdoom-cpu-{protocol}"
+    if preset not in PRESETS or preset.startswith("minigrid"):
+        what = "a MiniGrid preset" if preset.startswith("minigrid") else "not an SFL preset"
+        raise ValueError(f"preset={preset!r} is {what}; a ViZDoom run takes one of "
+                         f"{sorted(p for p in PRESETS if not p.startswith('minigrid'))}")
+    if encoder is not None and encoder != ORACLE_ENCODER and encoder not in VIZDOOM_ENCODER_PRESETS:
+        raise ValueError(f"unknown encoder preset {encoder!r}; choose one of "
+                         f"{[*sorted(VIZDOOM_ENCODER_PRESETS), ORACLE_ENCODER]}")
     encoder_preset = encoder or ("cpu" if preset.startswith("vizdoom-cpu") else "paper")
     enc_cfg = VIZDOOM_ENCODER_PRESETS["cpu" if encoder_preset == ORACLE_ENCODER else encoder_preset]
     env_kwargs = dict(grayscale=enc_cfg["frame_channels"] == 1, downsample=120 // enc_cfg["frame_size"][0],
                       random_start=protocol == "random")
     if wad is None:
-        rows, cols = (int(v) for v in maze.lower().split("x"))
+        try:
+            rows, cols = (int(v) for v in maze.lower().split("x"))
+        except ValueError:
+            rows = cols = 0
+        if rows < 1 or cols < 1:
+            raise ValueError(f"maze={maze!r}: expected ROWSxCOLS with two positive integers, e.g. '5x5'")
         env_kwargs["maze_kwargs"] = dict(rows=rows, cols=cols, seed=maze_seed)
         name = f"maze{rows}x{cols}-s{maze_seed}"
     else:

@@ -56,7 +56,8 @@ def read_wad(path: str | Path) -> list[tuple[str, bytes]]:
 
     Raises:
         FileNotFoundError: if ``path`` does not exist.
-        ValueError: if the file is not an IWAD/PWAD.
+        ValueError: if the file is not an IWAD/PWAD, or is truncated or corrupt (its
+            directory or a lump lies outside the file).
     """
     path = Path(path)
     if not path.is_file():
@@ -65,11 +66,22 @@ def read_wad(path: str | Path) -> list[tuple[str, bytes]]:
     if len(data) < 12 or data[:4] not in (b"IWAD", b"PWAD"):
         raise ValueError(f"{str(path)!r} is not a WAD file (expected an IWAD/PWAD header)")
     n, off = struct.unpack_from("<ii", data, 4)
-    lumps = []
-    for i in range(n):
-        lo, size, name = struct.unpack_from("<ii8s", data, off + 16 * i)
-        lumps.append((name.rstrip(b"\0").decode("latin1").upper(), data[lo : lo + size]))
-    return lumps
+    if n == 0:
+        return []
+    if n < 0 or off < 12 or off + 16 * n > len(data):
+        raise ValueError(f"{str(path)!r} is truncated or not a WAD: its header names {n} lumps in a directory at "
+                         f"byte {off}, but the file has {len(data)} bytes")
+    directory = np.frombuffer(data, dtype=np.dtype([("lo", "<i4"), ("size", "<i4"), ("name", "S8")]), count=n,
+                              offset=off)
+    lo, size = directory["lo"].astype(np.int64), directory["size"].astype(np.int64)
+    bad = (size < 0) | ((size > 0) & ((lo < 0) | (lo + size > len(data))))  # markers have no data
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        raise ValueError(f"{str(path)!r} is truncated or not a WAD: lump {i} "
+                         f"({directory['name'][i].decode('latin1')!r}) at byte {int(directory['lo'][i])} with "
+                         f"{int(directory['size'][i])} bytes lies outside the file's {len(data)} bytes")
+    return [(name.rstrip(b"\0").decode("latin1").upper(), data[lo : lo + size])
+            for lo, size, name in directory.tolist()]
 
 
 def write_wad(path: str | Path, lumps: Iterable[tuple[str, bytes]], *, ident: bytes = b"PWAD") -> Path:
@@ -334,4 +346,9 @@ def read_map(path: str | Path, map_name: str = "MAP01") -> MapData:
     missing = {"VERTEXES", "LINEDEFS", "SIDEDEFS", "SECTORS"} - set(group)
     if missing:
         raise ValueError(f"map {map_name!r} in {str(path)!r} lacks lumps {sorted(missing)}")
+    record = {"VERTEXES": 4, "LINEDEFS": 16 if "BEHAVIOR" in group else 14, "SIDEDEFS": 30, "SECTORS": 26}
+    for lump, size in record.items():
+        if len(group[lump]) % size:
+            raise ValueError(f"map {map_name!r} in {str(path)!r} is truncated or corrupt: its {lump} lump has "
+                             f"{len(group[lump])} bytes, not a multiple of its {size}-byte records")
     return _read_binary_map(group)
