@@ -38,7 +38,7 @@ from torchrl_sfl.policies.mss import MSSPlanner, MSSPolicy
 from torchrl_sfl.transforms.her import ExactGoalReward, HERTransform
 
 
-def parse_args() -> argparse.Namespace:
+def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--layout", choices=["fourroom", "multiroom"], default="fourroom")
     p.add_argument("--num-rooms", type=int, default=2, help="MultiRoom rooms (2..8)")
@@ -47,7 +47,27 @@ def parse_args() -> argparse.Namespace:
     p.add_argument("--eval-episodes", type=int, default=100)
     p.add_argument("--log-dir", default="runs/mss_minigrid")
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
-    return p.parse_args()
+    args = p.parse_args(argv)
+    try:
+        check_args(args)
+    except ValueError as e:
+        p.error(str(e))  # exit 2 with the usage line, before any env is made
+    return args
+
+
+def check_args(args: argparse.Namespace) -> None:
+    """Refuse bad flags before any env is made (a negative ``--total-steps`` would make the
+    collector run without end).
+
+    Raises:
+        ValueError: the first bad flag, named with its value and what is allowed.
+    """
+    for flag, value, low in (("--total-steps", args.total_steps, 1), ("--eval-episodes", args.eval_episodes, 1),
+                             ("--threads", args.threads, 1), ("--seed", args.seed, 0)):
+        if value < low:
+            raise ValueError(f"{flag} {value}: must be >= {low}")
+    if args.layout == "multiroom" and not 2 <= args.num_rooms <= 8:
+        raise ValueError(f"--num-rooms {args.num_rooms}: MultiRoom takes 2..8 rooms")
 
 
 @torch.no_grad()
@@ -97,8 +117,8 @@ def evaluate_and_report(make_env, policy, planner, logger, args, name, steps, up
 
 
 
-def main() -> None:
-    args = parse_args()
+def main(argv=None) -> None:
+    args = parse_args(argv)
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
 

@@ -50,7 +50,33 @@ def parse_args(argv=None) -> argparse.Namespace:
                         "--rebuild-graph run of the unchanged config")
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                    help="override an SFLConfig field, e.g. --set frames_per_update=8 (repeatable)")
-    return p.parse_args(argv)
+    args = p.parse_args(argv)
+    try:
+        make_config(args)  # the flags and the config, before any env is made
+    except ValueError as e:
+        p.error(str(e))
+    return args
+
+
+def make_config(args: argparse.Namespace) -> SFLConfig:
+    """The run's SFLConfig: the layout's preset, the flags, then ``--set``.
+
+    Raises:
+        ValueError: a bad flag (counts, ``--num-rooms``) or an SFLConfig field out of its rule.
+    """
+    for flag, value, low in (("--num-envs", args.num_envs, 1), ("--eval-episodes", args.eval_episodes, 1),
+                             ("--frames", args.frames, 1), ("--eval-interval", args.eval_interval, 0),
+                             ("--seed", args.seed, 0)):
+        if value is not None and value < low:
+            raise ValueError(f"{flag} {value}: must be >= {low}")
+    if args.layout == "multiroom" and not 2 <= args.num_rooms <= 8:
+        raise ValueError(f"--num-rooms {args.num_rooms}: MultiRoom takes 2..8 rooms")
+    overrides = dict(seed=args.seed, num_envs=args.num_envs, frames_per_batch=16 * args.num_envs,
+                     eval_interval=args.eval_interval, checkpoint_interval=10_000)
+    if args.frames is not None:
+        overrides["total_frames"] = args.frames
+    overrides.update(parse_overrides(args.set))
+    return SFLConfig.preset("minigrid-multiroom" if args.layout == "multiroom" else "minigrid-fourroom", **overrides)
 
 
 def keep_train_set(trainer: SFLTrainer, config: SFLConfig, args: argparse.Namespace, out: Path, ckpt: Path) -> None:
@@ -108,13 +134,14 @@ def main(argv=None) -> dict:
     torch.manual_seed(args.seed)
     torch.set_num_threads(1)  # small nets: one thread beats two fighting the env for 2 cores
 
+    # --- config: the layout's preset, the flags, then --set (checked before any env is made)
+    config = make_config(args)
+
     # --- environment: the paper's layouts; MultiRoom's layout is fixed by the seed
     if args.layout == "multiroom":
         env_fn = functools.partial(MiniGridGoalEnv, layout="multiroom", num_rooms=args.num_rooms, layout_seed=args.seed)
-        preset = "minigrid-multiroom"
     else:
         env_fn = functools.partial(MiniGridGoalEnv, layout=args.layout)
-        preset = "minigrid-fourroom"
     probe = env_fn()
     obs_shape = tuple(probe.observation_spec["pixels"].shape)
     budget = probe.max_steps
@@ -122,13 +149,6 @@ def main(argv=None) -> dict:
                 difficulty=args.layout)
     probe.close()
 
-    overrides = dict(seed=args.seed, num_envs=args.num_envs, frames_per_batch=16 * args.num_envs,
-                     eval_interval=args.eval_interval,
-                     checkpoint_interval=10_000)
-    if args.frames is not None:
-        overrides["total_frames"] = args.frames
-    overrides.update(parse_overrides(args.set))
-    config = SFLConfig.preset(preset, **overrides)
     # training is reward-free: with train_terminate_on_goal=False its episodes run on over the
     # goal cell (evaluation always ends there)
     train_env_fn = functools.partial(env_fn, terminate_on_goal=config.train_terminate_on_goal)

@@ -39,9 +39,9 @@ import torch
 
 from torchrl_sfl.agents import parse_overrides
 from torchrl_sfl.envs.vizdoom import ViZDoomGoalEnv
-from torchrl_sfl.envs.vizdoom_protocol import vizdoom_protocol
+from torchrl_sfl.envs.vizdoom_protocol import vizdoom_env_settings, vizdoom_protocol
 from torchrl_sfl.evaluation import Evaluator, aggregate
-from torchrl_sfl.evaluation.pose_diagnostics import build_vizdoom_agent, make_vizdoom_eval_env
+from torchrl_sfl.evaluation.pose_diagnostics import build_vizdoom_agent, make_vizdoom_eval_env, vizdoom_config
 from torchrl_sfl.modules.oracle import ORACLE_ENCODER
 from torchrl_sfl.modules.vizdoom_encoder import VIZDOOM_ENCODER_PRESETS
 
@@ -76,7 +76,44 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--fresh", action="store_true", help="ignore existing checkpoints")
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                    help="override an SFLConfig field, e.g. --set n_add=4000 (repeatable)")
-    return p.parse_args(argv)
+    args = p.parse_args(argv)
+    try:
+        check_args(args)
+    except (ValueError, FileNotFoundError) as e:
+        p.error(str(e))  # exit 2 with the usage line, before any engine starts
+    return args
+
+
+def check_args(args: argparse.Namespace) -> None:
+    """Refuse bad flags before any engine starts: counts, the start pose, the WAD, the preset
+    (a MiniGrid preset is refused by name) and the SFLConfig the run would train with
+    (``--set`` applied), as :func:`~torchrl_sfl.evaluation.pose_diagnostics.vizdoom_config`
+    builds it.
+
+    Raises:
+        ValueError: the first bad flag, named with its value and what is allowed.
+        FileNotFoundError: ``--wad`` does not exist.
+    """
+    for flag, value, low in (("--num-envs", args.num_envs, 1), ("--eval-envs", args.eval_envs, 1),
+                             ("--pairs", args.pairs, 1), ("--seeds", args.seeds, 1), ("--seed", args.seed, 0),
+                             ("--threads", args.threads, 1), ("--frames", args.frames, 1)):
+        if value is not None and value < low:
+            raise ValueError(f"{flag} {value}: must be >= {low}")
+    if args.start is not None:
+        parts = args.start.split(",")
+        try:
+            [float(v) for v in parts]
+        except ValueError:
+            parts = None
+        if parts is None or len(parts) != 3:
+            raise ValueError(f"--start {args.start!r}: expected three numbers 'x,y,angle', e.g. --start 128,-64,0")
+    if args.wad is not None and not Path(args.wad).expanduser().is_file():
+        raise FileNotFoundError(f"--wad {args.wad!r}: no such file")
+    _, _, preset, encoder_preset = vizdoom_env_settings(protocol=args.protocol, wad=args.wad, map_name=args.map,
+                                                        maze=args.maze, maze_seed=args.maze_seed, preset=args.preset,
+                                                        encoder=args.encoder)
+    vizdoom_config(preset, seed=args.seed, num_envs=args.num_envs, total_frames=args.frames,
+                   overrides=parse_overrides(args.set), oracle=encoder_preset == ORACLE_ENCODER)
 
 
 # ------------------------------------------------------------------------------ protocol

@@ -29,7 +29,7 @@ import torch
 from torchrl_sfl.agents import SFLConfig, SFLTrainer, build_sfl_modules
 
 __all__ = ["PoseDiagnosticsTrainer", "VizdoomEncoderChoice", "build_vizdoom_agent", "make_vizdoom_eval_env",
-           "vizdoom_encoder"]
+           "vizdoom_config", "vizdoom_encoder"]
 
 
 class PoseDiagnosticsTrainer(SFLTrainer):
@@ -172,6 +172,44 @@ def vizdoom_encoder(encoder_preset: str, geometry=None) -> VizdoomEncoderChoice:
     return VizdoomEncoderChoice(ViZDoomEncoder.preset(encoder_preset), "pixels", "goal_pixels", torch.uint8, 4, False)
 
 
+def vizdoom_config(
+    preset: str,
+    *,
+    seed: int,
+    num_envs: int = 8,
+    total_frames: int | None = None,
+    overrides: Mapping[str, Any] | None = None,
+    oracle: bool = False,
+    feature_dim: int | None = None,
+) -> SFLConfig:
+    """The :class:`~torchrl_sfl.agents.SFLConfig` of one seed of a ViZDoom run.
+
+    ``num_envs`` envs of 16 steps per batch, a checkpoint every 100K env steps,
+    ``total_frames`` (``None``: the preset's), then ``overrides``;
+    ``feature_train_frames=0`` with the fixed ``oracle`` encoder and ``feature_dim`` the
+    encoder's unless an override names them. Needs no engine, so a run can check its
+    settings before it starts one (``examples/sfl_vizdoom.py`` does).
+
+    Raises:
+        ValueError: a field out of its rule (:data:`~torchrl_sfl.agents.config.SFL_RULES`), an
+            unknown preset or field, or a feature loss for the oracle encoder.
+
+    Example:
+        >>> vizdoom_config("vizdoom-cpu-fixed", seed=1, num_envs=2).frames_per_batch
+        32
+    """
+    # a killed run resumes from the last checkpoint (written atomically every 100K env steps)
+    fields = dict(seed=seed, num_envs=num_envs, frames_per_batch=16 * num_envs, checkpoint_interval=100_000)
+    if total_frames is not None:
+        fields["total_frames"] = total_frames
+    fields.update(overrides or {})
+    if oracle and fields.setdefault("feature_train_frames", 0) != 0:  # fixed features
+        raise ValueError("the oracle encoder is fixed: feature_train_frames must be 0")
+    if feature_dim is not None:
+        fields.setdefault("feature_dim", feature_dim)
+    return SFLConfig.preset(preset, **fields)
+
+
 def build_vizdoom_agent(
     *,
     preset: str,
@@ -223,17 +261,10 @@ def build_vizdoom_agent(
     from torchrl_sfl.envs.vizdoom import ACTION_NAMES
 
     torch.manual_seed(seed)
-    # a killed run resumes from the last checkpoint (written atomically every 100K env steps)
-    fields = dict(seed=seed, num_envs=num_envs, frames_per_batch=16 * num_envs, checkpoint_interval=100_000)
-    if total_frames is not None:
-        fields["total_frames"] = total_frames
-    fields.update(overrides or {})
     choice = vizdoom_encoder(encoder_preset, geometry)
     encoder = choice.encoder
-    if choice.oracle and fields.setdefault("feature_train_frames", 0) != 0:  # fixed features
-        raise ValueError("the oracle encoder is fixed: feature_train_frames must be 0")
-    fields.setdefault("feature_dim", encoder.feature_dim)
-    config = SFLConfig.preset(preset, **fields)
+    config = vizdoom_config(preset, seed=seed, num_envs=num_envs, total_frames=total_frames, overrides=overrides,
+                            oracle=choice.oracle, feature_dim=encoder.feature_dim)
     if config.feature_dim != encoder.feature_dim:
         raise ValueError(f"feature_dim={config.feature_dim} but encoder {encoder_preset!r} emits {encoder.feature_dim}")
     sf_model, graph, train_policy, eval_policy = build_sfl_modules(
