@@ -186,8 +186,9 @@ def vizdoom_config(
 
     ``num_envs`` envs of 16 steps per batch, a checkpoint every 100K env steps,
     ``total_frames`` (``None``: the preset's), then ``overrides``;
-    ``feature_train_frames=0`` with the fixed ``oracle`` encoder and ``feature_dim`` the
-    encoder's unless an override names them. Needs no engine, so a run can check its
+    ``feature_train_frames=0`` and :data:`~torchrl_sfl.modules.oracle.ORACLE_AGENT_SETTINGS`
+    with the fixed ``oracle`` encoder and ``feature_dim`` the encoder's unless an override
+    names them. Needs no engine, so a run can check its
     settings before it starts one (``examples/sfl_vizdoom.py`` does).
 
     Raises:
@@ -205,6 +206,11 @@ def vizdoom_config(
     fields.update(overrides or {})
     if oracle and fields.setdefault("feature_train_frames", 0) != 0:  # fixed features
         raise ValueError("the oracle encoder is fixed: feature_train_frames must be 0")
+    if oracle:
+        from torchrl_sfl.modules.oracle import ORACLE_AGENT_SETTINGS
+
+        for name, value in ORACLE_AGENT_SETTINGS.items():
+            fields.setdefault(name, value)
     if feature_dim is not None:
         fields.setdefault("feature_dim", feature_dim)
     return SFLConfig.preset(preset, **fields)

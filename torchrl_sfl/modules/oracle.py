@@ -19,7 +19,8 @@ from torch import nn
 
 from torchrl_sfl.modules.encoders import fixed_norm
 
-__all__ = ["ORACLE_ENCODER", "ORACLE_SETTINGS", "OraclePoseEncoder", "geodesic_rbf_table", "oracle_centers"]
+__all__ = ["ORACLE_AGENT_SETTINGS", "ORACLE_ENCODER", "ORACLE_SETTINGS", "OraclePoseEncoder", "geodesic_rbf_table",
+           "oracle_centers"]
 
 #: The name that selects the oracle encoder where an encoder preset is chosen
 #: (``examples/sfl_vizdoom.py --encoder oracle``).
@@ -30,6 +31,13 @@ ORACLE_ENCODER = "oracle"
 #: docs/ablations.md has the position-and-heading code it replaced (centres every 40 units,
 #: straight-line distances, no gaze block).
 ORACLE_SETTINGS = dict(spacing=80.0, gaze=80.0, geodesic=True)
+# The agent settings of the oracle rows (SFLConfig fields; ``--set`` overrides win): a denser
+# graph whose edges join landmarks the SF calls neighbours (SFS floor 0.5; without it the
+# first landmarks' long edges, counted before the SF was fitted, stay the plan's first hop),
+# one SF update per 32 env steps (the oracle's features cost nothing to compute), and
+# evaluation hops of 15 steps that avoid an edge that failed earlier in the episode
+# (docs/sfl_vizdoom.md, "Short edges").
+ORACLE_AGENT_SETTINGS = dict(delta_add=0.9, edge_min_sfs=0.5, frames_per_update=32, eval_n_land=15, eval_replan=True)
 
 
 def oracle_centers(geometry, spacing: float = 40.0) -> torch.Tensor:
