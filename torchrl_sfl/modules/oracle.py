@@ -34,10 +34,10 @@ ORACLE_SETTINGS = dict(spacing=80.0, gaze=80.0, geodesic=True)
 # The agent settings of the oracle rows (SFLConfig fields; ``--set`` overrides win): a denser
 # graph whose edges join landmarks the SF calls neighbours (SFS floor 0.5; without it the
 # first landmarks' long edges, counted before the SF was fitted, stay the plan's first hop),
-# one SF update per 32 env steps (the oracle's features cost nothing to compute), and
+# one SF update per 8 env steps (the authors' ratio; the oracle's features cost nothing to compute), and
 # evaluation hops of 15 steps that avoid an edge that failed earlier in the episode
 # (docs/sfl_vizdoom.md, "Short edges").
-ORACLE_AGENT_SETTINGS = dict(delta_add=0.9, edge_min_sfs=0.5, frames_per_update=32, eval_n_land=15, eval_replan=True)
+ORACLE_AGENT_SETTINGS = dict(delta_add=0.9, edge_min_sfs=0.5, frames_per_update=8, eval_n_land=15, eval_replan=True)
 
 
 def oracle_centers(geometry, spacing: float = 40.0) -> torch.Tensor:
