@@ -6,7 +6,7 @@ import networkx as nx
 import pytest
 import torch
 
-from torchrl_sfl.landmarks.graph import LandmarkGraph, edge_threshold, edge_weights, filter_edges
+from torchrl_sfl.landmarks.graph import LandmarkGraph, edge_threshold, edge_weights, filter_edges, symmetrize
 from torchrl_sfl.landmarks.sfs import normalize
 
 T, F = True, False
@@ -491,3 +491,9 @@ def test_planning_tables_with_a_ban_are_the_rebuilt_tables_minus_that_edge():
     banned[1, 2] = True
     nh_c, hops_c = g.planning_tables(banned)
     assert nh_c[0, 3] == -1 and hops_c[0, 3] == -1 and nh_c[3, 0] == 2
+
+
+@pytest.mark.parametrize("block", [1, 3, 512])
+def test_symmetrize_equals_counts_plus_transpose(block):
+    counts = torch.randint(0, 5, (7, 7), generator=torch.Generator().manual_seed(0)).float()
+    assert torch.equal(symmetrize(counts, block=block), counts + counts.T)

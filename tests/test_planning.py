@@ -1,14 +1,25 @@
-"""Planner: all-pairs next-hop tables vs. hand-made graphs and networkx; frontier sampling."""
+"""Planner: all-pairs next-hop tables vs. hand-made graphs, networkx and the previous loop
+implementation; tree depths; frontier sampling."""
 
 from __future__ import annotations
 
 import math
 
 import networkx as nx
+import numpy as np
 import pytest
 import torch
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import dijkstra
 
-from torchrl_sfl.landmarks.planning import extract_path, sample_frontier, shortest_path_tables
+from torchrl_sfl.landmarks import planning
+from torchrl_sfl.landmarks.planning import (
+    extract_path,
+    next_hop_tables,
+    sample_frontier,
+    shortest_path_tables,
+    tree_depths,
+)
 
 INF = float("inf")
 
@@ -115,6 +126,145 @@ def test_random_graphs_agree_with_networkx(seed):
         for t in range(n):
             if nx.has_path(G2, s, t):
                 assert extract_path(nh, s, t) == nx.dijkstra_path(G2, s, t)
+
+
+# ------------------------------------------------- tables vs. reference implementations
+def _previous_tables(weights: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The implementation before the pointer jumping, kept as the reference: dense csr
+    conversion, Dijkstra from every target, then one full (L, L) pass per hop."""
+    w = weights.detach().cpu().double().numpy()
+    finite = np.isfinite(w)
+    L = w.shape[0]
+    w = np.where(finite, np.maximum(w, 1e-12), 0.0)
+    np.fill_diagonal(w, 0.0)
+    dist_t, pred_t = dijkstra(csr_matrix(w.T), directed=True, return_predecessors=True)
+    dist = dist_t.T
+    next_hop = pred_t.T.astype(np.int64)
+    next_hop[next_hop < 0] = -1
+    np.fill_diagonal(next_hop, np.arange(L))
+    reach = np.isfinite(dist)
+    hops = np.where(reach, 0, -1).astype(np.int64)
+    cur = np.where(reach, np.broadcast_to(np.arange(L)[:, None], (L, L)), -1)
+    tgt = np.broadcast_to(np.arange(L)[None, :], (L, L))
+    active = reach & (cur != tgt)
+    for _ in range(L):
+        if not active.any():
+            break
+        cur = np.where(active, next_hop[np.where(active, cur, 0), tgt], cur)
+        hops = hops + active
+        active = active & (cur != tgt)
+    return torch.from_numpy(next_hop), torch.from_numpy(hops), torch.from_numpy(dist).float()
+
+
+def _random_weights(n: int, *, seed: int, directed: bool, zero_fraction: float = 0.0) -> torch.Tensor:
+    """Sparse random weights (distinct floats, so no ties) on three parts: an edge may lead
+    from a part only to itself or, when directed, to a later part, so some pairs are
+    unreachable (undirected: the parts are separate components)."""
+    g = torch.Generator().manual_seed(seed)
+    present = torch.rand(n, n, generator=g) < min(1.0, 3.0 / max(n, 1))
+    part = torch.arange(n) % 3
+    present &= (part.unsqueeze(1) <= part.unsqueeze(0)) if directed else (part.unsqueeze(1) == part.unsqueeze(0))
+    vals = 0.01 + torch.rand(n, n, generator=g, dtype=torch.float64)
+    vals = torch.where(torch.rand(n, n, generator=g) < zero_fraction, torch.zeros_like(vals), vals)
+    if not directed:
+        upper = torch.ones(n, n, dtype=torch.bool).triu(1)
+        present = torch.where(upper, present, present.T)
+        vals = torch.where(upper, vals, vals.T)
+    return torch.where(present, vals, torch.full_like(vals, INF)).float()
+
+
+SIZES = [1, 2, 50, 300]
+
+
+@pytest.mark.parametrize("n", SIZES)
+@pytest.mark.parametrize("directed", [True, False])
+@pytest.mark.parametrize("zero_fraction", [0.0, 0.2])
+@pytest.mark.parametrize("blocks", ["default", "small"])
+def test_tables_equal_the_previous_loop_implementation(n, directed, zero_fraction, blocks, monkeypatch):
+    if blocks == "small":  # several target blocks and several pointer-jumping blocks per target block
+        monkeypatch.setattr(planning, "_TARGET_BLOCK", 7)
+        monkeypatch.setattr(planning, "_CACHE_PAIRS", 3 * n)
+    w = _random_weights(n, seed=n + 10 * directed, directed=directed, zero_fraction=zero_fraction)
+    got = shortest_path_tables(w)
+    want = _previous_tables(w)
+    for name, a, b in zip(("next_hop", "hops", "dist"), got, want):
+        assert a.dtype == b.dtype and a.shape == b.shape == (n, n), name
+        assert torch.equal(a, b), name
+    assert (got[1] >= 0).sum() < n * n or n == 1  # some pairs are unreachable
+    nh, hops = next_hop_tables(w)
+    assert torch.equal(nh, got[0]) and torch.equal(hops, got[1])
+
+
+def test_tables_equal_the_previous_implementation_with_ties():
+    # integer weights with zeros: many equal-length paths; the same Dijkstra tie-breaking
+    g = torch.Generator().manual_seed(3)
+    n = 60
+    present = torch.rand(n, n, generator=g) < 0.08
+    vals = torch.randint(0, 4, (n, n), generator=g).float()
+    w = torch.where(present, vals, torch.full_like(vals, INF))
+    w[5, 5] = 0.5  # a self-loop is not an edge
+    w[1, 2] = float("nan")
+    for a, b in zip(shortest_path_tables(w), _previous_tables(w)):
+        assert torch.equal(a, b)
+
+
+@pytest.mark.parametrize("n", SIZES)
+@pytest.mark.parametrize("directed", [True, False])
+def test_tables_agree_with_networkx_paths_without_ties(n, directed):
+    w = _random_weights(n, seed=100 + n, directed=directed)
+    G = nx.DiGraph()
+    G.add_nodes_from(range(n))
+    for i, j in torch.isfinite(w).nonzero().tolist():
+        if i != j:
+            G.add_edge(i, j, weight=float(w[i, j]))
+    nh, hops, dist = shortest_path_tables(w)
+    want_nh, want_hops = np.full((n, n), -1), np.full((n, n), -1)
+    want_dist = np.full((n, n), INF)
+    for s, (lengths, paths) in nx.all_pairs_dijkstra(G):
+        for t, path in paths.items():
+            want_nh[s, t] = path[1] if len(path) > 1 else s
+            want_hops[s, t] = len(path) - 1
+            want_dist[s, t] = lengths[t]
+    assert np.array_equal(nh.numpy(), want_nh)
+    assert np.array_equal(hops.numpy(), want_hops)
+    assert np.allclose(dist.numpy(), want_dist, rtol=1e-6, atol=0.0)  # inf where unreachable, on both sides
+    # following the table walks networkx's path
+    for s, t in [(0, n - 1), (n - 1, 0), (n // 2, n // 3)]:
+        if want_hops[s, t] >= 0:
+            assert extract_path(nh, s, t) == nx.dijkstra_path(G, s, t)
+
+
+def _walk_depths(pred: np.ndarray, roots: np.ndarray) -> np.ndarray:
+    depth = np.full(pred.shape, -1)
+    for i, root in enumerate(roots):
+        for v in range(pred.shape[1]):
+            d, u = 0, v
+            while u != root and pred[i, u] >= 0:
+                u, d = pred[i, u], d + 1
+            if u == root:
+                depth[i, v] = d
+    return depth
+
+
+@pytest.mark.parametrize("cache_pairs", [None, 1, 40])
+def test_tree_depths_match_walking_up_each_tree(cache_pairs, monkeypatch):
+    if cache_pairs is not None:
+        monkeypatch.setattr(planning, "_CACHE_PAIRS", cache_pairs)
+    rng = np.random.default_rng(0)
+    n, rows = 40, 9
+    pred = np.full((rows, n), -9999, dtype=np.int32)
+    roots = rng.choice(n, size=rows)
+    for i, root in enumerate(roots):
+        # a random tree over a random subset, grown from the root: chains and branches
+        members = [int(root)]
+        for v in rng.permutation([u for u in range(n) if u != root])[: rng.integers(0, n)]:
+            parent = members[-1] if rng.random() < 0.7 else members[rng.integers(len(members))]
+            pred[i, v] = parent
+            members.append(int(v))
+    got = tree_depths(pred, roots)
+    assert got.dtype == np.int32
+    assert np.array_equal(got, _walk_depths(pred, roots))
+    assert got.max() > 10  # long chains: several pointer-jumping rounds
 
 
 # --------------------------------------------------------------- frontier sampling

@@ -18,7 +18,7 @@ import networkx as nx
 import torch
 from torch import nn
 
-from torchrl_sfl.landmarks.planning import shortest_path_tables
+from torchrl_sfl.landmarks.planning import next_hop_tables
 from torchrl_sfl.landmarks.sfs import masked_sfs
 
 __all__ = [
@@ -26,7 +26,26 @@ __all__ = [
     "edge_threshold",
     "filter_edges",
     "edge_weights",
+    "symmetrize",
 ]
+
+
+def symmetrize(counts: torch.Tensor, *, block: int = 512) -> torch.Tensor:
+    """``counts + counts.T``, a block of rows at a time.
+
+    The transposed operand is read as column blocks of ``block`` columns, which keeps the
+    reads cache-friendly for large ``L``; the values are those of ``counts + counts.T``.
+
+    Example:
+        >>> import torch
+        >>> symmetrize(torch.tensor([[0.0, 3.0], [1.0, 0.0]]), block=1).tolist()
+        [[0.0, 4.0], [4.0, 0.0]]
+    """
+    out = torch.empty_like(counts)
+    for start in range(0, counts.shape[0], block):
+        rows = slice(start, start + block)
+        torch.add(counts[rows], counts[:, rows].T, out=out[rows])
+    return out
 
 
 def edge_threshold(counts: torch.Tensor, delta_edge: float | str) -> float:
@@ -100,8 +119,7 @@ def filter_edges(
     if failures is not None:
         adj &= failures < max_failures
     if top_k is not None and top_k < L:
-        masked = torch.where(adj, counts.float(), torch.full_like(counts.float(), -1.0))
-        kth = masked.topk(top_k, dim=1).indices
+        kth = counts.float().masked_fill(~adj, -1.0).topk(top_k, dim=1).indices
         keep = torch.zeros_like(adj)
         keep.scatter_(1, kth, True)
         adj &= keep
@@ -142,16 +160,16 @@ def edge_weights(
         raise ValueError(f"edge weight rule={rule!r}: use 'neglog' or 'inverse'")
     c = counts.float() * adj
     if rule == "inverse":
-        w = 1.0 / c.clamp_min(1.0)
+        w = c.clamp_min_(1.0).reciprocal_()
     else:
         row = c.sum(dim=1, keepdim=True).clamp_min(1e-12)
-        w = -torch.log((c / row).clamp_min(1e-12))
+        w = c.div_(row).clamp_min_(1e-12).log_().neg_()
     if failures is not None and failure_penalty:
         if penalty_above is None:
             w = w + failure_penalty * failures
         else:
             w = w + failure_penalty * (failures > penalty_above).float()
-    return torch.where(adj, w.clamp_min(0.0), torch.full_like(w, float("inf")))
+    return w.clamp_min_(0.0).masked_fill_(~adj, float("inf"))
 
 
 _CHOICES = {
@@ -497,12 +515,10 @@ class LandmarkGraph(nn.Module):
         the failures recorded after the last scheduled rebuild, and restores the edges that
         rebuild cut for failures whose decayed count is now below ``max_failures``.
         """
-        counts = self.counts
-        if self.symmetric:
-            counts = counts + counts.T
+        counts = symmetrize(self.counts) if self.symmetric else self.counts
         valid = self.valid
         n = int(valid.sum())
-        thr = edge_threshold(counts[valid][:, valid], self.delta_edge)
+        thr = edge_threshold(counts if n == self.capacity else counts[valid][:, valid], self.delta_edge)
         window, order = None, self.order
         if self.temporal_filter:
             window = max(int(self.temporal_fraction * n), self.temporal_min)
@@ -551,11 +567,11 @@ class LandmarkGraph(nn.Module):
         """
         w = getattr(self, "_weights", None)
         if w is None or w.shape != self.adjacency.shape:  # e.g. loaded from a checkpoint
-            counts = self.counts + self.counts.T if self.symmetric else self.counts
+            counts = symmetrize(self.counts) if self.symmetric else self.counts
             w = self._edge_weights(counts, self.adjacency)
         if banned is not None:
             w = w.masked_fill(banned > 0, float("inf"))
-        nh, hops, _ = shortest_path_tables(w)
+        nh, hops = next_hop_tables(w)
         nh[~self.valid] = -1
         hops[~self.valid] = -1
         return nh, hops

@@ -13,7 +13,15 @@ import torch
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
-__all__ = ["shortest_path_tables", "extract_path", "sample_frontier"]
+__all__ = ["shortest_path_tables", "next_hop_tables", "tree_depths", "extract_path", "sample_frontier"]
+
+# Pointer jumping runs over blocks of this many (tree, vertex) pairs: a block's pointers,
+# spans and gathered values (about 30 bytes per pair) stay in the CPU cache. At L = 5,000
+# this measured about three times faster than one pass over the whole table per round.
+_CACHE_PAIRS = 1 << 17
+# Targets per Dijkstra call: their rows are then written into the column block of the
+# (s, t) tables at once (wide blocks make the transposed writes cheap).
+_TARGET_BLOCK = 512
 
 
 def shortest_path_tables(weights: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -37,44 +45,135 @@ def shortest_path_tables(weights: torch.Tensor) -> tuple[torch.Tensor, torch.Ten
         >>> nh[0].tolist(), hops[0].tolist()
         ([0, 1, 1], [0, 1, 2])
     """
+    return _tables(weights, with_dist=True)
+
+
+def next_hop_tables(weights: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The ``next_hop`` and ``hops`` tables of :func:`shortest_path_tables`, without ``dist``.
+
+    What :class:`~torchrl_sfl.landmarks.LandmarkGraph` keeps; skipping the distance table
+    saves its transposed float copy.
+
+    Example:
+        >>> import torch
+        >>> inf = float("inf")
+        >>> w = torch.tensor([[inf, 1.0, inf], [inf, inf, 1.0], [inf, inf, inf]])
+        >>> nh, hops = next_hop_tables(w)
+        >>> nh[0].tolist(), hops[:, 2].tolist()
+        ([0, 1, 1], [2, 1, 0])
+    """
+    next_hop, hops, _ = _tables(weights, with_dist=False)
+    return next_hop, hops
+
+
+def tree_depths(pred: np.ndarray, roots: np.ndarray) -> np.ndarray:
+    """Depth of every vertex in shortest-path trees given as predecessor rows.
+
+    Pointer jumping (Wyllie's list ranking): every vertex keeps a pointer up its tree and
+    the number of edges it spans; each round doubles the span, so ``ceil(log2(depth)) + 1``
+    vectorised rounds suffice instead of one round per level.
+
+    Args:
+        pred: ``(B, L)`` integer array; ``pred[i, v]`` is the parent of ``v`` in the tree
+            rooted at ``roots[i]``, negative where ``v`` has none (the root, unreachable
+            vertices), as scipy's Dijkstra returns it.
+        roots: ``(B,)`` the root of each row.
+
+    Returns:
+        ``(B, L)`` int32: edges from ``v`` up to the root, ``0`` at the root, ``-1`` where
+        ``v`` is not in the tree.
+
+    Example:
+        >>> import numpy as np
+        >>> # tree of 0: 2 -> 1 -> 0, 3 outside; tree of 3: 1 -> 0 -> 3, 2 outside
+        >>> pred = np.array([[-9999, 0, 1, -9999], [3, 0, -9999, -9999]])
+        >>> tree_depths(pred, np.array([0, 3])).tolist()
+        [[0, 1, 2, -1], [1, 2, -1, 0]]
+    """
+    B, L = pred.shape
+    depth = np.empty((B, L), dtype=np.int32)
+    step = max(1, _CACHE_PAIRS // max(L, 1))
+    for start in range(0, B, step):
+        rows = slice(start, start + step)
+        depth[rows] = _pointer_jumping(pred[rows], roots[rows])
+    return depth
+
+
+def _pointer_jumping(pred: np.ndarray, roots: np.ndarray) -> np.ndarray:
+    """:func:`tree_depths` of one block of rows, in one pass of vectorised rounds."""
+    B, L = pred.shape
+    rows = np.arange(B)
+    parent = pred >= 0
+    # flat pointers into the block; the root (and every vertex outside the tree) points at
+    # the root, which spans 0 edges
+    index = np.int32 if B * L < 2**31 else np.int64
+    offset = (rows * L).astype(index)[:, None]
+    root = offset + roots.astype(index)[:, None]
+    up = np.where(parent, pred.astype(index, copy=False) + offset, root).ravel()
+    span = parent.astype(np.int32).ravel()
+    gathered = np.empty_like(span)
+    jumped = np.empty_like(up)
+    while True:
+        np.take(span, up, out=gathered, mode="wrap")
+        span += gathered
+        np.take(up, up, out=jumped, mode="wrap")
+        if np.array_equal(jumped, up):
+            break
+        up, jumped = jumped, up
+    depth = span.reshape(B, L)
+    parent[rows, roots] = True  # in the tree: the vertices with a parent, and the root
+    depth[~parent] = -1
+    return depth
+
+
+def _reversed_graph(weights: torch.Tensor) -> csr_matrix:
+    """The reversed graph as a csr matrix: entry ``(t, s)`` holds the weight of edge ``s -> t``.
+
+    Built from the edge list, not from a dense copy. Zero weights would vanish in a sparse
+    matrix: they are lifted to 1e-12. Self-loops are dropped. The entries of a row are in
+    increasing ``s``, as in ``csr_matrix`` of the dense transpose (Dijkstra breaks ties by
+    the order it scans a row, so this keeps its choices).
+    """
     if weights.dim() != 2 or weights.shape[0] != weights.shape[1]:
         raise ValueError(f"weights must be a square (L, L) matrix; got {tuple(weights.shape)}")
-    w = weights.detach().cpu().double().numpy()
-    finite = np.isfinite(w)
-    if (w[finite] < 0).any():
+    w = weights.detach().cpu()
+    edge = torch.isfinite(w)
+    src, dst = edge.nonzero(as_tuple=True)  # row-major: sorted by source, then target
+    values = w[src, dst].double().numpy()
+    if (values < 0).any():
         raise ValueError("edge weights must be non-negative for Dijkstra")
+    off_diagonal = (src != dst).numpy()
     L = w.shape[0]
-    if L == 0:
-        empty = torch.zeros(0, 0, dtype=torch.long)
-        return empty, empty.clone(), torch.zeros(0, 0)
-    # Zero-weight edges would vanish in a sparse matrix: lift them to a tiny epsilon.
-    w = np.where(finite, np.maximum(w, 1e-12), 0.0)
-    np.fill_diagonal(w, 0.0)
-    # Dijkstra on the reversed graph from every target t: the predecessor of s in that
-    # search tree is the successor of s on the shortest path s -> t in the original graph.
-    graph_t = csr_matrix(w.T)
-    dist_t, pred_t = dijkstra(graph_t, directed=True, return_predecessors=True)
-    dist = dist_t.T  # dist[s, t]
-    next_hop = pred_t.T.astype(np.int64)  # next_hop[s, t] = pred_t[t, s]
-    next_hop[next_hop < 0] = -1
-    np.fill_diagonal(next_hop, np.arange(L))
-    # Hop counts by pointer jumping along next_hop (vectorised over all pairs).
-    reach = np.isfinite(dist)
-    hops = np.where(reach, 0, -1).astype(np.int64)
-    cur = np.where(reach, np.broadcast_to(np.arange(L)[:, None], (L, L)), -1)
-    tgt = np.broadcast_to(np.arange(L)[None, :], (L, L))
-    active = reach & (cur != tgt)
-    for _ in range(L):
-        if not active.any():
-            break
-        cur = np.where(active, next_hop[np.where(active, cur, 0), tgt], cur)
-        hops = hops + active
-        active = active & (cur != tgt)
-    return (
-        torch.from_numpy(next_hop),
-        torch.from_numpy(hops),
-        torch.from_numpy(dist).float(),
+    return csr_matrix(
+        (np.maximum(values[off_diagonal], 1e-12), (dst.numpy()[off_diagonal], src.numpy()[off_diagonal])),
+        shape=(L, L),
     )
+
+
+def _tables(weights: torch.Tensor, *, with_dist: bool) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+    """:func:`shortest_path_tables`, the distance table only ``with_dist``.
+
+    Dijkstra runs on the reversed graph from every target ``t``, a block of targets at a
+    time: the predecessor of ``s`` in the search tree of ``t`` is the successor of ``s`` on
+    the shortest path ``s -> t``, and the depth of ``s`` in that tree is the path's number of
+    edges (:func:`tree_depths`). Each block is written into column block ``t`` of the tables.
+    """
+    graph_t = _reversed_graph(weights)
+    L = graph_t.shape[0]
+    next_hop = torch.empty((L, L), dtype=torch.long)
+    hops = torch.empty((L, L), dtype=torch.long)
+    dist = torch.empty((L, L), dtype=torch.float32) if with_dist else None
+    for start in range(0, L, _TARGET_BLOCK):
+        targets = np.arange(start, min(start + _TARGET_BLOCK, L))
+        dist_t, pred_t = dijkstra(graph_t, directed=True, indices=targets, return_predecessors=True)
+        cols = slice(start, start + targets.size)
+        hops.numpy()[:, cols] = tree_depths(pred_t, targets).T
+        successor = np.where(pred_t >= 0, pred_t, -1)
+        successor[np.arange(targets.size), targets] = targets
+        next_hop.numpy()[:, cols] = successor.T
+        if dist is not None:
+            dist.numpy()[:, cols] = dist_t.T
+    return next_hop, hops, dist
 
 
 def extract_path(next_hop: torch.Tensor, source: int, target: int) -> list[int]:
