@@ -13,8 +13,9 @@ L = 5,000.
 For each size the script reports the median over ``--repeats`` rebuilds of the whole
 ``rebuild`` and of two parts of it, timed inside the same rebuilds: scipy's Dijkstra from
 every target (the same call in both implementations) and the hop tables (the hop counts
-from Dijkstra's predecessor trees). Peak memory is the growth of ``ru_maxrss`` over one
-rebuild in a fresh subprocess per size. ``--reference`` also times the previous
+from Dijkstra's predecessor trees). Peak memory is the peak resident set (``VmHWM``) of a
+fresh subprocess per size that builds the graph and rebuilds it once, with its growth over
+the rebuild in brackets. ``--reference`` also times the previous
 implementation (a private copy below: a full ``L x L`` pass per hop of the longest path)
 on the same graphs in the same run, checks that both give the same tables, and reports
 the speed ratio. The last line is the exponent of a power law fitted to rebuild time
@@ -163,8 +164,23 @@ def time_rebuilds(size: int, name: str, *, repeats: int, seed: int) -> dict:
             "reachable_pairs": float(reach.float().mean()), "tables": (g.next_hop.clone(), g.hops.clone())}
 
 
+def peak_rss_mib() -> float:
+    """Peak resident set of this process image in MiB.
+
+    ``VmHWM`` from ``/proc/self/status``: unlike ``ru_maxrss``, it does not carry over the
+    size of the parent process that started this one. ``ru_maxrss`` where ``/proc`` is missing.
+    """
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
 def peak_memory(size: int, name: str, *, seed: int, threads: int) -> dict:
-    """Growth of the peak resident set over one rebuild, in a fresh subprocess (MiB)."""
+    """Peak resident set of a fresh subprocess that rebuilds once, and its growth over the rebuild (MiB)."""
     cmd = [sys.executable, __file__, "--memory-probe", str(size), name, "--seed", str(seed), "--threads", str(threads)]
     out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
     return json.loads(out.strip().splitlines()[-1])
@@ -172,11 +188,11 @@ def peak_memory(size: int, name: str, *, seed: int, threads: int) -> dict:
 
 def _memory_probe(size: int, name: str, seed: int) -> None:
     g = synthetic_graph(size, seed=seed)
-    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    before = peak_rss_mib()
     with _implementation(name, {"dijkstra": 0.0, "hops": 0.0}):
         g.rebuild()
-    after = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    print(json.dumps({"peak_rss_mib": after / 1024, "growth_mib": (after - before) / 1024}))
+    after = peak_rss_mib()
+    print(json.dumps({"peak_rss_mib": after, "growth_mib": after - before}))
 
 
 def power_law_exponent(sizes: list[int], seconds: list[float]) -> float:
