@@ -6,7 +6,7 @@ import networkx as nx
 import pytest
 import torch
 
-from torchrl_sfl.landmarks.graph import LandmarkGraph, edge_threshold, edge_weights, filter_edges
+from torchrl_sfl.landmarks.graph import LandmarkGraph, edge_threshold, edge_weights, filter_edges, symmetrize
 from torchrl_sfl.landmarks.sfs import normalize
 from torchrl_sfl.agents.config import SFLConfig
 
@@ -521,3 +521,9 @@ def test_graph_rebuild_applies_the_sfs_floor():
         LandmarkGraph(capacity=3, obs_shape=(1,), sf_dim=2, min_edge_sfs=2.0)
     with pytest.raises(ValueError, match="edge_min_sfs=1.5"):
         SFLConfig(edge_min_sfs=1.5)
+
+
+@pytest.mark.parametrize("block", [1, 3, 512])
+def test_symmetrize_equals_counts_plus_transpose(block):
+    counts = torch.randint(0, 5, (7, 7), generator=torch.Generator().manual_seed(0)).float()
+    assert torch.equal(symmetrize(counts, block=block), counts + counts.T)
