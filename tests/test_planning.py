@@ -12,6 +12,7 @@ import torch
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
+from benchmarks.bench_graph_rebuild import _previous_hop_loop
 from torchrl_sfl.landmarks import planning
 from torchrl_sfl.landmarks.planning import (
     extract_path,
@@ -142,17 +143,7 @@ def _previous_tables(weights: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor,
     next_hop = pred_t.T.astype(np.int64)
     next_hop[next_hop < 0] = -1
     np.fill_diagonal(next_hop, np.arange(L))
-    reach = np.isfinite(dist)
-    hops = np.where(reach, 0, -1).astype(np.int64)
-    cur = np.where(reach, np.broadcast_to(np.arange(L)[:, None], (L, L)), -1)
-    tgt = np.broadcast_to(np.arange(L)[None, :], (L, L))
-    active = reach & (cur != tgt)
-    for _ in range(L):
-        if not active.any():
-            break
-        cur = np.where(active, next_hop[np.where(active, cur, 0), tgt], cur)
-        hops = hops + active
-        active = active & (cur != tgt)
+    hops = _previous_hop_loop(next_hop, dist)
     return torch.from_numpy(next_hop), torch.from_numpy(hops), torch.from_numpy(dist).float()
 
 
