@@ -207,6 +207,9 @@ def render(record: dict) -> str:
     extractors = list(dict.fromkeys(k[1] for k in agg))
     sims = cfg["similarities"]
     seeds = ", ".join(map(str, cfg["seed_list"]))
+    seeds = f"mean over seeds {seeds}" if len(cfg["seed_list"]) > 1 else f"seed {seeds}"
+    missing_maps = [MAPS[m][0] for m in MAPS if m not in maps]
+    missing_rows = [LABELS[e] for e in ("oracle", "random-init", "pixels", "online") if e not in extractors]
     radius = int(cfg["radius"])
 
     def label(e: str) -> str:
@@ -222,8 +225,9 @@ def render(record: dict) -> str:
         + ("" if cfg.get("memory_frames", "stack") == "stack" else "; each view its newest frame repeated")
         + f"); queries: {cfg['queries']} "
         f"single frames (repeated 4 times, as goal observations) at random free poses within "
-        f"{cfg['reach']:.0f} units of a memory position. Mean over seeds {seeds}; {prov['machine']}, "
-        f"{prov['date']}, commit `{prov['commit']}`. Command: `{prov['command']}`.",
+        f"{cfg['reach']:.0f} units of a memory position. {seeds.capitalize()}; {prov['machine']}, "
+        f"{prov['date']}, commit `{prov['commit']}`. Command: `{prov['command']}`."
+        + (f" Not in this run: {'; '.join(missing_maps + missing_rows)}." if missing_maps or missing_rows else ""),
         "",
         f"| extractor | {head} |",
         "|---|" + "---|" * len(maps),

@@ -323,7 +323,9 @@ def test_benchmark_renders_a_record_with_its_provenance(tmp_path):
     assert "| oracle pose (privileged) | 55.0 / 100.0 % |" in body  # mean over the two seeds
     for needle in (
         "`python benchmarks/place_recognition.py --maps test1`",
-        "seeds 0, 1",
+        "Mean over seeds 0, 1",
+        "Not in this run: Test-4 (office1 MAP05); ",
+        "; online encoder (checkpoint).",
         "2-core CPU",
         "2026-12-22",
         "`abc1234`",
