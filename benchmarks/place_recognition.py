@@ -65,7 +65,7 @@ LABELS = {
 }
 
 
-def make_extractor(name: str, *, geometry, seed: int, checkpoint: str | None):
+def make_extractor(name: str, *, geometry, seed: int, checkpoint: str | None, device: str = "cpu"):
     """The extractor called ``name`` (see the module docstring)."""
     import torch
 
@@ -81,13 +81,13 @@ def make_extractor(name: str, *, geometry, seed: int, checkpoint: str | None):
         return OracleExtractor(geometry)
     if name in ("random-init", "random-init-paper"):
         torch.manual_seed(seed)
-        return encoder_extractor(ViZDoomEncoder.preset("cpu" if name == "random-init" else "paper"))
+        return encoder_extractor(ViZDoomEncoder.preset("cpu" if name == "random-init" else "paper"), device=device)
     if name == "pixels":
         return PixelExtractor()
     if name == "online":
         if checkpoint is None:
             raise SystemExit("--extractors online needs --checkpoint PATH (an SFL run's seed<k>/checkpoint.pt)")
-        return encoder_extractor(encoder_from_checkpoint(checkpoint))
+        return encoder_extractor(encoder_from_checkpoint(checkpoint), device=device)
     if ":" in name:
         module, _, attr = name.partition(":")
         return getattr(importlib.import_module(module), attr)(geometry=geometry, seed=seed)
@@ -133,7 +133,7 @@ def run_map(key: str, seed: int, args) -> dict:
     rows = []
     for name in args.extractors:
         t1 = time.time()
-        ex = make_extractor(name, geometry=geo, seed=seed, checkpoint=args.checkpoint)
+        ex = make_extractor(name, geometry=geo, seed=seed, checkpoint=args.checkpoint, device=args.device)
         fq, fm = extract_features(ex, queries), extract_features(ex, memory)
         for sim in args.similarities:
             s = place_recognition_scores(
@@ -284,6 +284,7 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--extractors", nargs="+", default=["oracle", "random-init", "pixels"])
     p.add_argument("--similarities", nargs="+", default=["dot", "cosine"], choices=["dot", "cosine", "centred"])
     p.add_argument("--checkpoint", default=None, help="SFL checkpoint whose online encoder is the 'online' row")
+    p.add_argument("--device", default="cpu", help="torch device of the encoder extractors (e.g. cuda)")
     p.add_argument("--radius", type=float, default=96.0, help="success radius (map units)")
     p.add_argument(
         "--reach",
