@@ -1,4 +1,4 @@
-"""Place recognition on held-out ViZDoom maps, without RL (issue 20, item 5).
+"""Place recognition on held-out ViZDoom maps, without RL.
 
 Per map and seed: a memory of ``--memory-steps`` views along a uniform-random-action
 trajectory from a random free start, ``--queries`` query views at random free poses within
@@ -43,8 +43,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 SPTM = ROOT.parent / "shared" / "maps" / "sptm"
 SECTION = "Place recognition"
+SECTION_DETAIL = "Measured"  # the detail table's section of docs/place_recognition.md
 MACHINE = "2-core CPU"
-TARGET = 0.80  # issue 20: at least 80 % of queries within 96 units on every held-out map
+TARGET = 0.80  # the target: at least 80 % of queries within 96 units on every held-out map
 
 #: Map key -> (label, WAD file name in the SPTM folder or None for the generated maze, map name).
 MAPS = {
@@ -199,8 +200,9 @@ def aggregate(results: list[dict]) -> dict:
     }
 
 
-def render(record: dict) -> str:
-    """The markdown section of a run record (``--json`` output)."""
+def render(record: dict, *, detail: bool = True) -> str:
+    """The markdown section of a run record (``--json`` output): the summary table, and with
+    ``detail`` the per-map, per-similarity table below it."""
     cfg, prov = record["config"], record["provenance"]
     agg = aggregate(record["results"])
     maps = list(cfg["maps"])
@@ -218,7 +220,7 @@ def render(record: dict) -> str:
     head = " | ".join(MAPS[m][0] for m in maps)
     lines = [
         f"Fraction of query views whose most similar memory view lies within {radius} map units (geodesic), "
-        f"by {' / by '.join(SIM_NAMES[s] for s in sims)} of the features; the issue's target is at least "
+        f"by {' / by '.join(SIM_NAMES[s] for s in sims)} of the features; the target is at least "
         f"{100 * TARGET:.0f} % on every held-out "
         f"map. Memory: {cfg['memory_steps']} views along a uniform-random-action trajectory "
         f"({cfg['episodes']} random start{'s' if cfg['episodes'] > 1 else ''}"
@@ -238,6 +240,9 @@ def render(record: dict) -> str:
             got = [agg.get((m, e, s)) for s in sims]
             cells.append(" / ".join("–" if a is None else f"{100 * a['within']:.1f}" for a in got) + " %")
         lines.append(f"| {label(e)} | " + " | ".join(cells) + " |")
+    if not detail:
+        lines += ["", "Per-map errors, rank correlations, bounds, chance and coverage: docs/place_recognition.md."]
+        return "\n".join(lines)
     lines += [
         "",
         "Per map, extractor and similarity (`dot`: standardised features' dot product, as SFL compares SPTM "
@@ -294,7 +299,12 @@ def main(argv: list[str] | None = None) -> dict:
     )
     p.add_argument("--json", default=None, help="write the run record (config, per-seed scores) here")
     p.add_argument("--from-json", default=None, help="render (and --write) a saved record instead of running")
-    p.add_argument("--write", action="store_true", help=f"rewrite the '## {SECTION}' section of docs/results.md")
+    p.add_argument(
+        "--write",
+        action="store_true",
+        help=f"rewrite the '## {SECTION}' section of docs/results.md (summary) and the "
+        f"'## {SECTION_DETAIL}' section of docs/place_recognition.md (detail)",
+    )
     args = p.parse_args(argv)
     if args.from_json:
         record = json.loads(Path(args.from_json).read_text())
@@ -342,7 +352,8 @@ def main(argv: list[str] | None = None) -> dict:
         except ModuleNotFoundError:  # run as a script: python benchmarks/place_recognition.py
             from report import replace_section
 
-        replace_section(ROOT / "docs" / "results.md", SECTION, body)
+        replace_section(ROOT / "docs" / "results.md", SECTION, render(record, detail=False))
+        replace_section(ROOT / "docs" / "place_recognition.md", SECTION_DETAIL, body, title="Place recognition")
     return record
 
 

@@ -5,7 +5,7 @@ section 3; in ViZDoom with SPTM's frozen retrieval features). Whether that works
 the features alone, and can be measured without training an agent: on one map, collect a
 **memory** of views along a uniform-random-action trajectory, render **query** views at
 random free poses near that trajectory, retrieve for every query its most similar memory
-view, and compare the true positions (issue 20, item 5).
+view, and compare the true positions.
 
 The pieces are small pure functions:
 
@@ -531,7 +531,7 @@ def place_recognition_scores(
         memory_pos: ``(M, 2)`` or ``(M, 3)`` of the memory views.
         geometry: the map's :class:`~torchrl_sfl.envs.geometry.MapGeometry`: distances are
             geodesic (:func:`pairwise_distances`); ``None``: Euclidean.
-        radius: success radius in map units (the issue's target: 96).
+        radius: success radius in map units (the target: 96).
         similarity: ``"dot"`` (standardised dot product), ``"cosine"`` or ``"centred"``
             (:func:`similarity_matrix`).
         distances: precomputed ``(Q, M)`` distances (e.g. one :func:`pairwise_distances` for
