@@ -14,6 +14,13 @@ localisation error against the true poses).
     python examples/sfl_vizdoom.py --wad ../shared/maps/sptm/office2.wad_manymaps_test.wad \\
         --map map05 --protocol random --frames 2000000 --preset vizdoom-random --encoder paper
     python examples/sfl_vizdoom.py --encoder oracle      # diagnostic: features of the true pose
+    python examples/sfl_vizdoom.py --encoder pretrained --encoder-weights runs/pretrain_cpu/encoder.pt
+
+``--encoder pretrained`` uses a frozen siamese branch pretrained on generated mazes
+(``python -m torchrl_sfl.pretraining``, docs/pretraining.md), its features standardised per
+frame and concatenated over the 4 frames, as SFL used SPTM's. Without ``--encoder-weights`` it
+reads ``<out>/pretrained/encoder.pt`` and, when that file is missing, pretrains it first (the
+``cpu`` pretraining preset, about an hour on a 2-core CPU, with a progress bar).
 
 ``--encoder oracle`` replaces the image encoder by a fixed feature map of the ground-truth pose
 (:class:`~torchrl_sfl.modules.OraclePoseEncoder`; the goal of each task is its goal pose). It
@@ -44,6 +51,7 @@ from torchrl_sfl.evaluation import Evaluator, aggregate
 from torchrl_sfl.evaluation.pose_diagnostics import build_vizdoom_agent, make_vizdoom_eval_env, vizdoom_config
 from torchrl_sfl.modules.oracle import ORACLE_ENCODER
 from torchrl_sfl.modules.vizdoom_encoder import VIZDOOM_ENCODER_PRESETS
+from torchrl_sfl.pretraining.encoder import PRETRAINED_ENCODER
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -58,9 +66,14 @@ def parse_args(argv=None) -> argparse.Namespace:
                    "(128,-64,0) on deepmind_small, else the map's own spawn)")
     p.add_argument("--frames", type=int, default=None, help="training env steps (paper: 2M; default preset's)")
     p.add_argument("--preset", default=None, help="SFLConfig preset (default vizdoom-cpu-<protocol>)")
-    p.add_argument("--encoder", default=None, choices=[*sorted(VIZDOOM_ENCODER_PRESETS), ORACLE_ENCODER],
+    p.add_argument("--encoder", default=None,
+                   choices=[*sorted(VIZDOOM_ENCODER_PRESETS), ORACLE_ENCODER, PRETRAINED_ENCODER],
                    help="encoder preset (default: cpu for vizdoom-cpu-* presets, else paper); oracle: "
-                   "fixed features of the true pose, a privileged diagnostic (rows are 'oracle features', not SFL)")
+                   "fixed features of the true pose, a privileged diagnostic (rows are 'oracle features', not SFL); "
+                   "pretrained: a frozen encoder pretrained on generated mazes (--encoder-weights)")
+    p.add_argument("--encoder-weights", default=None,
+                   help="weights of --encoder pretrained (python -m torchrl_sfl.pretraining writes DIR/encoder.pt); "
+                   "default <out>/pretrained/encoder.pt, pretrained first when missing")
     p.add_argument("--seeds", type=int, default=1, help="number of training seeds (0..n-1)")
     p.add_argument("--seed", type=int, default=0, help="first seed")
     p.add_argument("--pairs", type=int, default=50, help="start-goal pairs per difficulty (paper 50)")
@@ -109,11 +122,48 @@ def check_args(args: argparse.Namespace) -> None:
             raise ValueError(f"--start {args.start!r}: expected three numbers 'x,y,angle', e.g. --start 128,-64,0")
     if args.wad is not None and not Path(args.wad).expanduser().is_file():
         raise FileNotFoundError(f"--wad {args.wad!r}: no such file")
-    _, _, preset, encoder_preset = vizdoom_env_settings(protocol=args.protocol, wad=args.wad, map_name=args.map,
-                                                        maze=args.maze, maze_seed=args.maze_seed, preset=args.preset,
-                                                        encoder=args.encoder)
+    if args.encoder_weights is not None and args.encoder != PRETRAINED_ENCODER:
+        raise ValueError(f"--encoder-weights {args.encoder_weights!r} is for --encoder {PRETRAINED_ENCODER} only")
+    if args.encoder_weights is not None and not Path(args.encoder_weights).expanduser().is_file():
+        raise FileNotFoundError(f"--encoder-weights {args.encoder_weights!r}: no such file (make it with "
+                                "python -m torchrl_sfl.pretraining --preset cpu --out DIR)")
+    weights = encoder_weights(args)
+    pretrained = args.encoder == PRETRAINED_ENCODER
+    # weights still to be pretrained: check the run's other settings with the CPU frames they will have
+    encoder = "cpu" if pretrained and not weights.is_file() else args.encoder
+    _, _, preset, encoder_preset = vizdoom_env_settings(
+        protocol=args.protocol, wad=args.wad, map_name=args.map, maze=args.maze, maze_seed=args.maze_seed,
+        preset=args.preset, encoder=encoder, encoder_weights=weights if pretrained and weights.is_file() else None)
     vizdoom_config(preset, seed=args.seed, num_envs=args.num_envs, total_frames=args.frames,
-                   overrides=parse_overrides(args.set), oracle=encoder_preset == ORACLE_ENCODER)
+                   overrides=parse_overrides(args.set), oracle=encoder_preset == ORACLE_ENCODER,
+                   fixed_encoder=pretrained)
+
+
+def encoder_weights(args: argparse.Namespace) -> Path:
+    """The weights file of ``--encoder pretrained``: ``--encoder-weights``, else
+    ``<out>/pretrained/encoder.pt``."""
+    if args.encoder_weights is not None:
+        return Path(args.encoder_weights).expanduser()
+    return Path(args.out) / "pretrained" / "encoder.pt"
+
+
+def ensure_pretrained(args: argparse.Namespace) -> Path | None:
+    """With ``--encoder pretrained`` and no weights file yet, pretrain one first (the ``cpu``
+    pretraining preset on generated mazes, seeds >= 1000; a progress bar unless
+    ``--no-progress``); returns the weights path (``None`` for other encoders)."""
+    if args.encoder != PRETRAINED_ENCODER:
+        return None
+    path = encoder_weights(args)
+    if not path.is_file():
+        from torchrl_sfl.pretraining import PretrainConfig, pretrain
+
+        print(f"no pretrained encoder at {path}: pretraining one (python -m torchrl_sfl.pretraining --preset cpu "
+              f"--out {path.parent}; about an hour on a 2-core CPU)")
+        res = pretrain(PretrainConfig.preset("cpu", threads=args.threads), out=path.parent,
+                       progress=not args.no_progress)
+        print(f"pretrained encoder: held-out pair accuracy {res.val_accuracy:.3f} (random init "
+              f"{res.val_accuracy_init:.3f}), {res.path}")
+    return path
 
 
 # ------------------------------------------------------------------------------ protocol
@@ -123,9 +173,10 @@ def protocol(args):
     4 stacked frames with the goal frame stacked 4 times (supplement C.1); fixed spawn trains
     from the test start pose (Test-1: ``(128, -64, 0)``), not the map's own player spawn."""
     start = None if args.start is None else tuple(float(v) for v in args.start.split(","))
+    weights = encoder_weights(args) if args.encoder == PRETRAINED_ENCODER else None
     return vizdoom_protocol(protocol=args.protocol, wad=args.wad, map_name=args.map, maze=args.maze,
                             maze_seed=args.maze_seed, start=start, preset=args.preset, encoder=args.encoder,
-                            pairs=args.pairs)
+                            pairs=args.pairs, encoder_weights=weights)
 
 
 # ------------------------------------------------------------------------------------ main
@@ -133,6 +184,8 @@ def features_label(encoder_preset: str) -> str:
     """How a result row is labelled: SFL with learned features, or the oracle diagnostic."""
     if encoder_preset == ORACLE_ENCODER:
         return "oracle features (true pose, privileged; a diagnostic, not SFL)"
+    if encoder_preset == PRETRAINED_ENCODER:
+        return "SFL (frozen features pretrained on generated mazes)"
     return "SFL (learned features)"
 
 
@@ -146,7 +199,8 @@ def build_agent(args, seed: int, env_kwargs: dict, encoder_preset: str, preset: 
     return build_vizdoom_agent(preset=preset, encoder_preset=encoder_preset, env_kwargs=env_kwargs, seed=seed,
                                out_dir=Path(args.out) / f"seed{seed}", num_envs=args.num_envs,
                                total_frames=args.frames, overrides=parse_overrides(args.set), fresh=args.fresh,
-                               progress=not args.no_progress, geometry=geometry)
+                               progress=not args.no_progress, geometry=geometry,
+                               encoder_weights=encoder_weights(args) if encoder_preset == PRETRAINED_ENCODER else None)
 
 
 def run_seed(args, seed: int, env_kwargs: dict, tasks, encoder_preset: str, preset: str, geometry) -> dict:
@@ -226,6 +280,7 @@ def side_by_side(table, random_table) -> str:
 def main(argv=None) -> dict:
     args = parse_args(argv)
     torch.set_num_threads(args.threads)
+    ensure_pretrained(args)
     env_kwargs, tasks, geometry, name, preset, encoder_preset = protocol(args)
     runs = [run_seed(args, s, env_kwargs, tasks, encoder_preset, preset, geometry)
             for s in range(args.seed, args.seed + args.seeds)]

@@ -179,7 +179,7 @@ def test_vizdoom_refuses_a_truncated_wad_before_the_engine_starts(_tmp_cwd, tmp_
 @pytest.mark.parametrize("kwargs,match", [
     (dict(preset="minigrid-fourroom"), r"preset='minigrid-fourroom' is a MiniGrid preset; a ViZDoom run takes one of"),
     (dict(preset="vizdoom-big"), r"preset='vizdoom-big' is not an SFL preset"),
-    (dict(encoder="big"), r"unknown encoder preset 'big'; choose one of \['cpu', 'paper', 'oracle'\]"),
+    (dict(encoder="big"), r"unknown encoder preset 'big'; choose one of \['cpu', 'paper', 'oracle', 'pretrained'\]"),
     (dict(protocol="fixed-ish"), r"protocol='fixed-ish': use 'fixed' or 'random'"),
     (dict(maze="5x"), r"maze='5x': expected ROWSxCOLS"),
     (dict(maze="0x3"), r"maze='0x3': expected ROWSxCOLS with two positive integers"),

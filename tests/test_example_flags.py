@@ -72,6 +72,8 @@ VIZDOOM_BAD = [
     ({"set": ["top_k=none"]}, r"unknown SFLConfig fields \['top_k'\]"),
     ({"num_envs": 3, "set": ["frames_per_batch=100"]}, r"SFLConfig\.frames_per_batch=100 is invalid"),
     ({"encoder": "oracle", "set": ["feature_train_frames=1000"]}, r"oracle encoder is fixed"),
+    ({"encoder_weights": "w.pt"}, r"--encoder-weights 'w.pt' is for --encoder pretrained only"),
+    ({"encoder": "pretrained", "set": ["feature_train_frames=1000"]}, r"encoder is fixed \(pretrained and frozen\)"),
 ]
 
 
@@ -87,6 +89,10 @@ def test_vizdoom_example_refuses_a_missing_wad(vizdoom_example, tmp_path):
     args = vizdoom_example.parse_args([])
     args.wad = str(tmp_path / "missing.wad")
     with pytest.raises(FileNotFoundError, match="missing.wad"):
+        vizdoom_example.check_args(args)
+    args = vizdoom_example.parse_args([])
+    args.encoder, args.encoder_weights = "pretrained", str(tmp_path / "missing.pt")
+    with pytest.raises(FileNotFoundError, match=r"missing\.pt': no such file \(make it with python -m torchrl_sfl"):
         vizdoom_example.check_args(args)
 
 

@@ -65,6 +65,7 @@ def vizdoom_env_settings(
     maze_seed: int = 0,
     preset: str | None = None,
     encoder: str | None = None,
+    encoder_weights: str | os.PathLike | None = None,
 ) -> tuple[dict, str, str, str]:
     """The env settings, map name, SFL preset and encoder preset of a ViZDoom run.
 
@@ -78,7 +79,11 @@ def vizdoom_env_settings(
         encoder: encoder preset (default ``"cpu"`` for the ``vizdoom-cpu-*`` presets, else
             ``"paper"``), or ``"oracle"`` (:class:`~torchrl_sfl.modules.OraclePoseEncoder`:
             features of the true pose, a privileged diagnostic; the frames are then the
-            ``"cpu"`` preset's, the cheapest to render, and unused).
+            ``"cpu"`` preset's, the cheapest to render, and unused), or ``"pretrained"``
+            (:class:`~torchrl_sfl.pretraining.FrozenStackEncoder`: a frozen siamese branch
+            pretrained on generated mazes; its frame format is read from ``encoder_weights``).
+        encoder_weights: the weights file of the ``"pretrained"`` encoder
+            (``python -m torchrl_sfl.pretraining ... --out DIR`` writes ``DIR/encoder.pt``).
 
     Returns:
         ``(env_kwargs, name, preset, encoder_preset)``: the frames follow the encoder preset
@@ -86,7 +91,9 @@ def vizdoom_env_settings(
 
     Raises:
         ValueError: an unknown protocol or encoder preset, a preset that is not an SFL preset
-            or is a MiniGrid one, or a maze size that is not ``ROWSxCOLS``.
+            or is a MiniGrid one, a maze size that is not ``ROWSxCOLS``, or ``"pretrained"``
+            without ``encoder_weights``.
+        FileNotFoundError: ``encoder_weights`` does not exist.
 
     Example:
         >>> env_kwargs, name, preset, encoder = vizdoom_env_settings(maze="3x4", maze_seed=2)
@@ -96,6 +103,7 @@ def vizdoom_env_settings(
     from torchrl_sfl.agents.config import PRESETS
     from torchrl_sfl.modules.oracle import ORACLE_ENCODER
     from torchrl_sfl.modules.vizdoom_encoder import VIZDOOM_ENCODER_PRESETS
+    from torchrl_sfl.pretraining.encoder import PRETRAINED_ENCODER
 
     if protocol not in ("fixed", "random"):
         raise ValueError(f"protocol={protocol!r}: use 'fixed' or 'random'")
@@ -104,11 +112,20 @@ def vizdoom_env_settings(
         what = "a MiniGrid preset" if preset.startswith("minigrid") else "not an SFL preset"
         raise ValueError(f"preset={preset!r} is {what}; a ViZDoom run takes one of "
                          f"{sorted(p for p in PRESETS if not p.startswith('minigrid'))}")
-    if encoder is not None and encoder != ORACLE_ENCODER and encoder not in VIZDOOM_ENCODER_PRESETS:
+    if encoder is not None and encoder not in (ORACLE_ENCODER, PRETRAINED_ENCODER, *VIZDOOM_ENCODER_PRESETS):
         raise ValueError(f"unknown encoder preset {encoder!r}; choose one of "
-                         f"{[*sorted(VIZDOOM_ENCODER_PRESETS), ORACLE_ENCODER]}")
+                         f"{[*sorted(VIZDOOM_ENCODER_PRESETS), ORACLE_ENCODER, PRETRAINED_ENCODER]}")
     encoder_preset = encoder or ("cpu" if preset.startswith("vizdoom-cpu") else "paper")
-    enc_cfg = VIZDOOM_ENCODER_PRESETS["cpu" if encoder_preset == ORACLE_ENCODER else encoder_preset]
+    if encoder_preset == PRETRAINED_ENCODER:
+        if encoder_weights is None:
+            raise ValueError("encoder 'pretrained' needs encoder_weights=PATH (examples/sfl_vizdoom.py: "
+                             "--encoder-weights DIR/encoder.pt), the file `python -m torchrl_sfl.pretraining "
+                             "--preset cpu --out DIR` writes")
+        from torchrl_sfl.pretraining.weights import read_record
+
+        enc_cfg = read_record(encoder_weights)["net_kwargs"]
+    else:
+        enc_cfg = VIZDOOM_ENCODER_PRESETS["cpu" if encoder_preset == ORACLE_ENCODER else encoder_preset]
     env_kwargs = dict(grayscale=enc_cfg["frame_channels"] == 1, downsample=120 // enc_cfg["frame_size"][0],
                       random_start=protocol == "random")
     if wad is None:
@@ -187,6 +204,7 @@ def vizdoom_protocol(
     preset: str | None = None,
     encoder: str | None = None,
     pairs: int = 50,
+    encoder_weights: str | os.PathLike | None = None,
 ) -> ViZDoomProtocol:
     """Env settings, evaluation tasks, map geometry, map name, SFL preset and encoder preset
     of a ViZDoom map and protocol (as ``examples/sfl_vizdoom.py`` runs them).
@@ -203,7 +221,7 @@ def vizdoom_protocol(
 
     env_kwargs, name, preset, encoder_preset = vizdoom_env_settings(
         protocol=protocol, wad=wad, map_name=map_name, maze=maze, maze_seed=maze_seed, preset=preset,
-        encoder=encoder)
+        encoder=encoder, encoder_weights=encoder_weights)
     probe = ViZDoomGoalEnv(**env_kwargs)
     geometry = probe.geometry
     spawn = probe.reset()["pose"].tolist()

@@ -137,6 +137,8 @@ class VizdoomEncoderChoice(NamedTuple):
         obs_dtype: what the landmark graph stores.
         frame_stack: frames per observation in the env (1 for the oracle: frames are unused).
         oracle: whether the features are the privileged oracle ones.
+        fixed: whether the encoder is fixed (no feature loss: ``feature_train_frames=0``), as the
+            oracle and the pretrained encoder are.
     """
 
     encoder: torch.nn.Module
@@ -145,11 +147,16 @@ class VizdoomEncoderChoice(NamedTuple):
     obs_dtype: torch.dtype
     frame_stack: int
     oracle: bool
+    fixed: bool = False
 
 
-def vizdoom_encoder(encoder_preset: str, geometry=None) -> VizdoomEncoderChoice:
+def vizdoom_encoder(encoder_preset: str, geometry=None, *, weights=None) -> VizdoomEncoderChoice:
     """The encoder of a preset name: a :class:`~torchrl_sfl.modules.vizdoom_encoder.ViZDoomEncoder`
-    preset on 4 stacked frames, or ``"oracle"`` (:data:`~torchrl_sfl.modules.ORACLE_ENCODER`):
+    preset on 4 stacked frames, ``"pretrained"``
+    (:data:`~torchrl_sfl.pretraining.encoder.PRETRAINED_ENCODER`): the fixed
+    :class:`~torchrl_sfl.pretraining.FrozenStackEncoder` of the weights file ``weights`` (hash
+    checked; CUDA when present) on 4 stacked frames, or ``"oracle"``
+    (:data:`~torchrl_sfl.modules.ORACLE_ENCODER`):
     :class:`~torchrl_sfl.modules.OraclePoseEncoder` with the settings of
     :data:`~torchrl_sfl.modules.oracle.ORACLE_SETTINGS` over ``geometry``,
     reading the env's true ``"pose"`` and the task's ``"goal_pose"`` (privileged information: a
@@ -168,7 +175,15 @@ def vizdoom_encoder(encoder_preset: str, geometry=None) -> VizdoomEncoderChoice:
         if geometry is None:
             raise ValueError("the oracle encoder needs the map's geometry (vizdoom_protocol(...).geometry)")
         return VizdoomEncoderChoice(OraclePoseEncoder.from_geometry(geometry, **ORACLE_SETTINGS), "pose", "goal_pose",
-                                    torch.float32, 1, True)
+                                    torch.float32, 1, True, True)
+    from torchrl_sfl.pretraining.encoder import PRETRAINED_ENCODER, FrozenStackEncoder
+
+    if encoder_preset == PRETRAINED_ENCODER:
+        if weights is None:
+            raise ValueError("the pretrained encoder needs its weights file (weights=DIR/encoder.pt, made by "
+                             "python -m torchrl_sfl.pretraining --preset cpu --out DIR)")
+        return VizdoomEncoderChoice(FrozenStackEncoder.from_file(weights, frame_stack=4), "pixels", "goal_pixels",
+                                    torch.uint8, 4, False, True)
     return VizdoomEncoderChoice(ViZDoomEncoder.preset(encoder_preset), "pixels", "goal_pixels", torch.uint8, 4, False)
 
 
@@ -181,19 +196,21 @@ def vizdoom_config(
     overrides: Mapping[str, Any] | None = None,
     oracle: bool = False,
     feature_dim: int | None = None,
+    fixed_encoder: bool = False,
 ) -> SFLConfig:
     """The :class:`~torchrl_sfl.agents.SFLConfig` of one seed of a ViZDoom run.
 
     ``num_envs`` envs of 16 steps per batch, a checkpoint every 100K env steps,
     ``total_frames`` (``None``: the preset's), then ``overrides``;
     ``feature_train_frames=0`` and :data:`~torchrl_sfl.modules.oracle.ORACLE_AGENT_SETTINGS`
-    with the fixed ``oracle`` encoder and ``feature_dim`` the encoder's unless an override
-    names them. Needs no engine, so a run can check its
+    with the fixed ``oracle`` encoder (``feature_train_frames=0`` alone with another fixed
+    encoder, ``fixed_encoder=True``: the pretrained one) and ``feature_dim`` the encoder's
+    unless an override names them. Needs no engine, so a run can check its
     settings before it starts one (``examples/sfl_vizdoom.py`` does).
 
     Raises:
         ValueError: a field out of its rule (:data:`~torchrl_sfl.agents.config.SFL_RULES`), an
-            unknown preset or field, or a feature loss for the oracle encoder.
+            unknown preset or field, or a feature loss for the oracle or another fixed encoder.
 
     Example:
         >>> vizdoom_config("vizdoom-cpu-fixed", seed=1, num_envs=2).frames_per_batch
@@ -206,6 +223,8 @@ def vizdoom_config(
     fields.update(overrides or {})
     if oracle and fields.setdefault("feature_train_frames", 0) != 0:  # fixed features
         raise ValueError("the oracle encoder is fixed: feature_train_frames must be 0")
+    if fixed_encoder and fields.setdefault("feature_train_frames", 0) != 0:
+        raise ValueError("the encoder is fixed (pretrained and frozen): feature_train_frames must be 0")
     if oracle:
         from torchrl_sfl.modules.oracle import ORACLE_AGENT_SETTINGS
 
@@ -229,6 +248,7 @@ def build_vizdoom_agent(
     fresh: bool = False,
     progress: bool = True,
     geometry=None,
+    encoder_weights: str | os.PathLike | None = None,
 ) -> tuple[PoseDiagnosticsTrainer, Any]:
     """The trainer and the eval-mode frontier policy of one seed of a ViZDoom run.
 
@@ -255,6 +275,7 @@ def build_vizdoom_agent(
         progress: show a progress bar while training.
         geometry: the map's :class:`~torchrl_sfl.envs.geometry.MapGeometry` (needed by the
             oracle encoder).
+        encoder_weights: the weights file of the ``"pretrained"`` encoder.
 
     Returns:
         ``(trainer, eval_policy)``.
@@ -267,10 +288,10 @@ def build_vizdoom_agent(
     from torchrl_sfl.envs.vizdoom import ACTION_NAMES
 
     torch.manual_seed(seed)
-    choice = vizdoom_encoder(encoder_preset, geometry)
+    choice = vizdoom_encoder(encoder_preset, geometry, weights=encoder_weights)
     encoder = choice.encoder
     config = vizdoom_config(preset, seed=seed, num_envs=num_envs, total_frames=total_frames, overrides=overrides,
-                            oracle=choice.oracle, feature_dim=encoder.feature_dim)
+                            oracle=choice.oracle, feature_dim=encoder.feature_dim, fixed_encoder=choice.fixed)
     if config.feature_dim != encoder.feature_dim:
         raise ValueError(f"feature_dim={config.feature_dim} but encoder {encoder_preset!r} emits {encoder.feature_dim}")
     sf_model, graph, train_policy, eval_policy = build_sfl_modules(

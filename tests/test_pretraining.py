@@ -1,0 +1,383 @@
+"""Tests of torchrl_sfl.pretraining: SPTM's pairs exactly, the data source's guard against
+evaluation maps, network and encoder shapes, a tiny pretraining run that must raise held-out
+pair accuracy, and the weights file's hash check.
+
+The ViZDoom parts run the engine from a temporary working directory (it writes
+``_vizdoom.ini`` to its cwd) and skip without vizdoom.
+"""
+
+from __future__ import annotations
+
+import itertools
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from torchrl_sfl.pretraining.data import (
+    EVALUATION_WADS,
+    PRETRAIN_SEED_BASE,
+    check_pretraining_source,
+    collect_frames,
+    maze_kwargs_for_seed,
+    pretraining_seeds,
+)
+from torchrl_sfl.pretraining.encoder import FrozenStackEncoder, load_pretrained_encoder
+from torchrl_sfl.pretraining.pairs import (
+    EpisodeIndex,
+    negative_pairs,
+    pair_labels,
+    positive_pairs,
+    run_bounds,
+    sample_pairs,
+)
+from torchrl_sfl.pretraining.siamese import FrameEmbedding, SiameseReachability
+from torchrl_sfl.pretraining.train import PretrainConfig
+from torchrl_sfl.pretraining.weights import load_pretrained, save_pretrained, weights_sha256
+
+SPTM = Path(__file__).resolve().parents[1].parent / "shared" / "maps" / "sptm"
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    # on a busy 2-core machine two torch threads made these small nets several times slower
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+# ------------------------------------------------------------------------------ pairs
+def _index(lengths, mazes=None):
+    episodes = np.repeat(np.arange(len(lengths)), lengths)
+    times = np.concatenate([np.arange(n) for n in lengths])
+    maze_ids = None if mazes is None else np.repeat(np.asarray(mazes), lengths)
+    return EpisodeIndex.from_arrays(episodes, times, maze_ids), episodes
+
+
+def _all_pairs(episodes, ok):
+    n = len(episodes)
+    return {(i, j) for i, j in itertools.product(range(n), range(n)) if ok(i, j)}
+
+
+def test_positive_pairs_are_1_to_5_steps_apart_in_one_episode_and_cover_every_such_pair():
+    index, ep = _index([7, 3, 12])
+    rng = np.random.default_rng(0)
+    a, b = positive_pairs(index, 5000, rng)
+    assert (ep[a] == ep[b]).all()
+    gap = np.abs(a - b)
+    assert gap.min() >= 1 and gap.max() <= 5
+    expected = _all_pairs(ep, lambda i, j: ep[i] == ep[j] and 1 <= abs(i - j) <= 5)
+    assert set(zip(a.tolist(), b.tolist())) == expected  # every valid pair drawn, nothing else
+
+
+def test_positive_pair_partner_is_uniform_given_the_anchor():
+    index, _ = _index([40])
+    rng = np.random.default_rng(1)
+    a, b = positive_pairs(index, 40_000, rng)
+    mid = a == 20  # an anchor with all 10 partners (+-1..5)
+    counts = np.bincount(b[mid] - 15, minlength=11)
+    assert counts[5] == 0 and (counts[[0, 1, 2, 3, 4, 6, 7, 8, 9, 10]] > 0.6 * mid.sum() / 10).all()
+
+
+def test_negative_pairs_are_at_least_25_steps_apart_in_one_episode():
+    index, ep = _index([30, 10, 60])  # the 10-step episode has no negative pair at all
+    a, b = negative_pairs(index, 50_000, np.random.default_rng(2))
+    assert (ep[a] == ep[b]).all() and (np.abs(a - b) >= 25).all()
+    expected = _all_pairs(ep, lambda i, j: ep[i] == ep[j] and abs(i - j) >= 25)
+    assert set(zip(a.tolist(), b.tolist())) == expected
+    assert not (ep[a] == 1).any()
+
+
+def test_other_maze_negatives_only_when_asked_and_never_the_same_maze():
+    # episodes 0, 1 in maze 0 (e.g. two texture variants), episode 2 in maze 1
+    index, ep = _index([30, 30, 30], mazes=[0, 0, 1])
+    maze = np.repeat([0, 0, 1], 30)
+    a, b = negative_pairs(index, 2000, np.random.default_rng(3))
+    assert (ep[a] == ep[b]).all()  # default (SPTM): never across episodes
+    a, b = negative_pairs(index, 40_000, np.random.default_rng(3), other_maze_fraction=1.0)
+    assert (maze[a] != maze[b]).all()  # another episode of the same maze is the same place: never a negative
+    expected = _all_pairs(ep, lambda i, j: maze[i] != maze[j])
+    assert set(zip(a.tolist(), b.tolist())) == expected
+    a, b = negative_pairs(index, 1000, np.random.default_rng(3), other_maze_fraction=0.25)
+    assert (maze[a] != maze[b]).sum() == 250
+    with pytest.raises(ValueError, match="need maze ids"):
+        negative_pairs(_index([30, 30])[0], 10, np.random.default_rng(0), other_maze_fraction=0.5)
+
+
+def test_sample_pairs_labels_match_the_rules_and_are_balanced():
+    index, _ = _index([50, 80], mazes=[0, 1])
+    a, b, y = sample_pairs(index, 1001, np.random.default_rng(4), other_maze_fraction=0.3)
+    assert int(y.sum()) == 500
+    assert (pair_labels(index, a, b) == y).all()
+    # the rules on hand-made pairs: gap 5 positive, 6..24 neither, 25 negative, other maze negative
+    got = pair_labels(index, np.array([0, 0, 0, 0, 0, 49]), np.array([5, 6, 24, 25, 60, 50]))
+    assert got.tolist() == [1, -1, -1, 0, 0, 0]
+
+
+def test_pair_index_refuses_scattered_episodes_and_broken_times():
+    with pytest.raises(ValueError, match="appears in two separate runs"):
+        run_bounds(np.array([0, 0, 1, 0]), "episode_ids")
+    with pytest.raises(ValueError, match="count up by one"):
+        EpisodeIndex.from_arrays(np.zeros(4, int), np.array([0, 1, 3, 4]))
+    with pytest.raises(ValueError, match="spans two mazes"):
+        EpisodeIndex.from_arrays(np.zeros(4, int), np.arange(4), np.array([0, 0, 1, 1]))
+    with pytest.raises(ValueError, match="too short"):
+        negative_pairs(_index([10])[0], 3, np.random.default_rng(0))
+    with pytest.raises(ValueError, match="1 <= lo <= hi"):
+        positive_pairs(_index([10])[0], 3, np.random.default_rng(0), gap=(0, 5))
+
+
+# ------------------------------------------------------------------------------ data source guard
+@pytest.mark.parametrize("name", sorted(EVALUATION_WADS))
+def test_data_source_refuses_every_sptm_map(name):
+    path = SPTM / name  # refused by what it is, whether or not the file is present
+    for source in (path, str(path)):
+        with pytest.raises(ValueError, match=r"generated mazes only .* never from a WAD file.*SPTM's maps"):
+            check_pretraining_source(source)
+        with pytest.raises(ValueError, match="never from a WAD file"):
+            collect_frames([1000, source], episode_steps=30)
+
+
+def test_data_source_refuses_any_wad_and_evaluation_seeds(tmp_path):
+    from torchrl_sfl.envs.mazes import generate_maze
+
+    copy = tmp_path / "retextured_train.wad"  # e.g. a re-textured copy of an evaluation map
+    with pytest.raises(ValueError, match="never from a WAD file"):
+        check_pretraining_source(copy)
+    for seed in (0, 1, 2, 999):  # the mazes benchmarks and examples evaluate on
+        with pytest.raises(ValueError, match=f"maze seed {seed} is reserved for evaluation"):
+            check_pretraining_source(seed)
+        with pytest.raises(ValueError, match="reserved for evaluation"):
+            check_pretraining_source(generate_maze(3, 3, seed=seed))
+    with pytest.raises(ValueError, match="reserved for evaluation"):
+        collect_frames([5], episode_steps=30)
+    with pytest.raises(ValueError, match="first_seed"):
+        PretrainConfig.preset("cpu", first_seed=0)
+    assert check_pretraining_source(generate_maze(3, 3, seed=1000)) == 1000
+    assert pretraining_seeds(2) == [PRETRAIN_SEED_BASE, PRETRAIN_SEED_BASE + 1]
+
+
+def test_maze_arguments_are_a_function_of_the_seed():
+    a, b = maze_kwargs_for_seed(1234), maze_kwargs_for_seed(1234)
+    assert a == b and a != maze_kwargs_for_seed(1235)
+    kws = [maze_kwargs_for_seed(s, rows=(3, 4), cols=(5, 6)) for s in range(1000, 1040)]
+    assert all(3 <= k["rows"] <= 4 and 5 <= k["cols"] <= 6 and k["objects"] for k in kws)
+    assert len({k["floor_texture"] for k in kws}) > 3 and len({k["cell_size"] for k in kws}) > 1
+
+
+# ------------------------------------------------------------------------------ shapes
+@pytest.mark.parametrize("preset,frame,dim", [("cpu", (1, 60, 80), 64), ("paper", (3, 120, 160), 512)])
+def test_siamese_and_frozen_stack_encoder_shapes(preset, frame, dim):
+    torch.manual_seed(0)
+    net = SiameseReachability.preset(preset, device="cpu")
+    a = torch.randint(0, 256, (2, *frame), dtype=torch.uint8)
+    assert net(a, a.flip(0)).shape == (2, 2)
+    assert net.eval().branch(a[:1]).shape == (1, dim) and net.frame_shape == frame
+    enc = FrozenStackEncoder(net.branch, frame_stack=4)
+    obs = torch.randint(0, 256, (1, 4 * frame[0], *frame[1:]), dtype=torch.uint8)
+    assert enc.obs_shape == (4 * frame[0], *frame[1:]) and enc.feature_dim == 4 * dim
+    assert enc(obs).shape == (1, 4 * dim)
+    if preset == "cpu":  # an unbatched observation (ResNet-18 on CPU is slow: once is enough for "paper")
+        assert enc(obs[0]).shape == (4 * dim,)
+    with pytest.raises(ValueError, match="expects observations"):
+        enc(torch.zeros(1, 2 * frame[0], *frame[1:]))
+
+
+def test_frozen_encoder_standardises_each_frame_by_the_moving_statistics():
+    torch.manual_seed(0)
+    emb = FrameEmbedding(embedding_dim=8, device="cpu")
+    emb.train()
+    for _ in range(3):  # move the BatchNorm's statistics away from (0, 1)
+        emb(torch.randint(0, 256, (16, 1, 60, 80), dtype=torch.uint8))
+    emb.norm.running_mean.add_(1.5)
+    enc = FrozenStackEncoder(emb, frame_stack=2)
+    enc.train()  # must not unfreeze the branch
+    assert not enc.embedding.training and not any(p.requires_grad for p in enc.parameters())
+    obs = torch.randint(0, 256, (3, 2, 60, 80), dtype=torch.uint8)
+    with torch.no_grad():
+        raw = emb.raw(obs.reshape(6, 1, 60, 80))
+    expected = ((raw - emb.norm.running_mean) / torch.sqrt(emb.norm.running_var + emb.norm.eps)).reshape(3, 16)
+    torch.testing.assert_close(enc(obs), expected)
+    before = enc.mean.clone()
+    enc(obs)
+    assert torch.equal(enc.mean, before) and torch.equal(enc.embedding.norm.running_mean, emb.norm.running_mean)
+
+
+# ------------------------------------------------------------------------------ weights file
+def test_weights_file_round_trips_and_refuses_corruption(tmp_path):
+    torch.manual_seed(0)
+    net = SiameseReachability(embedding_dim=8, head_hidden=(16,), device="cpu")
+    path = tmp_path / "encoder.pt"
+    digest = save_pretrained(path, net, config={"net": "tiny"}, data={"maze_seeds": [1000]}, metrics={})
+    assert digest == weights_sha256(net.state_dict()) and path.with_suffix(".json").is_file()
+    loaded = load_pretrained(path, expected_sha256=digest)
+    assert loaded.record["data"]["maze_seeds"] == [1000] and not loaded.net.training
+    for k, v in net.state_dict().items():
+        assert torch.equal(loaded.net.state_dict()[k], v)
+    with pytest.raises(ValueError, match="not the expected"):
+        load_pretrained(path, expected_sha256="0" * 64)
+    # weights edited after the hash was taken
+    obj = torch.load(path, weights_only=True)
+    obj["state_dict"]["head.0.weight"][0, 0] += 1.0
+    torch.save(obj, tmp_path / "edited.pt")
+    with pytest.raises(ValueError, match="do not match their hash.*corrupt or was modified"):
+        load_pretrained_encoder(tmp_path / "edited.pt")
+    # bytes flipped on disk, and a truncated file
+    data = bytearray(path.read_bytes())
+    for cut, name in ((len(data) // 2, "truncated.pt"),):
+        (tmp_path / name).write_bytes(bytes(data[:cut]))
+        with pytest.raises(ValueError, match="truncated or corrupt"):
+            load_pretrained(tmp_path / name)
+    with pytest.raises(FileNotFoundError, match="python -m torchrl_sfl.pretraining"):
+        load_pretrained(tmp_path / "missing.pt")
+
+
+# ------------------------------------------------------------------------------ ViZDoom
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    pytest.importorskip("vizdoom")
+    from torchrl_sfl.pretraining.train import pretrain
+
+    out = tmp_path_factory.mktemp("pretrain")
+    # 2 tiny training mazes and 1 held-out maze of 151 frames each, 200 steps of 16 pairs
+    config = PretrainConfig.preset(
+        "cpu",
+        mazes=2,
+        val_mazes=1,
+        episodes_per_maze=1,
+        episode_steps=150,
+        maze_rows=(3, 3),
+        maze_cols=(3, 3),
+        texture_variants=1,
+        steps=200,
+        batch_size=16,
+        lr=1e-3,
+        val_pairs=1024,
+        eval_interval=0,
+        seed=0,
+        device="cpu",
+        threads=1,
+    )
+    with pytest.MonkeyPatch.context() as mp:
+        mp.chdir(out)
+        return pretrain(config, out=out, progress=False), out
+
+
+def test_collect_frames_layout(tmp_path, monkeypatch):
+    pytest.importorskip("vizdoom")
+    monkeypatch.chdir(tmp_path)
+    data = collect_frames(
+        [1000, 1001],
+        episodes_per_maze=2,
+        episode_steps=20,
+        maze_ranges=dict(rows=(2, 3), cols=(2, 3), texture_variants=2),
+        seed=0,
+    )
+    assert len(data) == 2 * 2 * 21 and data.frames.dtype == torch.uint8 and data.frames.shape[1:] == (1, 60, 80)
+    assert data.episode.tolist() == np.repeat(np.arange(4), 21).tolist()
+    assert data.time.tolist() == list(range(21)) * 4 and data.maze.tolist() == [0] * 42 + [1] * 42
+    assert np.isfinite(data.pose).all() and data.maze_seeds == [1000, 1001]
+    assert data.description["maze_seeds"] == [1000, 1001] and "no evaluation map" in data.description["source"]
+    assert (data.frames[1:21].float() - data.frames[0:20].float()).abs().sum() > 0  # the agent moves
+    assert data.index().n == len(data)
+    assert not (tmp_path / "_vizdoom.ini").exists()
+
+
+def test_tiny_pretraining_raises_held_out_pair_accuracy(tiny_run):
+    res, out = tiny_run
+    assert res.train_frames == 302 and res.val_frames == 151
+    # held-out pairs of an unseen maze (1024 pairs: standard error ~0.016); measured 0.52 -> 0.67
+    assert res.val_accuracy >= res.val_accuracy_init + 0.05, (res.val_accuracy_init, res.val_accuracy)
+    rec = load_pretrained(res.path).record
+    assert rec["weights_sha256"] == res.weights_sha256
+    assert rec["data"]["train"]["maze_seeds"] == [1000, 1001] and rec["data"]["held_out"]["maze_seeds"] == [1002]
+    assert rec["config"]["lr"] == 1e-3 and rec["metrics"]["val_accuracy"] == res.val_accuracy
+
+
+def test_pretrained_weights_give_the_trained_branch_as_a_fixed_sfl_encoder(tiny_run):
+    from torchrl_sfl.evaluation.pose_diagnostics import vizdoom_config, vizdoom_encoder
+
+    res, out = tiny_run
+    choice = vizdoom_encoder("pretrained", weights=res.path)
+    enc = choice.encoder
+    assert isinstance(enc, FrozenStackEncoder) and choice.fixed and not choice.oracle
+    assert (choice.obs_key, choice.goal_key, choice.frame_stack) == ("pixels", "goal_pixels", 4)
+    obs = torch.randint(0, 256, (2, 4, 60, 80), dtype=torch.uint8)
+    direct = FrozenStackEncoder(res.net.branch, frame_stack=4)
+    torch.testing.assert_close(enc(obs), direct(obs))
+    config = vizdoom_config("vizdoom-cpu-fixed", seed=0, feature_dim=enc.feature_dim, fixed_encoder=True)
+    assert config.feature_train_frames == 0 and config.feature_dim == 4 * 64
+    with pytest.raises(ValueError, match="feature_train_frames must be 0"):
+        vizdoom_config("vizdoom-cpu-fixed", seed=0, fixed_encoder=True, overrides={"feature_train_frames": 10})
+    with pytest.raises(ValueError, match="needs its weights file"):
+        vizdoom_encoder("pretrained")
+
+
+def test_vizdoom_run_settings_read_the_frame_format_from_the_weights(tiny_run):
+    from torchrl_sfl.envs.vizdoom_protocol import vizdoom_env_settings
+
+    res, _ = tiny_run
+    env_kwargs, _, _, encoder = vizdoom_env_settings(maze="3x3", encoder="pretrained", encoder_weights=res.path)
+    assert encoder == "pretrained" and (env_kwargs["grayscale"], env_kwargs["downsample"]) == (True, 2)
+    with pytest.raises(ValueError, match="needs encoder_weights"):
+        vizdoom_env_settings(encoder="pretrained")
+
+
+def test_every_pretrain_config_field_has_a_rule():
+    import dataclasses
+
+    from torchrl_sfl.pretraining.train import PRETRAIN_PRESETS, PRETRAIN_RULES
+
+    assert [f.name for f in dataclasses.fields(PretrainConfig) if f.name not in PRETRAIN_RULES] == []
+    for name in PRETRAIN_PRESETS:
+        PretrainConfig.preset(name)
+    with pytest.raises(ValueError, match="unknown pretraining preset 'big'"):
+        PretrainConfig.preset("big")
+    with pytest.raises(ValueError, match="unknown PretrainConfig fields"):
+        PretrainConfig.preset("cpu", stepz=3)
+    with pytest.raises(ValueError, match="held_out='maps'"):
+        PretrainConfig.preset("cpu", held_out="maps")
+
+
+def test_pretraining_command_refuses_bad_flags(capsys):
+    from torchrl_sfl.pretraining.__main__ import parse_args
+
+    args, config = parse_args(["--preset", "cpu", "--out", "x", "--steps", "7", "--maze-rows", "3,4"])
+    assert config.steps == 7 and config.maze_rows == (3, 4) and config.net == "cpu"
+    for bad, match in (
+        (["--first-seed", "5"], "first_seed=5"),
+        (["--lr", "-1"], "lr=-1"),
+        (["--episode-steps", "10"], "episode_steps=10"),
+    ):
+        with pytest.raises(SystemExit) as e:
+            parse_args(["--out", "x", *bad])
+        assert e.value.code == 2 and match in capsys.readouterr().err
+
+
+def test_sfl_trains_on_the_pretrained_features(tiny_run, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # the engine writes _vizdoom.ini to the working directory
+    from torchrl_sfl.envs.vizdoom_protocol import vizdoom_env_settings
+    from torchrl_sfl.evaluation.pose_diagnostics import build_vizdoom_agent
+
+    res, _ = tiny_run
+    env_kwargs, _, preset, encoder = vizdoom_env_settings(
+        maze="3x3", maze_seed=1, encoder="pretrained", encoder_weights=res.path
+    )
+    env_kwargs = {**env_kwargs, "max_steps": 100, "default_start": (48.0, 48.0, 0.0)}
+    overrides = dict(
+        init_random_frames=96, n_add=64, n_update=64, n_form_edges=64, n_explore=20, n_front=40,
+        frames_per_update=32, replay_size=512,
+    )  # fmt: skip
+    trainer, _ = build_vizdoom_agent(
+        preset=preset, encoder_preset=encoder, env_kwargs=env_kwargs, seed=0, out_dir=tmp_path / "seed0",
+        num_envs=2, total_frames=256, overrides=overrides, progress=False, encoder_weights=res.path,
+    )  # fmt: skip
+    before = {k: v.clone() for k, v in trainer.sf_model.encoder.state_dict().items()}
+    history = trainer.train()
+    assert trainer.frames == 256 and trainer.updates > 0 and "loss_sf" in history[-1]
+    assert trainer.tcl_loss is None and trainer.config.feature_train_frames == 0
+    assert trainer.config.feature_dim == 256 and trainer.graph.num_landmarks >= 1
+    for k, v in trainer.sf_model.encoder.state_dict().items():  # frozen: nothing moved, BatchNorm included
+        assert torch.equal(v, before[k]), k

@@ -1,0 +1,90 @@
+"""``python -m torchrl_sfl.pretraining``: pretrain the siamese reachability encoder.
+
+    python -m torchrl_sfl.pretraining --preset cpu --out runs/pretrain_cpu
+    python -m torchrl_sfl.pretraining --preset cpu --out /tmp/pt --mazes 4 --steps 500 --episode-steps 300
+    python -m torchrl_sfl.pretraining --preset paper --out runs/pretrain_paper --steps 20000 --device cuda
+
+Writes ``OUT/encoder.pt`` (weights, config, data source, SHA-256 of the weights) and
+``OUT/encoder.json`` (the same record without tensors), and prints a JSON summary. The
+data are random-action frames from generated mazes with seeds >= 1000 only (no WAD, no
+evaluation map); docs/pretraining.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from torchrl_sfl.pretraining.train import PRETRAIN_PRESETS, PretrainConfig, pretrain
+
+#: command-line flags that set a PretrainConfig field directly: flag -> (field, type)
+_FLAGS = {
+    "--steps": ("steps", int),
+    "--mazes": ("mazes", int),
+    "--val-mazes": ("val_mazes", int),
+    "--episodes-per-maze": ("episodes_per_maze", int),
+    "--episode-steps": ("episode_steps", int),
+    "--batch-size": ("batch_size", int),
+    "--lr": ("lr", float),
+    "--val-pairs": ("val_pairs", int),
+    "--eval-interval": ("eval_interval", int),
+    "--seed": ("seed", int),
+    "--device": ("device", str),
+    "--threads": ("threads", int),
+    "--texture-variants": ("texture_variants", int),
+    "--other-maze-negatives": ("other_maze_negatives", float),
+    "--first-seed": ("first_seed", int),
+    "--held-out": ("held_out", str),
+}
+
+
+def parse_args(argv=None) -> tuple[argparse.Namespace, PretrainConfig]:
+    p = argparse.ArgumentParser(
+        prog="python -m torchrl_sfl.pretraining",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("--preset", default="cpu", choices=sorted(PRETRAIN_PRESETS), help="network and data sizes")
+    p.add_argument("--out", required=True, help="output folder (encoder.pt, encoder.json)")
+    for flag, (name, typ) in _FLAGS.items():
+        p.add_argument(flag, type=typ, default=None, dest=name, help=f"PretrainConfig.{name}")
+    p.add_argument("--maze-rows", default=None, help="row range LO,HI of the generated mazes")
+    p.add_argument("--maze-cols", default=None, help="column range LO,HI of the generated mazes")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    args = p.parse_args(argv)
+    overrides = {name: getattr(args, name) for name, _ in _FLAGS.values() if getattr(args, name) is not None}
+    try:
+        for flag in ("maze_rows", "maze_cols"):
+            v = getattr(args, flag)
+            if v is not None:
+                overrides[flag] = tuple(int(x) for x in v.split(","))
+        config = PretrainConfig.preset(args.preset, **overrides)
+    except ValueError as e:
+        p.error(str(e))
+    return args, config
+
+
+def main(argv=None) -> dict:
+    args, config = parse_args(argv)
+    res = pretrain(config, out=args.out, progress=not args.no_progress)
+    summary = dict(
+        command="python -m torchrl_sfl.pretraining " + " ".join(sys.argv[1:] if argv is None else argv),
+        weights=str(res.path),
+        weights_sha256=res.weights_sha256,
+        val_accuracy_init=round(res.val_accuracy_init, 4),
+        val_accuracy=round(res.val_accuracy, 4),
+        train_frames=res.train_frames,
+        val_frames=res.val_frames,
+        collect_s=round(res.collect_s, 1),
+        train_s=round(res.train_s, 1),
+        frames_per_s=round(res.frames_per_s, 1),
+        steps_per_s=round(res.steps_per_s, 2),
+        device=str(next(res.net.parameters()).device),
+    )
+    print(json.dumps(summary))
+    return summary
+
+
+if __name__ == "__main__":
+    main()
