@@ -35,7 +35,7 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 
-from torchrl_sfl.agents import SFLConfig, SFLTrainer, build_sfl_modules, parse_overrides
+from torchrl_sfl.agents import SFLConfig, SFLTrainer, build_sfl_modules, load_checkpoint, parse_overrides
 from torchrl_sfl.envs import MiniGridGoalEnv
 from torchrl_sfl.modules import MiniGridEncoder
 
@@ -118,7 +118,7 @@ def main(argv=None) -> None:
                         "as examples/sfl_minigrid.py --rebuild-graph does (this alone changes the edges: "
                         "it re-applies the failure filter to the failures recorded since the last rebuild)")
     args = p.parse_args(argv)
-    sd = torch.load(args.checkpoint, weights_only=False)
+    sd = load_checkpoint(args.checkpoint)  # checks its format version and checksum
     cfg = SFLConfig(**{**sd["config"], "sf_hidden": tuple(sd["config"]["sf_hidden"]), **parse_overrides(args.set)})
     obs_shape = tuple(sd["graph"]["obs"].shape[1:])
     fourroom = obs_shape[0] == 9

@@ -9,7 +9,7 @@ import functools
 import pytest
 import torch
 
-from torchrl_sfl.agents import SFLConfig, SFLTrainer, build_sfl_modules, parse_overrides
+from torchrl_sfl.agents import SFLConfig, SFLTrainer, build_sfl_modules, load_checkpoint, parse_overrides
 from torchrl_sfl.envs import MiniGridGoalEnv
 from torchrl_sfl.modules import MiniGridEncoder
 from torchrl_sfl.objectives.contrastive import TimeContrastiveLoss
@@ -118,22 +118,35 @@ def test_checkpoint_with_other_buffer_sizes_is_refused_with_the_fix(tmp_path):
     with pytest.raises(ValueError, match=r"gamma=0.95 \(this config: 0.99\).*--set gamma=0.95"):
         trainer(ckpt, gamma=0.99)
     assert trainer(ckpt).frames == 0  # the same settings load
-    # a checkpoint of another format version is refused, naming the way out
+    # a checkpoint of another format version is refused, naming the way out: one written by
+    # torch.save alone (format version 2 and before) ...
     from torchrl_sfl.agents import FORMAT_VERSION
 
-    sd = torch.load(ckpt, weights_only=False)
+    sd = load_checkpoint(ckpt)
     assert sd["format_version"] == FORMAT_VERSION
     for version in (FORMAT_VERSION - 1, None):
         sd["format_version"] = version
         torch.save(sd, ckpt)
-        with pytest.raises(ValueError, match=rf"format version {version!r}.*reads format version {FORMAT_VERSION}"
-                                             r".*--fresh, or another --out"):
+        with pytest.raises(ValueError, match=rf"format version {version!r}.*reads format version {FORMAT_VERSION} "
+                                             r"only \(this file is a plain torch.save file.*--fresh, or another --out"):
             trainer(ckpt)
+    # ... and one whose header names another version
+    trainer(None).save(ckpt)
+    raw = bytearray(ckpt.read_bytes())
+    head = raw.index(b"format ") + len(b"format ")
+    raw[head:head + 4] = b"0007"
+    ckpt.write_bytes(bytes(raw))
+    with pytest.raises(ValueError, match=rf"format version 7, but this torchrl-sfl reads format version "
+                                         rf"{FORMAT_VERSION} only; start a fresh run"):
+        trainer(ckpt)
 
 
 def test_killed_run_resumes_from_its_last_checkpoint_with_its_training_time(tmp_path):
     # a run killed between checkpoints resumes from the last one: frames, training time and
-    # the last logged row come back, and the resumed run finishes the budget
+    # the last logged row come back, its CSV log continues without repeated steps, and the
+    # resumed run finishes the budget
+    from torchrl.record.loggers import CSVLogger
+
     env_fn = functools.partial(MiniGridGoalEnv, layout="fourroom")
 
     class Killed(Exception):
@@ -148,21 +161,30 @@ def test_killed_run_resumes_from_its_last_checkpoint_with_its_training_time(tmp_
                                eval_interval=512,
                                seed=0)
         m, g, p, _ = build_sfl_modules(cfg, encoder=MiniGridEncoder(grid_size=9), obs_shape=(9, 9, 3), num_actions=4)
-        return SFLTrainer(cfg, env_fn=env_fn, sf_model=m, graph=g, policy=p, progress=False,
-                          checkpoint_path=ckpt, eval_fn=eval_fn)
+        return SFLTrainer(cfg, env_fn=env_fn, sf_model=m, graph=g, policy=p, progress=False, checkpoint_path=ckpt,
+                          eval_fn=eval_fn, logger=CSVLogger(exp_name="log", log_dir=str(tmp_path)))
+
+    def logged_steps(name="landmarks"):
+        return [int(line.split(",")[0]) for line in (tmp_path / "log" / "scalars" / f"{name}.csv").read_text().split()]
 
     ckpt = tmp_path / "checkpoint.pt"
     first = trainer(ckpt, eval_fn=kill_at_512)
     with pytest.raises(Killed):
         first.train()
-    saved = torch.load(ckpt, weights_only=False)
+    saved = load_checkpoint(ckpt)
     assert saved["frames"] == 256 and saved["train_time"] > 0 and saved["last_row"]["frames"] == 256
+    assert logged_steps() == [128, 256, 384]  # the row of step 384 was logged after the last checkpoint
+    with open(tmp_path / "log" / "scalars" / "edges.csv", "a") as f:
+        f.write("128,0.")  # and a row cut off mid-write
     resumed = trainer(ckpt)
     assert resumed.frames == 256 and resumed.train_time == saved["train_time"]
     assert resumed.last_row == saved["last_row"]
+    assert logged_steps() == logged_steps("edges") == [128, 256]  # the log continues from the checkpoint
     resumed.train()
     assert resumed.frames == 768 and resumed.train_time > saved["train_time"]
-    assert torch.load(ckpt, weights_only=False)["frames"] == 768
+    assert load_checkpoint(ckpt)["frames"] == 768
+    # each step logged once, in order (before: 384 twice, and the cut-off row glued to the next one)
+    assert logged_steps() == logged_steps("edges") == [128, 256, 384, 512, 640, 768]
 
 
 def test_boolean_overrides_parse_and_misspelt_flags_are_refused():

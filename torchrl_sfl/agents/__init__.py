@@ -12,10 +12,17 @@ from torchrl_sfl.agents.checkpoint import (
     FORMAT_VERSION,
     atomic_save,
     atomic_write_text,
+    check_resume,
+    delete_checkpoint,
     load_checkpoint,
+    previous_checkpoint,
+    read_checkpoint_meta,
+    run_args_differences,
     save_checkpoint,
+    verify_checkpoint,
 )
-from torchrl_sfl.agents.config import PRESETS, SFLConfig, parse_overrides
+from torchrl_sfl.agents.config import PRESETS, SFLConfig, format_overrides, parse_overrides
+from torchrl_sfl.agents.finite import NonFiniteError, check_finite, first_non_finite
 from torchrl_sfl.agents.mss import MSS_PRESETS, MSSConfig, MSSTrainer, evaluate_mss, make_mss_env
 from torchrl_sfl.agents.trainer import SFLTrainer, check_categorical_actions, with_shared_features
 
@@ -25,6 +32,7 @@ __all__ = [
     "MSS_PRESETS",
     "MSSConfig",
     "MSSTrainer",
+    "NonFiniteError",
     "PRESETS",
     "SFLConfig",
     "SFLTrainer",
@@ -36,10 +44,19 @@ __all__ = [
     "build_sfl_replay",
     "build_sfl_target_updater",
     "check_categorical_actions",
+    "check_finite",
+    "check_resume",
+    "delete_checkpoint",
     "evaluate_mss",
+    "first_non_finite",
+    "format_overrides",
     "load_checkpoint",
     "make_mss_env",
     "parse_overrides",
+    "previous_checkpoint",
+    "read_checkpoint_meta",
+    "run_args_differences",
     "save_checkpoint",
+    "verify_checkpoint",
     "with_shared_features",
 ]

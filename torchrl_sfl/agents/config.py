@@ -10,11 +10,11 @@ from __future__ import annotations
 import ast
 import dataclasses
 from dataclasses import dataclass
-from typing import Sequence
+from typing import Any, Mapping, Sequence
 
 from torchrl_sfl.agents._validation import BOOL, FLOAT, INT, INTS, NONE, STR, CrossRule, Rule, check_types, validate
 
-__all__ = ["SFLConfig", "PRESETS", "SFL_RULES", "SFL_CROSS_RULES", "parse_overrides"]
+__all__ = ["SFLConfig", "PRESETS", "SFL_RULES", "SFL_CROSS_RULES", "format_overrides", "parse_overrides"]
 
 
 def parse_overrides(items: Sequence[str]) -> dict:
@@ -55,6 +55,17 @@ def parse_overrides(items: Sequence[str]) -> dict:
         except ValueError as e:
             raise ValueError(f"--set {item}: {e}") from None
     return out
+
+
+def format_overrides(overrides: Mapping[str, Any]) -> list[str]:
+    """Parsed overrides (:func:`parse_overrides`) back as ``FIELD=VALUE`` strings, sorted by field:
+    one spelling per set of overrides, so that two commands can be compared.
+
+    Example:
+        >>> format_overrides(parse_overrides(["n_add=7", "delta_edge=median", "sf_center=false", "n_add=8"]))
+        ["delta_edge='median'", 'n_add=8', 'sf_center=False']
+    """
+    return [f"{k}={v!r}" for k, v in sorted(overrides.items())]
 
 
 @dataclass(kw_only=True)

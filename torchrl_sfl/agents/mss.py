@@ -26,6 +26,7 @@ from torchrl.envs import Compose, EnvBase, InitTracker, TensorDictPrimer, Transf
 from torchrl.objectives import DQNLoss, HardUpdate
 
 from torchrl_sfl.agents._validation import FLOAT, INT, STR, CrossRule, Rule, validate
+from torchrl_sfl.agents.finite import check_finite
 from torchrl_sfl.landmarks.fps import farthest_point_sampling
 from torchrl_sfl.modules.uvfa import UVFANetwork, make_uvfa_actor
 from torchrl_sfl.policies.mss import MSSPlanner, MSSPolicy
@@ -243,12 +244,18 @@ class MSSTrainer:
         self.policy.set_goal_pool(pool)
 
     def update(self) -> dict[str, float]:
-        """One DQN + HER gradient step on a sampled batch."""
+        """One DQN + HER gradient step on a sampled batch.
+
+        Raises:
+            NonFiniteError: the loss or its gradient norm is not finite; the step is not taken.
+        """
         batch = self.rb.sample()
         loss = self.loss(batch)["loss"]
+        check_finite("loss", loss, frames=self.env_steps, what="MSS training")
         self.optim.zero_grad()
         loss.backward()
         gn = torch.nn.utils.clip_grad_norm_(self.loss.parameters(), self.cfg.grad_clip)
+        check_finite("gradient of loss", gn, frames=self.env_steps, what="MSS training")
         self.optim.step()
         self.target_updater.step()
         self.updates += 1

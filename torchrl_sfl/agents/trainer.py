@@ -9,11 +9,13 @@ the user's own; checkpoints and resume work either way.
 from __future__ import annotations
 
 import dataclasses
-import math
+import itertools
+import json
 import os
 import time
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Callable
+from typing import Any, Callable, NoReturn
 
 import torch
 from tensordict import TensorDictBase
@@ -24,8 +26,16 @@ from torchrl.envs import Compose, EnvBase, InitTracker, SerialEnv, TransformedEn
 
 from torchrl_sfl.agents.build import (build_sfl_losses, build_sfl_optimizers, build_sfl_replay,
                                       build_sfl_target_updater)
-from torchrl_sfl.agents.checkpoint import load_checkpoint, save_checkpoint
+from torchrl_sfl.agents.checkpoint import (
+    atomic_write_text,
+    load_checkpoint,
+    previous_checkpoint,
+    read_checkpoint_meta,
+    run_args_differences,
+    save_checkpoint,
+)
 from torchrl_sfl.agents.config import SFLConfig
+from torchrl_sfl.agents.finite import NonFiniteError, first_non_finite
 from torchrl_sfl.landmarks.graph import LandmarkGraph
 from torchrl_sfl.landmarks.upkeep import LandmarkGraphUpkeep
 from torchrl_sfl.modules.successor import SuccessorFeatureModel
@@ -88,11 +98,25 @@ class SFLTrainer:
         obs_key: the observation key.
         eval_fn: optional ``callable(trainer) -> dict`` run every ``config.eval_interval``
             frames; its result is logged.
-        logger: optional ``torchrl.record.loggers.Logger``.
-        checkpoint_path: where to write an atomic checkpoint every
+        logger: optional ``torchrl.record.loggers.Logger``. Every numeric value of a row is
+            logged, NaN and infinities included. With a ``CSVLogger`` and a
+            ``checkpoint_path``, the rows logged past the resumed checkpoint (by a run killed
+            after it) are dropped from the CSV files when the trainer is made, so that a
+            resumed run logs each step once.
+        checkpoint_path: where to write a checkpoint (atomic, checksummed, the previous one
+            kept as ``<path>.prev``: :mod:`torchrl_sfl.agents.checkpoint`) every
             ``config.checkpoint_interval`` frames and at the end; an existing one is resumed
-            (a checkpoint of another format version is refused).
+            (a damaged one, or one of another format version, is refused by name).
+        run_args: what defines the run beyond the config, e.g. a command's flags
+            (``{"--seed": 0, "--set": [...]}``; JSON values). Saved with every checkpoint; a
+            resumed checkpoint saved with other ``run_args`` is refused by :meth:`train`,
+            naming the difference (:attr:`checkpoint_run_args` holds the checkpoint's).
         progress: show a tqdm progress bar.
+
+    Training stops with :class:`~torchrl_sfl.agents.finite.NonFiniteError` (naming the loss
+    and the env step) when a loss or its gradient norm is not finite, before the optimiser
+    step that would spread it to the weights; the last finite state is saved first. A
+    checkpoint is never written with non-finite weights.
     """
 
     def __init__(
@@ -114,12 +138,20 @@ class SFLTrainer:
         eval_fn: Callable[["SFLTrainer"], dict] | None = None,
         logger=None,
         checkpoint_path: str | os.PathLike | None = None,
+        run_args: Mapping[str, Any] | None = None,
         progress: bool = True,
     ) -> None:
         self.config = c = config
         self.env_fn, self.sf_model, self.graph, self.policy = env_fn, sf_model, graph, policy
         self.obs_key, self.eval_fn, self.logger, self.progress = obs_key, eval_fn, logger, progress
         self.checkpoint_path = Path(checkpoint_path) if checkpoint_path else None
+        try:  # stored as JSON reads it back (tuples become lists), so that a resume compares like with like
+            self.run_args: dict = json.loads(json.dumps(dict(run_args or {})))
+        except TypeError as e:
+            raise ValueError(f"run_args={run_args!r} must hold JSON values (str, int, float, bool, None, lists): "
+                             f"{e}") from None
+        #: the ``run_args`` of the resumed checkpoint (``None``: nothing was resumed)
+        self.checkpoint_run_args: dict | None = None
         self.upkeep = upkeep if upkeep is not None else LandmarkGraphUpkeep.from_config(
             c, graph, sf_model=sf_model, obs_key=obs_key)
         if sf_loss is None or (tcl_loss is None and c.feature_train_frames != 0):
@@ -149,6 +181,8 @@ class SFLTrainer:
         self._segment_t0: float | None = None
         if self.checkpoint_path is not None and self.checkpoint_path.exists():
             self.load(self.checkpoint_path)
+        if self.checkpoint_path is not None:
+            self._trim_csv_log()
 
     @property
     def generator(self) -> torch.Generator:
@@ -242,8 +276,12 @@ class SFLTrainer:
         """One optimiser step of the time-contrastive loss on ``sample`` (its ``features``
         if present, else the loss encodes the frames)."""
         tl = self.tcl_loss(sample)
+        self._check_finite("loss_tcl", tl["loss_tcl"])
         self.feature_optim.zero_grad()
         tl["loss_tcl"].backward()
+        grads = [p.grad for group in self.feature_optim.param_groups for p in group["params"] if p.grad is not None]
+        if grads:
+            self._check_finite("gradient of loss_tcl", torch.nn.utils.get_total_norm(grads))
         self.feature_optim.step()
         return {k: float(v.detach()) for k, v in tl.items()}
 
@@ -251,12 +289,66 @@ class SFLTrainer:
         """One optimiser step of the SF loss on ``sample`` (its ``features`` if present,
         else the loss encodes the frames), then the target-network counter."""
         sl = self.sf_loss(sample)
+        self._check_finite("loss_sf", sl["loss_sf"])
         self.sf_optim.zero_grad()
         sl["loss_sf"].backward()
-        torch.nn.utils.clip_grad_norm_(self.sf_model.sf_net.parameters(), self.config.grad_clip)
+        norm = torch.nn.utils.clip_grad_norm_(self.sf_model.sf_net.parameters(), self.config.grad_clip)
+        self._check_finite("gradient of loss_sf", norm)
         self.sf_optim.step()
         self.target_updater.step()
         return {k: float(v.detach()) for k, v in sl.items()}
+
+    # ------------------------------------------------------- non-finite guard
+    def non_finite_weight(self) -> str | None:
+        """The name of the first weight or buffer of the SF model (or of the SF loss's target
+        network) holding a NaN or an infinity, else ``None``.
+
+        One fused norm over every tensor (0.7 ms for the MiniGrid preset's model and its target
+        on one core of the loaded 2-core CPU); the names are looked up only when it is not finite.
+        """
+        named = [(name, t) for name, t in itertools.chain(
+            (("sf_model." + k, v) for k, v in self.sf_model.named_parameters()),
+            (("sf_model." + k, v) for k, v in self.sf_model.named_buffers()),
+            (("sf_loss." + k, v) for k, v in self.sf_loss.named_buffers())) if t.is_floating_point()]
+        if not named or bool(torch.isfinite(torch.nn.utils.get_total_norm([t.detach() for _, t in named]))):
+            return None
+        return first_non_finite(named) or "the norm of the weights"  # (finite values whose norm overflows)
+
+    def _check_finite(self, key: str, value: torch.Tensor) -> None:
+        if not bool(torch.isfinite(value)):
+            self._stop_non_finite(key, float(value.detach()))
+
+    def _stop_non_finite(self, key: str, value: float | None) -> NoReturn:
+        """Save the last finite state (if the weights still are finite) and raise NonFiniteError.
+
+        ``value`` is the loss or gradient norm that was not finite; ``None`` when ``key`` names a
+        weight found non-finite after the batch's gradient steps.
+        """
+        path, bad, saved = self.checkpoint_path, self.non_finite_weight(), None
+        if value is not None:
+            what = (f"{key} is {value} at env step {self.frames} (gradient step {self.updates + 1}): SFL training "
+                    "stopped before the optimiser step")
+        else:
+            what = f"{key} is not finite after the gradient steps at env step {self.frames}: SFL training stopped"
+        if path is not None and bad is None:
+            self.save(path)
+            saved = path
+            where = (f"the last finite state (from before that step) is saved in {path}, the checkpoint before it "
+                     f"in {previous_checkpoint(path)}")
+        else:
+            where = "nothing was saved"
+            if bad is not None and bad != key:
+                where = f"the weights are not finite either ({bad}), so nothing was saved"
+            if path is not None and path.exists():
+                try:
+                    frames = read_checkpoint_meta(path)["frames"]
+                    where += f"; {path} holds the last good checkpoint (env step {frames})"
+                except (ValueError, KeyError):
+                    pass
+        raise NonFiniteError(
+            f"{what}; {where}. Look for NaN or infinite observations, or lower the learning rate (lr); if the bad "
+            "values come from the replay, resume from the checkpoint before, or start a fresh run (--fresh)",
+            key=key, frames=self.frames, checkpoint=saved)
 
     # ---------------------------------------------------------------- loop
     def _replay_keys(self) -> list:
@@ -278,6 +370,7 @@ class SFLTrainer:
         remaining = c.total_frames - self.frames
         if remaining < c.frames_per_batch:
             return self.history
+        self.check_run_args()
         collector = Collector(self.make_env(), self.policy, frames_per_batch=c.frames_per_batch,
                               total_frames=remaining - remaining % c.frames_per_batch)
         bar = None
@@ -318,6 +411,9 @@ class SFLTrainer:
             minibatches = self.sample(n)  # one sampler call for the batch's n steps
             for i in range(n):
                 stats = self.learn(minibatches[i])
+            bad = self.non_finite_weight()  # each step's loss and gradient were finite; the weights too?
+            if bad is not None:
+                self._stop_non_finite(bad, None)
         return stats
 
     def _after_batch(self, batch: TensorDictBase, stats: dict, frames0: int, t0: float, bar) -> None:
@@ -343,12 +439,47 @@ class SFLTrainer:
             self.save(self.checkpoint_path)
 
     def _log(self, row: dict) -> None:
+        """Keep and log a row: every number, NaN and infinities included (they show divergence)."""
         self.history.append(row)
         self.last_row = {k: v for k, v in row.items() if isinstance(v, (int, float))}
         if self.logger is not None:
             for k, v in row.items():
-                if k != "frames" and isinstance(v, (int, float)) and math.isfinite(v):
+                if k != "frames" and isinstance(v, (int, float)):
                     self.logger.log_scalar(k, v, step=row["frames"])
+
+    def _trim_csv_log(self) -> None:
+        """Drop the CSV rows past ``self.frames`` (logged after the resumed checkpoint by a run
+        that was killed) and a last line cut off mid-write, so that a resumed run continues
+        each ``log/scalars/*.csv`` without repeated steps. Only for torchrl's ``CSVLogger``."""
+        from torchrl.record.loggers import CSVLogger
+
+        if not isinstance(self.logger, CSVLogger):
+            return
+        exp = self.logger.experiment
+        for f in sorted((Path(exp.log_dir) / "scalars").rglob("*.csv")):
+            lines = f.read_text().splitlines(keepends=True)
+            keep = [line for line in lines if line.endswith("\n") and _csv_step(line) <= self.frames]
+            if len(keep) == len(lines):
+                continue
+            for name in [n for n in exp.files if Path(n) == f]:  # reopened (appending) at the next row
+                exp.files.pop(name).close()
+            atomic_write_text("".join(keep), f)
+
+    def check_run_args(self) -> None:
+        """Refuse to train on a resumed checkpoint that was saved with other ``run_args``.
+
+        Nothing is compared when either side recorded none.
+
+        Raises:
+            ValueError: naming each differing argument, its value in the checkpoint and here.
+        """
+        saved = self.checkpoint_run_args
+        if not saved or not self.run_args:
+            return
+        then, now = run_args_differences(saved, self.run_args)
+        if then:
+            raise ValueError(f"checkpoint {self.checkpoint_path} was trained with {then}, but this run asks {now}: "
+                             "resume it with the same arguments, or start over (--fresh, or another --out)")
 
     # ---------------------------------------------------------- checkpoint
     def state_dict(self) -> dict:
@@ -368,6 +499,7 @@ class SFLTrainer:
             "train_time": self.train_time + (0.0 if self._segment_t0 is None
                                              else time.perf_counter() - self._segment_t0),
             "last_row": dict(self.last_row),
+            "run_args": dict(self.run_args),
             "extra": self.extra_state_dict(),
         }
         if self.feature_optim is not None:
@@ -391,7 +523,18 @@ class SFLTrainer:
             )
 
     def save(self, path: str | os.PathLike) -> None:
-        save_checkpoint(self.state_dict(), path)
+        """Write a checkpoint (:func:`~torchrl_sfl.agents.checkpoint.save_checkpoint`) with the
+        meta ``{"frames", "run_args"}``.
+
+        Raises:
+            NonFiniteError: a weight is not finite; nothing is written (the file on disk stays
+                the last good checkpoint).
+        """
+        bad = self.non_finite_weight()
+        if bad is not None:
+            raise NonFiniteError(f"{bad} is not finite at env step {self.frames}: no checkpoint written ({path} "
+                                 "keeps the last good one, if any)", key=bad, frames=self.frames)
+        save_checkpoint(self.state_dict(), path, meta={"frames": self.frames, "run_args": self.run_args})
 
     def load(self, path: str | os.PathLike) -> None:
         sd = load_checkpoint(path)
@@ -410,6 +553,7 @@ class SFLTrainer:
             self.feature_optim.load_state_dict(sd["feature_optim"])
         self.train_time = float(sd["train_time"])
         self.last_row = dict(sd["last_row"])
+        self.checkpoint_run_args = dict(sd["run_args"])
         self.load_extra_state(sd["extra"])
 
     def extra_state_dict(self) -> dict:
@@ -423,3 +567,11 @@ class SFLTrainer:
 
     def load_extra_state(self, state: dict) -> None:
         """Counterpart of :meth:`extra_state_dict` (default: ignore)."""
+
+
+def _csv_step(line: str) -> float:
+    """The step of a ``step,value`` CSV line (``inf`` when it does not parse: the line is dropped)."""
+    try:
+        return float(line.split(",", 1)[0])
+    except ValueError:
+        return float("inf")
