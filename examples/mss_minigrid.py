@@ -29,6 +29,7 @@ from torchrl.objectives import DQNLoss, HardUpdate
 from torchrl.record.loggers import CSVLogger
 from tqdm import tqdm
 
+from torchrl_sfl.agents.finite import check_finite
 from torchrl_sfl.agents.mss import MSS_PRESETS, make_mss_env
 from torchrl_sfl.envs import MiniGridGoalEnv
 from torchrl_sfl.evaluation import Evaluator, Task, aggregate
@@ -82,13 +83,16 @@ def refresh_mss_landmarks(rb, uvfa, planner, policy, cfg) -> None:
     policy.set_goal_pool(pool)  # exploration goals: random stored states
 
 
-def dqn_update(rb, loss_fn, optim, target_update, cfg) -> dict:
-    """One DQN step on a HER-relabelled batch; returns its figures."""
+def dqn_update(rb, loss_fn, optim, target_update, cfg, steps: int = 0) -> dict:
+    """One DQN step on a HER-relabelled batch; returns its figures. A non-finite loss or
+    gradient norm stops training (NonFiniteError, naming it and the env step) before the step."""
     sample = rb.sample()  # HER-relabelled batch
     loss = loss_fn(sample)["loss"]
+    check_finite("loss", loss, frames=steps, what="MSS training")
     optim.zero_grad()
     loss.backward()
-    torch.nn.utils.clip_grad_norm_(loss_fn.parameters(), cfg.grad_clip)
+    norm = torch.nn.utils.clip_grad_norm_(loss_fn.parameters(), cfg.grad_clip)
+    check_finite("gradient of loss", norm, frames=steps, what="MSS training")
     optim.step()
     target_update.step()
     return {"loss": loss.item(), "her_reached_frac": (sample["next", "reward"] == 0).float().mean().item()}
@@ -183,7 +187,7 @@ def main(argv=None) -> None:
         if steps > cfg.warmup_steps and len(rb) >= cfg.batch_size:
             debt += flat.shape[0] * cfg.updates_per_step
             while debt >= 1:
-                stats = dqn_update(rb, loss_fn, optim, target_update, cfg)
+                stats = dqn_update(rb, loss_fn, optim, target_update, cfg, steps)
                 updates, debt = updates + 1, debt - 1
         bar.update(flat.shape[0])
         if stats:

@@ -8,8 +8,11 @@ start, the goal given as an observation, 100 episodes).
     python examples/sfl_minigrid.py --layout multiroom --num-rooms 3 --frames 100000
 
 Outputs land in ``--out`` (default ``runs/sfl_minigrid``): ``log/`` (CSV scalars),
-``checkpoint.pt`` (atomic; rerunning the same command resumes a killed run) and
-``result.json`` (success rate, env steps, wall time).
+``checkpoint.pt`` (atomic and checksummed, the one before it kept as ``checkpoint.pt.prev``;
+rerunning the same command resumes a killed run, its log continuing without repeated steps)
+and ``result.json`` (success rate, env steps, wall time). A resume must ask the same
+``--layout``, ``--num-rooms``, ``--seed``, ``--num-envs`` and ``--set`` (``--frames`` may
+grow); ``--fresh`` starts over with a new log.
 """
 
 from __future__ import annotations
@@ -17,6 +20,7 @@ from __future__ import annotations
 import argparse
 import functools
 import json
+import shutil
 import time
 from pathlib import Path
 
@@ -24,7 +28,16 @@ import torch
 from torchrl.envs import Compose, InitTracker, SerialEnv, TransformedEnv
 from torchrl.record.loggers import CSVLogger
 
-from torchrl_sfl.agents import SFLConfig, SFLTrainer, atomic_write_text, build_sfl_modules, parse_overrides
+from torchrl_sfl.agents import (
+    SFLConfig,
+    SFLTrainer,
+    atomic_write_text,
+    build_sfl_modules,
+    check_resume,
+    delete_checkpoint,
+    format_overrides,
+    parse_overrides,
+)
 from torchrl_sfl.envs import MiniGridGoalEnv
 from torchrl_sfl.evaluation import Evaluator, Task, aggregate
 from torchrl_sfl.modules import MiniGridEncoder
@@ -52,10 +65,29 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="override an SFLConfig field, e.g. --set frames_per_update=8 (repeatable)")
     args = p.parse_args(argv)
     try:
-        make_config(args)  # the flags and the config, before any env is made
+        config = make_config(args)  # the flags and the config, before any env is made
+        if not args.fresh:  # a resume asks the run's own flags (the checkpoint's meta, read before any env)
+            check_resume(Path(args.out) / "checkpoint.pt", run_args(args), total_frames=config.total_frames,
+                         frames_per_batch=config.frames_per_batch, evaluation_only=REEVALUATION_MAY_CHANGE)
     except ValueError as e:
         p.error(str(e))
     return args
+
+
+#: the run arguments that may change when a finished run is only evaluated again
+REEVALUATION_MAY_CHANGE = ("--set", "--num-envs")
+
+
+def run_args(args: argparse.Namespace) -> dict:
+    """The flags that define a run, as its checkpoints record them: a resume must ask the same
+    (``--frames`` may change; so may ``--set`` and ``--num-envs`` when nothing is left to train)."""
+    return {
+        "--layout": args.layout,
+        "--num-rooms": args.num_rooms if args.layout == "multiroom" else None,
+        "--seed": args.seed,
+        "--num-envs": args.num_envs,
+        "--set": format_overrides(parse_overrides(args.set)),
+    }
 
 
 def make_config(args: argparse.Namespace) -> SFLConfig:
@@ -79,22 +111,11 @@ def make_config(args: argparse.Namespace) -> SFLConfig:
     return SFLConfig.preset("minigrid-multiroom" if args.layout == "multiroom" else "minigrid-fourroom", **overrides)
 
 
-def keep_train_set(trainer: SFLTrainer, config: SFLConfig, args: argparse.Namespace, out: Path, ckpt: Path) -> None:
-    """Record the --set overrides a run trains under; a resumed run must ask the same ones."""
-    sets_file = out / "train_set.json"
-    if config.total_frames - trainer.frames < config.frames_per_batch:  # nothing left to train
-        return
-    if trainer.frames > 0 and sets_file.exists():
-        before = json.loads(sets_file.read_text())
-        if parse_overrides(before) != parse_overrides(args.set):
-            shown = lambda sets: " ".join(f"--set {x}" for x in sets) or "no --set"  # noqa: E731
-            raise SystemExit(
-                f"{ckpt} was trained with {shown(before)}, but this command asks "
-                f"{shown(args.set)}: resume it with the same --set, or start over (--fresh, "
-                f"or another --out)")
-    elif trainer.frames == 0:
-        out.mkdir(parents=True, exist_ok=True)
-        sets_file.write_text(json.dumps(list(args.set)))
+def keep_train_set(trainer: SFLTrainer, config: SFLConfig, args: argparse.Namespace, out: Path) -> None:
+    """Record the --set overrides a run trains under (``result.json`` reports them; the
+    checkpoint's run arguments, checked by :func:`parse_args`, make a resume ask the same)."""
+    if trainer.frames == 0 and config.total_frames >= config.frames_per_batch:
+        atomic_write_text(json.dumps(list(args.set)), out / "train_set.json")
 
 
 def write_result(args, res, trainer, graph, history, train_time, frames_before, out: Path) -> dict:
@@ -171,15 +192,21 @@ def main(argv=None) -> dict:
     # --- training: collector + replay + SF/feature losses + graph maintenance
     out = Path(args.out)
     ckpt = out / "checkpoint.pt"
-    if args.fresh and ckpt.exists():
-        ckpt.unlink()
+    if args.fresh:  # a new run: no checkpoint, no log, no record of the old one's overrides
+        delete_checkpoint(ckpt)
+        shutil.rmtree(out / "log", ignore_errors=True)
+        (out / "train_set.json").unlink(missing_ok=True)
     logger = CSVLogger(exp_name="log", log_dir=str(out))
-    trainer = SFLTrainer(
-        config, env_fn=train_env_fn, sf_model=sf_model, graph=graph, policy=train_policy,
-        eval_fn=evaluate, logger=logger, checkpoint_path=ckpt, progress=not args.no_progress,
-    )
+    try:  # a damaged checkpoint, or one of other buffer sizes, is refused by name
+        trainer = SFLTrainer(
+            config, env_fn=train_env_fn, sf_model=sf_model, graph=graph, policy=train_policy,
+            eval_fn=evaluate, logger=logger, checkpoint_path=ckpt, run_args=run_args(args),
+            progress=not args.no_progress,
+        )
+    except ValueError as e:  # (the evaluation envs have not started yet: nothing to close)
+        raise SystemExit(str(e)) from None
     frames_before = trainer.frames
-    keep_train_set(trainer, config, args, out, ckpt)
+    keep_train_set(trainer, config, args, out)
     t0 = time.perf_counter()
     history = trainer.train()
     train_time = time.perf_counter() - t0

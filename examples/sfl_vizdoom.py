@@ -21,8 +21,11 @@ is privileged information that isolates the graph, SF and navigation path from r
 learning: its rows are "oracle features", never SFL's own results.
 
 Outputs land in ``--out`` (default ``runs/sfl_vizdoom``), one folder per seed: ``log/`` (CSV
-scalars), ``checkpoint.pt`` (atomic; rerunning resumes), ``result.json``; and
-``summary.json`` with the success table over seeds.
+scalars), ``checkpoint.pt`` (atomic and checksummed, every 20K env steps and at the end, the one
+before it kept as ``checkpoint.pt.prev``; rerunning resumes, its log continuing without repeated
+steps), ``result.json``; and ``summary.json`` with the success table over seeds. A resume must
+ask the same map, protocol, start, preset, encoder, seed, ``--num-envs`` and ``--set``
+(``--frames`` may grow); ``--fresh`` starts over with a new log.
 """
 
 from __future__ import annotations
@@ -37,7 +40,7 @@ from pathlib import Path
 
 import torch
 
-from torchrl_sfl.agents import parse_overrides
+from torchrl_sfl.agents import check_resume, format_overrides, parse_overrides
 from torchrl_sfl.envs.vizdoom import ViZDoomGoalEnv
 from torchrl_sfl.envs.vizdoom_protocol import vizdoom_env_settings, vizdoom_protocol
 from torchrl_sfl.evaluation import Evaluator, aggregate
@@ -109,11 +112,41 @@ def check_args(args: argparse.Namespace) -> None:
             raise ValueError(f"--start {args.start!r}: expected three numbers 'x,y,angle', e.g. --start 128,-64,0")
     if args.wad is not None and not Path(args.wad).expanduser().is_file():
         raise FileNotFoundError(f"--wad {args.wad!r}: no such file")
-    _, _, preset, encoder_preset = vizdoom_env_settings(protocol=args.protocol, wad=args.wad, map_name=args.map,
-                                                        maze=args.maze, maze_seed=args.maze_seed, preset=args.preset,
-                                                        encoder=args.encoder)
-    vizdoom_config(preset, seed=args.seed, num_envs=args.num_envs, total_frames=args.frames,
-                   overrides=parse_overrides(args.set), oracle=encoder_preset == ORACLE_ENCODER)
+    env_kwargs, _, preset, encoder_preset = vizdoom_env_settings(
+        protocol=args.protocol, wad=args.wad, map_name=args.map, maze=args.maze, maze_seed=args.maze_seed,
+        preset=args.preset, encoder=args.encoder)
+    config = vizdoom_config(preset, seed=args.seed, num_envs=args.num_envs, total_frames=args.frames,
+                            overrides=parse_overrides(args.set), oracle=encoder_preset == ORACLE_ENCODER)
+    if not args.fresh:  # each seed's resume asks its run's own flags (the checkpoint's meta, before any engine)
+        for seed in range(args.seed, args.seed + args.seeds):
+            check_resume(Path(args.out) / f"seed{seed}" / "checkpoint.pt",
+                         run_args(args, seed, env_kwargs, preset, encoder_preset),
+                         total_frames=config.total_frames, frames_per_batch=config.frames_per_batch,
+                         evaluation_only=REEVALUATION_MAY_CHANGE)
+
+
+#: the run arguments that may change when a finished run is only evaluated again
+REEVALUATION_MAY_CHANGE = ("--set", "--num-envs")
+
+
+def run_args(args: argparse.Namespace, seed: int, env_kwargs: dict, preset: str, encoder_preset: str) -> dict:
+    """The flags that define one seed's run, as its checkpoints record them (the map, protocol,
+    start, resolved presets, seed, envs and overrides): a resume must ask the same (``--frames``
+    may change; so may ``--set`` and ``--num-envs`` when nothing is left to train)."""
+    maze = env_kwargs.get("maze_kwargs")
+    return {
+        "--wad": env_kwargs.get("wad"),
+        "--map": args.map if args.wad is not None else None,
+        "--maze": f"{maze['rows']}x{maze['cols']}" if maze else None,
+        "--maze-seed": maze["seed"] if maze else None,
+        "--protocol": args.protocol,
+        "--start": None if args.start is None else ",".join(f"{float(v):g}" for v in args.start.split(",")),
+        "--preset": preset,
+        "--encoder": encoder_preset,
+        "--seed": seed,
+        "--num-envs": args.num_envs,
+        "--set": format_overrides(parse_overrides(args.set)),
+    }
 
 
 # ------------------------------------------------------------------------------ protocol
@@ -146,7 +179,8 @@ def build_agent(args, seed: int, env_kwargs: dict, encoder_preset: str, preset: 
     return build_vizdoom_agent(preset=preset, encoder_preset=encoder_preset, env_kwargs=env_kwargs, seed=seed,
                                out_dir=Path(args.out) / f"seed{seed}", num_envs=args.num_envs,
                                total_frames=args.frames, overrides=parse_overrides(args.set), fresh=args.fresh,
-                               progress=not args.no_progress, geometry=geometry)
+                               progress=not args.no_progress, geometry=geometry,
+                               run_args=run_args(args, seed, env_kwargs, preset, encoder_preset))
 
 
 def run_seed(args, seed: int, env_kwargs: dict, tasks, encoder_preset: str, preset: str, geometry) -> dict:

@@ -168,3 +168,56 @@ def test_mss_example_exits_before_an_env_is_made(mss_example, monkeypatch, capsy
         mss_example.main(["--total-steps", "-10"])  # the collector would run without end
     assert info.value.code == 2
     assert "--total-steps -10" in capsys.readouterr().err
+
+
+# ------------------------------------------------------------------------ resuming a ViZDoom run
+VIZDOOM_RESUME_CHANGED = [
+    (["--num-envs", "4"], "--num-envs 2", "--num-envs 4"),
+    (["--preset", "vizdoom-cpu-random"], "--preset vizdoom-cpu-fixed", "--preset vizdoom-cpu-random"),
+    (["--set", "n_add=9"], "--set n_add=7", "--set n_add=9"),
+    (["--maze", "5x5"], "--maze 3x3", "--maze 5x5"),
+    (["--protocol", "random"], "--preset vizdoom-cpu-fixed, --protocol fixed",
+     "--preset vizdoom-cpu-random, --protocol random"),
+    (["--encoder", "oracle"], "--encoder cpu", "--encoder oracle"),
+    (["--start", "48,48,90"], "no --start", "--start 48,48,90"),
+]
+
+
+@pytest.mark.parametrize("change,then,now", VIZDOOM_RESUME_CHANGED, ids=[c[0] for c, _, _ in VIZDOOM_RESUME_CHANGED])
+def test_vizdoom_example_refuses_to_resume_under_other_flags_before_the_engine_starts(
+        vizdoom_example, monkeypatch, capsys, tmp_path, change, then, now):
+    from torchrl_sfl.agents import save_checkpoint
+    from torchrl_sfl.envs.vizdoom_protocol import vizdoom_env_settings
+
+    monkeypatch.setattr(vizdoom_example, "vizdoom_protocol", _no_engine)
+    monkeypatch.setattr(vizdoom_example, "build_vizdoom_agent", _no_engine)
+    base = ["--maze", "3x3", "--num-envs", "2", "--frames", "640", "--out", str(tmp_path), "--set", "n_add=7"]
+    args = vizdoom_example.parse_args(base)  # no checkpoint yet: nothing to compare
+    env_kwargs, _, preset, encoder = vizdoom_env_settings(maze="3x3")
+    ckpt = tmp_path / "seed0" / "checkpoint.pt"  # a checkpoint of that run at 64 env steps (its meta is read)
+    save_checkpoint({}, ckpt, meta={"frames": 64, "run_args": vizdoom_example.run_args(args, 0, env_kwargs, preset,
+                                                                                        encoder)})
+    vizdoom_example.check_args(vizdoom_example.parse_args(base))  # the same flags resume
+    vizdoom_example.check_args(vizdoom_example.parse_args(base + ["--frames", "2000"]))  # a longer run too
+    with pytest.raises(SystemExit) as info:
+        vizdoom_example.main(base + change)
+    assert info.value.code == 2
+    err = capsys.readouterr().err
+    assert f"{ckpt} (64 env steps) was trained with {then}, but this command asks {now}: resume it" in err
+    assert "--fresh" in err
+    vizdoom_example.parse_args(base + change + ["--fresh"])  # --fresh starts over: nothing compared
+
+
+def test_vizdoom_example_evaluates_a_finished_run_again_under_other_evaluation_flags(vizdoom_example, tmp_path):
+    from torchrl_sfl.agents import save_checkpoint
+    from torchrl_sfl.envs.vizdoom_protocol import vizdoom_env_settings
+
+    base = ["--maze", "3x3", "--num-envs", "2", "--frames", "640", "--out", str(tmp_path)]
+    args = vizdoom_example.parse_args(base)
+    env_kwargs, _, preset, encoder = vizdoom_env_settings(maze="3x3")
+    ckpt = tmp_path / "seed0" / "checkpoint.pt"
+    save_checkpoint({}, ckpt, meta={"frames": 640, "run_args": vizdoom_example.run_args(args, 0, env_kwargs, preset,
+                                                                                         encoder)})
+    vizdoom_example.parse_args(base + ["--set", "eps_eval=0.0", "--num-envs", "1", "--pairs", "3"])
+    with pytest.raises(SystemExit):
+        vizdoom_example.parse_args(base + ["--maze", "4x4"])  # another map is another run

@@ -95,8 +95,9 @@ def test_example_trains_evaluates_records_its_overrides_and_reevaluates(tmp_path
     # training on (more frames) under other overrides is refused with the fix
     proc = _example(["--layout", "fourroom", "--frames", "1024", "--eval-episodes", "4",
                      "--num-envs", "2", "--seed", "3", "--out", str(out), "--no-progress"])
-    assert proc.returncode != 0
-    assert "trained with --set train_terminate_on_goal=False" in proc.stderr and "--fresh" in proc.stderr
+    assert proc.returncode == 2  # before any env is made
+    assert "trained with --set train_terminate_on_goal=False, but this command asks no --set" in proc.stderr
+    assert "--fresh" in proc.stderr
 
 
 def test_benchmark_passes_eval_interval_and_its_flags_to_the_example(tmp_path):
@@ -124,3 +125,83 @@ def test_diagnostics_failure_filter_stats_counts_cut_pairs_off_the_diagonal():
     valid = torch.tensor([True, True, True, False])
     got = diag.failure_filter_stats(counts, failures, adjacency, valid)
     assert (got["components"], got["components_uncut"]) == (2, 1)
+
+
+def _load_example():
+    """``examples/sfl_minigrid.py`` as a module, to run its ``main`` in this process."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("_example_sfl_minigrid_resume", ROOT / "examples" / "sfl_minigrid.py")
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_a_resume_continues_the_log_refuses_other_flags_and_fresh_starts_a_new_log(tmp_path, capsys):
+    import torch
+
+    from torchrl_sfl.agents import load_checkpoint, read_checkpoint_meta
+
+    example = _load_example()
+    out = tmp_path / "run"
+    base = ["--num-envs", "1", "--eval-episodes", "1", "--eval-interval", "16", "--out", str(out), "--no-progress",
+            "--set", "checkpoint_interval=16"]
+    log = out / "log" / "scalars" / "eval_success.csv"
+
+    def steps() -> list[int]:
+        return [int(line.split(",")[0]) for line in log.read_text().split()]
+
+    threads = torch.get_num_threads()
+    try:
+        example.main(base + ["--frames", "32"])
+        assert steps() == [16, 32]
+        ckpt = out / "checkpoint.pt"
+        assert read_checkpoint_meta(ckpt) == {"frames": 32, "run_args": {
+            "--layout": "fourroom", "--num-rooms": None, "--seed": 0, "--num-envs": 1,
+            "--set": ["checkpoint_interval=16"]}}
+        # a run killed after its checkpoint at 32 had logged step 48; the resume logs it once
+        with open(log, "a") as f:
+            f.write("48,0.25\n")
+        assert example.main(base + ["--frames", "64"])["env_steps"] == 64
+        assert steps() == [16, 32, 48, 64]
+
+        # flags that change the run are refused by name before any env is made; --frames may grow
+        for flag, value, then in (("--seed", "1", "--seed 0"), ("--num-envs", "2", "--num-envs 1"),
+                                  ("--layout", "fourroom13", "--layout fourroom")):
+            with pytest.raises(SystemExit) as info:
+                example.parse_args(base + ["--frames", "128", flag, value])
+            assert info.value.code == 2
+            err = capsys.readouterr().err
+            assert f"({64} env steps) was trained with {then}, but this command asks {flag} {value}: resume it" in err
+            assert "--fresh" in err
+        with pytest.raises(SystemExit):
+            example.parse_args(base[:-2] + ["--frames", "128"])  # without its --set
+        err = capsys.readouterr().err
+        assert "was trained with --set checkpoint_interval=16, but this command asks no --set" in err
+        example.parse_args(base + ["--frames", "64", "--num-envs", "2"])  # a finished run, evaluated again: allowed
+        with pytest.raises(SystemExit):
+            example.parse_args(base + ["--frames", "64", "--seed", "1"])  # but not reported under another seed
+        assert "evaluate it again with the same flags" in capsys.readouterr().err
+
+        # --fresh: a new run, a new log (and no checkpoint of the old run kept as .prev)
+        assert read_checkpoint_meta(out / "checkpoint.pt.prev")["run_args"]["--seed"] == 0
+        example.main(base + ["--frames", "32", "--seed", "1", "--fresh"])
+        assert steps() == [16, 32]
+        assert read_checkpoint_meta(ckpt)["run_args"]["--seed"] == 1
+        prev = load_checkpoint(out / "checkpoint.pt.prev")
+        assert prev["frames"] <= 32 and prev["run_args"]["--seed"] == 1
+
+        # a damaged checkpoint is refused by name, with the way out (before any training)
+        raw = bytearray(ckpt.read_bytes())
+        raw[len(raw) // 2:len(raw) // 2 + 64] = bytes(b ^ 0xFF for b in raw[len(raw) // 2:len(raw) // 2 + 64])
+        ckpt.write_bytes(bytes(raw))
+        with pytest.raises(SystemExit, match=rf"checkpoint {ckpt} is corrupt: .*the previous checkpoint "
+                                             rf"{ckpt}.prev is intact: to resume from it, move it over this one"):
+            example.main(base + ["--frames", "64", "--seed", "1"])
+        ckpt.write_bytes(b"PK\x03\x04 half a zip")  # and one that is not a checkpoint at all, when the flags are read
+        with pytest.raises(SystemExit) as info:
+            example.parse_args(base + ["--frames", "64", "--seed", "1"])
+        assert info.value.code == 2 and "format version 'unknown'" in capsys.readouterr().err
+    finally:
+        torch.set_num_threads(threads)

@@ -285,9 +285,15 @@ def test_example_resumes_a_finished_run_with_its_training_stats(tmp_path, monkey
     for key in ("env_steps", "train_wall_s", "train_fps", "landmarks", "landmarks_with_pose", "coverage_r96",
                 "loc_err_median", "last"):
         assert second[key] == first[key], key
-    # --fresh starts over: a new training segment with a measured time
+    # another --num-envs is another run: refused by name before any engine starts
+    proc = subprocess.run([sys.executable, str(ROOT / "examples" / "sfl_vizdoom.py"), *argv[:9], "4", *argv[10:],
+                           "--frames", "512"], capture_output=True, text=True)
+    assert proc.returncode == 2 and "was trained with --num-envs 2, but this command asks --num-envs 4" in proc.stderr
+    # --fresh starts over: a new training segment with a measured time, and a new log
     third = _example(argv + ["--fresh"])["runs"][0]
     assert third["env_steps"] == 256 and third["train_wall_s"] is not None and third["train_wall_s"] > 0
+    steps = [int(line.split(",")[0]) for line in (seed_dir / "log" / "scalars" / "landmarks.csv").read_text().split()]
+    assert steps == list(range(32, 257, 32))  # 2 envs x 16 steps per batch
 
 
 def test_fixed_start_env_resets_to_default_start(tmp_path, monkeypatch):
@@ -386,6 +392,18 @@ def test_test1_fixed_protocol_uses_its_start_and_discs():
     assert pairs == fixed_spawn_pairs(geo, n_per_level=2, seed=0)
 
 
+@pytest.mark.parametrize("preset", ["vizdoom-cpu-fixed", "vizdoom-cpu-random", "vizdoom-fixed", "vizdoom-random"])
+def test_vizdoom_runs_checkpoint_at_least_every_20k_env_steps(preset):
+    # a killed default run loses at most 20K env steps (the interval was the CPU presets' whole budget)
+    from torchrl_sfl.evaluation.pose_diagnostics import VIZDOOM_CHECKPOINT_INTERVAL, vizdoom_config
+
+    assert VIZDOOM_CHECKPOINT_INTERVAL == 20_000
+    for oracle in (False, True):
+        config = vizdoom_config(preset, seed=0, oracle=oracle)
+        assert 0 < config.checkpoint_interval <= 20_000 < config.total_frames
+    assert vizdoom_config(preset, seed=0, overrides={"checkpoint_interval": 5000}).checkpoint_interval == 5000
+
+
 def test_build_vizdoom_agent_config_checkpoint_and_feature_dim(tmp_path):
     from torchrl_sfl.evaluation.pose_diagnostics import PoseDiagnosticsTrainer, build_vizdoom_agent
 
@@ -394,7 +412,7 @@ def test_build_vizdoom_agent_config_checkpoint_and_feature_dim(tmp_path):
     trainer, eval_policy = build_vizdoom_agent(num_envs=2, total_frames=640, overrides={"n_add": 7}, **kw)
     c = trainer.config
     assert isinstance(trainer, PoseDiagnosticsTrainer) and eval_policy is not trainer.policy
-    assert (c.seed, c.num_envs, c.frames_per_batch, c.checkpoint_interval, c.total_frames) == (3, 2, 32, 100_000, 640)
+    assert (c.seed, c.num_envs, c.frames_per_batch, c.checkpoint_interval, c.total_frames) == (3, 2, 32, 20_000, 640)
     assert (c.n_add, c.feature_dim) == (7, 128)
     assert trainer.checkpoint_path == tmp_path / "seed3" / "checkpoint.pt"
     assert trainer.env_fn.keywords == dict(seed=3, maze_kwargs=dict(rows=3, cols=3))
@@ -402,11 +420,17 @@ def test_build_vizdoom_agent_config_checkpoint_and_feature_dim(tmp_path):
     assert build_vizdoom_agent(overrides={"frames_per_batch": 64}, **kw)[0].config.frames_per_batch == 64
     with pytest.raises(ValueError, match="feature_dim=64 but encoder 'cpu' emits 128"):
         build_vizdoom_agent(overrides={"feature_dim": 64}, **kw)
-    # fresh deletes the checkpoint instead of resuming it
+    # fresh deletes the checkpoint (and the one before it) and the log instead of resuming them
     trainer.checkpoint_path.parent.mkdir(parents=True, exist_ok=True)
     trainer.checkpoint_path.write_bytes(b"not a checkpoint")
+    trainer.checkpoint_path.with_name("checkpoint.pt.prev").write_bytes(b"not a checkpoint")
+    (tmp_path / "seed3" / "log" / "scalars" / "old.csv").write_text("64,1.0\n")
     build_vizdoom_agent(fresh=True, **kw)
-    assert not trainer.checkpoint_path.exists()
+    assert not trainer.checkpoint_path.exists() and not (tmp_path / "seed3" / "checkpoint.pt.prev").exists()
+    assert not (tmp_path / "seed3" / "log" / "scalars" / "old.csv").exists()
+    # the run's arguments go with its checkpoints
+    trainer, _ = build_vizdoom_agent(run_args={"--seed": 3}, **kw)
+    assert trainer.run_args == {"--seed": 3}
 
 
 def test_vizdoom_diagnostics_reads_a_run_command_as_the_example_does(tmp_path):

@@ -19,6 +19,7 @@ from __future__ import annotations
 import collections
 import functools
 import os
+import shutil
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -26,10 +27,14 @@ from typing import Any, NamedTuple
 import numpy as np
 import torch
 
-from torchrl_sfl.agents import SFLConfig, SFLTrainer, build_sfl_modules
+from torchrl_sfl.agents import SFLConfig, SFLTrainer, build_sfl_modules, delete_checkpoint
 
-__all__ = ["PoseDiagnosticsTrainer", "VizdoomEncoderChoice", "build_vizdoom_agent", "make_vizdoom_eval_env",
-           "vizdoom_config", "vizdoom_encoder"]
+__all__ = ["PoseDiagnosticsTrainer", "VIZDOOM_CHECKPOINT_INTERVAL", "VizdoomEncoderChoice", "build_vizdoom_agent",
+           "make_vizdoom_eval_env", "vizdoom_config", "vizdoom_encoder"]
+
+#: env steps between the checkpoints of a ViZDoom run (:func:`vizdoom_config`; ``--set
+#: checkpoint_interval=N`` changes it): a killed run loses at most this many steps
+VIZDOOM_CHECKPOINT_INTERVAL = 20_000
 
 
 class PoseDiagnosticsTrainer(SFLTrainer):
@@ -184,8 +189,8 @@ def vizdoom_config(
 ) -> SFLConfig:
     """The :class:`~torchrl_sfl.agents.SFLConfig` of one seed of a ViZDoom run.
 
-    ``num_envs`` envs of 16 steps per batch, a checkpoint every 100K env steps,
-    ``total_frames`` (``None``: the preset's), then ``overrides``;
+    ``num_envs`` envs of 16 steps per batch, a checkpoint every :data:`VIZDOOM_CHECKPOINT_INTERVAL`
+    env steps, ``total_frames`` (``None``: the preset's), then ``overrides``;
     ``feature_train_frames=0`` and :data:`~torchrl_sfl.modules.oracle.ORACLE_AGENT_SETTINGS`
     with the fixed ``oracle`` encoder and ``feature_dim`` the encoder's unless an override
     names them. Needs no engine, so a run can check its
@@ -199,8 +204,9 @@ def vizdoom_config(
         >>> vizdoom_config("vizdoom-cpu-fixed", seed=1, num_envs=2).frames_per_batch
         32
     """
-    # a killed run resumes from the last checkpoint (written atomically every 100K env steps)
-    fields = dict(seed=seed, num_envs=num_envs, frames_per_batch=16 * num_envs, checkpoint_interval=100_000)
+    # a killed run resumes from the last checkpoint (written atomically every 20K env steps)
+    fields = dict(seed=seed, num_envs=num_envs, frames_per_batch=16 * num_envs,
+                  checkpoint_interval=VIZDOOM_CHECKPOINT_INTERVAL)
     if total_frames is not None:
         fields["total_frames"] = total_frames
     fields.update(overrides or {})
@@ -229,16 +235,18 @@ def build_vizdoom_agent(
     fresh: bool = False,
     progress: bool = True,
     geometry=None,
+    run_args: Mapping[str, Any] | None = None,
 ) -> tuple[PoseDiagnosticsTrainer, Any]:
     """The trainer and the eval-mode frontier policy of one seed of a ViZDoom run.
 
     Seeds torch with ``seed``, builds the encoder (:func:`vizdoom_encoder`), the config
-    (``num_envs`` envs of 16 steps per batch, a checkpoint every 100K env steps,
-    ``feature_dim`` from the encoder; ``feature_train_frames=0`` with the fixed oracle
+    (``num_envs`` envs of 16 steps per batch, a checkpoint every :data:`VIZDOOM_CHECKPOINT_INTERVAL`
+    env steps, ``feature_dim`` from the encoder; ``feature_train_frames=0`` with the fixed oracle
     encoder), the SF network, landmark graph and train/eval policies
     (:func:`~torchrl_sfl.agents.build_sfl_modules`, on the encoder's observation and goal
     keys) and a :class:`PoseDiagnosticsTrainer` that logs CSV scalars to ``out_dir/log`` and
-    resumes ``out_dir/checkpoint.pt`` if there is one.
+    resumes ``out_dir/checkpoint.pt`` if there is one (its log continues after the checkpoint's
+    last step).
 
     Args:
         preset: :class:`~torchrl_sfl.agents.SFLConfig` preset name.
@@ -251,7 +259,10 @@ def build_vizdoom_agent(
         num_envs: training envs (the paper's 8 samplers).
         total_frames: training env steps (``None``: the preset's).
         overrides: further SFLConfig fields (they win over the ones above).
-        fresh: delete an existing checkpoint first instead of resuming it.
+        fresh: delete an existing checkpoint (and the one kept before it) and the CSV log
+            first, instead of resuming them.
+        run_args: the run's defining arguments (the example's flags), saved with every
+            checkpoint (:class:`~torchrl_sfl.agents.SFLTrainer`).
         progress: show a progress bar while training.
         geometry: the map's :class:`~torchrl_sfl.envs.geometry.MapGeometry` (needed by the
             oracle encoder).
@@ -282,11 +293,12 @@ def build_vizdoom_agent(
     out = Path(out_dir)
     ckpt = out / "checkpoint.pt"
     if fresh:
-        ckpt.unlink(missing_ok=True)
+        delete_checkpoint(ckpt)
+        shutil.rmtree(out / "log", ignore_errors=True)
     trainer = PoseDiagnosticsTrainer(
         config, env_fn=env_fn, sf_model=sf_model, graph=graph, policy=train_policy,
         logger=CSVLogger(exp_name="log", log_dir=str(out)), checkpoint_path=ckpt, progress=progress,
-        obs_key=choice.obs_key,
+        obs_key=choice.obs_key, run_args=run_args,
     )
     return trainer, eval_policy
 
