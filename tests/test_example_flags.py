@@ -221,3 +221,23 @@ def test_vizdoom_example_evaluates_a_finished_run_again_under_other_evaluation_f
     vizdoom_example.parse_args(base + ["--set", "eps_eval=0.0", "--num-envs", "1", "--pairs", "3"])
     with pytest.raises(SystemExit):
         vizdoom_example.parse_args(base + ["--maze", "4x4"])  # another map is another run
+
+
+def test_mss_example_stops_its_dqn_step_at_a_nan_loss(mss_example):
+    import torch
+
+    from torchrl_sfl.agents import MSSConfig, NonFiniteError
+
+    class NoStep:  # the optimiser must not be reached
+        def zero_grad(self):
+            raise AssertionError("the optimiser was reached with a NaN loss")
+
+    class Replay:
+        def sample(self):
+            return None
+
+    def nan_loss(sample):
+        return {"loss": torch.tensor(float("nan"), requires_grad=True)}
+
+    with pytest.raises(NonFiniteError, match="loss is nan at env step 2048: MSS training stopped before the optimiser"):
+        mss_example.dqn_update(Replay(), nan_loss, NoStep(), None, MSSConfig.fourroom(), 2048)
