@@ -12,15 +12,25 @@ Run (about 3 minutes on a 2-core CPU):
     python examples/mss_minigrid.py --layout fourroom --total-steps 30000 --seed 0
     python examples/mss_minigrid.py --layout multiroom --num-rooms 2 --seed 0
 
-Outputs: a tqdm progress bar, a CSV log (torchrl CSVLogger) under ``--log-dir`` and a final
-success table (mean +- SE over the seeds run, here one).
+Outputs: a tqdm progress bar, a CSV log (torchrl CSVLogger) and ``checkpoint.pt`` in
+``--log-dir/mss_<layout>_seed<seed>/``, and a final success table (mean +- SE over the seeds
+run, here one). The checkpoint (atomic and checksummed, the one before it kept as
+``checkpoint.pt.prev``) is written every ``--checkpoint-interval`` env steps and at the end of
+training; rerunning the same command resumes it (the RNGs and the episodes under way included,
+so the resumed run is the uninterrupted one), its log continuing without repeated steps. A
+resume must ask the same ``--layout``, ``--num-rooms`` and ``--seed`` (``--total-steps`` may
+grow); ``--fresh`` starts over. SIGINT (Ctrl-C) or SIGTERM stops training at the next batch with
+a checkpoint (anywhere else at once), closes the envs and exits with status 130 or 143.
 """
 
 from __future__ import annotations
 
 import argparse
-import functools
+import contextlib
+import shutil
 import time
+from pathlib import Path
+from types import SimpleNamespace
 
 import torch
 from torchrl.collectors import Collector
@@ -29,8 +39,12 @@ from torchrl.objectives import DQNLoss, HardUpdate
 from torchrl.record.loggers import CSVLogger
 from tqdm import tqdm
 
+from torchrl_sfl.agents.checkpoint import (check_resume, delete_checkpoint, load_checkpoint, save_checkpoint,
+                                           trim_csv_log)
 from torchrl_sfl.agents.finite import check_finite
 from torchrl_sfl.agents.mss import MSS_PRESETS, make_mss_env
+from torchrl_sfl.agents.run_state import collection_state, load_collection_state, rng_state, set_rng_state
+from torchrl_sfl.agents.shutdown import SignalStop, TrainingInterrupted, exit_interrupted
 from torchrl_sfl.envs import MiniGridGoalEnv
 from torchrl_sfl.evaluation import Evaluator, Task, aggregate
 from torchrl_sfl.landmarks.fps import farthest_point_sampling
@@ -48,12 +62,33 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--eval-episodes", type=int, default=100)
     p.add_argument("--log-dir", default="runs/mss_minigrid")
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+    p.add_argument("--checkpoint-interval", type=int, default=10_000,
+                   help="env steps between checkpoints (0: at the end of training only)")
+    p.add_argument("--fresh", action="store_true", help="start over: delete the checkpoint and the log")
     args = p.parse_args(argv)
     try:
         check_args(args)
+        if not args.fresh:  # a resume asks the run's own flags (the checkpoint's meta, read before any env)
+            check_resume(checkpoint_path(args), run_args(args), total_frames=args.total_steps,
+                         frames_per_batch=MSS_PRESETS[args.layout].frames_per_batch)
     except ValueError as e:
         p.error(str(e))  # exit 2 with the usage line, before any env is made
     return args
+
+
+def run_name(args: argparse.Namespace) -> str:
+    return args.layout if args.layout == "fourroom" else f"multiroom{args.num_rooms}"
+
+
+def checkpoint_path(args: argparse.Namespace) -> Path:
+    """``--log-dir/mss_<layout>_seed<seed>/checkpoint.pt``, beside the run's CSV log."""
+    return Path(args.log_dir) / f"mss_{run_name(args)}_seed{args.seed}" / "checkpoint.pt"
+
+
+def run_args(args: argparse.Namespace) -> dict:
+    """The flags that define a run, as its checkpoints record them (``--total-steps`` may grow)."""
+    return {"--layout": args.layout, "--num-rooms": args.num_rooms if args.layout == "multiroom" else None,
+            "--seed": args.seed}
 
 
 def check_args(args: argparse.Namespace) -> None:
@@ -64,7 +99,8 @@ def check_args(args: argparse.Namespace) -> None:
         ValueError: the first bad flag, named with its value and what is allowed.
     """
     for flag, value, low in (("--total-steps", args.total_steps, 1), ("--eval-episodes", args.eval_episodes, 1),
-                             ("--threads", args.threads, 1), ("--seed", args.seed, 0)):
+                             ("--threads", args.threads, 1), ("--seed", args.seed, 0),
+                             ("--checkpoint-interval", args.checkpoint_interval, 0)):
         if value < low:
             raise ValueError(f"{flag} {value}: must be >= {low}")
     if args.layout == "multiroom" and not 2 <= args.num_rooms <= 8:
@@ -109,10 +145,13 @@ def evaluate_and_report(make_env, policy, planner, logger, args, name, steps, up
     """The paper's evaluation protocol and a printed success table."""
     # fixed start and goal observation, --eval-episodes episodes (100 in the paper)
     eval_env = make_env()
-    task = Task(start=list(eval_env.default_start_pose), goal=list(eval_env.default_goal_pos),
-                budget=eval_env.max_steps, difficulty=name)
-    policy.eval()
-    result = Evaluator(eval_env, [task], episodes_per_task=args.eval_episodes).run(policy, seed=args.seed)
+    try:  # closed whatever happens (an error, a signal)
+        task = Task(start=list(eval_env.default_start_pose), goal=list(eval_env.default_goal_pos),
+                    budget=eval_env.max_steps, difficulty=name)
+        policy.eval()
+        result = Evaluator(eval_env, [task], episodes_per_task=args.eval_episodes).run(policy, seed=args.seed)
+    finally:
+        eval_env.close()
     table = aggregate([result])
     logger.log_scalar("eval/success_rate", result.success_rate, step=steps)
     print(f"\nMSS {name}, seed {args.seed}: {steps} env steps, {updates} updates, "
@@ -121,8 +160,97 @@ def evaluate_and_report(make_env, policy, planner, logger, args, name, steps, up
 
 
 
+def save_run(ckpt: Path, agent: SimpleNamespace, run: dict, args, live=None) -> None:
+    """Write the checkpoint: weights, optimiser, replay (with HER's counter), landmarks, counters;
+    at a batch boundary (``live``: the collector and its env) also the RNGs and the episodes under way."""
+    state = {"uvfa": agent.uvfa.state_dict(), "loss": agent.loss_fn.state_dict(), "optim": agent.optim.state_dict(),
+             "target_counter": agent.target_update.counter, "replay": agent.rb.state_dict(),
+             "planner": agent.planner.state_dict(), "goal_pool": agent.policy.goal_pool.clone(), "run": dict(run),
+             "run_state": None if live is None else {"rng": rng_state(), "collection": collection_state(*live, 0)}}
+    save_checkpoint(state, ckpt, meta={"frames": run["steps"], "run_args": run_args(args)})
+
+
+def load_run(ckpt: Path, agent: SimpleNamespace, run: dict) -> dict | None:
+    """Resume ``ckpt`` into ``agent`` and ``run``; returns its RNG and collection state."""
+    sd = load_checkpoint(ckpt)  # a damaged file is refused by name
+    agent.uvfa.load_state_dict(sd["uvfa"])
+    agent.loss_fn.load_state_dict(sd["loss"])
+    agent.optim.load_state_dict(sd["optim"])
+    agent.target_update.counter = sd["target_counter"]
+    agent.rb.load_state_dict(sd["replay"])
+    agent.planner.load_state_dict(sd["planner"])
+    agent.policy.set_goal_pool(sd["goal_pool"])
+    run.update(sd["run"])
+    return sd["run_state"]
+
+
+def train(args, agent: SimpleNamespace, make_env, run: dict, ckpt: Path, logger, resume: dict | None) -> None:
+    """The training loop, from ``run["steps"]`` to ``--total-steps``: a checkpoint every
+    ``--checkpoint-interval`` env steps, at the end, and at a stop by SIGINT / SIGTERM."""
+    cfg, rb, planner = agent.cfg, agent.rb, agent.planner
+    env = make_mss_env(make_env())  # InitTracker + primers for the per-episode goals
+    env.set_seed(args.seed)
+    # no total_frames: a collector at its total closes its env before the last batch (saved after it)
+    collector = Collector(env, agent.policy, frames_per_batch=cfg.frames_per_batch, total_frames=-1)
+    exact = load_collection_state(collector, env, (resume or {}).get("collection"))
+    if resume is not None:
+        set_rng_state(resume["rng"])
+    # a collector numbers trajectories from 0: after an inexact resume, shift its ids past the replay's
+    offset = 0 if exact or not len(rb) else int(rb.storage[: len(rb)]["collector", "traj_ids"].max()) + 1
+    t0, train_s0, stats = time.perf_counter(), run["train_s"], run.get("stats", {})
+    bar = tqdm(total=args.total_steps, initial=run["steps"], desc=f"MSS {run_name(args)}", unit="step")
+    stop = SignalStop.active()
+    try:
+        with stop.deferring() if stop is not None else contextlib.nullcontext():
+            for batch in collector:
+                flat = batch.reshape(-1)
+                if offset:
+                    flat["collector", "traj_ids"] += offset
+                rb.extend(flat)
+                run["steps"] += flat.shape[0]
+                run["episodes"] += int(flat["next", "done"].sum())
+                if run["steps"] >= run["next_refresh"]:
+                    refresh_mss_landmarks(rb, agent.uvfa, planner, agent.policy, cfg)
+                    run["next_refresh"] = run["steps"] + cfg.landmark_interval
+                if run["steps"] > cfg.warmup_steps and len(rb) >= cfg.batch_size:
+                    run["debt"] += flat.shape[0] * cfg.updates_per_step
+                    while run["debt"] >= 1:
+                        stats = dqn_update(rb, agent.loss_fn, agent.optim, agent.target_update, cfg, run["steps"])
+                        run["updates"], run["debt"] = run["updates"] + 1, run["debt"] - 1
+                bar.update(flat.shape[0])
+                if stats:
+                    bar.set_postfix(loss=f"{stats['loss']:.3f}", landmarks=planner.n)
+                if run["steps"] >= run["next_log"]:
+                    log_train(logger, stats, run["episodes"], run["updates"], run["steps"])
+                    run["next_log"] += 1000
+                run.update(stats=stats, train_s=train_s0 + time.perf_counter() - t0)
+                done = run["steps"] >= args.total_steps
+                due = args.checkpoint_interval and run["steps"] - run["last_ckpt"] >= args.checkpoint_interval
+                if done or due or (stop is not None and stop.requested):
+                    run["last_ckpt"] = run["steps"]
+                    save_run(ckpt, agent, run, args, live=(collector, env))
+                if stop is not None and stop.requested:
+                    raise TrainingInterrupted(f"training stopped by {stop.signal_name} at env step {run['steps']}",
+                                              signal_name=stop.signal_name, frames=run["steps"], checkpoint=ckpt)
+                if done:
+                    break
+    finally:
+        bar.close()
+        collector.shutdown()
+
+
 def main(argv=None) -> None:
     args = parse_args(argv)
+    # SIGINT / SIGTERM: training stops at its next batch with a checkpoint (elsewhere at once);
+    # the envs are closed on the way out, and the command exits with 130 / 143
+    with SignalStop():
+        try:
+            run_mss(args)
+        except TrainingInterrupted as e:
+            exit_interrupted(e, checkpoint_path(args), "mss_minigrid.py")
+
+
+def run_mss(args: argparse.Namespace) -> None:
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
 
@@ -139,12 +267,17 @@ def main(argv=None) -> None:
             return MiniGridGoalEnv(layout="multiroom", num_rooms=args.num_rooms, layout_seed=args.seed)
 
     probe = make_env()
-    obs_shape = tuple(probe.observation_spec["pixels"].shape)
-    name = args.layout if args.layout == "fourroom" else f"multiroom{args.num_rooms}"
+    obs_shape, num_actions = tuple(probe.observation_spec["pixels"].shape), probe.num_actions
+    probe.close()
+    name = run_name(args)
+    ckpt = checkpoint_path(args)
+    if args.fresh:  # a new run: no checkpoint, no log
+        delete_checkpoint(ckpt)
+        shutil.rmtree(ckpt.parent / "scalars", ignore_errors=True)
     logger = CSVLogger(exp_name=f"mss_{name}_seed{args.seed}", log_dir=args.log_dir)
 
     # ---- UVFA Q(s, g) and DQN loss with a hard-updated target network
-    uvfa = UVFANetwork(obs_shape[0], num_actions=probe.num_actions, hidden=cfg.hidden)
+    uvfa = UVFANetwork(obs_shape[0], num_actions=num_actions, hidden=cfg.hidden)
     actor = make_uvfa_actor(uvfa, goal_key="mss_goal")  # trained on the behaviour goal
     loss_fn = DQNLoss(actor, loss_function=cfg.loss_function, delay_value=True,
                       action_space="categorical")
@@ -165,42 +298,20 @@ def main(argv=None) -> None:
                          reach_distance=cfg.reach_distance)
     policy = MSSPolicy(uvfa, planner, eps_plan=cfg.eps_plan, eps_explore=cfg.eps_explore,
                        eps_eval=cfg.eps_eval)
+    agent = SimpleNamespace(cfg=cfg, uvfa=uvfa, loss_fn=loss_fn, optim=optim, target_update=target_update, rb=rb,
+                            planner=planner, policy=policy)
 
-    refresh_landmarks = functools.partial(refresh_mss_landmarks, rb, uvfa, planner, policy, cfg)
+    # ---- training loop (resuming the checkpoint if there is one)
+    run = {"steps": 0, "updates": 0, "debt": 0.0, "next_refresh": cfg.warmup_steps, "next_log": 1000,
+           "episodes": 0, "train_s": 0.0, "last_ckpt": 0, "stats": {}}
+    resume = load_run(ckpt, agent, run) if ckpt.exists() else None
+    trim_csv_log(logger, run["steps"])  # rows logged after the checkpoint by a killed run
+    if run["steps"] < args.total_steps:
+        train(args, agent, make_env, run, ckpt, logger, resume)
+    refresh_mss_landmarks(rb, uvfa, planner, policy, cfg)
 
-    # ---- training loop
-    env = make_mss_env(make_env())  # InitTracker + primers for the per-episode goals
-    env.set_seed(args.seed)
-    collector = Collector(env, policy, frames_per_batch=cfg.frames_per_batch,
-                          total_frames=args.total_steps)
-    steps, updates, debt, next_refresh, next_log = 0, 0, 0.0, cfg.warmup_steps, 1000
-    episodes, t0, stats = 0, time.perf_counter(), {}
-    bar = tqdm(total=args.total_steps, desc=f"MSS {name}", unit="step")
-    for batch in collector:
-        flat = batch.reshape(-1)
-        rb.extend(flat)
-        steps += flat.shape[0]
-        episodes += int(flat["next", "done"].sum())
-        if steps >= next_refresh:
-            refresh_landmarks()
-            next_refresh = steps + cfg.landmark_interval
-        if steps > cfg.warmup_steps and len(rb) >= cfg.batch_size:
-            debt += flat.shape[0] * cfg.updates_per_step
-            while debt >= 1:
-                stats = dqn_update(rb, loss_fn, optim, target_update, cfg, steps)
-                updates, debt = updates + 1, debt - 1
-        bar.update(flat.shape[0])
-        if stats:
-            bar.set_postfix(loss=f"{stats['loss']:.3f}", landmarks=planner.n)
-        if steps >= next_log:
-            log_train(logger, stats, episodes, updates, steps)
-            next_log += 1000
-    bar.close()
-    collector.shutdown()
-    refresh_landmarks()
-    train_s = time.perf_counter() - t0
+    evaluate_and_report(make_env, policy, planner, logger, args, name, run["steps"], run["updates"], run["train_s"])
 
-    evaluate_and_report(make_env, policy, planner, logger, args, name, steps, updates, train_s)
 
 if __name__ == "__main__":
     main()

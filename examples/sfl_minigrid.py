@@ -12,7 +12,12 @@ Outputs land in ``--out`` (default ``runs/sfl_minigrid``): ``log/`` (CSV scalars
 rerunning the same command resumes a killed run, its log continuing without repeated steps)
 and ``result.json`` (success rate, env steps, wall time). A resume must ask the same
 ``--layout``, ``--num-rooms``, ``--seed``, ``--num-envs`` and ``--set`` (``--frames`` may
-grow); ``--fresh`` starts over with a new log.
+grow); ``--fresh`` starts over with a new log. A resumed run is the same run: the checkpoint
+holds the RNGs and the episodes under way, so it ends as an uninterrupted one would.
+
+SIGINT (Ctrl-C) or SIGTERM stops training at the next batch with a checkpoint (anywhere else
+at once), closes every env and exits with status 130 or 143 and a message; the same command
+resumes.
 """
 
 from __future__ import annotations
@@ -31,10 +36,13 @@ from torchrl.record.loggers import CSVLogger
 from torchrl_sfl.agents import (
     SFLConfig,
     SFLTrainer,
+    SignalStop,
+    TrainingInterrupted,
     atomic_write_text,
     build_sfl_modules,
     check_resume,
     delete_checkpoint,
+    exit_interrupted,
     format_overrides,
     parse_overrides,
 )
@@ -152,6 +160,16 @@ def write_result(args, res, trainer, graph, history, train_time, frames_before, 
 
 def main(argv=None) -> dict:
     args = parse_args(argv)
+    # SIGINT / SIGTERM: training stops at its next batch with a checkpoint (elsewhere at once);
+    # every env is closed on the way out, and the command exits with 130 / 143
+    with SignalStop():
+        try:
+            return run(args)
+        except TrainingInterrupted as e:
+            exit_interrupted(e, Path(args.out) / "checkpoint.pt", "sfl_minigrid.py")
+
+
+def run(args: argparse.Namespace) -> dict:
     torch.manual_seed(args.seed)
     torch.set_num_threads(1)  # small nets: one thread beats two fighting the env for 2 cores
 
@@ -183,6 +201,15 @@ def main(argv=None) -> dict:
     # --- evaluation: fixed start, goal observation, --eval-episodes episodes, 20 at a time
     n_eval = min(args.eval_episodes, 20)
     eval_env = TransformedEnv(SerialEnv(n_eval, env_fn), Compose(InitTracker(), eval_policy.make_primer()))
+    try:  # closed whatever happens (an error, a signal)
+        return train_and_evaluate(args, config, train_env_fn, sf_model, graph, train_policy, eval_policy, eval_env,
+                                  task)
+    finally:
+        eval_env.close(raise_if_closed=False)
+
+
+def train_and_evaluate(args, config, train_env_fn, sf_model, graph, train_policy, eval_policy, eval_env, task) -> dict:
+    """Train (resuming the checkpoint), evaluate with the paper's protocol, write ``result.json``."""
     evaluator = Evaluator(eval_env, [task], episodes_per_task=args.eval_episodes)
 
     def evaluate(trainer: SFLTrainer) -> dict:
@@ -203,13 +230,12 @@ def main(argv=None) -> dict:
             eval_fn=evaluate, logger=logger, checkpoint_path=ckpt, run_args=run_args(args),
             progress=not args.no_progress,
         )
-    except ValueError as e:  # (the evaluation envs have not started yet: nothing to close)
+    except ValueError as e:  # (the evaluation envs are closed on the way out)
         raise SystemExit(str(e)) from None
     frames_before = trainer.frames
     keep_train_set(trainer, config, args, out)
-    t0 = time.perf_counter()
     history = trainer.train()
-    train_time = time.perf_counter() - t0
+    train_time = trainer.train_time  # summed over the run's segments (the checkpoint keeps it)
 
     # --- final evaluation (the paper's protocol) and a success table
     if args.rebuild_graph:
@@ -219,7 +245,6 @@ def main(argv=None) -> dict:
     print(table.to_markdown())
     result = write_result(args, res, trainer, graph, history, train_time, frames_before, out)
     print(json.dumps(result))
-    eval_env.close()
     return result
 
 

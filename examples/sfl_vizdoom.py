@@ -33,6 +33,12 @@ before it kept as ``checkpoint.pt.prev``; rerunning resumes, its log continuing 
 steps), ``result.json``; and ``summary.json`` with the success table over seeds. A resume must
 ask the same map, protocol, start, preset, encoder, seed, ``--num-envs`` and ``--set``
 (``--frames`` may grow); ``--fresh`` starts over with a new log.
+
+SIGINT (Ctrl-C) or SIGTERM stops training at the next batch with a checkpoint (anywhere else
+at once), closes every engine and exits with status 130 or 143 and a message; the same command
+resumes. The engines ignore those signals (they are the command's to handle) and die with it
+if it is killed (``kill -9``); temp folders of killed runs are deleted at the next start
+(``torchrl_sfl.envs.engine_guard``).
 """
 
 from __future__ import annotations
@@ -47,7 +53,8 @@ from pathlib import Path
 
 import torch
 
-from torchrl_sfl.agents import check_resume, format_overrides, parse_overrides
+from torchrl_sfl.agents import (SignalStop, TrainingInterrupted, atomic_write_text, check_resume, exit_interrupted,
+                                format_overrides, parse_overrides)
 from torchrl_sfl.envs.vizdoom import ViZDoomGoalEnv
 from torchrl_sfl.envs.vizdoom_protocol import vizdoom_env_settings, vizdoom_protocol
 from torchrl_sfl.evaluation import Evaluator, aggregate
@@ -263,16 +270,18 @@ def run_seed(args, seed: int, env_kwargs: dict, tasks, encoder_preset: str, pres
     # (batched: each of the eval envs runs its own start-goal pair of the same budget)
     eval_env = make_vizdoom_eval_env(env_kwargs=env_kwargs, seed=seed, eval_policy=eval_policy,
                                      num_envs=args.eval_envs, frame_stack=1 if encoder_preset == ORACLE_ENCODER else 4)
-    t1 = time.perf_counter()
-    evaluator = Evaluator(eval_env, tasks, episodes_per_task=1, pack_tasks=args.eval_envs > 1,
-                          start_key=ViZDoomGoalEnv.start_key, goal_key=ViZDoomGoalEnv.goal_key)
-    res = evaluator.run(eval_policy, seed=seed)
-    eval_time = time.perf_counter() - t1
-    random_success = random_res = None
-    if args.random_baseline:  # policy=None: uniform random actions from the action spec
-        random_res = evaluator.run(None, seed=seed)
-        random_success = random_res.difficulty_success_rates()
-    eval_env.close()
+    try:  # the evaluation engines are closed whatever happens (an error, a signal)
+        t1 = time.perf_counter()
+        evaluator = Evaluator(eval_env, tasks, episodes_per_task=1, pack_tasks=args.eval_envs > 1,
+                              start_key=ViZDoomGoalEnv.start_key, goal_key=ViZDoomGoalEnv.goal_key)
+        res = evaluator.run(eval_policy, seed=seed)
+        eval_time = time.perf_counter() - t1
+        random_success = random_res = None
+        if args.random_baseline:  # policy=None: uniform random actions from the action spec
+            random_res = evaluator.run(None, seed=seed)
+            random_success = random_res.difficulty_success_rates()
+    finally:
+        eval_env.close(raise_if_closed=False)
     torch.set_num_threads(args.threads)  # as after training: for the next seed
     result = {
         "seed": seed,
@@ -298,7 +307,7 @@ def run_seed(args, seed: int, env_kwargs: dict, tasks, encoder_preset: str, pres
         "edges": graph.adjacency.nonzero().tolist(),
     }
     out.mkdir(parents=True, exist_ok=True)
-    (out / "result.json").write_text(json.dumps(result, indent=2))
+    atomic_write_text(json.dumps(result, indent=2), out / "result.json")  # a killed run leaves no half file
     print(json.dumps({k: v for k, v in result.items() if k not in ("last", "graph")}))
     return {"result": result, "eval": res, "random_eval": random_res}
 
@@ -317,10 +326,23 @@ def side_by_side(table, random_table) -> str:
 def main(argv=None) -> dict:
     args = parse_args(argv)
     torch.set_num_threads(args.threads)
-    ensure_pretrained(args)
-    env_kwargs, tasks, geometry, name, preset, encoder_preset = protocol(args)
-    runs = [run_seed(args, s, env_kwargs, tasks, encoder_preset, preset, geometry)
-            for s in range(args.seed, args.seed + args.seeds)]
+    # SIGINT / SIGTERM: training stops at its next batch with a checkpoint (elsewhere at once);
+    # every engine is closed on the way out, and the command exits with 130 / 143
+    with SignalStop():
+        seed = args.seed
+        try:
+            ensure_pretrained(args)
+            env_kwargs, tasks, geometry, name, preset, encoder_preset = protocol(args)
+            runs = []
+            for seed in range(args.seed, args.seed + args.seeds):
+                runs.append(run_seed(args, seed, env_kwargs, tasks, encoder_preset, preset, geometry))
+        except TrainingInterrupted as e:
+            exit_interrupted(e, Path(args.out) / f"seed{seed}" / "checkpoint.pt", "sfl_vizdoom.py")
+    return summarise(args, argv, runs, name, preset, encoder_preset)
+
+
+def summarise(args, argv, runs: list[dict], name: str, preset: str, encoder_preset: str) -> dict:
+    """Print the success table over seeds (beside random actions) and write ``summary.json``."""
     table = aggregate([r["eval"] for r in runs])
     random_table = aggregate([r["random_eval"] for r in runs]) if args.random_baseline else None
     print(f"\n{name}, {args.protocol} spawn, preset {preset}, encoder {encoder_preset}: "

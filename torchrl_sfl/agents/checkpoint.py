@@ -52,6 +52,7 @@ __all__ = [
     "read_checkpoint_meta",
     "run_args_differences",
     "save_checkpoint",
+    "trim_csv_log",
     "verify_checkpoint",
 ]
 
@@ -409,3 +410,32 @@ def delete_checkpoint(path: str | os.PathLike) -> None:
         previous_checkpoint(path).with_name(previous_checkpoint(path).name + ".tmp"),
     ):
         p.unlink(missing_ok=True)
+
+
+def trim_csv_log(logger, step: float) -> None:
+    """Drop the rows past ``step`` (logged after the resumed checkpoint by a run that was
+    killed) and a last line cut off mid-write from every ``scalars/*.csv`` file of torchrl's
+    ``CSVLogger``, so that a resumed run continues its log without repeated steps (any other
+    logger: nothing is done).
+    """
+    from torchrl.record.loggers import CSVLogger
+
+    if not isinstance(logger, CSVLogger):
+        return
+    exp = logger.experiment
+    for f in sorted((Path(exp.log_dir) / "scalars").rglob("*.csv")):
+        lines = f.read_text().splitlines(keepends=True)
+        keep = [line for line in lines if line.endswith("\n") and _csv_step(line) <= step]
+        if len(keep) == len(lines):
+            continue
+        for name in [n for n in exp.files if Path(n) == f]:  # reopened (appending) at the next row
+            exp.files.pop(name).close()
+        atomic_write_text("".join(keep), f)
+
+
+def _csv_step(line: str) -> float:
+    """The step of a ``step,value`` CSV line (``inf`` when it does not parse: the line is dropped)."""
+    try:
+        return float(line.split(",", 1)[0])
+    except ValueError:
+        return float("inf")

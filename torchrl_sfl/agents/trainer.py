@@ -8,6 +8,7 @@ the user's own; checkpoints and resume work either way.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import itertools
 import json
@@ -27,15 +28,18 @@ from torchrl.envs import Compose, EnvBase, InitTracker, SerialEnv, TransformedEn
 from torchrl_sfl.agents.build import (build_sfl_losses, build_sfl_optimizers, build_sfl_replay,
                                       build_sfl_target_updater)
 from torchrl_sfl.agents.checkpoint import (
-    atomic_write_text,
     load_checkpoint,
     previous_checkpoint,
     read_checkpoint_meta,
     run_args_differences,
     save_checkpoint,
+    trim_csv_log,
 )
 from torchrl_sfl.agents.config import SFLConfig
 from torchrl_sfl.agents.finite import NonFiniteError, first_non_finite
+from torchrl_sfl.agents.run_state import (collection_state, load_collection_state, load_env_states, rng_state,
+                                          set_rng_state)
+from torchrl_sfl.agents.shutdown import SignalStop, TrainingInterrupted
 from torchrl_sfl.landmarks.graph import LandmarkGraph
 from torchrl_sfl.landmarks.upkeep import LandmarkGraphUpkeep
 from torchrl_sfl.modules.successor import SuccessorFeatureModel
@@ -112,6 +116,10 @@ class SFLTrainer:
             resumed checkpoint saved with other ``run_args`` is refused by :meth:`train`,
             naming the difference (:attr:`checkpoint_run_args` holds the checkpoint's).
         progress: show a tqdm progress bar.
+        stop_on_signals: while :meth:`train` runs, SIGINT and SIGTERM stop it at the next batch
+            boundary with a checkpoint (:mod:`torchrl_sfl.agents.shutdown`); an outer
+            :class:`~torchrl_sfl.agents.shutdown.SignalStop` (a command's) is used when there is
+            one. ``False``: the signals keep their handlers (stop with :meth:`request_stop`).
 
     Training stops with :class:`~torchrl_sfl.agents.finite.NonFiniteError` (naming the loss
     and the env step) when a loss or its gradient norm is not finite, before the optimiser
@@ -140,6 +148,7 @@ class SFLTrainer:
         checkpoint_path: str | os.PathLike | None = None,
         run_args: Mapping[str, Any] | None = None,
         progress: bool = True,
+        stop_on_signals: bool = True,
     ) -> None:
         self.config = c = config
         self.env_fn, self.sf_model, self.graph, self.policy = env_fn, sf_model, graph, policy
@@ -179,10 +188,18 @@ class SFLTrainer:
         #: seconds spent in :meth:`train`, summed over resumed segments and saved with every checkpoint
         self.train_time = 0.0
         self._segment_t0: float | None = None
+        self._segment_end: float | None = None  # when the segment's training ended (before closing its envs)
+        self.stop_on_signals = bool(stop_on_signals)
+        self._stop: SignalStop | None = None
+        #: RNG and collection state to resume from (a checkpoint's, or the end of the last train())
+        self._resume: dict | None = None
+        self._live: tuple | None = None  # (collector, env, traj offset) while training
+        self._stats: dict = {}
+        self.resumed_exactly = False
         if self.checkpoint_path is not None and self.checkpoint_path.exists():
             self.load(self.checkpoint_path)
         if self.checkpoint_path is not None:
-            self._trim_csv_log()
+            trim_csv_log(self.logger, self.frames)  # rows logged after it by a killed run
 
     @property
     def generator(self) -> torch.Generator:
@@ -364,37 +381,138 @@ class SFLTrainer:
         return int(self.replay.storage[: len(self.replay)].get(("collector", "traj_ids")).max()) + 1
 
     def train(self) -> list[dict]:
-        """Run until ``config.total_frames``; returns the logged history."""
+        """Run until ``config.total_frames``; returns the logged history.
+
+        A fresh run seeds torch with ``config.seed``. A resumed one restores what its checkpoint
+        saved at that batch boundary (:mod:`~torchrl_sfl.agents.run_state`): the RNGs, every
+        env's state and the collector's carried state, so that on envs whose episodes can be
+        saved (MiniGrid) it goes on step for step as the uninterrupted run would; on others
+        (ViZDoom) the envs get their RNG back and start new episodes.
+
+        SIGINT and SIGTERM (with ``stop_on_signals``; or :meth:`request_stop`) stop it at the
+        next batch boundary: it writes a checkpoint, closes its collector and envs and raises
+        :class:`~torchrl_sfl.agents.shutdown.TrainingInterrupted`; a second signal raises at once.
+
+        Raises:
+            TrainingInterrupted: a signal or :meth:`request_stop` ended training early.
+            NonFiniteError: a non-finite loss, gradient or weight (after saving the last finite state).
+        """
         c = self.config
-        torch.manual_seed(c.seed + self.frames)
         remaining = c.total_frames - self.frames
         if remaining < c.frames_per_batch:
             return self.history
         self.check_run_args()
-        collector = Collector(self.make_env(), self.policy, frames_per_batch=c.frames_per_batch,
-                              total_frames=remaining - remaining % c.frames_per_batch)
+        with contextlib.ExitStack() as stack:
+            stop = SignalStop.active() if self.stop_on_signals else None
+            if stop is None:  # no command's handler: this trainer's own (none with stop_on_signals=False)
+                stop = stack.enter_context(SignalStop() if self.stop_on_signals else SignalStop(()))
+            self._stop = stack.enter_context(stop.deferring())  # signals while starting wait for the loop
+            self._run_segment(remaining)
+        return self.history
+
+    def request_stop(self) -> None:
+        """While :meth:`train` runs (from ``eval_fn`` or another thread): stop it at the next batch
+        boundary with a checkpoint, as SIGTERM does. Outside :meth:`train` it does nothing."""
+        if self._stop is not None:
+            self._stop.request()
+
+    def _start_collector(self, remaining: int) -> tuple[Collector, EnvBase, int]:
+        """The env and collector of a training segment, with the resumed run state applied."""
+        c, resume = self.config, self._resume
+        if resume is None or resume.get("rng") is None:
+            torch.manual_seed(c.seed + self.frames)  # a fresh run (or a checkpoint without RNG state)
+        env = self.make_env()
+        collection = (resume or {}).get("collection")
+        try:
+            load_env_states(env, collection)  # the RNG of the episodes the collector starts now
+            # no total: a collector that reaches its total closes its envs before the last batch is
+            # yielded, and their state is saved after it (the loop stops at the budget itself)
+            collector = Collector(env, self.policy, frames_per_batch=c.frames_per_batch, total_frames=-1)
+        except BaseException:
+            env.close(raise_if_closed=False)
+            raise
+        traj_offset = self._traj_offset()
+        #: whether this segment continues the checkpoint's episodes step for step
+        self.resumed_exactly = load_collection_state(collector, env, collection)
+        if self.resumed_exactly:
+            traj_offset = collection["traj_offset"]
+        if resume is not None and resume.get("rng") is not None:
+            set_rng_state(resume["rng"], self._generators())
+        self._resume = None
+        return collector, env, traj_offset
+
+    def _run_segment(self, remaining: int) -> None:
+        c, threads = self.config, torch.get_num_threads()
+        collector, env, traj_offset = self._start_collector(remaining)
         bar = None
         if self.progress:
             from tqdm.auto import tqdm
 
             bar = tqdm(total=c.total_frames, initial=self.frames, desc="SFL", unit="f")
         t0 = self._segment_t0 = time.perf_counter()
-        frames0, traj_offset, stats = self.frames, self._traj_offset(), {}
+        frames0, stats = self.frames, self._stats
+        end = self.frames + remaining - remaining % c.frames_per_batch
+        self._live = (collector, env, traj_offset)
         try:
+            if self._stop.requested:  # asked while the envs started: nothing new to save
+                self._interrupt(save=False)
             for batch in collector:
-                stats = self._train_on_batch(batch, traj_offset, stats)
+                stats = self._stats = self._train_on_batch(batch, traj_offset, stats)
                 collector.update_policy_weights_()
                 self._after_batch(batch, stats, frames0, t0, bar)
+                if self._stop.requested:
+                    self._interrupt(save=self._last["ckpt"] != self.frames)  # (unless _after_batch just saved)
+                if self.frames >= end:
+                    break
+            self._resume = self._run_state()  # a later train() goes on from here, as a resume would
+            self._segment_end = time.perf_counter()  # the training time, in the checkpoint and here alike
+            if self.checkpoint_path:
+                self.save(self.checkpoint_path)
+            if self._stop.requested:  # asked during the last batch: training is complete
+                self._interrupt(save=False)
         finally:
+            self._live = None
             collector.shutdown()
+            torch.set_num_threads(threads)  # SerialEnv.close() raises torch's thread count
             if bar is not None:
                 bar.close()
-            self.train_time += time.perf_counter() - t0
-            self._segment_t0 = None
+            self.train_time += self._segment_elapsed()
+            self._segment_t0 = self._segment_end = None
+            self._stop = None
         self.wall_time = time.perf_counter() - t0
-        if self.checkpoint_path:
-            self.save(self.checkpoint_path)
-        return self.history
+
+    def _segment_elapsed(self) -> float:
+        """Seconds of the training segment under way (0 outside :meth:`train`)."""
+        if self._segment_t0 is None:
+            return 0.0
+        return (self._segment_end if self._segment_end is not None else time.perf_counter()) - self._segment_t0
+
+    def _interrupt(self, *, save: bool) -> NoReturn:
+        """Stop at this batch boundary: checkpoint (``save``) and raise TrainingInterrupted."""
+        path, name = self.checkpoint_path, self._stop.signal_name
+        if save and path is not None:
+            self._last["ckpt"] = self.frames
+            self.save(path)
+        try:
+            holds = path is not None and read_checkpoint_meta(path).get("frames") == self.frames
+        except (OSError, ValueError):
+            holds = False
+        where = (f"checkpoint {path} holds it" if holds else "no checkpoint path" if path is None
+                 else f"{path} holds an earlier state")
+        raise TrainingInterrupted(f"training stopped by {name} at env step {self.frames} ({where})",
+                                  signal_name=name, frames=self.frames, checkpoint=path if holds else None)
+
+    def _generators(self) -> dict:
+        """The torch generators of the parts, beyond the upkeep's (saved with it)."""
+        return {"policy": getattr(self.policy, "generator", None),
+                "tcl_loss": getattr(self.tcl_loss, "generator", None)}
+
+    def _run_state(self) -> dict | None:
+        """RNG and collection state for a checkpoint: live at a batch boundary, else the last one."""
+        if self._live is None:
+            return self._resume
+        collector, env, traj_offset = self._live
+        return {"rng": rng_state(self._generators()), "collection": collection_state(collector, env, traj_offset)}
 
     def _train_on_batch(self, batch: TensorDictBase, traj_offset: int, stats: dict) -> dict:
         """Graph upkeep, replay and the batch's gradient steps; returns the latest figures."""
@@ -447,24 +565,6 @@ class SFLTrainer:
                 if k != "frames" and isinstance(v, (int, float)):
                     self.logger.log_scalar(k, v, step=row["frames"])
 
-    def _trim_csv_log(self) -> None:
-        """Drop the CSV rows past ``self.frames`` (logged after the resumed checkpoint by a run
-        that was killed) and a last line cut off mid-write, so that a resumed run continues
-        each ``log/scalars/*.csv`` without repeated steps. Only for torchrl's ``CSVLogger``."""
-        from torchrl.record.loggers import CSVLogger
-
-        if not isinstance(self.logger, CSVLogger):
-            return
-        exp = self.logger.experiment
-        for f in sorted((Path(exp.log_dir) / "scalars").rglob("*.csv")):
-            lines = f.read_text().splitlines(keepends=True)
-            keep = [line for line in lines if line.endswith("\n") and _csv_step(line) <= self.frames]
-            if len(keep) == len(lines):
-                continue
-            for name in [n for n in exp.files if Path(n) == f]:  # reopened (appending) at the next row
-                exp.files.pop(name).close()
-            atomic_write_text("".join(keep), f)
-
     def check_run_args(self) -> None:
         """Refuse to train on a resumed checkpoint that was saved with other ``run_args``.
 
@@ -496,11 +596,12 @@ class SFLTrainer:
             "target_counter": self.target_updater.counter,
             "replay": self.replay.state_dict(),
             "config": dataclasses.asdict(self.config),
-            "train_time": self.train_time + (0.0 if self._segment_t0 is None
-                                             else time.perf_counter() - self._segment_t0),
+            "train_time": self.train_time + self._segment_elapsed(),
             "last_row": dict(self.last_row),
             "run_args": dict(self.run_args),
             "extra": self.extra_state_dict(),
+            "stats": dict(self._stats),
+            "run_state": self._run_state(),
         }
         if self.feature_optim is not None:
             sd["feature_optim"] = self.feature_optim.state_dict()
@@ -554,6 +655,8 @@ class SFLTrainer:
         self.train_time = float(sd["train_time"])
         self.last_row = dict(sd["last_row"])
         self.checkpoint_run_args = dict(sd["run_args"])
+        self._stats = dict(sd.get("stats", {}))
+        self._resume = sd.get("run_state")  # applied when train() starts (older checkpoints: none)
         self.load_extra_state(sd["extra"])
 
     def extra_state_dict(self) -> dict:
@@ -567,11 +670,3 @@ class SFLTrainer:
 
     def load_extra_state(self, state: dict) -> None:
         """Counterpart of :meth:`extra_state_dict` (default: ignore)."""
-
-
-def _csv_step(line: str) -> float:
-    """The step of a ``step,value`` CSV line (``inf`` when it does not parse: the line is dropped)."""
-    try:
-        return float(line.split(",", 1)[0])
-    except ValueError:
-        return float("inf")

@@ -16,6 +16,7 @@ the result bit for bit against ``FullyObsWrapper`` on thousands of random steps.
 from __future__ import annotations
 
 import numbers
+import zlib
 from collections import deque
 from collections.abc import Sequence
 
@@ -415,6 +416,46 @@ class MiniGridGoalEnv(EnvBase):
     # --------------------------------------------------------------- dynamics
     def _set_seed(self, seed: int | None) -> None:
         self._rng = np.random.default_rng(seed)
+
+    #: :meth:`episode_state` holds the whole episode: a resumed run continues it exactly
+    episode_state_exact = True
+
+    def episode_state(self) -> dict:
+        """The episode under way and the RNG of random starts, for a checkpoint
+        (:mod:`torchrl_sfl.agents.run_state`): the agent's cell and direction, the step count,
+        the goal, the doors and the RNG state.
+
+        Example:
+            >>> env = MiniGridGoalEnv(layout="fourroom")
+            >>> _ = env.reset()
+            >>> s = env.episode_state()
+            >>> _ = env.rand_step(env.reset())
+            >>> env.load_episode_state(s)
+            >>> env.episode_state()["t"]
+            0
+        """
+        return {"layout": self._layout_key(), "x": self._x, "y": self._y, "dir": self._dir, "t": self._t,
+                "goal": tuple(self._goal), "door_open": dict(self._door_open), "enc": self._enc.copy(),
+                "rng": self._rng.bit_generator.state}
+
+    def _layout_key(self) -> int:
+        return zlib.crc32(self._base_enc.tobytes())
+
+    def load_episode_state(self, state: dict) -> None:
+        """Continue the episode that :meth:`episode_state` saved (in this env or a new one of the
+        same layout)."""
+        if state["layout"] != self._layout_key():
+            raise ValueError(f"this episode state is of another layout (grid {state['enc'].shape[:2]}, doors "
+                             f"{sorted(state['door_open'])}) than this env's (grid {self.grid_shape}, doors "
+                             f"{sorted(self._doors)}); load it into an env made with the same layout arguments")
+        self._x, self._y, self._dir, self._t = int(state["x"]), int(state["y"]), int(state["dir"]), int(state["t"])
+        goal = tuple(int(v) for v in state["goal"])
+        if goal != self._goal:
+            self._goal = goal
+            self._goal_pixels = self._goal_image(goal)
+        self._door_open = dict(state["door_open"])
+        self._enc = state["enc"].copy()
+        self._rng.bit_generator.state = state["rng"]
 
     def _obs(self) -> torch.Tensor:
         arr = self._enc.copy()

@@ -25,8 +25,6 @@ from __future__ import annotations
 
 import math
 import os
-import shutil
-import tempfile
 import threading
 from collections.abc import Sequence
 from pathlib import Path
@@ -36,6 +34,8 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
+
+from torchrl_sfl.envs import engine_guard
 
 __all__ = ["ViZDoomGoalEnv", "make_vizdoom_env", "ACTION_NAMES"]
 
@@ -216,6 +216,7 @@ class ViZDoomGoalEnv(EnvBase):
         # attributes used by close() first, so a failing __init__ can clean up
         self._game = None
         self._tmpdir: str | None = None
+        self._engine: tuple[int, int | None] | None = None  # (pid, start time) of the engine process
         if isinstance(frame_skip, bool) or not isinstance(frame_skip, int) or frame_skip < 1:
             raise ValueError(f"frame_skip={frame_skip!r} must be an int >= 1")
         if downsample not in (1, 2):
@@ -248,7 +249,7 @@ class ViZDoomGoalEnv(EnvBase):
         self._geometry = None
         self.maze = None
         try:
-            self._tmpdir = tempfile.mkdtemp(prefix="torchrl_sfl_vizdoom_")
+            self._tmpdir = engine_guard.make_engine_dir()  # reclaims the folders of dead runs first
             self.wad, self.map_name = self._resolve_map(wad, map, maze_kwargs)
             self._make_specs()
             self._init_game(seed)
@@ -334,12 +335,17 @@ class ViZDoomGoalEnv(EnvBase):
             g.set_seed(int(seed) % (2**31))
         self._game = g
         with _CWD_LOCK:
-            old = os.getcwd()
+            old, before = os.getcwd(), engine_guard.child_engines()
             os.chdir(self._tmpdir)
             try:
-                g.init()
+                with engine_guard.engine_signals_blocked():  # SIGINT/SIGTERM are the parent's to handle
+                    g.init()
             finally:
                 os.chdir(old)
+                new = engine_guard.child_engines() - before
+            if len(new) == 1:  # watched: it dies with this process (engine_guard)
+                pid = new.pop()
+                self._engine = (pid, engine_guard.watch_engine(pid, self._tmpdir))
         n = len(g.get_available_buttons())  # 7: six moves + TURN_LEFT_RIGHT_DELTA
         # one action list per categorical index (index 0 = no-op), built once
         self._action_table = [[0.0] * n]
@@ -532,6 +538,19 @@ class ViZDoomGoalEnv(EnvBase):
         if seed is not None and self._game is not None:
             self._game.set_seed(int(seed) % (2**31))
 
+    #: an engine's episode cannot be saved: :meth:`episode_state` holds the RNG of random poses only,
+    #: and a resumed run starts new episodes (:mod:`torchrl_sfl.agents.run_state`)
+    episode_state_exact = False
+
+    def episode_state(self) -> dict:
+        """The state of the RNG that draws random start and goal poses, for a checkpoint."""
+        return {"rng": self._np_rng.bit_generator.state}
+
+    def load_episode_state(self, state: dict) -> None:
+        """Restore what :meth:`episode_state` saved (the next resets draw the poses that the
+        uninterrupted run would have drawn next)."""
+        self._np_rng.bit_generator.state = state["rng"]
+
     def close(self, *, raise_if_closed: bool = True) -> None:
         """Stop the engine process and delete the private temp dir (idempotent)."""
         game, self._game = getattr(self, "_game", None), None
@@ -540,9 +559,12 @@ class ViZDoomGoalEnv(EnvBase):
                 game.close()
             except Exception:
                 pass
+        engine, self._engine = getattr(self, "_engine", None), None
+        if engine is not None:
+            engine_guard.release_engine(*engine)  # (killed if close() left it running)
         tmp, self._tmpdir = getattr(self, "_tmpdir", None), None
         if tmp is not None:
-            shutil.rmtree(tmp, ignore_errors=True)
+            engine_guard.release_dir(tmp)
         try:
             super().close(raise_if_closed=False)
         except Exception:

@@ -280,6 +280,21 @@ class HERTransform(Transform):
         self._cache = None
         return self
 
+    def get_extra_state(self) -> dict:
+        """The write-sequence counter and the generator's state: saved with the buffer's
+        ``state_dict`` (``rb.state_dict()`` holds its transforms'), so that a resumed buffer
+        numbers its next rows after the stored ones."""
+        generator = None if self.generator is None else self.generator.get_state()
+        return {"n_written": self._n_written, "generator": generator}
+
+    def set_extra_state(self, state: dict) -> None:
+        """Counterpart of :meth:`get_extra_state` (run by ``load_state_dict``)."""
+        self._n_written = int(state["n_written"])
+        if self.generator is not None and state.get("generator") is not None:
+            self.generator.set_state(state["generator"])
+        self._version += 1
+        self._cache = None
+
     # ------------------------------------------------------------- write side
     def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
         # Runs inside rb.extend/rb.add before the write: stamp write-sequence numbers and
