@@ -157,6 +157,7 @@ MSS_BAD = [
     ({"threads": 0}, r"--threads 0: must be >= 1"),
     ({"seed": -1}, r"--seed -1: must be >= 0"),
     ({"layout": "multiroom", "num_rooms": 1}, r"--num-rooms 1: MultiRoom takes 2..8 rooms"),
+    ({"checkpoint_interval": -1}, r"--checkpoint-interval -1: must be >= 0"),
 ]
 
 

@@ -15,7 +15,13 @@ from pathlib import Path
 
 import pytest
 
-from torchrl_sfl.agents import SignalStop, TrainingInterrupted, interrupted_message, read_checkpoint_meta
+from torchrl_sfl.agents import (
+    SignalStop,
+    TrainingInterrupted,
+    interrupted_message,
+    load_checkpoint,
+    read_checkpoint_meta,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -100,6 +106,7 @@ def test_minigrid_example_checkpoints_on_a_signal_and_the_same_command_resumes(t
         f"{out / 'checkpoint.pt'} holds env step {frames}. Rerun the same command to resume"
     ) in err
     assert exit_s < 60, exit_s
+    trained_s = load_checkpoint(out / "checkpoint.pt")["train_time"]
     # the same command resumes it (here with a budget one batch past the checkpoint)
     done = subprocess.run([*cmd, "--frames", str(frames + 32)], env=_env(), capture_output=True, text=True)
     assert done.returncode == 0, done.stderr[-3000:]
@@ -107,7 +114,7 @@ def test_minigrid_example_checkpoints_on_a_signal_and_the_same_command_resumes(t
     assert result["env_steps"] == frames + 32
     steps = _logged_steps(log)
     assert steps == sorted(set(steps)) and steps[-1] == frames + 32  # each step logged once
-    assert result["train_wall_s"] > 0
+    assert result["train_wall_s"] > trained_s > 0  # the training time of both segments
 
 
 def _raising_evaluator(seen: list, *, signal_to_send=None):

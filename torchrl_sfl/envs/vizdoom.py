@@ -146,6 +146,12 @@ class ViZDoomGoalEnv(EnvBase):
     console cheat (this covers the Train map, whose ACS script spawns four goal objects at
     random; the script's random player spawn is then overridden by the start pose).
 
+    The engine process never outlives its parent (:mod:`torchrl_sfl.envs.engine_guard`): it
+    ignores SIGINT, SIGTERM and SIGHUP (the parent handles them and closes it), a watchdog kills
+    it if the parent dies, and the temp folders of dead parents are deleted when an env starts.
+    :meth:`episode_state` holds the RNG of random poses only (an engine's episode cannot be
+    saved): a resumed run starts new episodes.
+
     Args:
         wad: path of a WAD file. ``None`` generates a small maze with
             :func:`torchrl_sfl.envs.mazes.generate_maze` into a private temp dir.
