@@ -56,17 +56,20 @@ MAPS = {
     "maze": ("unseen generated maze", None, None),
 }
 SIM_NAMES = {"dot": "the standardised dot product", "cosine": "the cosine", "centred": "the centred dot product"}
-EXTRACTORS = ("oracle", "random-init", "random-init-paper", "pixels", "online")
+EXTRACTORS = ("oracle", "random-init", "random-init-paper", "pixels", "online", "pretrained")
 LABELS = {
     "oracle": "oracle pose (privileged)",
     "random-init": "random-init CPU encoder",
     "random-init-paper": "random-init ResNet-18",
     "pixels": "raw pixels (gray 30x40)",
     "online": "online encoder (checkpoint)",
+    "pretrained": "pretrained encoder (frozen, generated mazes)",
 }
 
 
-def make_extractor(name: str, *, geometry, seed: int, checkpoint: str | None, device: str = "cpu"):
+def make_extractor(
+    name: str, *, geometry, seed: int, checkpoint: str | None, device: str = "cpu", weights: str | None = None
+):
     """The extractor called ``name`` (see the module docstring)."""
     import torch
 
@@ -89,6 +92,14 @@ def make_extractor(name: str, *, geometry, seed: int, checkpoint: str | None, de
         if checkpoint is None:
             raise SystemExit("--extractors online needs --checkpoint PATH (an SFL run's seed<k>/checkpoint.pt)")
         return encoder_extractor(encoder_from_checkpoint(checkpoint), device=device)
+    if name == "pretrained":
+        if weights is None:
+            raise SystemExit(
+                "--extractors pretrained needs --weights PATH (python -m torchrl_sfl.pretraining writes it)"
+            )
+        from torchrl_sfl.evaluation.place_recognition import pretrained_extractor
+
+        return pretrained_extractor(weights, device=device)
     if ":" in name:
         module, _, attr = name.partition(":")
         return getattr(importlib.import_module(module), attr)(geometry=geometry, seed=seed)
@@ -134,7 +145,9 @@ def run_map(key: str, seed: int, args) -> dict:
     rows = []
     for name in args.extractors:
         t1 = time.time()
-        ex = make_extractor(name, geometry=geo, seed=seed, checkpoint=args.checkpoint, device=args.device)
+        ex = make_extractor(
+            name, geometry=geo, seed=seed, checkpoint=args.checkpoint, device=args.device, weights=args.weights
+        )
         fq, fm = extract_features(ex, queries), extract_features(ex, memory)
         for sim in args.similarities:
             s = place_recognition_scores(
@@ -289,6 +302,7 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--extractors", nargs="+", default=["oracle", "random-init", "pixels"])
     p.add_argument("--similarities", nargs="+", default=["dot", "cosine"], choices=["dot", "cosine", "centred"])
     p.add_argument("--checkpoint", default=None, help="SFL checkpoint whose online encoder is the 'online' row")
+    p.add_argument("--weights", default=None, help="pretrained encoder weights (encoder.pt) of the 'pretrained' row")
     p.add_argument("--device", default="cpu", help="torch device of the encoder extractors (e.g. cuda)")
     p.add_argument("--radius", type=float, default=96.0, help="success radius (map units)")
     p.add_argument(
@@ -314,6 +328,10 @@ def main(argv: list[str] | None = None) -> dict:
                 p.error(f"unknown extractor {name!r}; choose from {list(EXTRACTORS)} or give module:function")
         if "online" in args.extractors and args.checkpoint is None:
             p.error("--extractors online needs --checkpoint PATH")
+        if "pretrained" in args.extractors and args.weights is None:
+            p.error(
+                "--extractors pretrained needs --weights PATH (python -m torchrl_sfl.pretraining writes encoder.pt)"
+            )
         if args.memory_steps < 1 or args.queries < 1 or args.seeds < 1 or args.episodes < 1:
             p.error("--memory-steps, --queries, --seeds and --episodes must be >= 1")
         if args.checkpoint is not None:

@@ -333,3 +333,25 @@ def test_benchmark_renders_a_record_with_its_provenance(tmp_path):
         "55.0 % | 120 | -0.25 | 100 % | 5.0 % | 30 % |",
     ):
         assert needle in body
+
+
+def test_pretrained_extractor_embeds_views_in_any_frame_format(tmp_path):
+    """The 'pretrained' row: a weights file of the pretraining stage becomes an extractor that
+    converts RGB 160x120 views to its gray 80x60 frames and returns 4 x embedding features."""
+    from torchrl_sfl.evaluation.place_recognition import pretrained_extractor
+    from torchrl_sfl.pretraining.siamese import SiameseReachability
+    from torchrl_sfl.pretraining.weights import save_pretrained
+
+    torch.manual_seed(0)
+    net = SiameseReachability(embedding_dim=8, head_hidden=(16,), device="cpu")
+    path = tmp_path / "encoder.pt"
+    save_pretrained(path, net, config={"net": "tiny"}, data={"maze_seeds": [1000]}, metrics={})
+    extract = pretrained_extractor(path)
+    rgb = torch.randint(0, 256, (5, 12, 120, 160), dtype=torch.uint8)
+    f = extract(rgb)
+    assert f.shape == (5, 32) and torch.isfinite(f).all()
+    # the same frames already in the network's format give the same features
+    from torchrl_sfl.evaluation.place_recognition import to_frame_format
+
+    gray = to_frame_format(rgb, frame_stack=4, channels=1, size=(60, 80))
+    torch.testing.assert_close(extract(gray), f)

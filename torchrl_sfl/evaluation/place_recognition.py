@@ -59,6 +59,7 @@ __all__ = [
     "collect_memory",
     "encoder_extractor",
     "encoder_from_checkpoint",
+    "pretrained_extractor",
     "extract_features",
     "pairwise_distances",
     "place_recognition_scores",
@@ -682,6 +683,34 @@ def encoder_extractor(
             if tuple(x.shape[1:]) != (k * c, *size):
                 x = to_frame_format(x, frame_stack=k, channels=c, size=size)
             outs.append(encoder(x.to(device)).float().cpu())
+        return torch.cat(outs)
+
+    extract.reads = "pixels"
+    return extract
+
+
+def pretrained_extractor(
+    path: str | Path, *, device: str | torch.device = "cpu", batch_size: int = 256
+) -> Callable[[torch.Tensor], torch.Tensor]:
+    """An extractor from a pretrained encoder's weights file (``python -m torchrl_sfl.pretraining``
+    writes ``encoder.pt``): the frozen :class:`~torchrl_sfl.pretraining.encoder.FrozenStackEncoder`
+    SFL uses, each frame embedded and standardised, 4 frames concatenated; views in another
+    frame format are converted by :func:`to_frame_format`. The file's hash is checked on load.
+    """
+    from torchrl_sfl.pretraining.encoder import FrozenStackEncoder
+
+    encoder = FrozenStackEncoder.from_file(path, device=device)
+    k = encoder.frame_stack
+    c, h, w = encoder.embedding.frame_shape
+
+    @torch.no_grad()
+    def extract(obs: torch.Tensor) -> torch.Tensor:
+        outs = []
+        for i in range(0, obs.shape[0], batch_size):
+            x = obs[i : i + batch_size]
+            if tuple(x.shape[1:]) != (k * c, h, w):
+                x = to_frame_format(x, frame_stack=k, channels=c, size=(h, w))
+            outs.append(encoder(x).float().cpu())
         return torch.cat(outs)
 
     extract.reads = "pixels"
