@@ -1,4 +1,4 @@
-"""Encoder pretraining in SPTM's way, on generated mazes only (issue 20, docs/pretraining.md).
+"""Encoder pretraining in SPTM's way, on generated mazes only (docs/pretraining.md).
 
 * :mod:`~torchrl_sfl.pretraining.data`: random-action frames from generated mazes (never a WAD,
   never an evaluation map; maze seeds >= 1000).
