@@ -253,6 +253,16 @@ def render(record: dict, *, detail: bool = True) -> str:
             got = [agg.get((m, e, s)) for s in sims]
             cells.append(" / ".join("–" if a is None else f"{100 * a['within']:.1f}" for a in got) + " %")
         lines.append(f"| {label(e)} | " + " | ".join(cells) + " |")
+    wrec = cfg.get("weights_record")
+    if wrec and "pretrained" in extractors:
+        lines += [
+            "",
+            f"Pretrained encoder: `{cfg['weights']}` (`python -m torchrl_sfl.pretraining --preset "
+            f"{wrec['preset']} --steps {wrec['steps']}`: {wrec['mazes']} generated mazes; held-out pair "
+            f"accuracy {wrec['val_accuracy_init']:.3f} at random init, {wrec['val_accuracy']:.3f} trained; "
+            f"weights SHA-256 `{str(wrec['sha256'])[:12]}`). A reachability classifier that tells near "
+            "pairs from far ones need not give embeddings whose similarity finds the same place.",
+        ]
     if not detail:
         lines += ["", "Per-map errors, rank correlations, bounds, chance and coverage: docs/place_recognition.md."]
         return "\n".join(lines)
@@ -352,11 +362,25 @@ def main(argv: list[str] | None = None) -> dict:
                 "extractors",
                 "similarities",
                 "checkpoint",
+                "weights",
                 "radius",
                 "reach",
             )
         }
         config["seed_list"] = list(range(args.seeds))
+        if args.weights is not None:  # what the pretrained row is: the weights file's own record
+            from torchrl_sfl.pretraining.weights import read_record
+
+            rec = read_record(args.weights)
+            pcfg, metrics = rec.get("config") or {}, rec.get("metrics") or {}
+            config["weights_record"] = {
+                "preset": pcfg.get("net"),
+                "mazes": pcfg.get("mazes"),
+                "steps": pcfg.get("steps"),
+                "sha256": rec.get("weights_sha256"),
+                "val_accuracy": metrics.get("val_accuracy"),
+                "val_accuracy_init": metrics.get("val_accuracy_init"),
+            }
         record = {"config": config, "provenance": provenance(argv), "results": results}
         if args.json:
             from torchrl_sfl.agents.checkpoint import atomic_write_text
