@@ -26,6 +26,7 @@ from torchrl_sfl.pretraining.data import (
 from torchrl_sfl.pretraining.encoder import FrozenStackEncoder, load_pretrained_encoder
 from torchrl_sfl.pretraining.pairs import (
     EpisodeIndex,
+    contrastive_batch,
     negative_pairs,
     pair_labels,
     positive_pairs,
@@ -33,7 +34,7 @@ from torchrl_sfl.pretraining.pairs import (
     sample_pairs,
 )
 from torchrl_sfl.pretraining.siamese import FrameEmbedding, SiameseReachability
-from torchrl_sfl.pretraining.train import PretrainConfig
+from torchrl_sfl.pretraining.train import PretrainConfig, info_nce_loss
 from torchrl_sfl.pretraining.weights import load_pretrained, save_pretrained, weights_sha256
 
 SPTM = Path(__file__).resolve().parents[1].parent / "shared" / "maps" / "sptm"
@@ -114,6 +115,57 @@ def test_sample_pairs_labels_match_the_rules_and_are_balanced():
     # the rules on hand-made pairs: gap 5 positive, 6..24 neither, 25 negative, other maze negative
     got = pair_labels(index, np.array([0, 0, 0, 0, 0, 49]), np.array([5, 6, 24, 25, 60, 50]))
     assert got.tolist() == [1, -1, -1, 0, 0, 0]
+
+
+def _mazes_index(lengths, episodes_per_maze=1):
+    """An index of mazes with ``episodes_per_maze`` episodes of each given length."""
+    ep, t, mz = [], [], []
+    e = 0
+    for m, n in enumerate(lengths):
+        for _ in range(episodes_per_maze):
+            ep += [e] * n
+            t += list(range(n))
+            mz += [m] * n
+            e += 1
+    return EpisodeIndex.from_arrays(np.array(ep), np.array(t), maze_ids=np.array(mz))
+
+
+@pytest.mark.parametrize("per_group", [1, 4, 27])
+def test_contrastive_batch_holds_positives_whose_cross_pairs_are_all_negatives(per_group):
+    idx = _mazes_index([1001, 1001, 1001, 1001, 1001], episodes_per_maze=2)
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        a, b = contrastive_batch(idx, 4, per_group, rng)
+        assert (pair_labels(idx, a, b) == 1).all()
+        frames = np.r_[a, b]
+        n = len(a)
+        labels = pair_labels(idx, np.repeat(frames, 2 * n), np.tile(frames, 2 * n)).reshape(2 * n, 2 * n)
+        partner = np.r_[np.arange(n, 2 * n), np.arange(n)]
+        off = ~np.eye(2 * n, dtype=bool)
+        off[np.arange(2 * n), partner] = False
+        assert (labels[off] == 0).all()  # every other frame of the batch is a valid negative
+        mazes = idx.group_start[a].reshape(4, per_group)
+        assert (mazes == mazes[:, :1]).all() and len(np.unique(mazes[:, 0])) == 4  # 4 distinct mazes
+
+
+def test_contrastive_batch_refuses_too_few_mazes_or_too_short_episodes():
+    idx = _mazes_index([400, 400, 60])
+    with pytest.raises(ValueError, match="needs 3 mazes"):
+        contrastive_batch(idx, 3, 4, np.random.default_rng(0))  # the 60-frame maze cannot hold 4 segments
+    a, b = contrastive_batch(idx, 3, 1, np.random.default_rng(0))
+    assert len(a) == 3
+
+
+def test_info_nce_loss_scores_the_partner_and_falls_when_partners_align():
+    torch.manual_seed(0)
+    za, noise = torch.randn(8, 16), torch.randn(8, 16)
+    far, hit_far = info_nce_loss(za, noise, 0.1)
+    near, hit_near = info_nce_loss(za, za + 0.05 * noise, 0.1)
+    assert near < far and bool(hit_near.all()) and hit_near.shape == (16,)
+    # the exact value for N = 1: two embeddings, each one's only candidate is its partner
+    assert info_nce_loss(torch.ones(1, 3), -torch.ones(1, 3), 0.5)[0].item() == pytest.approx(0.0, abs=1e-6)
+    with pytest.raises(ValueError, match="must both be"):
+        info_nce_loss(torch.ones(2, 3), torch.ones(3, 3), 0.1)
 
 
 def test_pair_index_refuses_scattered_episodes_and_broken_times():
@@ -298,6 +350,27 @@ def test_tiny_pretraining_raises_held_out_pair_accuracy(tiny_run):
     assert rec["weights_sha256"] == res.weights_sha256
     assert rec["data"]["train"]["maze_seeds"] == [1000, 1001] and rec["data"]["held_out"]["maze_seeds"] == [1002]
     assert rec["config"]["lr"] == 1e-3 and rec["metrics"]["val_accuracy"] == res.val_accuracy
+
+
+def test_tiny_infonce_pretraining_raises_held_out_embedding_auc_and_leaves_the_head(tmp_path, monkeypatch):
+    pytest.importorskip("vizdoom")
+    from torchrl_sfl.pretraining.train import pretrain
+
+    monkeypatch.chdir(tmp_path)
+    config = PretrainConfig.preset(
+        "cpu", mazes=2, val_mazes=1, episodes_per_maze=1, episode_steps=150, maze_rows=(3, 3), maze_cols=(3, 3),
+        texture_variants=1, steps=150, batch_size=8, objective="infonce", contrastive_mazes=2, lr=1e-3,
+        val_pairs=1024, eval_interval=0, seed=0, device="cpu", threads=1,
+    )
+    torch.manual_seed(config.seed)
+    head0 = [p.detach().clone() for p in SiameseReachability.preset("cpu", device="cpu").head.parameters()]
+    res = pretrain(config, progress=False)
+    # held-out pairs of an unseen maze; measured 0.74 -> 0.79 (1024 pairs, deterministic)
+    assert res.val_auc >= res.val_auc_init + 0.03, (res.val_auc_init, res.val_auc)
+    assert all(torch.equal(a, b) for a, b in zip(head0, res.net.head.parameters()))  # the head is not trained
+    assert res.history[-1]["train_accuracy"] > 0.5  # partners found among the 15 other frames of a batch
+    with pytest.raises(ValueError, match="contrastive_mazes"):
+        PretrainConfig.preset("cpu", objective="infonce", contrastive_mazes=5, batch_size=64)
 
 
 def test_pretrained_weights_give_the_trained_branch_as_a_fixed_sfl_encoder(tiny_run):

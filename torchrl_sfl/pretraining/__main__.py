@@ -36,6 +36,9 @@ _FLAGS = {
     "--other-maze-negatives": ("other_maze_negatives", float),
     "--first-seed": ("first_seed", int),
     "--held-out": ("held_out", str),
+    "--objective": ("objective", str),
+    "--contrastive-mazes": ("contrastive_mazes", int),
+    "--temperature": ("temperature", float),
 }
 
 
@@ -74,6 +77,8 @@ def main(argv=None) -> dict:
         weights_sha256=res.weights_sha256,
         val_accuracy_init=round(res.val_accuracy_init, 4),
         val_accuracy=round(res.val_accuracy, 4),
+        val_auc_init=round(res.val_auc_init, 4),
+        val_auc=round(res.val_auc, 4),
         train_frames=res.train_frames,
         val_frames=res.val_frames,
         collect_s=round(res.collect_s, 1),

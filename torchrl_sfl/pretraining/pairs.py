@@ -47,6 +47,7 @@ __all__ = [
     "negative_pairs",
     "sample_pairs",
     "pair_labels",
+    "contrastive_batch",
 ]
 
 #: SPTM's positive pairs: 1 to 5 agent steps apart (inclusive) in the same episode.
@@ -297,3 +298,71 @@ def pair_labels(
     out[same_ep & (gap >= lo) & (gap <= hi)] = 1
     out[(same_ep & (gap >= negative_gap)) | other_maze] = 0
     return out
+
+
+def contrastive_batch(
+    index: EpisodeIndex,
+    groups: int,
+    per_group: int,
+    rng: np.random.Generator,
+    *,
+    positive_gap: Sequence[int] = SPTM_POSITIVE_GAP,
+    negative_gap: int = SPTM_NEGATIVE_GAP,
+) -> tuple[np.ndarray, np.ndarray]:
+    """``groups * per_group`` positive pairs ``(a, b)`` whose cross pairs are all negatives.
+
+    The batch of an in-batch-negatives (InfoNCE) objective: every frame of the batch other
+    than an anchor's own partner must be a valid negative for that anchor, by the rules of
+    :func:`pair_labels`. ``groups`` distinct mazes are drawn (episodes when the index has no
+    maze ids), one episode of each; the episode is cut into ``per_group`` equal segments and
+    one anchor is drawn inside each, far enough from the segment's ends that anchors and their
+    partners (``positive_gap`` steps before or after) of different segments lie at least
+    ``negative_gap`` steps apart. So half of each anchor's negatives are far frames of its own
+    episode (SPTM's hard negatives) and the rest come from other mazes.
+
+    Returns:
+        ``(a, b)``, each ``(groups * per_group,)`` int64, maze after maze.
+
+    Raises:
+        ValueError: fewer mazes than ``groups``, or no episode long enough for ``per_group``
+            segments (each needs ``2 * (ceil((negative_gap - 1) / 2) + positive_gap[1]) + 1``
+            frames).
+
+    Example:
+        >>> idx = EpisodeIndex.from_arrays(np.repeat([0, 1, 2], 200), np.tile(np.arange(200), 3),
+        ...                                maze_ids=np.repeat([0, 1, 2], 200))
+        >>> a, b = contrastive_batch(idx, 2, 4, np.random.default_rng(0))
+        >>> labels = pair_labels(idx, np.repeat(np.r_[a, b], 16), np.tile(np.r_[a, b], 16))
+        >>> a.shape, bool((pair_labels(idx, a, b) == 1).all()), int((labels == 1).sum())
+        ((8,), True, 16)
+    """
+    lo, hi = _as_gap(positive_gap)
+    groups, per_group, negative_gap = int(groups), int(per_group), int(negative_gap)
+    if groups < 1 or per_group < 1:
+        raise ValueError(f"groups={groups} and per_group={per_group} must be >= 1")
+    if negative_gap <= hi:
+        raise ValueError(f"negative_gap={negative_gap} must exceed positive_gap[1]={hi}")
+    margin = -(-(negative_gap - 1) // 2) + hi
+    seg_min = 2 * margin + 1
+    ep_start = np.unique(index.start)
+    ep_len = index.end[ep_start] - ep_start
+    ep_maze = index.group_start[ep_start]
+    ok = ep_len >= per_group * seg_min
+    mazes = np.unique(ep_maze[ok])
+    if len(mazes) < groups:
+        raise ValueError(
+            f"a contrastive batch of {groups} mazes x {per_group} anchors needs {groups} mazes with an episode of "
+            f">= {per_group * seg_min} frames; found {len(mazes)} (use fewer groups or anchors, or longer episodes)"
+        )
+    chosen = rng.choice(mazes, size=groups, replace=False)
+    a = np.empty((groups, per_group), np.int64)
+    for g, maze in enumerate(chosen):
+        cand = np.flatnonzero(ok & (ep_maze == maze))
+        e = cand[rng.integers(0, len(cand))]
+        seg = ep_len[e] // per_group
+        first = ep_start[e] + np.arange(per_group) * seg + margin  # each segment's first admissible anchor
+        a[g] = first + rng.integers(0, seg - 2 * margin, size=per_group)
+    a = a.reshape(-1)
+    gap = rng.integers(lo, hi + 1, size=len(a))
+    sign = np.where(rng.random(len(a)) < 0.5, -1, 1)
+    return a, a + sign * gap

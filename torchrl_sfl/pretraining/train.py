@@ -2,12 +2,24 @@
 
 The stage runs in three steps: collect random-action frames on ``mazes`` generated mazes (and
 ``val_mazes`` further ones for held-out pairs; :func:`~torchrl_sfl.pretraining.data.collect_frames`),
-train :class:`~torchrl_sfl.pretraining.siamese.SiameseReachability` with Adam and cross-entropy
-on SPTM's pairs drawn afresh for every batch (:func:`~torchrl_sfl.pretraining.pairs.sample_pairs`),
-and write the weights with their config, data source and hash
-(:func:`~torchrl_sfl.pretraining.weights.save_pretrained`). Held-out pair accuracy (a fixed,
-balanced set of pairs from the held-out mazes, which the network never trains on) is measured
-before training, every ``eval_interval`` steps and at the end.
+train :class:`~torchrl_sfl.pretraining.siamese.SiameseReachability` with Adam, and write the
+weights with their config, data source and hash (:func:`~torchrl_sfl.pretraining.weights.save_pretrained`).
+Two objectives (``objective``):
+
+* ``"classifier"`` (SPTM's): cross-entropy of the pair head on SPTM's pairs drawn afresh for
+  every batch (:func:`~torchrl_sfl.pretraining.pairs.sample_pairs`).
+* ``"infonce"`` (ours): the branch alone, trained so that the cosine of two standardised
+  embeddings (what SFL's features compare) ranks a frame's temporal neighbour above every
+  other frame of the batch: a symmetric InfoNCE (NT-Xent, as in SimCLR) over batches of
+  :func:`~torchrl_sfl.pretraining.pairs.contrastive_batch` (``contrastive_mazes`` mazes, far
+  frames of the same episode and frames of other mazes as negatives), temperature
+  ``temperature``. The pair head is not trained.
+
+Held-out scores use a fixed, balanced set of SPTM pairs from the held-out mazes, which the
+network never trains on, measured before training, every ``eval_interval`` steps and at the
+end: the pair head's accuracy (``val_accuracy``; chance for ``"infonce"``) and the ROC AUC of
+the embeddings' cosine (``val_auc``: how well the features alone tell near from far, for
+either objective).
 
 The hyperparameters are the keyword-only :class:`PretrainConfig` with named presets
 (:data:`PRETRAIN_PRESETS`): ``"cpu"`` (about an hour on a 2-core CPU) and ``"paper"`` (SPTM's
@@ -34,7 +46,7 @@ import torch.nn.functional as F
 
 from torchrl_sfl.agents._validation import FLOAT, INT, INTS, NONE, STR, CrossRule, Rule, validate
 from torchrl_sfl.pretraining.data import PRETRAIN_SEED_BASE, FrameDataset, collect_frames, pretraining_seeds
-from torchrl_sfl.pretraining.pairs import SPTM_NEGATIVE_GAP, SPTM_POSITIVE_GAP, sample_pairs
+from torchrl_sfl.pretraining.pairs import SPTM_NEGATIVE_GAP, SPTM_POSITIVE_GAP, contrastive_batch, sample_pairs
 from torchrl_sfl.pretraining.siamese import SIAMESE_PRESETS, SiameseReachability, resolve_device
 
 __all__ = [
@@ -44,6 +56,10 @@ __all__ = [
     "PretrainResult",
     "pretrain",
     "pair_accuracy",
+    "embedding_auc",
+    "info_nce_loss",
+    "standardised_embedding",
+    "OBJECTIVES",
     "recalibrate_batchnorm",
 ]
 
@@ -66,6 +82,10 @@ class PretrainConfig:
     Pairs: positives ``positive_gap`` steps apart (inclusive), negatives at least
     ``negative_gap`` apart in the same episode, a fraction ``other_maze_negatives`` of the
     negatives from another maze instead (0: SPTM's rule), ``positive_fraction`` positives.
+
+    Objective: ``"classifier"`` or ``"infonce"`` (module docstring); for ``"infonce"`` each
+    batch holds ``batch_size`` anchors from ``contrastive_mazes`` mazes and their partners, and
+    ``temperature`` scales the cosines.
 
     Training: ``steps`` Adam steps of ``batch_size`` pairs at learning rate ``lr``;
     ``val_pairs`` held-out pairs, evaluated every ``eval_interval`` steps (0: only before and
@@ -92,6 +112,10 @@ class PretrainConfig:
     negative_gap: int = SPTM_NEGATIVE_GAP
     other_maze_negatives: float = 0.0
     positive_fraction: float = 0.5
+    # --- objective
+    objective: str = "classifier"
+    contrastive_mazes: int = 8
+    temperature: float = 0.1
     # --- training
     steps: int = 20_000
     batch_size: int = 64
@@ -123,6 +147,10 @@ class PretrainConfig:
         return self.mazes * self.episodes_per_maze * (self.episode_steps + 1)
 
 
+#: The pretraining objectives (module docstring).
+OBJECTIVES = ("classifier", "infonce")
+
+
 def _range(v) -> bool:
     return len(v) == 2 and 2 <= v[0] <= v[1] <= 64
 
@@ -146,6 +174,9 @@ PRETRAIN_RULES: dict[str, Rule] = {
     "negative_gap": Rule((INT,), lambda v: v >= 1, "a number of steps > positive_gap[1]"),
     "other_maze_negatives": Rule((FLOAT,), lambda v: 0.0 <= v <= 1.0, "a fraction in [0, 1]"),
     "positive_fraction": Rule((FLOAT,), lambda v: 0.0 < v < 1.0, "a fraction in (0, 1); SPTM 0.5"),
+    "objective": Rule((STR,), lambda v: v in OBJECTIVES, f"one of {OBJECTIVES}"),
+    "contrastive_mazes": Rule((INT,), lambda v: v >= 1, "a number of mazes per InfoNCE batch >= 1"),
+    "temperature": Rule((FLOAT,), lambda v: v > 0, "a softmax temperature > 0, e.g. 0.1"),
     "steps": Rule((INT,), lambda v: v >= 0, "a number of training steps >= 0"),
     "batch_size": Rule((INT,), lambda v: v >= 2, "a number of pairs >= 2 per batch (BatchNorm); SPTM 64"),
     "lr": Rule((FLOAT,), lambda v: v > 0, "a learning rate > 0; SPTM 1e-4"),
@@ -158,6 +189,13 @@ PRETRAIN_RULES: dict[str, Rule] = {
 }
 
 PRETRAIN_CROSS_RULES: tuple[CrossRule, ...] = (
+    CrossRule(
+        "contrastive_mazes",
+        lambda c: c.objective != "infonce"
+        or (c.contrastive_mazes <= c.mazes and c.batch_size % c.contrastive_mazes == 0),
+        "<= mazes={c.mazes} and a divisor of batch_size={c.batch_size} (each InfoNCE batch takes "
+        "batch_size / contrastive_mazes anchors from each of contrastive_mazes distinct mazes)",
+    ),
     CrossRule("negative_gap", lambda c: c.negative_gap > c.positive_gap[1], "> positive_gap[1]={c.positive_gap[1]}"),
     CrossRule(
         "episode_steps",
@@ -191,9 +229,12 @@ class PretrainResult:
         net: the trained network (eval mode).
         path: the weights file (``None`` without ``out``).
         weights_sha256: the weights' hash.
-        val_accuracy_init, val_accuracy: held-out pair accuracy before and after training.
-        history: one row per evaluation (``step``, ``loss``, ``train_accuracy``,
-            ``val_accuracy``, ``elapsed_s``).
+        val_accuracy_init, val_accuracy: held-out pair accuracy of the head before and after
+            training (chance for ``objective="infonce"``, which does not train the head).
+        val_auc_init, val_auc: held-out ROC AUC of the standardised embeddings' cosine.
+        history: one row per evaluation (``step``, ``loss``, ``train_accuracy`` (the head's, or
+            for InfoNCE the fraction of anchors whose partner is their most similar frame in
+            the batch), ``val_accuracy``, ``val_auc``, ``elapsed_s``).
         train_frames, val_frames: frames collected.
         collect_s, train_s: wall seconds collecting and training.
         frames_per_s, steps_per_s: collection and training speed.
@@ -205,6 +246,8 @@ class PretrainResult:
     weights_sha256: str
     val_accuracy_init: float
     val_accuracy: float
+    val_auc_init: float
+    val_auc: float
     history: list[dict]
     train_frames: int
     val_frames: int
@@ -232,6 +275,69 @@ def pair_accuracy(net: SiameseReachability, frames: torch.Tensor, a, b, y, *, ba
     finally:
         net.train(was)
     return correct / max(len(a), 1)
+
+
+def standardised_embedding(net: SiameseReachability, frames: torch.Tensor, *, training: bool) -> torch.Tensor:
+    """The branch's embedding standardised by its top BatchNorm without the affine part.
+
+    In eval mode (``training=False``) this is SFL's frozen per-frame feature (the moving
+    statistics, :class:`~torchrl_sfl.pretraining.encoder.FrozenStackEncoder`); in train mode it
+    uses the batch statistics and updates the moving ones, as the BatchNorm itself does.
+    """
+    norm = net.branch.norm
+    raw = net.branch.raw(frames)
+    return F.batch_norm(raw, norm.running_mean, norm.running_var, None, None, training, norm.momentum, norm.eps)
+
+
+def info_nce_loss(za: torch.Tensor, zb: torch.Tensor, temperature: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Symmetric InfoNCE (NT-Xent) of ``N`` positive pairs ``(za[i], zb[i])``, and the hits.
+
+    Each of the ``2N`` embeddings is scored by cosine / ``temperature`` against the other
+    ``2N - 1``; the loss is the cross-entropy of picking its partner. Returns the mean loss and
+    a boolean ``(2N,)`` of whether the partner scored highest.
+
+    Example:
+        >>> z = torch.eye(4)
+        >>> loss, hit = info_nce_loss(z, z + 0.01, 0.1)
+        >>> bool(hit.all()), loss.item() < 0.01
+        (True, True)
+    """
+    if za.shape != zb.shape or za.dim() != 2:
+        raise ValueError(f"za and zb must both be (N, D); got {tuple(za.shape)} and {tuple(zb.shape)}")
+    n = za.shape[0]
+    z = F.normalize(torch.cat([za, zb]), dim=-1)
+    logits = (z @ z.T) / temperature
+    logits = logits.masked_fill(torch.eye(2 * n, dtype=torch.bool, device=z.device), float("-inf"))
+    target = torch.cat([torch.arange(n, 2 * n), torch.arange(n)]).to(z.device)
+    return F.cross_entropy(logits, target), logits.argmax(-1) == target
+
+
+@torch.no_grad()
+def embedding_auc(net: SiameseReachability, frames: torch.Tensor, a, b, y, *, batch: int = 512) -> float:
+    """ROC AUC of the cosine of standardised eval-mode embeddings on pairs (label 1 = near).
+
+    The probability that a random positive pair is more alike than a random negative one (ties
+    count half): 0.5 is chance, 1.0 a perfect ranking.
+    """
+    was = net.training
+    net.eval()
+    device = next(net.parameters()).device
+    a, b, y = (torch.as_tensor(np.asarray(v), dtype=torch.long) for v in (a, b, y))
+    sims = []
+    try:
+        for i in range(0, len(a), batch):
+            za = standardised_embedding(net, frames[a[i : i + batch].to(frames.device)].to(device), training=False)
+            zb = standardised_embedding(net, frames[b[i : i + batch].to(frames.device)].to(device), training=False)
+            sims.append(F.cosine_similarity(za, zb, dim=-1).cpu())
+    finally:
+        net.train(was)
+    s = torch.cat(sims).double()
+    pos, neg = s[y == 1], s[y == 0]
+    if len(pos) == 0 or len(neg) == 0:
+        return math.nan
+    greater = (pos[:, None] > neg[None, :]).double().mean()
+    ties = (pos[:, None] == neg[None, :]).double().mean()
+    return float(greater + 0.5 * ties)
 
 
 @torch.no_grad()
@@ -336,58 +442,75 @@ def _pretrain(config: PretrainConfig, *, out, progress: bool) -> PretrainResult:
     optim = torch.optim.Adam(net.parameters(), lr=config.lr)
     bn_rng = np.random.default_rng([config.seed, 4])  # its own stream: training pairs stay the same
 
-    def evaluate() -> float:
+    def evaluate() -> tuple[float, float]:
         recalibrate_batchnorm(
             net,
             train_frames,
             lambda: sample_pairs(train_index, config.batch_size, bn_rng, **pair_kw)[:2],
             config.bn_batches,
         )
-        return pair_accuracy(net, val_frames, va, vb, vy)
+        return pair_accuracy(net, val_frames, va, vb, vy), embedding_auc(net, val_frames, va, vb, vy)
 
-    acc0 = evaluate()
-    history = [dict(step=0, loss=float("nan"), train_accuracy=float("nan"), val_accuracy=acc0, elapsed_s=0.0)]
+    infonce = config.objective == "infonce"
+    per_maze = config.batch_size // config.contrastive_mazes
+    gaps = dict(positive_gap=config.positive_gap, negative_gap=config.negative_gap)
+    acc0, auc0 = evaluate()
+    history = [dict(step=0, loss=float("nan"), train_accuracy=float("nan"), val_accuracy=acc0, val_auc=auc0,
+                    elapsed_s=0.0)]
     loss_sum, hits, seen = 0.0, 0, 0
     t1 = time.perf_counter()
     net.train()
     bar = tqdm(total=config.steps, desc="pretrain", unit="step", disable=not progress)
     for step in range(1, config.steps + 1):
-        a, b, y = sample_pairs(
-            train_index, config.batch_size, rng, other_maze_fraction=config.other_maze_negatives, **pair_kw
-        )
+        if infonce:
+            a, b = contrastive_batch(train_index, config.contrastive_mazes, per_maze, rng, **gaps)
+        else:
+            a, b, y = sample_pairs(
+                train_index, config.batch_size, rng, other_maze_fraction=config.other_maze_negatives, **pair_kw
+            )
         ia, ib = (torch.from_numpy(v).to(train_frames.device) for v in (a, b))
-        target = torch.from_numpy(y).to(device)
-        logits = net(train_frames[ia].to(device, non_blocking=True), train_frames[ib].to(device, non_blocking=True))
-        loss = F.cross_entropy(logits, target)
+        fa = train_frames[ia].to(device, non_blocking=True)
+        fb = train_frames[ib].to(device, non_blocking=True)
+        if infonce:  # one batch through the branch, so its BatchNorm sees both halves
+            z = standardised_embedding(net, torch.cat([fa, fb]), training=True)
+            loss, hit = info_nce_loss(*z.chunk(2), config.temperature)
+        else:
+            target = torch.from_numpy(y).to(device)
+            logits = net(fa, fb)
+            loss = F.cross_entropy(logits, target)
+            hit = logits.detach().argmax(-1) == target
         optim.zero_grad(set_to_none=True)
         loss.backward()
         optim.step()
-        loss_sum += float(loss.detach()) * len(y)
-        hits += int((logits.detach().argmax(-1) == target).sum())
-        seen += len(y)
+        loss_sum += float(loss.detach()) * len(hit)
+        hits += int(hit.sum())
+        seen += len(hit)
         bar.update(1)
         if (config.eval_interval and step % config.eval_interval == 0) or step == config.steps:
-            acc = evaluate()
+            acc, auc = evaluate()
             history.append(
                 dict(
                     step=step,
                     loss=loss_sum / seen,
                     train_accuracy=hits / seen,
                     val_accuracy=acc,
+                    val_auc=auc,
                     elapsed_s=round(time.perf_counter() - t1, 2),
                 )
             )
-            bar.set_postfix(loss=f"{loss_sum / seen:.3f}", val_acc=f"{acc:.3f}")
+            bar.set_postfix(loss=f"{loss_sum / seen:.3f}", val_acc=f"{acc:.3f}", val_auc=f"{auc:.3f}")
             loss_sum, hits, seen = 0.0, 0, 0
     bar.close()
     train_s = time.perf_counter() - t1
     net.eval()
-    acc = history[-1]["val_accuracy"]
+    acc, auc = history[-1]["val_accuracy"], history[-1]["val_auc"]
     frames_total = len(train) + len(val)
     data = dict(train=train.description, held_out=val.description)
     metrics = dict(
         val_accuracy_init=acc0,
         val_accuracy=acc,
+        val_auc_init=auc0,
+        val_auc=auc,
         history=history,
         collect_s=round(collect_s, 2),
         train_s=round(train_s, 2),
@@ -409,6 +532,8 @@ def _pretrain(config: PretrainConfig, *, out, progress: bool) -> PretrainResult:
         weights_sha256=digest,
         val_accuracy_init=acc0,
         val_accuracy=acc,
+        val_auc_init=auc0,
+        val_auc=auc,
         history=history,
         train_frames=len(train),
         val_frames=len(val),
