@@ -137,7 +137,10 @@ def run_map(key: str, seed: int, args) -> dict:
         memory = collect_memory(env, args.memory_steps, seed, episodes=args.episodes)
         if args.memory_frames == "newest":
             memory = memory.newest_frames()
-        queries, coverage = sample_queries(env, args.queries, seed, memory=memory, max_dist=args.reach)
+        jitter = args.heading_jitter if args.query_heading == "memory" else None
+        queries, coverage = sample_queries(
+            env, args.queries, seed, memory=memory, max_dist=args.reach, heading_jitter=jitter
+        )
     finally:
         env.close()
     dist = pairwise_distances(queries.pose, memory.pose, geo)
@@ -240,7 +243,13 @@ def render(record: dict, *, detail: bool = True) -> str:
         + ("" if cfg.get("memory_frames", "stack") == "stack" else "; each view its newest frame repeated")
         + f"); queries: {cfg['queries']} "
         f"single frames (repeated 4 times, as goal observations) at random free poses within "
-        f"{cfg['reach']:.0f} units of a memory position. {seeds.capitalize()}; {prov['machine']}, "
+        f"{cfg['reach']:.0f} units of a memory position"
+        + (
+            f", each facing as the nearest memory view did (+-{cfg.get('heading_jitter', 0):.0f} degrees)"
+            if cfg.get("query_heading", "uniform") == "memory"
+            else ", facing a uniform heading"
+        )
+        + f". {seeds.capitalize()}; {prov['machine']}, "
         f"{prov['date']}, commit `{prov['commit']}`. Command: `{prov['command']}`."
         + (f" Not in this run: {'; '.join(missing_maps + missing_rows)}." if missing_maps or missing_rows else ""),
         "",
@@ -308,6 +317,14 @@ def main(argv: list[str] | None = None) -> dict:
         "(a diagnostic: built like the queries)",
     )
     p.add_argument("--queries", type=int, default=200)
+    p.add_argument(
+        "--query-heading",
+        default="uniform",
+        choices=["uniform", "memory"],
+        help="queries face a uniform heading, or the way the nearest memory view faced (a view can only be "
+        "recognised from views that saw the same things)",
+    )
+    p.add_argument("--heading-jitter", type=float, default=30.0, help="with --query-heading memory: +- degrees")
     p.add_argument("--seeds", type=int, default=1, help="seeds 0..N-1 (memory, queries, random-init weights)")
     p.add_argument("--extractors", nargs="+", default=["oracle", "random-init", "pixels"])
     p.add_argument("--similarities", nargs="+", default=["dot", "cosine"], choices=["dot", "cosine", "centred"])
@@ -357,6 +374,8 @@ def main(argv: list[str] | None = None) -> dict:
                 "maps",
                 "memory_steps",
                 "memory_frames",
+                "query_heading",
+                "heading_jitter",
                 "episodes",
                 "queries",
                 "extractors",

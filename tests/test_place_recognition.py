@@ -267,6 +267,14 @@ def test_memory_and_queries_on_a_tiny_maze(maze_env):
     # the oracle's own similarity is the cosine (the standardised dot product reweights its heading block)
     s = place_recognition_scores(fq, fm, queries.pose, mem.pose, env.geometry, distances=d, similarity="cosine")
     assert s["distance"] == "geodesic" and s["within"] >= 0.9 and s["spearman"] < -0.5
+    # headings from the nearest memory view: the same positions, each facing as that view did
+    facing, _ = sample_queries(env, 40, seed=0, memory=mem, max_dist=48.0, heading_jitter=0.0)
+    assert torch.equal(facing.pose[:, :2], queries.pose[:, :2])
+    near = torch.cdist(facing.pose[:, :2], mem.pose[:, :2]).argmin(1)
+    diff = (facing.pose[:, 2] - mem.pose[near, 2] + 180) % 360 - 180
+    assert float(diff.abs().max()) < 1.0  # the env rounds angles to its own resolution
+    with pytest.raises(ValueError, match="heading_jitter"):
+        sample_queries(env, 4, seed=0, memory=mem, max_dist=48.0, heading_jitter=200.0)
     with pytest.raises(ValueError, match="pass memory=... and max_dist=... together"):
         sample_queries(env, 4, seed=0, memory=mem)
     with pytest.raises(ValueError, match="episodes=200 must be <= steps=150"):

@@ -101,6 +101,18 @@ def test_success_at_63_unit_boundary(train_env, dist, expected):
 
 
 @needs_sptm
+def test_warped_frame_is_rendered_at_standing_view_height(train_env):
+    """A frame rendered right after a warp (the reset frame, every goal frame) is the frame the
+    agent sees standing there: the same as after a no-op step. Before the view height was
+    restored it looked from the floor (mean absolute difference ~24 of 255)."""
+    for pose in [(700.0, 700.0, 45.0), (500.0, 500.0, 0.0), (300.0, 900.0, 37.5)]:
+        td = _reset(train_env, start=pose, goal=pose)
+        nxt = _step(train_env, td, ACTION_NAMES.index("noop"))
+        assert nxt["pose"].tolist()[:2] == [pose[0], pose[1]]
+        assert torch.equal(td["pixels"], nxt["pixels"]) and torch.equal(td["goal_pixels"], nxt["pixels"])
+
+
+@needs_sptm
 def test_goal_frame_is_the_frame_at_the_goal_pose(train_env):
     pose = (700.0, 700.0, 45.0)
     td = _reset(train_env, start=pose, goal=pose)

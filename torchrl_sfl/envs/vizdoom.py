@@ -392,13 +392,22 @@ class ViZDoomGoalEnv(EnvBase):
         return x, y, float(self._np_rng.uniform(0.0, 360.0))
 
     def _warp(self, x: float, y: float, angle: float):
-        """Teleport to ``(x, y)`` and turn to ``angle`` in one tic; returns the new state."""
+        """Teleport to ``(x, y)`` and turn to ``angle``; returns the new state.
+
+        The warp and the turn take one tic; a second, no-op tic lets the engine restore the
+        player's view height, which the warp drops to the floor: a frame rendered straight after
+        the turn looks from 4 units above the floor instead of the standing 41, and matches no
+        frame the agent sees while moving (mean absolute pixel difference ~24 of 255 at the same
+        pose; ``tests/test_vizdoom_env.py::test_warped_frame_is_rendered_at_standing_view_height``).
+        """
         g = self._game
         g.send_game_command(f"warp {int(x)} {int(y)}")
         cur = g.get_game_variable(self._vzd.GameVariable.ANGLE)
         a = list(self._noop)
         a[-1] = (cur - angle + 180.0) % 360.0 - 180.0
         g.set_action(a)
+        g.advance_action(1, True)
+        g.set_action(list(self._noop))
         g.advance_action(1, True)
         return g.get_state()
 

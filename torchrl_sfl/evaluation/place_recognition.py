@@ -236,6 +236,7 @@ def sample_queries(
     memory: Views | None = None,
     max_dist: float | None = None,
     resolution: float = 8.0,
+    heading_jitter: float | None = None,
 ) -> tuple[Views, float]:
     """Query views rendered at random free poses (the env's goal frame at each pose).
 
@@ -245,6 +246,12 @@ def sample_queries(
     within ``max_dist`` map units (geodesic, on the grid) of a memory position are used, so
     that every query has a memory view nearby: the benchmark then measures recognition, not
     the coverage of the exploration trajectory (reported separately).
+
+    With ``heading_jitter`` (degrees, with ``memory``) a query faces the way the memory view
+    nearest to its position faced (straight-line distance), plus a uniform offset within
+    ``+-heading_jitter``: a view of a place can only be recognised from views that saw the same
+    things, and a short random trajectory sees most places from one or two headings only. The
+    uniform heading (the default) asks for recognition whatever the memory saw.
 
     Each query is rendered by ``env.reset`` with the query pose as start and goal: its
     ``"goal_pixels"`` frame, repeated ``frame_stack`` times (as the env's goal observations).
@@ -257,6 +264,8 @@ def sample_queries(
         memory: the memory the queries must lie near (optional).
         max_dist: reach in map units (> 0), with ``memory``.
         resolution: grid resolution of free space and reach (map units).
+        heading_jitter: the queries' heading from the nearest memory view, within this many
+            degrees (``None``: uniform).
 
     Returns:
         ``(queries, coverage)``: :class:`Views` of ``n`` queries and the fraction of the
@@ -271,6 +280,8 @@ def sample_queries(
         raise ValueError("pass memory=... and max_dist=... together (queries within max_dist of the memory)")
     if max_dist is not None and not max_dist > 0:
         raise ValueError(f"max_dist={max_dist!r} must be > 0 map units")
+    if heading_jitter is not None and (memory is None or not 0 <= heading_jitter <= 180):
+        raise ValueError(f"heading_jitter={heading_jitter!r} needs memory=... and a value in [0, 180] degrees")
     geo = base.geometry
     grid = geo.occupancy(float(resolution), base.player_radius)
     ok = grid.largest_component()
@@ -283,9 +294,14 @@ def sample_queries(
         raise ValueError(f"no free cell lies within max_dist={max_dist} of the memory; raise max_dist")
     coverage = len(cells) / max(total, 1)
     rng = np.random.default_rng(np.random.SeedSequence([int(seed), 2]))
+    turn = np.random.default_rng(np.random.SeedSequence([int(seed), 3]))  # its own stream: the same positions
     frames, poses = [], []
     for _ in range(n):
-        pose = torch.tensor(_free_pose(geo, cells, grid, rng, base.player_radius), dtype=torch.float32)
+        x, y, heading = _free_pose(geo, cells, grid, rng, base.player_radius)
+        if heading_jitter is not None:  # face as the nearest memory view did
+            near = int(((memory.pose[:, :2] - torch.tensor([x, y])) ** 2).sum(-1).argmin())
+            heading = (float(memory.pose[near, 2]) + turn.uniform(-heading_jitter, heading_jitter)) % 360.0
+        pose = torch.tensor([x, y, heading], dtype=torch.float32)
         td = base.reset(TensorDict({base.start_key: pose, base.goal_key: pose}, batch_size=[]))
         frames.append(td["goal_pixels"])
         poses.append(td[base.goal_key])
