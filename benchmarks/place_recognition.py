@@ -264,13 +264,21 @@ def render(record: dict, *, detail: bool = True) -> str:
         lines.append(f"| {label(e)} | " + " | ".join(cells) + " |")
     wrec = cfg.get("weights_record")
     if wrec and "pretrained" in extractors:
+        objective = wrec.get("objective") or "classifier"
+        flags = f"--preset {wrec['preset']} --steps {wrec['steps']}"
+        if objective != "classifier":
+            flags += f" --objective {objective} --lr {wrec['lr']:g}"
+        if objective == "classifier":
+            score = (f"held-out pair accuracy {wrec['val_accuracy_init']:.3f} at random init, "
+                     f"{wrec['val_accuracy']:.3f} trained")
+        else:
+            score = (f"held-out cosine ROC AUC {wrec['val_auc_init']:.3f} at random init, "
+                     f"{wrec['val_auc']:.3f} trained")
         lines += [
             "",
-            f"Pretrained encoder: `{cfg['weights']}` (`python -m torchrl_sfl.pretraining --preset "
-            f"{wrec['preset']} --steps {wrec['steps']}`: {wrec['mazes']} generated mazes; held-out pair "
-            f"accuracy {wrec['val_accuracy_init']:.3f} at random init, {wrec['val_accuracy']:.3f} trained; "
-            f"weights SHA-256 `{str(wrec['sha256'])[:12]}`). A reachability classifier that tells near "
-            "pairs from far ones need not give embeddings whose similarity finds the same place.",
+            f"Pretrained encoder: `{cfg['weights']}` (`python -m torchrl_sfl.pretraining {flags}`: "
+            f"{wrec['mazes']} generated mazes, objective `{objective}`; {score}; "
+            f"weights SHA-256 `{str(wrec['sha256'])[:12]}`).",
         ]
     if not detail:
         lines += ["", "Per-map errors, rank correlations, bounds, chance and coverage: docs/place_recognition.md."]
@@ -399,6 +407,10 @@ def main(argv: list[str] | None = None) -> dict:
                 "sha256": rec.get("weights_sha256"),
                 "val_accuracy": metrics.get("val_accuracy"),
                 "val_accuracy_init": metrics.get("val_accuracy_init"),
+                "objective": pcfg.get("objective", "classifier"),
+                "lr": pcfg.get("lr"),
+                "val_auc": metrics.get("val_auc"),
+                "val_auc_init": metrics.get("val_auc_init"),
             }
         record = {"config": config, "provenance": provenance(argv), "results": results}
         if args.json:
