@@ -1,12 +1,15 @@
 """Learning curves (a logged metric against env steps) from run directories, headless.
 
+A thin wrapper of :mod:`torchrl_sfl.plotting.curves` with one ``--metric`` (default
+``eval_success``, what ``examples/sfl_minigrid.py --eval-interval N`` logs); ``python -m
+torchrl_sfl.plotting curves`` is the full command (every ``eval/success/<level>`` found by
+default, several metrics, docs/plotting.md).
+
 Reads the scalar logs that the examples write with torchrl's ``CSVLogger``: one file per
 metric, ``<run>/log/scalars/<metric>.csv``, one ``step,value`` line per logged point and no
-header. ``examples/sfl_minigrid.py`` (and so ``benchmarks/sfl_minigrid.py``) logs
-``eval_success``, a fraction, at the env step of each evaluation during training when
-``--eval-interval N`` (or ``--set eval_interval=N``) is set. A log at
-``<run>/scalars/<metric>.csv`` (CSVLogger's ``<log_dir>/<exp_name>/scalars/``, as the MSS
-example writes it) is read too, and a metric may name a sub-path (``eval/success_rate``).
+header. A log at ``<run>/scalars/<metric>.csv`` (CSVLogger's ``<log_dir>/<exp_name>/scalars/``,
+as the MSS example writes it) is read too, and a metric may name a sub-path
+(``eval/success_rate``, ``eval/success/easy``).
 
 Runs are grouped by a label: the parent folder's name for a run folder named ``seed<k>``
 (``runs/curves/<layout>/seed<k>`` gives the label ``<layout>``), ``<name>`` for a folder
@@ -21,137 +24,28 @@ for all the runs below it. Each group gets one panel: every run as a thin line, 
 from __future__ import annotations
 
 import argparse
-import re
 from pathlib import Path
 
-Series = tuple[list[int], list[float]]
-
-
-def read_scalar_csv(path: Path) -> Series:
-    """The ``(steps, values)`` of one CSVLogger scalar file, sorted by step.
-
-    A step logged twice (a resumed run logs again from its checkpoint) keeps its last value.
-    """
-    points: dict[int, float] = {}
-    for n, line in enumerate(Path(path).read_text().splitlines(), 1):
-        if not line.strip():
-            continue
-        try:
-            step, value = line.split(",")
-            points[int(float(step))] = float(value)
-        except ValueError:
-            raise ValueError(f"{path}:{n}: expected 'step,value', got {line!r}") from None
-    steps = sorted(points)
-    return steps, [points[s] for s in steps]
-
-
-def _natural(path: Path) -> list:
-    return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", path.as_posix())]
-
-
-def _steps_label(x: float, _pos=None) -> str:
-    """Tick label of an env-step count: 120000 -> '120K', 2000000 -> '2M'."""
-    if abs(x) >= 1e6:
-        return f"{x / 1e6:g}M"
-    return f"{x / 1e3:g}K" if abs(x) >= 1e3 else f"{x:g}"
-
-
-def metric_file(run: Path, metric: str) -> Path | None:
-    """``run/log/scalars/<metric>.csv`` (the SFL examples) or ``run/scalars/<metric>.csv``."""
-    for f in (run / "log" / "scalars" / f"{metric}.csv", run / "scalars" / f"{metric}.csv"):
-        if f.is_file():
-            return f
-    return None
-
-
-def _run_of(csv: Path, metric: str) -> Path:
-    scalars = csv
-    for _ in metric.split("/"):  # the metric may name a sub-path (the MSS example's "eval/success_rate")
-        scalars = scalars.parent
-    folder = scalars.parent
-    return folder.parent if folder.name == "log" else folder
-
-
-def find_runs(path: Path, metric: str) -> list[Path]:
-    """The runs at or below ``path`` with a log of ``metric``: the folders holding
-    ``log/scalars/<metric>.csv`` (or ``scalars/<metric>.csv``), in natural order (seed2 before
-    seed10)."""
-    path = Path(path)
-    name = metric.split("/")[-1] + ".csv"
-    files = [f for f in path.rglob(name) if f.as_posix().endswith(f"scalars/{metric}.csv")]
-    runs = {_run_of(f, metric) for f in files}
-    return sorted((r for r in runs if metric_file(r, metric) is not None), key=_natural)
-
-
-def label_of(run: Path) -> str:
-    """The group of a run: ``<layout>`` for ``.../<layout>/seed<k>``, ``<name>`` for a folder
-    ``<name>_seed<k>``, else the folder's own name."""
-    run = run.resolve()
-    if re.fullmatch(r"seed\d+", run.name):
-        return run.parent.name
-    m = re.fullmatch(r"(.+?)[_-]seed\d+", run.name)
-    return m.group(1) if m else run.name
+from torchrl_sfl.plotting import curves as _curves
+from torchrl_sfl.plotting.curves import (  # noqa: F401  (the names this script has always offered)
+    Series,
+    _steps_label,
+    find_runs,
+    label_of,
+    mean_curve,
+    metric_file,
+    plot_groups,
+    read_scalar_csv,
+)
 
 
 def load_groups(paths: list[Path], metric: str) -> dict[str, dict[str, Series]]:
-    """``{label: {run name: (steps, values)}}`` for the runs at or below ``paths``, in order."""
-    groups: dict[str, dict[str, Series]] = {}
-    for path in paths:
-        runs = find_runs(Path(path), metric)
-        if not runs:
-            raise SystemExit(f"no log of {metric!r} (log/scalars/{metric}.csv) at or below {path}: "
-                             "was the run trained with an evaluation interval?")
-        for run in runs:
-            group = groups.setdefault(label_of(run), {})
-            name = run.name
-            if name in group:  # the same label from two folders: keep both, distinguishable
-                name = str(run)
-            group[name] = read_scalar_csv(metric_file(run, metric))
-    return groups
-
-
-def mean_curve(series: dict[str, Series]) -> Series:
-    """The mean over runs at the steps every run logged (empty if they share none)."""
-    common = set.intersection(*(set(steps) for steps, _ in series.values())) if series else set()
-    steps = sorted(common)
-    lookup = [dict(zip(s, v)) for s, v in series.values()]
-    return steps, [sum(d[t] for d in lookup) / len(lookup) for t in steps]
-
-
-def plot_groups(groups: dict[str, dict[str, Series]], out: Path, *, title: str | None = None,
-                scale: float = 100.0, ylabel: str = "success (%)", ylim: tuple[float, float] | None = (0, 100)) -> Path:
-    """One panel per group (thin line per run, thick mean), written to ``out`` (Agg backend)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    from matplotlib.ticker import FuncFormatter
-
-    n = len(groups)
-    fig, axes = plt.subplots(1, n, figsize=(4.2 * n, 3.4), squeeze=False, sharey=True)
-    for ax, (label, series) in zip(axes[0], groups.items()):
-        for steps, values in series.values():
-            ax.plot(steps, [scale * v for v in values], color="tab:blue", linewidth=0.8, alpha=0.35)
-        m_steps, m_values = mean_curve(series)
-        if m_steps:
-            ax.plot(m_steps, [scale * v for v in m_values], color="tab:blue", linewidth=2.5,
-                    label=f"mean of {len(series)} run{'s' if len(series) > 1 else ''}")
-            ax.legend(loc="lower right", fontsize=8)
-        ax.set_title(label)
-        ax.set_xlabel("env steps")
-        ax.xaxis.set_major_formatter(FuncFormatter(_steps_label))
-        ax.grid(alpha=0.3)
-        if ylim is not None:
-            ax.set_ylim(*ylim)
-    axes[0][0].set_ylabel(ylabel)
-    if title:
-        fig.suptitle(title)
-    fig.tight_layout()
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=120)
-    plt.close(fig)
-    return out
+    """``{label: {run name: (steps, values)}}`` for the runs at or below ``paths``, in order;
+    a path without a log of ``metric`` ends the command with a message naming it."""
+    try:
+        return _curves.load_groups(paths, metric)
+    except FileNotFoundError as e:
+        raise SystemExit(str(e)) from None
 
 
 def main(argv=None) -> Path:
@@ -168,10 +62,9 @@ def main(argv=None) -> Path:
     groups = load_groups(args.runs, args.metric)
     out = plot_groups(groups, args.out, title=args.title, scale=args.scale, ylabel=args.ylabel,
                       ylim=None if args.no_ylim else (0, 100))
-    for label, series in groups.items():
-        steps, mean = mean_curve(series)
-        last = f"{args.scale * mean[-1]:.1f} at {steps[-1]} env steps" if steps else "no common steps"
-        print(f"{label}: {len(series)} run{'s' if len(series) > 1 else ''}, mean {last}")
+    for line in _curves.summary_lines({label: {args.metric: series} for label, series in groups.items()},
+                                      scale=args.scale):
+        print(line)
     print(f"wrote {out}")
     return out
 
