@@ -15,7 +15,7 @@ import torch
 from torchrl_sfl.plotting.__main__ import main
 from torchrl_sfl.plotting.curves import curves_figure_size
 from torchrl_sfl.plotting.episode import plan_path, record_episode
-from torchrl_sfl.plotting.graph_map import edge_statistics, graph_figure_size
+from torchrl_sfl.plotting.graph_map import cut_pair_statistics, edge_statistics, graph_figure_size, plot_graph
 from torchrl_sfl.plotting.runs import find_checkpoint, load_run
 from torchrl_sfl.plotting.sfs_map import sfs_figure_size, sfs_to_places
 from torchrl_sfl.plotting.video import frame_indices, video_frame_size
@@ -83,6 +83,17 @@ def test_graph_with_an_episode(run_dir, tmp_path, capsys):
     for colour in ("transitions", "failures"):
         assert main(["graph", str(run_dir), "--out", str(tmp_path / f"{colour}.png"), "--edge-color", colour]) == 0
         assert _size(tmp_path / f"{colour}.png", "PNG") == (700, 700)
+
+
+def test_graph_draws_the_pairs_the_failure_filter_cut(run_dir, tmp_path):
+    run = load_run(run_dir)
+    g = run.graph
+    valid = g.valid.nonzero().squeeze(1).tolist()
+    i, j = next((a, b) for a in valid for b in valid if a < b and not g.adjacency[a, b] and not g.adjacency[b, a])
+    g.counts[i, j], g.failures[i, j] = 4.0, 2.0  # transitions, then failures: cut by the filter
+    assert [i, j] in cut_pair_statistics(g.counts, g.failures, g.adjacency)["pairs"].tolist()
+    out = plot_graph(run, tmp_path / "cut.png", cut=True, edge_color="failures", dpi=50)
+    assert _size(out, "PNG") == graph_figure_size(dpi=50) == (350, 350)
 
 
 def test_episode_record_is_seeded_and_its_plans_follow_the_graph(run_dir):
@@ -168,6 +179,9 @@ def test_edge_statistics_and_plans_on_hand_made_tables():
     assert s["pairs"].tolist() == [[0, 1], [1, 2]]
     assert s["transitions"].tolist() == [4.0, 2.0] and s["failures"].tolist() == [0.0, 2.0]
     assert s["success"].tolist() == [1.0, 0.5]
+    cut = cut_pair_statistics(counts, failures, adjacency)
+    assert cut["pairs"].tolist() == [[0, 3]] and cut["transitions"].tolist() == [5.0]
+    assert cut["success"].tolist() == [5.0 / 5.5]
     none = edge_statistics(torch.zeros(2, 2), torch.zeros(2, 2), torch.tensor([[False, True], [False, False]]))
     assert np.isnan(none["success"]).all()
     next_hop = torch.tensor([[0, 1, 1, -1], [0, 1, 2, -1], [1, 1, 2, -1], [-1, -1, -1, 3]])

@@ -73,6 +73,9 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--out", required=True, help="the image to write, e.g. graph.png")
     g.add_argument("--edge-color", default="success", choices=["success", "transitions", "failures"])
     g.add_argument("--labels", action="store_true", help="write each landmark's slot beside it")
+    g.add_argument("--cut", action="store_true",
+                   help="also draw, dotted, the landmark pairs with transitions and failures that are not edges "
+                        "(the ones the failure filter cut)")
     g.add_argument("--episode", action="store_true", help="run one evaluation episode and draw it with its plan")
     _episode_flags(g)
     g.add_argument("--title", default=None)
@@ -141,7 +144,7 @@ def _graph(args) -> str:
     if episode is not None:
         lines.append(_outcome(episode))
     out = plot_graph(run, args.out, edge_color=args.edge_color, episode=episode, labels=args.labels,
-                     title=args.title, dpi=args.dpi)
+                     cut=args.cut, title=args.title, dpi=args.dpi)
     return "\n".join([*lines, f"wrote {out}"])
 
 

@@ -15,6 +15,11 @@ with the transitions recorded between the two landmarks and their colour one of:
   edge has been, not a measured rate; 1.0 means no failure is on record.
 * ``"transitions"``: ``N_s``; ``"failures"``: ``N_f``.
 
+Under the MiniGrid presets' failure rule (``"remove"``) an edge is left out while its decayed
+failure count is at least ``max_failures`` (1), so the edges drawn carry few failures by
+construction; ``cut=True`` (``--cut``) also draws, dotted, the landmark pairs with recorded
+transitions and failures that are not edges now (mostly the ones the failure filter cut).
+
 Optionally one evaluation episode is drawn on top (:mod:`torchrl_sfl.plotting.episode`): its
 trajectory, its first plan through the graph, the start and the goal.
 
@@ -40,7 +45,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-__all__ = ["EDGE_COLOURINGS", "edge_statistics", "plot_graph", "graph_figure_size"]
+__all__ = ["EDGE_COLOURINGS", "edge_statistics", "cut_pair_statistics", "plot_graph", "graph_figure_size"]
 
 #: what ``plot_graph(edge_color=...)`` may colour the edges by
 EDGE_COLOURINGS = ("success", "transitions", "failures")
@@ -74,6 +79,22 @@ def edge_statistics(counts: torch.Tensor, failures: torch.Tensor, adjacency: tor
             "success": success}
 
 
+def cut_pair_statistics(counts: torch.Tensor, failures: torch.Tensor,
+                        adjacency: torch.Tensor) -> dict[str, np.ndarray]:
+    """:func:`edge_statistics` of the landmark pairs that carry transitions and failures (either
+    direction) but no edge in either direction.
+
+    Example:
+        >>> counts = torch.tensor([[0.0, 3.0], [0.0, 0.0]])
+        >>> failures = torch.tensor([[0.0, 1.0], [0.0, 0.0]])
+        >>> cut_pair_statistics(counts, failures, torch.zeros(2, 2, dtype=torch.bool))["success"].tolist()
+        [0.75]
+    """
+    seen = (counts + counts.T > 0) & (failures + failures.T > 0)
+    cut = seen & ~(adjacency.bool() | adjacency.bool().T)
+    return edge_statistics(counts, failures, cut)
+
+
 def graph_figure_size(*, dpi: int = DPI) -> tuple[int, int]:
     """``(width, height)`` in pixels of a :func:`plot_graph` picture."""
     return round(FIGSIZE[0] * dpi), round(FIGSIZE[1] * dpi)
@@ -86,6 +107,7 @@ def plot_graph(
     edge_color: str = "success",
     episode=None,
     labels: bool = False,
+    cut: bool = False,
     title: str | None = None,
     dpi: int = DPI,
 ) -> Path:
@@ -98,6 +120,8 @@ def plot_graph(
         episode: an :class:`~torchrl_sfl.plotting.episode.EpisodeRecord` to draw on top (its
             trajectory, its first plan, start and goal), or ``None``.
         labels: write each landmark's slot next to it.
+        cut: also draw (dotted, thin) the pairs with recorded transitions and failures that
+            are not edges.
         title: the title (default: map, seed, env steps, landmarks and edges).
         dpi: resolution; the picture is :func:`graph_figure_size` pixels.
 
@@ -142,6 +166,8 @@ def plot_graph(
                         edge_cmap="RdYlGn" if edge_color == "success" else "viridis",
                         node_values=g.visits.cpu().numpy(), node_label="visits", node_log=True, cmap="Blues",
                         node_size=45.0, labels=labels, edge_colorbar="bottom", node_colorbar="right")
+    if cut:
+        _draw_cut_pairs(ax, g, pos, edge_color, clim)
     if episode is not None:
         plot_trajectories(ax, [episode.positions], colors=["tab:purple"], linewidth=2.0)
         plan = episode.first_plan
@@ -151,6 +177,7 @@ def plot_graph(
             ax.plot(p[-1, 0], p[-1, 1], "o", ms=14, mfc="none", mec="black", mew=2, zorder=8)
         outcome = "reached the goal" if episode.success else "did not reach the goal"
         ax.plot([], [], "-", color="tab:purple", lw=2, label=f"episode: {episode.steps} steps, {outcome}")
+    if ax.get_legend_handles_labels()[0]:
         ax.legend(loc="lower left", bbox_to_anchor=(0.0, 1.0), ncol=3, fontsize=7, frameon=False)
     fig.suptitle(title or run.describe(), fontsize=10)
     fig.tight_layout()
@@ -159,3 +186,22 @@ def plot_graph(
     fig.savefig(out, dpi=dpi)
     plt.close(fig)
     return out
+
+
+def _draw_cut_pairs(ax, g, pos: np.ndarray, edge_color: str, clim) -> None:
+    """Dotted segments for the landmark pairs with transitions and failures but no edge."""
+    from matplotlib.collections import LineCollection
+    from matplotlib.colors import Normalize
+
+    stats = cut_pair_statistics(g.counts, g.failures, g.adjacency)
+    pairs = stats["pairs"]
+    if not len(pairs):
+        return
+    keep = np.isfinite(pos[pairs[:, 0]]).all(1) & np.isfinite(pos[pairs[:, 1]]).all(1)
+    values = stats[edge_color][keep]
+    lo, hi = clim if clim is not None else (float(values.min()), float(values.max()) + 1e-12)
+    lc = LineCollection(pos[pairs[keep]], cmap="RdYlGn" if edge_color == "success" else "viridis",
+                        norm=Normalize(lo, hi), linewidths=1.2, linestyles=":", alpha=0.9, zorder=5)
+    lc.set_array(values)
+    ax.add_collection(lc)
+    ax.plot([], [], ":", color="grey", label=f"{int(keep.sum())} pairs with failures, not edges")
