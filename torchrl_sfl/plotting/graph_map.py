@@ -1,4 +1,4 @@
-"""The landmark graph of a trained run over its map (paper figures 5 and 10).
+"""The landmark graph of a trained run over its map (supplement figures 12-15 of Hoang et al., 2021).
 
 Landmarks are drawn at their true positions (ground truth, kept for pictures only: MiniGrid's
 agent cell in the stored observation, ViZDoom's recorded pose or the oracle's observation),
@@ -10,14 +10,15 @@ with the transitions recorded between the two landmarks and their colour one of:
   the transitions recorded between the pair (``graph.counts``, both directions: random-step
   moves from one landmark's neighbourhood to the other's, which is what forms an edge) and
   ``N_f`` the failed traversals the navigation policy reported on it (``graph.failures``, both
-  directions, as decayed by every edge formation: 0.25 per rebuild under the presets). The
-  graph counts no successful planned traversals, so this is an estimate of how reliable the
-  edge has been, not a measured rate; 1.0 means no failure is on record.
+  directions, as decayed by every edge formation: multiplied by 0.25 under the ``"remove"``
+  failure rule, 0.25 subtracted under the authors' ``"penalty"`` rule). The graph counts no
+  successful planned traversals, so this is an estimate of how reliable the edge has been, not
+  a measured rate; 1.0 means no failure is on record.
 * ``"transitions"``: ``N_s``; ``"failures"``: ``N_f``.
 
-Under the MiniGrid presets' failure rule (``"remove"``) an edge is left out while its decayed
-failure count is at least ``max_failures`` (1), so the edges drawn carry few failures by
-construction; ``cut=True`` (``--cut``) also draws, dotted, the landmark pairs with recorded
+Under our failure rule (``rules="ours"``, every preset's: ``failure_rule="remove"``) an edge is
+left out while its decayed failure count is at least ``max_failures`` (1), so the edges drawn
+carry few failures by construction; ``cut=True`` (``--cut``) also draws, dotted, the landmark pairs with recorded
 transitions and failures that are not edges now (mostly the ones the failure filter cut).
 
 Optionally one evaluation episode is drawn on top (:mod:`torchrl_sfl.plotting.episode`): its

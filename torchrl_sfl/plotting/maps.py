@@ -4,7 +4,7 @@ Every function draws onto a matplotlib ``Axes`` it is given (or a new one) and r
 layers compose: :func:`plot_map` for a ViZDoom map (its :class:`MapGeometry`, positions in map
 units ``(x, y)``) or :func:`plot_grid_map` for a MiniGrid layout (cells ``(x, y)``, ``y``
 downwards as MiniGrid draws it), then :func:`plot_landmark_graph` for the SFL landmark graph
-over it (paper figures 5 and 10 show such graphs), :func:`plot_trajectories` for agent paths.
+over it (supplement figures 12-15 show such graphs), :func:`plot_trajectories` for agent paths.
 
 Example:
     >>> import matplotlib
