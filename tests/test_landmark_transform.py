@@ -126,3 +126,64 @@ def test_state_spec_primes_the_module_path_and_a_stateless_call_is_refused():
         LandmarkGraphTransform(t.graph, model, window=0)
     with pytest.raises(ValueError, match="delta_local"):
         LandmarkGraphTransform(t.graph, model, delta_local=2.0)
+
+
+def _reference_localisation(S: torch.Tensor, valid: torch.Tensor, state: dict, fresh: torch.Tensor, *,
+                            window: int, delta_local: float | None, rule: str) -> dict:
+    """The localisation as written before the selection-network median: a sort per window,
+    the history shifted by one step. ``S``: ``(B, C)`` SFS (-inf in unused slots)."""
+    from torchrl_sfl.landmarks.sfs import window_median_reference
+
+    B, C = S.shape
+    last = state.get("landmark_last")
+    last = torch.full((B,), -1, dtype=torch.long) if last is None else last.reshape(B).clone()
+    last[fresh] = -1
+    out = {"landmark_from": last.clone()}
+    if window > 1:
+        hist, count = state.get("sfs_history"), state.get("sfs_count")
+        if hist is None:
+            hist, count = torch.zeros(B, window, C), torch.zeros(B, dtype=torch.long)
+        hist = torch.cat([hist[:, 1:], S.clamp_min(-1.0).unsqueeze(1)], dim=1)
+        count = torch.where(fresh, torch.ones_like(count.reshape(B)), (count.reshape(B) + 1).clamp_max(window))
+        agg = window_median_reference(hist, count, rule=rule).masked_fill(~valid, float("-inf"))
+        out["sfs_history"], out["sfs_count"] = hist, count
+    else:
+        agg = S
+    best, idx = agg.max(dim=1)
+    localized = torch.full((B,), bool(valid.any())) if delta_local is None else best > delta_local
+    idx = torch.where(torch.isfinite(best), idx, torch.full_like(idx, -1))
+    best = torch.where(torch.isfinite(best), best, torch.full_like(best, -1.0))
+    localized &= idx >= 0
+    out["sfs"] = torch.where(torch.isfinite(agg), agg, torch.full_like(agg, -1.0))
+    out.update(landmark=idx, landmark_sfs=best, localized=localized, landmark_last=torch.where(localized, idx, last))
+    return out
+
+
+@pytest.mark.parametrize("window, delta_local, rule", [(8, 0.5, "lower"), (8, 0.5, "authors"), (3, None, "lower"),
+                                                       (4, 0.0, "authors"), (1, 0.5, "lower")])
+def test_localisation_equals_the_sort_based_reference(window, delta_local, rule):
+    # random SFs on a coarse grid (ties between landmarks, duplicated landmarks), unused slots
+    # between used ones, NaN state SFs for some envs at some steps, episode starts of single
+    # envs mid-batch (windows still filling): every output of every step is the reference's
+    g = torch.Generator().manual_seed(7)
+    B, C, d, A = 5, 12, 4, 3
+    graph = LandmarkGraph(capacity=C, obs_shape=(1,), sf_dim=d)
+    lm = torch.nn.functional.normalize(torch.randint(-2, 3, (9, d), generator=g).float() + 0.01, dim=1)
+    lm[3] = lm[1]  # a duplicated landmark: equal SFS, the first slot wins
+    graph.add(torch.zeros(9, 1, dtype=torch.uint8), lm)
+    graph.valid[[2, 6]] = False  # holes
+    t = LandmarkGraphTransform(graph, None, in_key="obs", window=window, delta_local=delta_local, median_rule=rule)
+    state, ref_state = {}, {}
+    for step in range(40):
+        sf = torch.randint(-2, 3, (B, A, d), generator=g).float()
+        sf[torch.rand(B, generator=g) < 0.1] = float("nan")
+        init = torch.rand(B, generator=g) < 0.15 if step else torch.ones(B, dtype=torch.bool)
+        td = t(TensorDict({"sf": sf, "is_init": init.unsqueeze(1), **state}, [B]))
+        state = {k: td[k] for k in t.state_spec().keys()}
+        S, _ = graph.localize(td["state_sf"])  # what the transform read before
+        ref = _reference_localisation(S, graph.valid, ref_state, init, window=window, delta_local=delta_local,
+                                      rule=rule)
+        ref_state = {k: ref[k] for k in t.state_spec().keys()}
+        for k, want in ref.items():
+            got = td[k]
+            assert got.dtype == want.dtype and ((got == want) | (got.isnan() & want.isnan())).all(), (step, k)

@@ -8,6 +8,8 @@ uniform random policy and SFS must equal the cosine of the closed-form rows.
 
 from __future__ import annotations
 
+import importlib
+
 import numpy as np
 import pytest
 import torch
@@ -177,3 +179,78 @@ def test_centred_sf_model_subtracts_the_replay_mean_state_sf():
     assert (cen.state_sf(obs) @ cen.state_sf(obs).T).mean() < (raw.state_sf(obs) @ raw.state_sf(obs).T).mean()
     # the training output is untouched; the offset is a buffer, so it checkpoints
     assert torch.equal(cen(obs), raw(obs)) and "sf_offset" in cen.state_dict()
+
+
+def _same(a: torch.Tensor, b: torch.Tensor) -> bool:
+    """Equal values, NaN where the other has NaN."""
+    return a.shape == b.shape and bool(((a == b) | (a.isnan() & b.isnan())).all())
+
+
+def _random_history(g: torch.Generator, B: int, W: int, L: int, *, special: bool) -> torch.Tensor:
+    """Histories on a coarse grid (many ties); with ``special``, NaN, +inf and -inf entries and
+    whole NaN steps (a state SF that came out NaN) among them."""
+    h = torch.randint(-4, 5, (B, W, L), generator=g).float() / 4
+    if special:
+        u = torch.rand(B, W, L, generator=g)
+        h[u < 0.15] = float("nan")
+        h[(u >= 0.15) & (u < 0.2)] = float("inf")
+        h[(u >= 0.2) & (u < 0.3)] = -float("inf")
+        rows = torch.rand(B, W, generator=g) < 0.2
+        h[rows] = float("nan")
+    return h
+
+
+@pytest.mark.parametrize("rule", ["lower", "authors"])
+def test_window_median_equals_the_sort_based_reference(rule):
+    # the selection-network median against the sort it replaces: ties, NaN, infinities,
+    # windows still filling (count < W, also 0 and > W: clamped), every W up to 11
+    from torchrl_sfl.landmarks.sfs import window_median_reference
+
+    g = torch.Generator().manual_seed(3)
+    for trial in range(600):
+        W = trial % 11 + 1
+        B, L = int(torch.randint(1, 6, (1,), generator=g)), int(torch.randint(1, 9, (1,), generator=g))
+        h = _random_history(g, B, W, L, special=trial % 2 == 1)
+        counts = [None, torch.randint(0, W + 3, (B,), generator=g), torch.full((B,), W)]
+        for count in counts:
+            got, want = window_median(h, count, rule=rule), window_median_reference(h, count, rule=rule)
+            assert _same(got, want), (W, count, h)
+    # the paper's scale: W = 8 over 2,000 landmarks, continuous values, one window filling
+    h = torch.rand(8, 8, 2000, generator=g) * 2 - 1
+    count = torch.tensor([8, 8, 3, 8, 1, 8, 8, 8])
+    assert torch.equal(window_median(h, count, rule=rule), window_median_reference(h, count, rule=rule))
+
+
+def test_window_median_accelerator_path_equals_the_reference(monkeypatch):
+    # off the CPU the shortcuts that read a flag on the host (all finite, all windows full)
+    # are not taken: force that path here and check it too
+    sfs_module = importlib.import_module("torchrl_sfl.landmarks.sfs")
+    monkeypatch.setattr(sfs_module, "_on_host", lambda t: False)
+    g = torch.Generator().manual_seed(4)
+    for trial in range(300):
+        W = trial % 9 + 1
+        h = _random_history(g, 3, W, 5, special=trial % 3 == 0)
+        for count in (None, torch.randint(0, W + 2, (3,), generator=g), torch.full((3,), W)):
+            for rule in ("lower", "authors"):
+                assert _same(sfs_module.window_median(h, count, rule=rule),
+                             sfs_module.window_median_reference(h, count, rule=rule))
+
+
+def test_selection_network_sorts_and_window_median_rejects_bad_input():
+    import itertools
+
+    from torchrl_sfl.landmarks.sfs import _selection_plan, _sorting_network
+
+    for n in range(1, 11):  # the 0-1 principle: a network that sorts every 0/1 input sorts all inputs
+        for bits in itertools.product((0, 1), repeat=n):
+            v = list(bits)
+            for i, j in _sorting_network(n):
+                v[i], v[j] = min(v[i], v[j]), max(v[i], v[j])
+            assert v == sorted(bits)
+    assert len(_selection_plan(8, (3,))) < len(_sorting_network(8))
+    with pytest.raises(ValueError, match="floating-point"):
+        window_median(torch.zeros(2, 3, 4, dtype=torch.long))
+    with pytest.raises(ValueError, match="one entry per window"):
+        window_median(torch.zeros(2, 3, 4), torch.tensor([1, 2, 3]))
+    with pytest.raises(ValueError, match="rule"):
+        window_median(torch.zeros(2, 3, 4), rule="upper")

@@ -8,8 +8,8 @@ from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import Transform
 
 from torchrl_sfl.landmarks.graph import LandmarkGraph
+from torchrl_sfl.landmarks.sfs import masked_sfs, window_median
 from torchrl_sfl.landmarks.sfs import state_sf as _state_sf
-from torchrl_sfl.landmarks.sfs import window_median
 from torchrl_sfl.modules.successor import SuccessorFeatureModel
 
 __all__ = ["LandmarkGraphTransform"]
@@ -117,44 +117,53 @@ class LandmarkGraphTransform(Transform):
         B = sf.shape[0]
         ssf = _state_sf(sf)
         graph = self.graph
-        S, _ = graph.localize(ssf)  # (B, C), -inf for empty slots
-        C = S.shape[1]
-        if fresh is None:
-            fresh = torch.ones(B, dtype=torch.bool)
+        S = masked_sfs(ssf, graph.sf, graph.valid)  # (B, C), -inf for empty slots (graph.localize's SFS)
+        device = S.device
+        fresh = torch.ones(B, dtype=torch.bool, device=device) if fresh is None else fresh.reshape(B).to(device)
         last = prev.get("landmark_last", None) if prev is not None else None
-        last = torch.full((B,), -1, dtype=torch.long) if last is None else last.reshape(B).clone()
-        last[fresh] = -1
+        none = torch.full((B,), -1, dtype=torch.long, device=device)
+        last = none if last is None else torch.where(fresh, none, last.reshape(B).to(device))
         out = {"state_sf": ssf, "landmark_from": last.clone()}
         if self.sf_model is not None:
             out[self.sf_key] = sf
         if self.window > 1:
-            hist = prev.get("sfs_history", None) if prev is not None else None
-            count = prev.get("sfs_count", None) if prev is not None else None
-            if hist is None:
-                hist = torch.zeros(B, self.window, C)
-                count = torch.zeros(B, dtype=torch.long)
-            hist = torch.cat([hist[:, 1:], S.clamp_min(-1.0).unsqueeze(1)], dim=1)
-            count = torch.where(fresh, torch.ones_like(count.reshape(B)), (count.reshape(B) + 1).clamp_max(self.window))
+            hist, count = self._next_history(prev, S, fresh)
             agg = window_median(hist, count, rule=self.median_rule).masked_fill(~graph.valid, float("-inf"))
             out["sfs_history"] = hist
             out["sfs_count"] = count
         else:
             agg = S
         best, idx = agg.max(dim=1)
-        has = graph.valid.any()
-        if self.delta_local is None:
-            localized = torch.full((B,), bool(has))
-        else:
-            localized = best > self.delta_local
-        idx = torch.where(torch.isfinite(best), idx, torch.full_like(idx, -1))
-        best = torch.where(torch.isfinite(best), best, torch.full_like(best, -1.0))
-        localized &= idx >= 0
+        finite = torch.isfinite(best)
+        localized = graph.valid.any().expand(B) if self.delta_local is None else best > self.delta_local
+        idx = torch.where(finite, idx, none)
+        best = torch.where(finite, best, torch.full_like(best, -1.0))
+        localized = localized & (idx >= 0)
         out["sfs"] = torch.where(torch.isfinite(agg), agg, torch.full_like(agg, -1.0))
         out["landmark"] = idx
         out["landmark_sfs"] = best
         out["localized"] = localized
         out["landmark_last"] = torch.where(localized, idx, last)
         return out
+
+    def _next_history(self, prev: TensorDictBase | None, S: torch.Tensor,
+                      fresh: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """This step's ``(B, W, C)`` SFS history (``S`` appended, most recent last) and ``(B,)``
+        number of valid entries (1 at an episode start).
+
+        A new tensor each step, not the carried one updated in place: a rollout keeps the
+        tensordicts of earlier steps, whose histories must not change.
+        """
+        B, C = S.shape
+        hist = prev.get("sfs_history", None) if prev is not None else None
+        count = prev.get("sfs_count", None) if prev is not None else None
+        if hist is None:
+            hist = torch.zeros(B, self.window, C, device=S.device)
+            count = torch.zeros(B, dtype=torch.long, device=S.device)
+        hist = torch.cat([hist[:, 1:].to(S.device), S.clamp_min(-1.0).unsqueeze(1)], dim=1)
+        count = count.reshape(B).to(S.device)
+        count = torch.where(fresh, torch.ones_like(count), (count + 1).clamp_max(self.window))
+        return hist, count
 
     @staticmethod
     def _write(td: TensorDictBase, out: dict) -> TensorDictBase:
