@@ -268,20 +268,30 @@ def run_seed(args, seed: int, env_kwargs: dict, tasks, encoder_preset: str, pres
     # --- evaluation: one episode per start-goal pair, eval-mode policy (goal = 4x goal frame,
     # or the goal pose with the oracle encoder)
     # (batched: each of the eval envs runs its own start-goal pair of the same budget)
+    frame_stack = 1 if encoder_preset == ORACLE_ENCODER else 4
     eval_env = make_vizdoom_eval_env(env_kwargs=env_kwargs, seed=seed, eval_policy=eval_policy,
-                                     num_envs=args.eval_envs, frame_stack=1 if encoder_preset == ORACLE_ENCODER else 4)
+                                     num_envs=args.eval_envs, frame_stack=frame_stack)
+    single_env = None
     try:  # the evaluation engines are closed whatever happens (an error, a signal)
         t1 = time.perf_counter()
-        evaluator = Evaluator(eval_env, tasks, episodes_per_task=1, pack_tasks=args.eval_envs > 1,
-                              start_key=ViZDoomGoalEnv.start_key, goal_key=ViZDoomGoalEnv.goal_key)
+        keys = dict(start_key=ViZDoomGoalEnv.start_key, goal_key=ViZDoomGoalEnv.goal_key)
+        evaluator = Evaluator(eval_env, tasks, episodes_per_task=1, pack_tasks=args.eval_envs > 1, **keys)
         res = evaluator.run(eval_policy, seed=seed)
         eval_time = time.perf_counter() - t1
         random_success = random_res = None
         if args.random_baseline:  # policy=None: uniform random actions from the action spec
-            random_res = evaluator.run(None, seed=seed)
+            # random actions cost nothing to batch: with one more env the evaluator packs them
+            # only if a packed step measures cheaper per episode step than a single env's
+            if args.eval_envs > 1:
+                single_env = make_vizdoom_eval_env(env_kwargs=env_kwargs, seed=seed, eval_policy=eval_policy,
+                                                   num_envs=1, frame_stack=frame_stack)
+            random_res = Evaluator(eval_env, tasks, episodes_per_task=1, pack_tasks=args.eval_envs > 1,
+                                   single_env=single_env, **keys).run(None, seed=seed)
             random_success = random_res.difficulty_success_rates()
     finally:
         eval_env.close(raise_if_closed=False)
+        if single_env is not None:
+            single_env.close(raise_if_closed=False)
     torch.set_num_threads(args.threads)  # as after training: for the next seed
     result = {
         "seed": seed,

@@ -201,3 +201,93 @@ def test_explicit_keys_and_missing_keys_error():
     plain = GymEnv("CartPole-v1")  # a torchrl env with no start/goal reset keys
     with pytest.raises(ValueError, match="cannot find the env's reset keys"):
         Evaluator(plain, [EASY])
+
+
+NEAR = [
+    Task(start=[5, 7, 0], goal=[6, 7], budget=6, difficulty="adjacent"),
+    Task(start=[4, 7, 0], goal=[6, 7], budget=6, difficulty="two"),
+    Task(start=[3, 7, 0], goal=[6, 7], budget=8, difficulty="three"),
+]
+
+
+def _fourroom(n: int | None = None):
+    make = partial(MiniGridGoalEnv, layout="fourroom")
+    return make() if n is None else SerialEnv(n, make)
+
+
+def test_random_actions_give_the_same_episodes_packed_or_one_at_a_time():
+    # random actions are drawn per episode: one env, a packed batch (of one task's episodes or of
+    # several tasks), one at a time beside a batched env, and the measured choice all play the same
+    # episodes, including the episodes of padded batches
+    want = Evaluator(_fourroom(), NEAR, episodes_per_task=5).run(None, seed=3)
+    assert 0 < want.success_rate < 1
+    benv, single = _fourroom(3), _fourroom()
+    runs = {
+        "RandomPolicy": Evaluator(single, NEAR, episodes_per_task=5).run(RandomPolicy(single.action_spec), seed=3),
+        "packed": Evaluator(benv, NEAR, episodes_per_task=5, pack=True).run(None, seed=3),
+        "packed tasks": Evaluator(benv, NEAR, episodes_per_task=5, pack=True, pack_tasks=True).run(None, seed=3),
+        "one at a time": Evaluator(benv, NEAR, episodes_per_task=5, pack=False, single_env=single).run(None, seed=3),
+    }
+    measured = Evaluator(benv, NEAR, episodes_per_task=5, pack_tasks=True, single_env=single)
+    runs["measured"] = measured.run(None, seed=3)
+    benv.close()
+    for name, got in runs.items():
+        assert got.success == want.success and got.steps == want.steps, name
+    schedule = measured.last_schedule
+    assert schedule["mode"] == "measured" and schedule["chosen"] in ("single", "packed")
+    assert 0 < schedule["packed_s_per_step"] < math.inf and 0 < schedule["single_s_per_step"] < math.inf
+    other = Evaluator(_fourroom(), NEAR, episodes_per_task=5).run(None, seed=4)
+    assert other.success != want.success
+
+
+def test_auto_packs_other_policies_and_pack_false_runs_them_one_at_a_time():
+    seen = []
+
+    def policy(td):
+        seen.append(tuple(td.batch_size))
+        return _constant_policy(2)(td)
+
+    benv, single = _fourroom(2), _fourroom()
+    tasks = NEAR[1:]
+    auto = Evaluator(benv, tasks, episodes_per_task=2, single_env=single).run(policy, seed=0)
+    assert set(seen) == {(2,)}
+    seen.clear()
+    alone = Evaluator(benv, tasks, episodes_per_task=2, pack=False, single_env=single).run(policy, seed=0)
+    assert set(seen) == {()}
+    assert alone.success == auto.success == [[True] * 2] * 2
+    assert alone.steps == auto.steps == [[2, 2], [3, 3]]
+    benv.close()
+
+
+def test_pack_arguments_are_checked():
+    benv, single = _fourroom(2), _fourroom()
+    with pytest.raises(ValueError, match="pack='yes'"):
+        Evaluator(benv, NEAR, pack="yes")
+    with pytest.raises(ValueError, match="pack=True needs a batched env"):
+        Evaluator(single, NEAR, pack=True)
+    with pytest.raises(ValueError, match="needs single_env"):
+        Evaluator(benv, NEAR, pack=False)
+    with pytest.raises(ValueError, match="must be an unbatched env beside a batched env"):
+        Evaluator(benv, NEAR, single_env=benv)
+    with pytest.raises(ValueError, match="must be an unbatched env beside a batched env"):
+        Evaluator(single, NEAR, single_env=_fourroom())
+    assert Evaluator(single, NEAR, pack=False).run(None, seed=0).success  # an unbatched env runs alone anyway
+    benv.close(raise_if_closed=False)
+
+
+def test_episode_random_actions_depend_only_on_the_episode():
+    from torchrl_sfl.evaluation.evaluator import episode_seed, random_action_sequences
+
+    spec = _fourroom().full_action_spec
+    torch.manual_seed(5)
+    state = torch.get_rng_state()
+    a = random_action_sequences(spec, seed=1, episodes=[(0, 0), (2, 1)], steps=7)
+    b = random_action_sequences(spec, seed=1, episodes=[(2, 1)], steps=7)
+    assert torch.equal(torch.get_rng_state(), state)
+    assert a.batch_size == (2, 7) and torch.equal(a["action"][1], b["action"][0])
+    assert not torch.equal(a["action"][0], a["action"][1])
+    assert episode_seed(1, 2, 1) != episode_seed(2, 2, 1)
+    with pytest.raises(ValueError, match="episode=-1"):
+        episode_seed(0, 0, -1)
+    with pytest.raises(ValueError, match="Composite"):
+        random_action_sequences(spec["action"], seed=0, episodes=[(0, 0)], steps=3)

@@ -9,17 +9,21 @@ evaluation of a policy; :func:`aggregate` combines several seeds into an :class:
 from __future__ import annotations
 
 import math
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from functools import partial
 
+import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Composite, TensorSpec
 from torchrl.envs import EnvBase, ParallelEnv, TransformedEnv
 from torchrl.envs.batched_envs import BatchedEnvBase
-from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.envs.utils import ExplorationType, RandomPolicy, set_exploration_type
 
-__all__ = ["Task", "EvalResult", "EvalTable", "Evaluator", "aggregate", "mean_se", "format_mean_se"]
+__all__ = ["Task", "EvalResult", "EvalTable", "Evaluator", "aggregate", "mean_se", "format_mean_se",
+           "episode_seed", "random_action_sequences"]
 
 
 @dataclass(frozen=True)
@@ -281,6 +285,106 @@ def _class_attr(env: EnvBase, name: str):
     return None
 
 
+EpisodeId = tuple[int, int]  # (task index, episode index within the task)
+
+
+def episode_seed(seed: int, task: int, episode: int) -> int:
+    """The seed of one evaluation episode's random actions, whatever episodes run beside it.
+
+    Args:
+        seed: the evaluation seed (:meth:`Evaluator.run`).
+        task: the task's index in the evaluator's task list.
+        episode: the episode's index among that task's episodes.
+
+    Example:
+        >>> episode_seed(0, 1, 2) == episode_seed(0, 1, 2) != episode_seed(0, 2, 1)
+        True
+    """
+    for name, value, low in (("seed", seed, None), ("task", task, 0), ("episode", episode, 0)):
+        if isinstance(value, bool) or not isinstance(value, int) or (low is not None and value < low):
+            raise ValueError(f"{name}={value!r} must be an int" + ("" if low is None else f" >= {low}"))
+    entropy = [seed % 2**64, task, episode]  # SeedSequence takes non-negative integers
+    return int(np.random.SeedSequence(entropy).generate_state(1, dtype=np.uint64)[0] >> 1)
+
+
+def random_action_sequences(spec: TensorSpec, *, seed: int, episodes: Sequence[EpisodeId],
+                            steps: int) -> TensorDictBase:
+    """Uniform random actions for whole episodes, each drawn from its own :func:`episode_seed`.
+
+    Args:
+        spec: one env's (unbatched) full action spec, a ``Composite``.
+        seed: the evaluation seed.
+        episodes: ``(task, episode)`` indices.
+        steps: actions per episode (the budget).
+
+    Returns:
+        a ``(len(episodes), steps)`` TensorDict of the spec's action entries. The torch RNG
+        is left as it was.
+
+    Example:
+        >>> from torchrl.data import Categorical, Composite
+        >>> spec = Composite(action=Categorical(4))
+        >>> a = random_action_sequences(spec, seed=0, episodes=[(0, 0), (0, 1), (0, 0)], steps=5)
+        >>> a["action"].shape, torch.equal(a["action"][0], a["action"][2])
+        (torch.Size([3, 5]), True)
+    """
+    if not isinstance(spec, Composite):
+        raise ValueError(f"spec must be the env's full action spec (a Composite); got {type(spec).__name__}")
+    if not episodes or steps < 1:
+        raise ValueError(f"need at least one episode and steps >= 1; got {len(episodes)} episodes, steps={steps}")
+    drawn = []
+    for task, episode in episodes:
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(episode_seed(seed, task, episode))
+            drawn.append(spec.rand(torch.Size([steps])))
+    return torch.stack(drawn)
+
+
+class _ReplayActions:
+    """A policy that plays pre-drawn actions (row ``j`` in env ``j``), one step per call."""
+
+    def __init__(self, actions: TensorDictBase, *, batched: bool) -> None:
+        self._leaves = list(actions.items(True, True))
+        self._batched = batched
+        self._t = 0
+
+    def __call__(self, td: TensorDictBase) -> TensorDictBase:
+        t, self._t = self._t, self._t + 1
+        for key, value in self._leaves:
+            td.set(key, value[:, t] if self._batched else value[0, t])
+        return td
+
+
+def _is_random(policy) -> bool:
+    """Random actions: ``None`` or torchrl's ``RandomPolicy`` (run as per-episode draws)."""
+    return policy is None or isinstance(policy, RandomPolicy)
+
+
+def _check_output(env: EnvBase, success_key: str) -> None:
+    """A ``ValueError`` unless ``success_key`` is an output of ``env``."""
+    out_keys = set(env.full_observation_spec.keys(True, True)) | set(env.full_done_spec.keys(True, True))
+    if success_key not in out_keys:
+        raise ValueError(
+            f"success_key={success_key!r} is not an output of the env; its outputs are {sorted(map(str, out_keys))}"
+        )
+
+
+def _check_pack(pack, env: EnvBase, single_env: EnvBase | None) -> None:
+    """A ``ValueError`` for a ``pack`` / ``single_env`` pair that cannot run (see :class:`Evaluator`)."""
+    batched = len(env.batch_size) > 0
+    if not isinstance(pack, (bool, str)) or pack not in (True, False, "auto"):
+        raise ValueError(f"pack={pack!r}: use True, False or 'auto'")
+    if single_env is not None and (not batched or len(single_env.batch_size)):
+        raise ValueError(
+            f"single_env (batch_size={tuple(single_env.batch_size)}) must be an unbatched env beside a "
+            f"batched env (env.batch_size={tuple(env.batch_size)})"
+        )
+    if pack is True and not batched:
+        raise ValueError("pack=True needs a batched env (SerialEnv/ParallelEnv); this env is unbatched")
+    if pack is False and batched and single_env is None:
+        raise ValueError("pack=False with a batched env needs single_env=... (an unbatched env) to run on")
+
+
 class Evaluator:
     """Runs a goal-conditioned policy on a list of tasks and measures success.
 
@@ -296,12 +400,21 @@ class Evaluator:
     evaluator an env wrapped with it. Stateless policies work on any env.
 
     A batched env (``SerialEnv``, or a ``ParallelEnv`` whose specs list the start and goal
-    keys) runs ``batch_size`` episodes of a task at once; each env's episode counts until
-    its first done. ``ParallelEnv`` only forwards reset keys present in its specs, so it is
+    keys) runs ``batch_size`` episodes of a task at once (packed); each env's episode counts
+    until its first done. ``ParallelEnv`` only forwards reset keys present in its specs, so it is
     refused otherwise (a silent fallback to the default start/goal would corrupt the table).
     With ``pack_tasks=True`` the batch holds episodes of *different* tasks of one budget
     (each env its own start and goal), so protocols with one episode per task (ViZDoom's
     50 pairs per level) also fill the batch; the policy must keep its goal per env.
+
+    Random actions (``policy=None`` or a ``RandomPolicy``) are drawn per episode from
+    :func:`episode_seed` (:func:`random_action_sequences`), so an episode is the same whether it
+    runs alone or packed, beside whichever others. Packing amortises a policy's forward pass
+    over the batch but costs the batched env's per-step bookkeeping, so for random actions it
+    does not always pay: with ``pack="auto"`` and an unbatched ``single_env`` the evaluator
+    times the first packed batch and as many single episodes, and runs the rest the cheaper
+    way (per episode step); other policies are packed. The timing cannot change the results
+    of random actions, nor of a deterministic policy.
 
     Args:
         env: a TorchRL env with the reset keys and a boolean ``success`` output.
@@ -313,6 +426,17 @@ class Evaluator:
         pack_tasks: batch episodes of different tasks that share a budget (batched envs
             only; tasks are grouped by budget in their listed order, the last batch of a
             group is padded with repeats whose episodes are discarded).
+        pack: with a batched ``env``: ``True`` runs its batch side by side, ``False`` one
+            episode at a time on ``single_env``, ``"auto"`` (default) as described above.
+        single_env: an unbatched env like one of ``env``'s (same transforms, unbatched), for the
+            episodes that run one at a time; without it a batched env always packs. The
+            evaluator seeds it but does not close it.
+
+    Attributes:
+        last_schedule: how the last :meth:`run` ran its episodes: ``"mode"`` (``"single"``,
+            ``"packed"`` or ``"measured"``), and for ``"measured"`` the seconds per episode
+            step of each way (``"packed_s_per_step"``, ``"single_s_per_step"``) and the way
+            chosen for the rest (``"chosen"``).
 
     Example:
         >>> from torchrl.envs.utils import RandomPolicy
@@ -335,6 +459,8 @@ class Evaluator:
         goal_key: str | None = None,
         success_key: str = "success",
         pack_tasks: bool = False,
+        pack: bool | str = "auto",
+        single_env: EnvBase | None = None,
     ) -> None:
         tasks = tuple(tasks)
         if not tasks:
@@ -361,47 +487,46 @@ class Evaluator:
                     f"ParallelEnv does not forward reset keys {missing} that are absent from its "
                     "state spec; evaluate with SerialEnv or a single env"
                 )
-        out_keys = set(env.full_observation_spec.keys(True, True)) | set(env.full_done_spec.keys(True, True))
-        if success_key not in out_keys:
-            raise ValueError(
-                f"success_key={success_key!r} is not an output of the env; its outputs are {sorted(map(str, out_keys))}"
-            )
+        for e in (env, single_env):
+            if e is not None:
+                _check_output(e, success_key)
         self.env = env
         self.tasks = tasks
         self.episodes_per_task = episodes_per_task
         self.start_key = start_key
         self.goal_key = goal_key
         self.success_key = success_key
-        if pack_tasks and not len(env.batch_size):
+        batched = len(env.batch_size) > 0
+        if pack_tasks and not batched:
             raise ValueError("pack_tasks=True needs a batched env (SerialEnv/ParallelEnv); this env is unbatched")
         self.pack_tasks = bool(pack_tasks)
+        _check_pack(pack, env, single_env)
+        self.pack = pack
+        self.single_env = single_env
+        self.last_schedule: dict = {}
 
     @property
     def num_envs(self) -> int:
         """Episodes run at once (1 for an unbatched env)."""
         return int(self.env.batch_size[0]) if len(self.env.batch_size) else 1
 
-    def _reset_td(self, task: Task | Sequence[Task]) -> TensorDictBase:
-        bs = self.env.batch_size
-        if isinstance(task, Task):
-            start = torch.as_tensor(task.start)
-            goal = torch.as_tensor(task.goal)
-            if len(bs):
-                start = start.expand(*bs, *start.shape).clone()
-                goal = goal.expand(*bs, *goal.shape).clone()
-        else:  # one task per env (pack_tasks)
-            start = torch.stack([torch.as_tensor(t.start) for t in task])
-            goal = torch.stack([torch.as_tensor(t.goal) for t in task])
-        return TensorDict({self.start_key: start, self.goal_key: goal}, batch_size=bs, device=self.env.device)
+    def _reset_td(self, env: EnvBase, tasks: Sequence[Task]) -> TensorDictBase:
+        """The reset tensordict of ``env`` for one task per env (one task if unbatched)."""
+        bs = env.batch_size
+        start = torch.stack([torch.as_tensor(t.start) for t in tasks])
+        goal = torch.stack([torch.as_tensor(t.goal) for t in tasks])
+        if not len(bs):
+            start, goal = start[0], goal[0]
+        return TensorDict({self.start_key: start, self.goal_key: goal}, batch_size=bs, device=env.device)
 
     def _episodes(
-        self, task: Task | Sequence[Task], policy, callback=None, shown: list | None = None
-    ) -> tuple[list[bool], list[int | None]]:
-        td = self.env.reset(self._reset_td(task))
-        batched = len(self.env.batch_size) > 0
-        budget = task.budget if isinstance(task, Task) else task[0].budget
-        rollout = self.env.rollout(
-            max_steps=budget,
+        self, env: EnvBase, tasks: Sequence[Task], policy, callback=None, shown: list | None = None
+    ) -> tuple[list[bool], list[int | None], list[int]]:
+        """One rollout of ``env``: success, steps-to-success and episode length per env."""
+        td = env.reset(self._reset_td(env, tasks))
+        batched = len(env.batch_size) > 0
+        rollout = env.rollout(
+            max_steps=tasks[0].budget,
             policy=policy,
             auto_reset=False,
             tensordict=td,
@@ -418,11 +543,99 @@ class Evaluator:
         ok = succ.any(-1)
         first = torch.argmax(succ.int(), dim=-1) + 1
         if callback is not None:
-            if shown is None:  # the tasks the callback is told (pack_tasks: None for padding)
-                shown = [task] * (len(ok) if batched else 1) if isinstance(task, Task) else list(task)
-            callback(shown, rollout if batched else rollout.unsqueeze(0), ~after_done)
-        return ok.tolist(), [int(f) if o else None for o, f in zip(ok.tolist(), first.tolist())]
+            callback(list(tasks) if shown is None else shown, rollout if batched else rollout.unsqueeze(0), ~after_done)
+        lengths = (~after_done).sum(-1).tolist()
+        return ok.tolist(), [int(f) if o else None for o, f in zip(ok.tolist(), first.tolist())], lengths
 
+    def _policy_for(self, policy, env: EnvBase, seed: int, episodes: Sequence[EpisodeId], steps: int):
+        """The policy of one rollout: per-episode random actions in place of ``None`` / ``RandomPolicy``."""
+        if not _is_random(policy):
+            return policy
+        spec = env.full_action_spec_unbatched if len(env.batch_size) else env.full_action_spec
+        actions = random_action_sequences(spec, seed=seed, episodes=episodes, steps=steps)
+        return _ReplayActions(actions, batched=len(env.batch_size) > 0)
+
+    def _batches(self, episodes: Sequence[EpisodeId]) -> list[list[tuple[EpisodeId, Task | None, bool]]]:
+        """The packed batches of ``episodes``: per env, the episode it runs, the task the callback
+        is told and whether its result is kept.
+
+        Batches hold one task's episodes (``pack_tasks=False``; the last is filled with further
+        episodes of the task, run and shown but not kept) or episodes of one budget
+        (``pack_tasks=True``; filled with repeats of its last episode, shown as ``None``).
+        """
+        n = self.num_envs
+        groups: dict = {}
+        for e in episodes:
+            groups.setdefault(self.tasks[e[0]].budget if self.pack_tasks else e[0], []).append(e)
+        batches = []
+        for group in groups.values():
+            for b in range(0, len(group), n):
+                chunk = [(e, self.tasks[e[0]], True) for e in group[b : b + n]]
+                last = chunk[-1][0]
+                for j in range(n - len(chunk)):
+                    if self.pack_tasks:
+                        chunk.append((last, None, False))
+                    else:
+                        chunk.append(((last[0], self.episodes_per_task + j), self.tasks[last[0]], False))
+                batches.append(chunk)
+        return batches
+
+    def _run_batch(self, batch, policy, seed: int, callback, results: dict) -> int:
+        """Run one packed batch; record its kept episodes. Returns their total steps."""
+        episodes = [e for e, _, _ in batch]
+        tasks = [self.tasks[i] for i, _ in episodes]
+        rollout_policy = self._policy_for(policy, self.env, seed, episodes, tasks[0].budget)
+        ok, st, lengths = self._episodes(self.env, tasks, rollout_policy, callback, shown=[s for _, s, _ in batch])
+        steps = 0
+        for (e, _, keep), o, s_, n in zip(batch, ok, st, lengths):
+            if keep:
+                results[e] = (o, s_)
+                steps += n
+        return steps
+
+    def _run_single(self, episode: EpisodeId, policy, seed: int, callback, results: dict) -> int:
+        """Run one episode alone (on ``single_env`` beside a batched env); returns its steps."""
+        env = self.single_env if self.single_env is not None else self.env
+        task = self.tasks[episode[0]]
+        rollout_policy = self._policy_for(policy, env, seed, [episode], task.budget)
+        (o,), (s_,), (n,) = self._episodes(env, [task], rollout_policy, callback)
+        results[episode] = (o, s_)
+        return n
+
+    def _schedule(self, policy) -> str:
+        """``"single"``, ``"packed"`` or ``"measured"`` (see the class docstring)."""
+        if not len(self.env.batch_size) or self.pack is False:
+            return "single"
+        if self.pack is True or self.single_env is None or not _is_random(policy):
+            return "packed"
+        return "measured"
+
+    def _run_all(self, policy, seed: int, callback) -> dict:
+        """Every episode's ``(success, steps)``, keyed by :data:`EpisodeId`."""
+        episodes = [(i, k) for i in range(len(self.tasks)) for k in range(self.episodes_per_task)]
+        results: dict = {}
+        mode = self._schedule(policy)
+        self.last_schedule = {"mode": mode}
+        if mode == "measured":  # time one packed batch and as many single episodes, then the cheaper way
+            first = self._batches(episodes)[0]
+            t0 = time.perf_counter()
+            packed_steps = self._run_batch(first, policy, seed, callback, results)
+            packed = (time.perf_counter() - t0) / max(packed_steps, 1)
+            alone = [e for e in episodes if e not in results][: self.num_envs]
+            t0 = time.perf_counter()
+            single_steps = sum(self._run_single(e, policy, seed, callback, results) for e in alone)
+            single = (time.perf_counter() - t0) / max(single_steps, 1) if alone else None
+            mode = "single" if single is not None and single < packed else "packed"
+            left = any(e not in results for e in episodes)
+            self.last_schedule.update(packed_s_per_step=packed, single_s_per_step=single, chosen=mode if left else None)
+        todo = [e for e in episodes if e not in results]
+        if mode == "single":
+            for e in todo:
+                self._run_single(e, policy, seed, callback, results)
+        else:
+            for batch in self._batches(todo) if todo else []:
+                self._run_batch(batch, policy, seed, callback, results)
+        return results
 
     def run(
         self,
@@ -435,11 +648,12 @@ class Evaluator:
         """Evaluate ``policy`` on every task; ``episodes_per_task`` episodes each.
 
         The torch RNG is seeded with ``seed`` inside a forked RNG state (the caller's RNG
-        is left untouched) and the env with ``env.set_seed(seed)``.
+        is left untouched) and the envs with ``set_seed(seed)``.
 
         Args:
-            policy: maps a tensordict to one with ``"action"``; ``None`` samples random
-                actions from the env's action spec.
+            policy: maps a tensordict to one with ``"action"``; ``None`` (or a ``RandomPolicy``)
+                plays uniform random actions from the env's action spec, drawn per episode
+                (:func:`random_action_sequences`).
             seed: evaluation seed.
             exploration_type: if given, the rollout runs under ``set_exploration_type``.
             callback: called after every rollout with its tasks (one per env; ``None``
@@ -452,43 +666,17 @@ class Evaluator:
         """
         if isinstance(seed, bool) or not isinstance(seed, int):
             raise ValueError(f"seed={seed!r} must be an int")
-        success: list[list[bool]] = []
-        steps: list[list[int | None]] = []
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(seed)
-            self.env.set_seed(seed)
+            for env in (self.env, self.single_env):
+                if env is not None:
+                    env.set_seed(seed)
             ctx = set_exploration_type(exploration_type) if exploration_type is not None else _null()
             with ctx, torch.no_grad():
-                if self.pack_tasks:
-                    return self._run_packed(policy, seed, callback)
-                for task in self.tasks:
-                    ok_t: list[bool] = []
-                    st_t: list[int | None] = []
-                    while len(ok_t) < self.episodes_per_task:
-                        ok, st = self._episodes(task, policy, callback)
-                        keep = self.episodes_per_task - len(ok_t)
-                        ok_t += ok[:keep]
-                        st_t += st[:keep]
-                    success.append(ok_t)
-                    steps.append(st_t)
-        return EvalResult(seed=seed, tasks=self.tasks, success=success, steps=steps)
-
-    def _run_packed(self, policy, seed: int, callback=None) -> EvalResult:
-        n = self.num_envs
-        success: list[list[bool]] = [[] for _ in self.tasks]
-        steps: list[list[int | None]] = [[] for _ in self.tasks]
-        by_budget: dict[int, list[int]] = {}
-        for i, t in enumerate(self.tasks):
-            by_budget.setdefault(t.budget, []).extend([i] * self.episodes_per_task)
-        for episodes in by_budget.values():
-            for b in range(0, len(episodes), n):
-                chunk = episodes[b : b + n]
-                batch = [self.tasks[i] for i in chunk]
-                pad = n - len(chunk)  # padding envs repeat the last task; the callback sees None
-                ok, st = self._episodes(batch + [batch[-1]] * pad, policy, callback, shown=batch + [None] * pad)
-                for i, o, s_ in zip(chunk, ok, st):
-                    success[i].append(o)
-                    steps[i].append(s_)
+                results = self._run_all(policy, seed, callback)
+        k = range(self.episodes_per_task)
+        success = [[results[i, e][0] for e in k] for i in range(len(self.tasks))]
+        steps = [[results[i, e][1] for e in k] for i in range(len(self.tasks))]
         return EvalResult(seed=seed, tasks=self.tasks, success=success, steps=steps)
 
 
