@@ -139,7 +139,7 @@ class LandmarkGraphTransform(Transform):
         idx = torch.where(finite, idx, none)
         best = torch.where(finite, best, torch.full_like(best, -1.0))
         localized = localized & (idx >= 0)
-        out["sfs"] = torch.where(torch.isfinite(agg), agg, torch.full_like(agg, -1.0))
+        out["sfs"] = agg.nan_to_num(nan=-1.0, posinf=-1.0, neginf=-1.0)  # -1 wherever not finite
         out["landmark"] = idx
         out["landmark_sfs"] = best
         out["localized"] = localized
@@ -160,7 +160,8 @@ class LandmarkGraphTransform(Transform):
         if hist is None:
             hist = torch.zeros(B, self.window, C, device=S.device)
             count = torch.zeros(B, dtype=torch.long, device=S.device)
-        hist = torch.cat([hist[:, 1:].to(S.device), S.clamp_min(-1.0).unsqueeze(1)], dim=1)
+        hist = torch.cat([hist[:, 1:].to(S.device), S.unsqueeze(1)], dim=1)
+        hist[:, -1].clamp_min_(-1.0)  # unused slots (-inf) enter the history as -1
         count = count.reshape(B).to(S.device)
         count = torch.where(fresh, torch.ones_like(count), (count + 1).clamp_max(self.window))
         return hist, count
