@@ -26,7 +26,9 @@ the time per episode (median over ``--eval-rounds`` interleaved rounds) and the 
         --json outputs/bench_localisation.json
 
 ``--write`` puts the tables into ``docs/benchmarks.md`` (section "Localisation and
-evaluation packing"); ``--markdown PATH`` writes them to a file.
+evaluation packing"); ``--markdown PATH`` writes them to a file. ``--device cuda`` runs the
+localisation part on a GPU (wall time after synchronising); ``--clock cpu`` times it by the
+thread's CPU time, which leaves out the time a busy machine kept the process off a core.
 """
 
 from __future__ import annotations
@@ -57,15 +59,16 @@ SECTION = "Localisation and evaluation packing"
 METHOD = (
     "One localisation is `LandmarkGraphTransform`'s work for {envs} envs per step (state SF, SFS matmul, "
     "history, W = 8 window median with the `{rule}` rule, outputs) against a graph of L landmarks with "
-    "{dim}-d SFs, every slot used, windows full, on `{device}`; \"SFS matmul\" is the `(B, d) x (d, L)` "
-    "product alone, timed in the same rounds, and the ratios are medians of per-round ratios ({rounds} rounds "
-    "of {repeats} calls, median per round). \"previous\" is the implementation before the selection-network "
-    "median (a sort of every window; a copy is kept in the script), whose outputs were checked equal to the "
-    "current ones in every round. \"median\" columns time the window median alone on the same history. "
-    "Target: localisation at most 1.3x the SFS matmul at L = 5,000, d = 2,048. The evaluation table times "
-    "random actions (`policy=None`) on the same episodes one env at a time, packed in a `SerialEnv` and with "
-    "`pack=\"auto\"`, per episode, each env carrying an eval policy's state (InitTracker and the primer of "
-    "{slots} landmark slots, W = 8); the three gave the same episodes."
+    "{dim}-d SFs, every slot used, windows full, on `{device}`, timed by {clock} time. \"SFS matmul\" is "
+    "the `(B, d) x (d, L)` product alone, timed in the same rounds; ratios are medians of per-round "
+    "ratios ({rounds} rounds of {repeats} calls, median per round). \"previous\" is the implementation "
+    "before the selection-network median (a sort of every window; a copy is kept in the script), whose "
+    "outputs were checked equal to the current ones in every round. The \"median\" columns time the "
+    "window median alone on the same history. Target: localisation at most 1.3x the SFS matmul at "
+    "L = 5,000, d = 2,048. The evaluation table times random actions (`policy=None`) on the same "
+    "episodes one env at a time, packed in a `SerialEnv` and with `pack=\"auto\"`, per episode, each env "
+    "carrying an eval policy's state (InitTracker and the primer of {slots} landmark slots, W = 8); the "
+    "three gave the same episodes."
 )
 WINDOW, DELTA_LOCAL, ACTIONS = 8, 0.9, 7  # the ViZDoom presets: W = 8, delta_local = 0.9, 7 actions
 
@@ -131,11 +134,15 @@ def _inputs(envs: int, dim: int, *, n: int, seed: int, device: str | torch.devic
     return [torch.randn(envs, ACTIONS, dim, generator=g).to(device) for _ in range(n)]
 
 
-def _clock(device: torch.device) -> float:
-    """``time.perf_counter()`` once the device's queued work is done."""
+CLOCKS = {"wall": time.perf_counter, "cpu": time.thread_time}
+
+
+def _clock(device: torch.device, kind: str = "wall") -> float:
+    """Wall time once the device's queued work is done, or this thread's CPU time (``"cpu"``:
+    leaves out the time a busy machine kept the process waiting for a core)."""
     if device.type == "cuda":
         torch.cuda.synchronize(device)
-    return time.perf_counter()
+    return CLOCKS[kind]()
 
 
 def _step_td(sf: torch.Tensor, state: dict) -> TensorDict:
@@ -148,9 +155,11 @@ def _same_outputs(a: TensorDictBase, b: TensorDictBase, keys) -> bool:
 
 
 def time_localisation(size: int, *, dim: int, envs: int, rule: str, rounds: int, repeats: int, seed: int,
-                      device: str | torch.device = "cpu") -> dict:
+                      device: str | torch.device = "cpu", clock: str = "wall") -> dict:
     """Per-call medians (seconds) of the SFS matmul, the localisation and the previous one."""
     device = torch.device(device)
+    if clock not in CLOCKS or (clock == "cpu" and device.type != "cpu"):
+        raise ValueError(f"clock={clock!r}: use 'wall', or 'cpu' on the CPU")
     t = synthetic_localiser(size, dim=dim, rule=rule, seed=seed, device=device)
     sfs_in = _inputs(envs, dim, n=WINDOW + 4, seed=seed, device=device)
     keys = ["landmark", "landmark_sfs", "localized", "landmark_from", "landmark_last", "sfs", "sfs_history",
@@ -176,18 +185,18 @@ def time_localisation(size: int, *, dim: int, envs: int, rule: str, rounds: int,
                 j = (r * repeats + i) % len(sfs_in)
                 if name == "matmul":
                     q = ssf[j]
-                    t0 = _clock(device)
+                    t0 = _clock(device, clock)
                     sfs(q, t.graph.sf)
                 elif name in ("median", "median_previous"):
                     fn = window_median if name == "median" else window_median_reference
-                    t0 = _clock(device)
+                    t0 = _clock(device, clock)
                     fn(hist, count, rule=rule)
                 else:
                     td = _step_td(sfs_in[j], steady)
                     with _implementation(name):
-                        t0 = _clock(device)
+                        t0 = _clock(device, clock)
                         t(td)
-                times.append(_clock(device) - t0)
+                times.append(_clock(device, clock) - t0)
             per_round[name].append(statistics.median(times))
         j = r % len(sfs_in)  # once per round, outside the timing: the same outputs
         outs = []
@@ -351,6 +360,8 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--eval-rounds", type=int, default=3)
     p.add_argument("--eval-slots", type=int, default=500, help="landmark slots of the primed policy state")
     p.add_argument("--device", default="cpu", help="where the localisation runs (cpu, cuda)")
+    p.add_argument("--clock", choices=sorted(CLOCKS), default="wall",
+                   help="localisation timer: wall time, or the thread's CPU time (a busy machine)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--json", default=None, help="write the results here")
@@ -371,12 +382,13 @@ def main(argv: list[str] | None = None) -> dict:
         "platform": {"python": platform.python_version(), "torch": torch.__version__,
                      "cpu": platform.processor() or platform.machine(), "threads": a.threads,
                      "load_average": os.getloadavg()[0]},
-        "dim": a.dim, "envs": a.envs, "window": WINDOW, "rule": a.rule, "device": a.device, "rows": [],
+        "dim": a.dim, "envs": a.envs, "window": WINDOW, "rule": a.rule, "device": a.device, "clock": a.clock,
+        "rows": [],
     }
     with torch.no_grad():
         for size in a.sizes:
             r = time_localisation(size, dim=a.dim, envs=a.envs, rule=a.rule, rounds=a.rounds, repeats=a.repeats,
-                                  seed=a.seed, device=a.device)
+                                  seed=a.seed, device=a.device, clock=a.clock)
             out["rows"].append(r)
             print(f"L={size}: matmul {_ms(r['seconds']['matmul'])}, localisation {_ms(r['seconds']['new'])} "
                   f"({r['ratio_to_matmul']['new']:.2f}x), previous {_ms(r['seconds']['previous'])} "
@@ -403,7 +415,7 @@ def main(argv: list[str] | None = None) -> dict:
     header = (f"Command: `{out['command']}`; {out['date']}; Python {out['platform']['python']}, torch "
               f"{out['platform']['torch']}, {a.threads} torch thread(s), load average "
               f"{out['platform']['load_average']:.1f} at the start. "
-              + METHOD.format(envs=a.envs, rule=a.rule, dim=a.dim, device=a.device, rounds=a.rounds,
+              + METHOD.format(envs=a.envs, rule=a.rule, dim=a.dim, device=a.device, clock=a.clock, rounds=a.rounds,
                               repeats=a.repeats, slots=a.eval_slots))
     if a.markdown:
         Path(a.markdown).parent.mkdir(parents=True, exist_ok=True)
