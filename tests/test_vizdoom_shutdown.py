@@ -227,3 +227,38 @@ def test_an_error_during_evaluation_closes_the_evaluation_engines(tmp_path, monk
     assert len(seen) == 1 and len(seen[0]) == 2  # the 2 evaluation engines ran ...
     assert engine_guard.child_engines() == set()  # ... and were closed
     assert _temp_folders(tmp) == []
+
+
+def test_an_error_in_the_random_baseline_closes_its_extra_engine_too(tmp_path, monkeypatch):
+    # the random-action baseline runs with one more, unbatched eval env (pack="auto"): when it
+    # fails, the two packed evaluation engines and that one are all closed
+    import torch
+
+    spec = importlib.util.spec_from_file_location("_example_sfl_vizdoom_baseline", ROOT / "examples" / "sfl_vizdoom.py")
+    example = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = example
+    spec.loader.exec_module(example)
+    seen = []
+
+    class FailingBaseline(example.Evaluator):
+        def run(self, policy, *args, **kwargs):
+            if policy is not None:
+                return super().run(policy, *args, **kwargs)
+            self.single_env.reset()  # the extra engine starts, as in a real evaluation
+            seen.append(sorted(engine_guard.child_engines()))
+            raise RuntimeError("baseline failed")
+
+    tmp = tmp_path / "tmp"
+    tmp.mkdir()
+    monkeypatch.setattr(example, "Evaluator", FailingBaseline)
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp))
+    monkeypatch.chdir(tmp_path)
+    threads = torch.get_num_threads()
+    try:
+        with pytest.raises(RuntimeError, match="baseline failed"):
+            example.main([*ARGV, "--frames", "64", "--out", str(tmp_path / "run")])
+    finally:
+        torch.set_num_threads(threads)
+    assert len(seen) == 1 and len(seen[0]) == 3  # 2 packed evaluation engines and the single one ...
+    assert engine_guard.child_engines() == set()  # ... all closed
+    assert _temp_folders(tmp) == []
