@@ -20,18 +20,32 @@ as the presets do after ``feature_train_frames`` (MiniGrid: the second half of a
 ``both`` (the default) measures each.
 
 In the same run, the same envs are collected with uniform random actions through the same
-``Collector`` with no learning (``random collection``): the loop's speed is reported as a
-ratio to it, which is what stays comparable on a noisy machine.
+``Collector`` with no learning (``random collection``), one batch of it after every measured
+batch of the loop, so that both see the same machine load: the loop's speed is reported as a
+ratio to it (``ratio_to_random``), which is what stays comparable on a noisy machine. The
+loop's clock runs from the first batch to the last (the start of its envs and collector and
+their shutdown are not counted) and stops while a random batch is collected.
+``cpu_ratio_to_random`` is the same ratio in thread CPU time of this process (the load of other
+processes does not enter it); it is given for MiniGrid only, whose envs run in this thread
+(ViZDoom's engine is another process).
+
+``--num-envs N [N ...]`` runs each preset with those numbers of envs (``frames_per_batch =
+16 N``: 16 steps of every env per batch, as the presets' 8 envs and 128 frames); with more than
+one, the table gains the fitted exponents ``k`` of ``time per vectorised step ~ N^k`` for the
+whole loop, random collection and each part.
 
 Presets (``--preset``): ``minigrid-fourroom``, ``minigrid-multiroom`` (3 rooms),
 ``vizdoom-cpu-fixed`` and ``vizdoom-cpu-random`` (generated 5x5 maze, grayscale 80x60, the
 ``cpu`` encoder) and the paper-scale ``vizdoom-fixed`` / ``vizdoom-random`` (RGB 160x120,
 ResNet-18 encoder, 2048-d features; the trainer runs on the CPU, so these are slow here).
-``all`` runs the four CPU presets one after the other.
+``all`` runs the four CPU presets one after the other. ``--phase both`` measures the phases a
+preset goes through: ``frozen`` only where it freezes its encoder (the MiniGrid presets; the
+ViZDoom presets train it throughout).
 
 Usage (heavy: wrap in the lock):
     flock /tmp/heavy.lock python benchmarks/bench_loop.py --preset all --json runs/bench_loop.json
     python benchmarks/bench_loop.py --preset vizdoom-cpu-fixed --frames 12288
+    flock /tmp/heavy.lock python benchmarks/bench_loop.py --preset all --num-envs 4 8 16
 """
 
 from __future__ import annotations
@@ -79,60 +93,96 @@ def make_setup(preset: str, *, seed: int):
     return env_fn, (lambda cfg: ViZDoomEncoder.preset("paper" if paper else "cpu")), 7, {}
 
 
-def random_collection_fps(env_fn, num_envs: int, frames: int, seed: int) -> float:
-    """Env steps per second of uniform random actions through a ``Collector`` (no learning)."""
-    from torchrl.collectors import Collector
-    from torchrl.envs import SerialEnv
+class RandomCollection:
+    """Uniform random actions through a ``Collector`` (no learning) on ``num_envs`` envs of
+    ``env_fn``, one batch of ``frames_per_batch`` frames per :meth:`batch` call (the first one,
+    which resets the envs, is collected when it starts and not timed)."""
 
-    env = SerialEnv(num_envs, env_fn) if num_envs > 1 else env_fn()
-    env.set_seed(seed)
-    per_batch = 16 * num_envs
-    collector = Collector(env, None, frames_per_batch=per_batch, total_frames=-1)
-    try:
-        it = iter(collector)
-        next(it)  # warm-up batch
-        t, n = time.perf_counter(), 0
-        while n < frames:
-            next(it)
-            n += per_batch
-        return n / (time.perf_counter() - t)
-    finally:
-        collector.shutdown()
-        env.close(raise_if_closed=False)
+    def __init__(self, env_fn, num_envs: int, frames_per_batch: int, seed: int) -> None:
+        from torchrl.collectors import Collector
+        from torchrl.envs import SerialEnv
+
+        self.env = SerialEnv(num_envs, env_fn) if num_envs > 1 else env_fn()
+        self.env.set_seed(seed)
+        self.collector = Collector(self.env, None, frames_per_batch=frames_per_batch, total_frames=-1)
+        self.frames, self.wall, self.cpu = 0, 0.0, 0.0
+        self._it = iter(self.collector)
+        next(self._it)  # warm-up batch
+
+    def batch(self) -> None:
+        t, c = time.perf_counter(), time.thread_time()
+        data = next(self._it)
+        self.wall += time.perf_counter() - t
+        self.cpu += time.thread_time() - c
+        self.frames += data.numel()
+
+    def close(self) -> None:
+        self.collector.shutdown()
+        self.env.close(raise_if_closed=False)
 
 
-def bench(preset: str, *, frames: int, warmup: int, seed: int, phase: str = "learning") -> dict:
-    """One preset's loop speed, its time shares and the random-collection ratio."""
+def freezes_encoder(preset: str) -> bool:
+    """Whether a preset freezes its encoder partway (so that it runs a ``frozen`` phase)."""
+    from torchrl_sfl.agents import SFLConfig
+
+    return bool(SFLConfig.preset(preset).feature_train_frames)
+
+
+def bench(preset: str, *, frames: int, warmup: int, seed: int, phase: str = "learning",
+          num_envs: int | None = None) -> dict:
+    """One preset's loop speed, its time shares and the random-collection ratio.
+
+    ``num_envs``: that many envs and ``frames_per_batch = 16 * num_envs`` (``None``: the preset's).
+    """
     from torchrl_sfl.agents import SFLConfig, SFLTrainer, build_sfl_modules
 
     env_fn, make_encoder, num_actions, extra = make_setup(preset, seed=seed)
     timers = dict.fromkeys(PARTS, 0.0)
     counts = {"learn": 0}
+    clock = {"measuring": False, "wall": 0.0, "cpu": 0.0, "t": 0.0, "c": 0.0}
+    random: list[RandomCollection] = []
+
+    def timed(part, fn, *args):
+        t = time.perf_counter()
+        out = fn(*args)
+        timers[part] += time.perf_counter() - t
+        return out
 
     class TimedTrainer(SFLTrainer):
         def learn(self, sample=None):
-            t = time.perf_counter()
-            out = super().learn(sample)
-            timers["learner"] += time.perf_counter() - t
             counts["learn"] += 1
-            return out
+            return timed("learner", super().learn, sample)
 
         def sample(self, num_batches=1):
-            t = time.perf_counter()
-            out = super().sample(num_batches)
-            timers["learner"] += time.perf_counter() - t
-            return out
+            return timed("learner", super().sample, num_batches)
 
         def update_graph(self, batch):
-            t = time.perf_counter()
-            super().update_graph(batch)
-            timers["graph"] += time.perf_counter() - t
+            timed("graph", super().update_graph, batch)
+
+        def _start_collector(self, remaining):
+            out = super()._start_collector(remaining)
+            if clock["measuring"]:  # the loop's clock starts once its envs and collector are up
+                for k in timers:
+                    timers[k] = 0.0
+                counts["learn"] = 0
+                clock["t"], clock["c"] = time.perf_counter(), time.thread_time()
+            return out
+
+        def _after_batch(self, batch, stats, frames0, t0, bar):
+            super()._after_batch(batch, stats, frames0, t0, bar)
+            if clock["measuring"]:  # stop the loop's clock, collect a random batch, restart it
+                clock["wall"] += time.perf_counter() - clock["t"]
+                clock["cpu"] += time.thread_time() - clock["c"]
+                random[0].batch()
+                clock["t"], clock["c"] = time.perf_counter(), time.thread_time()
 
     def config(total: int) -> SFLConfig:
         base = SFLConfig.preset(preset)
         over = dict(extra)
         if phase == "frozen":
             over["feature_train_frames"] = warmup // 2
+        if num_envs is not None:
+            over.update(num_envs=num_envs, frames_per_batch=16 * num_envs)
         return SFLConfig.preset(preset, total_frames=total, seed=seed,
                                 init_random_frames=min(base.init_random_frames, warmup // 2), **over)
 
@@ -146,38 +196,28 @@ def bench(preset: str, *, frames: int, warmup: int, seed: int, phase: str = "lea
     sf_model, graph, policy, _ = build_sfl_modules(cfg, encoder=encoder, obs_shape=obs_shape,
                                                    num_actions=num_actions)
     fwd = policy.forward
-
-    def timed_forward(td):
-        t = time.perf_counter()
-        out = fwd(td)
-        timers["policy"] += time.perf_counter() - t
-        return out
-
-    policy.forward = timed_forward
+    policy.forward = lambda td: timed("policy", fwd, td)
     trainer = TimedTrainer(cfg, env_fn=env_fn, sf_model=sf_model, graph=graph, policy=policy, progress=False,
                            stop_on_signals=False)
     ext = trainer.replay.extend
-
-    def timed_extend(data):
-        t = time.perf_counter()
-        out = ext(data)
-        timers["replay"] += time.perf_counter() - t
-        return out
-
-    trainer.replay.extend = timed_extend
+    trainer.replay.extend = lambda data: timed("replay", ext, data)
     trainer.train()  # warm-up: replay past init_random_frames, graph seeded, learning on
-    for k in timers:
-        timers[k] = 0.0
-    counts["learn"] = 0
-    trainer.config = config(warmup + frames)
-    t = time.perf_counter()
-    trainer.train()
-    wall = time.perf_counter() - t
+    random.append(RandomCollection(env_fn, cfg.num_envs, cfg.frames_per_batch, seed))
+    try:
+        trainer.config = config(warmup + frames)
+        clock["measuring"] = True
+        trainer.train()
+        clock["measuring"] = False
+    finally:
+        random[0].close()
+    wall, rand = clock["wall"], random[0]
     measured = trainer.frames - warmup
     share = {k: v / wall for k, v in timers.items()}
     share["env"] = 1.0 - sum(share.values())
-    rand_fps = random_collection_fps(env_fn, cfg.num_envs, max(2048, measured // 4), seed)
+    rand_fps = rand.frames / rand.wall
     loop_fps = measured / wall
+    in_process = preset.startswith("minigrid")  # ViZDoom's engine runs in another process
+    steps = measured / cfg.num_envs  # vectorised steps (one step of every env)
     return {
         "preset": preset,
         "phase": phase,
@@ -186,31 +226,72 @@ def bench(preset: str, *, frames: int, warmup: int, seed: int, phase: str = "lea
         "wall_s": round(wall, 2),
         "loop_steps_per_s": round(loop_fps, 1),
         "random_collection_steps_per_s": round(rand_fps, 1),
+        "random_frames": rand.frames,
         "ratio_to_random": round(loop_fps / rand_fps, 3),
+        "cpu_ratio_to_random": round((rand.cpu / rand.frames) / (clock["cpu"] / measured), 3) if in_process else None,
         "learner_steps": counts["learn"],
+        "learner_steps_per_env_step": round(counts["learn"] / measured, 4),
         "ms_per_learner_step": round(timers["learner"] / max(counts["learn"], 1) * 1e3, 2),
-        "ms_per_policy_call": round(timers["policy"] / (measured / cfg.num_envs) * 1e3, 3),
+        "ms_per_policy_call": round(timers["policy"] / steps * 1e3, 3),
         "share": {k: round(v, 3) for k, v in share.items()},
         # each part as the collection time it costs: its share of the loop times loop / random speed
         "cost_in_random_collections": {k: round(v * rand_fps / loop_fps, 3) for k, v in share.items()},
+        # milliseconds per vectorised step (one step of every env): the whole loop, random collection, each part
+        "ms_per_vector_step": {"loop": round(wall / steps * 1e3, 3),
+                               "random": round(rand.wall / (rand.frames / cfg.num_envs) * 1e3, 3),
+                               **{k: round(v * wall / steps * 1e3, 3) for k, v in share.items()}},
         "landmarks": int(trainer.graph.num_landmarks),
     }
 
 
+def scaling_exponents(results: list[dict]) -> dict:
+    """Per ``(preset, phase)`` measured at several ``num_envs``: the exponent ``k`` of
+    ``ms per vectorised step ~ num_envs^k`` for the loop, random collection and each part
+    (1: linear in the envs, as stepping them one after the other; 0: one batched call's cost).
+
+    Example:
+        >>> rows = [{"preset": "p", "phase": "learning", "num_envs": n,
+        ...          "ms_per_vector_step": {"loop": 2.0 * n, "policy": 3.0}} for n in (4, 8, 16)]
+        >>> {k: round(v, 6) for k, v in scaling_exponents(rows)["p/learning"].items()}
+        {'loop': 1.0, 'policy': 0.0}
+    """
+    from benchmarks.bench_localisation import power_law_exponent
+
+    groups: dict[str, list[dict]] = {}
+    for r in results:
+        groups.setdefault(f"{r['preset']}/{r['phase']}", []).append(r)
+    out = {}
+    for name, rows in groups.items():
+        if len({r["num_envs"] for r in rows}) < 2:
+            continue
+        sizes = [r["num_envs"] for r in rows]
+        out[name] = {k: power_law_exponent(sizes, [max(r["ms_per_vector_step"][k], 1e-6) for r in rows])
+                     for k in rows[0]["ms_per_vector_step"]}
+    return out
+
+
 def render(results: list[dict]) -> str:
-    """A markdown table of :func:`bench` results."""
+    """A markdown table of :func:`bench` results (and of their scaling exponents, if any)."""
     lines = [
-        "| preset | features | envs | loop steps/s | random collection steps/s | ratio "
-        "| env | policy | learner | graph | replay |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| preset | features | envs | loop steps/s | random collection steps/s | ratio | CPU-time ratio "
+        "| env | policy | learner | graph | replay | learner step | learner steps per env step |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in results:
         s = r["share"]
+        cpu = "" if r.get("cpu_ratio_to_random") is None else f"{r['cpu_ratio_to_random']:.2f}"
         lines.append(
             f"| {r['preset']} | {r['phase']} | {r['num_envs']} | {r['loop_steps_per_s']:.0f} "
-            f"| {r['random_collection_steps_per_s']:.0f}"
-            f" | {r['ratio_to_random']:.2f} | " + " | ".join(f"{100 * s[k]:.0f} %" for k in ("env",) + PARTS) + " |"
+            f"| {r['random_collection_steps_per_s']:.0f} | {r['ratio_to_random']:.2f} | {cpu} | "
+            + " | ".join(f"{100 * s[k]:.0f} %" for k in ("env",) + PARTS)
+            + f" | {r['ms_per_learner_step']:.1f} ms | {r['learner_steps_per_env_step']:.3g} |"
         )
+    fits = scaling_exponents(results)
+    if fits:
+        keys = list(next(iter(fits.values())))
+        lines += ["", "| preset / features | " + " | ".join(f"k ({k})" for k in keys) + " |",
+                  "|---|" + "---|" * len(keys)]
+        lines += [f"| {name} | " + " | ".join(f"{v[k]:.2f}" for k in keys) + " |" for name, v in fits.items()]
     return "\n".join(lines)
 
 
@@ -221,6 +302,9 @@ def main(argv=None) -> list[dict]:
     p.add_argument("--warmup", type=int, default=4096, help="env steps before measuring")
     p.add_argument("--phase", default="both", choices=("learning", "frozen", "both"),
                    help="measure while the encoder learns, after it is frozen, or both")
+    p.add_argument("--num-envs", type=int, nargs="+", default=None,
+                   help="numbers of envs to run each preset with (frames_per_batch = 16 per env); "
+                        "default: the preset's")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--json", default=None, help="write the results here")
@@ -228,12 +312,14 @@ def main(argv=None) -> list[dict]:
     torch.set_num_threads(args.threads)
     presets = CPU_PRESETS if args.preset == "all" else (args.preset,)
     results = []
-    phases = ("learning", "frozen") if args.phase == "both" else (args.phase,)
     for preset in presets:
+        phases = ((("learning", "frozen") if freezes_encoder(preset) else ("learning",)) if args.phase == "both"
+                  else (args.phase,))
         for phase in phases:
-            r = bench(preset, frames=args.frames, warmup=args.warmup, seed=args.seed, phase=phase)
-            print(json.dumps(r), flush=True)
-            results.append(r)
+            for n in args.num_envs or (None,):
+                r = bench(preset, frames=args.frames, warmup=args.warmup, seed=args.seed, phase=phase, num_envs=n)
+                print(json.dumps(r), flush=True)
+                results.append(r)
     meta = {
         "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
         "machine": f"{platform.processor() or platform.machine()}, {torch.get_num_threads()} torch thread(s)",
@@ -244,7 +330,8 @@ def main(argv=None) -> list[dict]:
     print(render(results))
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps({"meta": meta, "results": results}, indent=2))
+        Path(args.json).write_text(json.dumps({"meta": meta, "results": results,
+                                               "scaling_exponents": scaling_exponents(results)}, indent=2))
     return results
 
 
