@@ -57,6 +57,81 @@ def test_encoder_shapes_norm_and_per_frame_sharing():
     assert enc(x.reshape(3, 1, 4, 60, 80)).shape == (3, 1, 128)
 
 
+def _overlapping_slices(B: int, L: int, seed: int = 0) -> torch.Tensor:
+    """``(B, L, 4, 60, 80)`` slices of CatFrames-like stacks: stack t + 1 is stack t shifted by a frame."""
+    frames = torch.randint(0, 256, (B, L + 3, 1, 60, 80), dtype=torch.uint8, generator=torch.Generator().manual_seed(seed))
+    return torch.stack([frames[:, t : t + 4].flatten(2, 3) for t in range(L)], 1)
+
+
+def test_slice_features_encode_each_frame_once_and_equal_encoding_the_stacks():
+    torch.set_num_threads(1)
+    torch.manual_seed(0)
+    enc = ViZDoomEncoder.preset("cpu")
+    seen = []
+    enc.trunk.register_forward_hook(lambda m, i, o: seen.append(i[0].shape[0]))
+    B, L = 3, 9
+    slices = _overlapping_slices(B, L)
+    with torch.no_grad():
+        ref = enc(slices.flatten(0, 1))
+        seen.clear()
+        got = enc.slice_features(slices)
+        assert seen == [B * (L + 3)]  # 36 distinct frames instead of 4 x 27
+        # the same bits: each frame's features do not depend on the batch that computes them
+        assert torch.equal(got, ref)
+        index = torch.tensor([0, 4, 5, 13, 26])
+        seen.clear()
+        assert torch.equal(enc.slice_features(slices, index), ref[index])
+        assert seen == [9 + 4 + 4]  # stacks 0, 4 and 5 of slice 0 hold frames 0..8; 13 and 26 four each
+        # stacks that do not overlap (another slice's stack swapped in) are encoded as stacks
+        mixed = slices.clone()
+        mixed[1, 4] = slices[2, 4]
+        seen.clear()
+        assert torch.equal(enc.slice_features(mixed), enc(mixed.flatten(0, 1)))
+        assert seen[0] == 4 * B * L
+    # a frame network whose output depends on the batch (BatchNorm in training mode) is not regrouped
+    paper = ViZDoomEncoder.preset("paper")
+    assert not paper.batch_independent() and paper.eval().batch_independent() and enc.batch_independent()
+    enc.batch_independent = lambda: False
+    seen.clear()
+    with torch.no_grad():
+        enc.slice_features(slices)
+    assert seen == [4 * B * L]
+
+
+def test_losses_encode_frame_stacks_once_with_the_same_values():
+    # the SF loss encodes each distinct frame of its slices once: the same loss, bit for bit; the
+    # time-contrastive loss too: the same loss, and its gradient up to rounding (a frame shared by
+    # several stacks sums their gradients before the frame network's backward pass)
+    from torchrl_sfl.modules import SuccessorFeatureModel, SuccessorFeatureNetwork
+    from torchrl_sfl.objectives import SuccessorFeatureLoss
+
+    torch.set_num_threads(1)
+    torch.manual_seed(0)
+    B, T = 4, 16
+    enc = ViZDoomEncoder.preset("cpu")
+    model = SuccessorFeatureModel(enc, SuccessorFeatureNetwork(feature_dim=128, num_actions=7, hidden=(32,)))
+    slices = _overlapping_slices(B, T + 1, seed=1)
+    td = TensorDict({"pixels": slices[:, :T], "action": torch.randint(0, 7, (B, T)),
+                     "exploring": torch.ones(B, T, dtype=torch.bool),
+                     "next": {"pixels": slices[:, 1:], "terminated": torch.zeros(B, T, 1, dtype=torch.bool)}}, [B, T])
+    sf_loss = SuccessorFeatureLoss(model, gamma=0.95, n_steps=5)
+    tcl = lambda: TimeContrastiveLoss(enc, triplets_per_slice=4, generator=torch.Generator().manual_seed(2))  # noqa: E731
+
+    def run():
+        model.zero_grad()
+        sf = sf_loss(td)["loss_sf"]
+        t = tcl()(td)["loss_tcl"]
+        t.backward()
+        return sf.detach(), t.detach(), [p.grad.clone() for p in enc.parameters()]
+
+    sf_new, tcl_new, grads_new = run()
+    enc.slice_features = None  # encode_slices then calls the encoder on the stacks
+    sf_old, tcl_old, grads_old = run()
+    assert torch.equal(sf_new, sf_old) and torch.equal(tcl_new, tcl_old)
+    for a, b in zip(grads_new, grads_old):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
+
+
 def test_encoder_paper_preset_is_resnet18_2048():
     cfg = VIZDOOM_ENCODER_PRESETS["paper"]
     assert cfg["frame_channels"] == 3 and cfg["frame_size"] == (120, 160)

@@ -43,6 +43,7 @@ from torchrl_sfl.agents.shutdown import SignalStop, TrainingInterrupted
 from torchrl_sfl.landmarks.graph import LandmarkGraph
 from torchrl_sfl.landmarks.upkeep import LandmarkGraphUpkeep
 from torchrl_sfl.modules.successor import SuccessorFeatureModel
+from torchrl_sfl.objectives._common import encode_slices
 from torchrl_sfl.objectives.contrastive import TimeContrastiveLoss
 from torchrl_sfl.objectives.successor import SuccessorFeatureLoss
 from torchrl_sfl.policies.frontier import FrontierExplorationPolicy
@@ -72,7 +73,7 @@ def with_shared_features(sample: TensorDictBase, encoder: nn.Module, obs_key: st
     """
     B, T = sample.shape
     frames = torch.cat([sample.get(obs_key), sample.get(("next", obs_key))[:, -1:]], dim=1)
-    phi = encoder(frames.flatten(0, 1)).reshape(B, T + 1, -1)
+    phi = encode_slices(encoder, frames).reshape(B, T + 1, -1)  # (frame stacks: each frame once)
     sample = sample.clone(False)
     sample.set("features", phi[:, :T])
     sample.set(("next", "features"), phi[:, 1:])

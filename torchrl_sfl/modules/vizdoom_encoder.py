@@ -188,13 +188,70 @@ class ViZDoomEncoder(nn.Module):
             x = x / 255.0
         return self.head(self.trunk(x))
 
-    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+    def batch_independent(self) -> bool:
+        """Whether a frame's features do not depend on the other frames of its batch (no
+        BatchNorm in training mode, no dropout): then frames may be encoded in any grouping."""
+        return not any(m.training and isinstance(m, (nn.modules.batchnorm._BatchNorm, nn.modules.dropout._DropoutNd))
+                       for m in self.trunk.modules())
+
+    def slice_features(self, slices: torch.Tensor, index: torch.Tensor | None = None) -> torch.Tensor:
+        """Features of the stacks of time-contiguous slices, each distinct frame encoded once.
+
+        In a slice of consecutive steps of one episode (a ``SliceSampler`` slice of ``CatFrames``
+        observations), stack ``t + 1`` is stack ``t`` shifted by one frame, so ``L`` stacks hold
+        ``L + frame_stack - 1`` distinct frames instead of ``frame_stack * L``: the frame network
+        runs on those only, and each stack's features are gathered from its frames' (the
+        per-frame features are the same whichever batch computes them, so the result is
+        ``self(slices.flatten(0, 1)[index])``; bit for bit where the frame network's kernels
+        do not depend on the batch size, as on the x86 CPUs tested).
+
+        Falls back to encoding the stacks when they do not overlap so (checked on the pixels),
+        or when the frame network's output depends on its batch (:meth:`batch_independent`).
+
+        Args:
+            slices: ``(B, L, frame_stack * frame_channels, H, W)``.
+            index: flat indices into the ``B * L`` stacks to encode (default: all, in order).
+
+        Returns:
+            ``(len(index), feature_dim)`` (``(B * L, feature_dim)`` without ``index``).
+
+        Example:
+            >>> import torch
+            >>> enc = ViZDoomEncoder.preset("cpu")
+            >>> frames = torch.randint(0, 256, (2, 8, 1, 60, 80), dtype=torch.uint8)
+            >>> slices = torch.stack([frames[:, t : t + 4].flatten(2, 3) for t in range(5)], 1)  # (2, 5, 4, 60, 80)
+            >>> torch.allclose(enc.slice_features(slices), enc(slices.flatten(0, 1)), atol=1e-6)
+            True
+        """
+        B, L = slices.shape[:2]
+        S, C = self.frame_stack, self.frame_channels
+        flat = slices.flatten(0, 1)
+        if index is None:
+            index = torch.arange(B * L, device=slices.device)
+        stacks = slices.reshape(B, L, S, C, *slices.shape[-2:])
+        if (S == 1 or L == 1 or not self.batch_independent()
+                or not torch.equal(stacks[:, 1:, :-1], stacks[:, :-1, 1:])):
+            return self(flat[index])
+        self._check_shape(slices)
+        F = L + S - 1  # distinct frames per slice: the first stack's, then each stack's newest
+        frames = torch.cat([stacks[:, 0], stacks[:, 1:, -1]], dim=1).flatten(0, 1)  # (B * F, C, H, W)
+        needed = ((index // L) * F + index % L).unsqueeze(1) + torch.arange(S, device=slices.device)  # (N, S)
+        distinct, inverse = torch.unique(needed, return_inverse=True)
+        f = self.frame_features(frames[distinct])[inverse].reshape(index.shape[0], self.feature_dim)
+        if self.out_norm is not None:
+            f = fixed_norm(f, self.out_norm)
+        return f
+
+    def _check_shape(self, obs: torch.Tensor) -> None:
         if tuple(obs.shape[-3:]) != self.obs_shape:
             raise ValueError(
                 f"ViZDoomEncoder expects observations (*batch, {', '.join(map(str, self.obs_shape))}) "
                 f"({self.frame_stack} stacked frames of {self.frame_channels} channels); got {tuple(obs.shape)}. "
                 "Match the env's grayscale/downsample options to the encoder preset."
             )
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        self._check_shape(obs)
         batch = obs.shape[:-3]
         frames = obs.reshape(-1, self.frame_channels, *self.frame_size)
         f = self.frame_features(frames).reshape(*batch, self.feature_dim)

@@ -41,3 +41,17 @@ def read_key(tensordict: TensorDictBase, key: NestedKey, name: str, loss: str) -
         raise KeyError(f"{loss} reads {name!r} from {key!r}, which the input lacks "
                        f"(rename it with set_keys({name}=...))")
     return value
+
+
+def encode_slices(encoder, slices: torch.Tensor, index: torch.Tensor | None = None) -> torch.Tensor:
+    """``encoder`` on the observations of trajectory slices ``[B, L, ...]``: all of them
+    (``[B * L, d]``), or those at the flat ``index`` into the ``B * L``.
+
+    An encoder of frame stacks with a ``slice_features`` method (``ViZDoomEncoder``) encodes each
+    distinct frame of a slice once there; any other is called on the flattened observations.
+    """
+    fn = getattr(encoder, "slice_features", None)
+    if fn is not None:
+        return fn(slices, index)
+    flat = slices.flatten(0, 1)
+    return encoder(flat if index is None else flat[index])

@@ -10,7 +10,7 @@ from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.objectives import LossModule
 
-from torchrl_sfl.objectives._common import check_reduction, read_key
+from torchrl_sfl.objectives._common import check_reduction, encode_slices, read_key
 
 __all__ = ["TimeContrastiveLoss", "sample_triplet_indices"]
 
@@ -167,7 +167,7 @@ class TimeContrastiveLoss(LossModule):
         else:
             uniq, inverse = torch.unique(flat, return_inverse=True)
             obs = read_key(tensordict, self.tensor_keys.observation, "observation", "TimeContrastiveLoss")
-            emb = self.encoder(obs.flatten(0, 1)[uniq]).flatten(1)
+            emb = encode_slices(self.encoder, obs, uniq).flatten(1)  # (frame stacks: each frame once)
             f = emb[inverse]  # (B*k, 3, d)
         d_ap = (f[:, 0] - f[:, 1]).norm(dim=-1)
         d_an = (f[:, 0] - f[:, 2]).norm(dim=-1)

@@ -13,7 +13,7 @@ from torch import nn
 from torchrl.objectives import LossModule
 
 from torchrl_sfl.modules.successor import SuccessorFeatureModel
-from torchrl_sfl.objectives._common import check_reduction, masked_reduce, read_key
+from torchrl_sfl.objectives._common import check_reduction, encode_slices, masked_reduce, read_key
 
 __all__ = ["SuccessorFeatureLoss"]
 
@@ -173,8 +173,8 @@ class SuccessorFeatureLoss(LossModule):
             obs = read(keys.observation, "observation")
             next_last = read(keys.next_observation, "next_observation")[:, -1:]
             frames = torch.cat([obs, next_last], dim=1)  # s_0 .. s_T
-            with torch.no_grad():
-                phi = self.encoder(frames.flatten(0, 1)).reshape(B, T + 1, -1)
+            with torch.no_grad():  # (a frame-stack encoder encodes each distinct frame once: encode_slices)
+                phi = encode_slices(self.encoder, frames).reshape(B, T + 1, -1)
         # Successor states: s_{t+1} is obs[t+1] inside the slice, next_obs[T-1] at the end.
         action = read(keys.action, "action").reshape(B, T).long()
         exploring = read(keys.exploring, "exploring").reshape(B, T).bool()
