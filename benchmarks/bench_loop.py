@@ -138,14 +138,16 @@ def bench(preset: str, *, frames: int, warmup: int, seed: int, phase: str = "lea
 
     env_fn, make_encoder, num_actions, extra = make_setup(preset, seed=seed)
     timers = dict.fromkeys(PARTS, 0.0)
+    cpu_timers = dict.fromkeys(PARTS, 0.0)  # thread CPU time of each part
     counts = {"learn": 0}
     clock = {"measuring": False, "wall": 0.0, "cpu": 0.0, "t": 0.0, "c": 0.0}
     random: list[RandomCollection] = []
 
     def timed(part, fn, *args):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.thread_time()
         out = fn(*args)
         timers[part] += time.perf_counter() - t
+        cpu_timers[part] += time.thread_time() - c
         return out
 
     class TimedTrainer(SFLTrainer):
@@ -163,7 +165,7 @@ def bench(preset: str, *, frames: int, warmup: int, seed: int, phase: str = "lea
             out = super()._start_collector(remaining)
             if clock["measuring"]:  # the loop's clock starts once its envs and collector are up
                 for k in timers:
-                    timers[k] = 0.0
+                    timers[k] = cpu_timers[k] = 0.0
                 counts["learn"] = 0
                 clock["t"], clock["c"] = time.perf_counter(), time.thread_time()
             return out
@@ -240,6 +242,12 @@ def bench(preset: str, *, frames: int, warmup: int, seed: int, phase: str = "lea
         "ms_per_vector_step": {"loop": round(wall / steps * 1e3, 3),
                                "random": round(rand.wall / (rand.frames / cfg.num_envs) * 1e3, 3),
                                **{k: round(v * wall / steps * 1e3, 3) for k, v in share.items()}},
+        # the same in thread CPU time (MiniGrid only: ViZDoom's engine runs in another process)
+        "cpu_ms_per_vector_step": {"loop": round(clock["cpu"] / steps * 1e3, 3),
+                                   "random": round(rand.cpu / (rand.frames / cfg.num_envs) * 1e3, 3),
+                                   **{k: round(v / steps * 1e3, 3) for k, v in cpu_timers.items()},
+                                   "env": round((clock["cpu"] - sum(cpu_timers.values())) / steps * 1e3, 3)}
+        if in_process else None,
         "landmarks": int(trainer.graph.num_landmarks),
     }
 
