@@ -132,6 +132,52 @@ def test_losses_encode_frame_stacks_once_with_the_same_values():
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
 
 
+def test_step_features_reuse_the_previous_frames_and_equal_encoding_the_stacks():
+    # CatFrames-like stacks of 5 envs that reset at random: each step encodes the newest frame of
+    # every continuing env and the whole stack of the others; the features are those of the stacks
+    torch.set_num_threads(1)
+    torch.manual_seed(0)
+    enc = ViZDoomEncoder.preset("cpu")
+    B, T = 5, 12
+    g = torch.Generator().manual_seed(1)
+    raw = torch.randint(0, 256, (B, T, 1, 60, 80), dtype=torch.uint8, generator=g)
+    resets = torch.rand(B, T, generator=g) < 0.2
+    cache, stacks = {}, [None] * B
+    opt = torch.optim.SGD(enc.parameters(), lr=0.1)
+    for t in range(T):
+        for b in range(B):
+            stacks[b] = [raw[b, t]] * 4 if t == 0 or resets[b, t] else stacks[b][1:] + [raw[b, t]]
+        obs = torch.stack([torch.cat(s_, 0) for s_ in stacks])
+        before = dict(cache)
+        with torch.no_grad():
+            got = enc.step_features(obs, cache)
+            assert torch.equal(got, enc(obs)), t
+        if t and t != 7:  # continuing envs: their newest frame only
+            continuing = int((~resets[:, t]).sum())
+            assert cache["encoded"] - before["encoded"] == continuing + 4 * (B - continuing), t
+        if t == 6:  # a weight update: the next step encodes every stack again
+            enc(obs).sum().backward()
+            opt.step()
+        if t == 7:
+            assert cache["encoded"] - before["encoded"] == 4 * B
+    assert not cache.get("disabled") and cache["reused"] > 0
+    # with gradient, the stacks are encoded (nothing kept)
+    assert torch.equal(enc.step_features(obs, {}), enc(obs))
+    # the SF model and the localiser go through it; another model's forward is kept
+    from torchrl_sfl.modules import SuccessorFeatureModel, SuccessorFeatureNetwork
+
+    model = SuccessorFeatureModel(enc, SuccessorFeatureNetwork(feature_dim=128, num_actions=7, hidden=(16,)))
+    with torch.no_grad():
+        assert torch.equal(model.step_sf(obs, {}), model(obs))
+
+    class Shifted(SuccessorFeatureModel):
+        def forward(self, o):
+            return super().forward(o) + 1.0
+
+    with torch.no_grad():
+        assert torch.equal(Shifted(enc, model.sf_net).step_sf(obs, {}), model(obs) + 1.0)
+
+
 def test_encoder_paper_preset_is_resnet18_2048():
     cfg = VIZDOOM_ENCODER_PRESETS["paper"]
     assert cfg["frame_channels"] == 3 and cfg["frame_size"] == (120, 160)

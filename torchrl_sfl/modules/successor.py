@@ -131,6 +131,17 @@ class SuccessorFeatureModel(nn.Module):
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         return self.sf_from_features(self.features(obs))
 
+    def step_sf(self, obs: torch.Tensor, cache: dict) -> torch.Tensor:
+        """:meth:`forward` for one step of a batch of envs, ``cache`` kept by the caller from
+        step to step: an encoder with a ``step_features(obs, cache)`` method
+        (:meth:`~torchrl_sfl.modules.ViZDoomEncoder.step_features`: frame stacks) encodes only
+        what it did not see at the previous step; the result is the same."""
+        step = getattr(self.encoder, "step_features", None)
+        if step is None or type(self).forward is not SuccessorFeatureModel.forward \
+                or type(self).features is not SuccessorFeatureModel.features:
+            return self(obs)
+        return self.sf_from_features(step(obs, cache))
+
     def used_sf(self, sf: torch.Tensor) -> torch.Tensor:
         """``psi(s, .)`` as used for SFS and navigation: minus ``sf_offset`` if ``center``."""
         return sf - self.sf_offset if self.center else sf

@@ -19,6 +19,7 @@ Two presets (:data:`VIZDOOM_ENCODER_PRESETS`):
 
 from __future__ import annotations
 
+import itertools
 from typing import Sequence
 
 import torch
@@ -240,6 +241,75 @@ class ViZDoomEncoder(nn.Module):
         f = self.frame_features(frames[distinct])[inverse].reshape(index.shape[0], self.feature_dim)
         if self.out_norm is not None:
             f = fixed_norm(f, self.out_norm)
+        return f
+
+    def step_features(self, obs: torch.Tensor, cache: dict) -> torch.Tensor:
+        """Features of one step's observations ``(B, frame_stack * frame_channels, H, W)`` of
+        ``B`` envs, reusing the frames of their previous step's stacks.
+
+        A frame stack holds its env's last ``frame_stack`` frames, so from one step to the next
+        ``frame_stack - 1`` frames of each env's stack are those of its previous stack: their
+        features are kept in ``cache`` (a dict owned by the caller, e.g. a policy's localiser,
+        that sees its envs step after step) and only each env's newest frame is encoded. An env
+        whose stack is not its previous one shifted by one frame (a new episode, another env,
+        the first call) gets its whole stack encoded. The reuse is checked on the pixels, and
+        tied to the weights: parameters or buffers changed in place (an optimiser step,
+        ``load_state_dict``) or replaced clear it (writes through ``.data`` do not show: call
+        ``cache.clear()`` after those).
+
+        The result is ``self(obs)``, bit for bit: the first time each number of frames is
+        encoded, and every ``cache["check_every"]`` calls (default 1024), it is compared with
+        encoding the stacks, and a difference (frame-network kernels whose results depend on the
+        batch size) turns the reuse off for good (``cache["disabled"]``). Without gradient only,
+        and only while the frame network is :meth:`batch_independent`; otherwise it is
+        ``self(obs)``.
+
+        Example:
+            >>> import torch
+            >>> enc, cache = ViZDoomEncoder.preset("cpu"), {}
+            >>> frames = torch.randint(0, 256, (4, 6, 1, 60, 80), dtype=torch.uint8)  # 4 envs, 6 steps
+            >>> with torch.no_grad():
+            ...     out = [enc.step_features(frames[:, t : t + 4].flatten(1, 2), cache) for t in range(3)]
+            >>> cache["encoded"], cache["reused"]  # 16 frames, then 4 per step; 12 per step reused
+            (24, 24)
+            >>> with torch.no_grad():
+            ...     torch.equal(out[-1], enc(frames[:, 2:6].flatten(1, 2)))
+            True
+        """
+        self._check_shape(obs)
+        S = self.frame_stack
+        if (obs.dim() != 4 or S == 1 or torch.is_grad_enabled() or cache.get("disabled")
+                or not self.batch_independent()):
+            return self(obs)
+        B = obs.shape[0]
+        stacks = obs.reshape(B, S, self.frame_channels, *self.frame_size)
+        key = tuple((t.data_ptr(), t._version) for t in itertools.chain(self.parameters(), self.buffers()))
+        prev = cache.get("stacks")
+        if prev is not None and prev.shape == stacks.shape and cache.get("key") == key:
+            keep = (stacks[:, :-1] == prev[:, 1:]).flatten(1).all(dim=1)
+        else:
+            keep = torch.zeros(B, dtype=torch.bool, device=obs.device)
+        kept, fresh = keep.nonzero().squeeze(1), (~keep).nonzero().squeeze(1)
+        new = torch.cat([stacks[kept, -1], stacks[fresh].flatten(0, 1)])  # kept envs' newest, others' stacks
+        f_new = self.frame_features(new)
+        frames = f_new.new_empty(B, S, f_new.shape[-1])
+        frames[fresh] = f_new[kept.numel():].reshape(fresh.numel(), S, f_new.shape[-1])
+        if kept.numel():
+            frames[kept] = torch.cat([cache["frames"][kept, 1:], f_new[: kept.numel()].unsqueeze(1)], dim=1)
+        f = frames.reshape(B, self.feature_dim)
+        if self.out_norm is not None:
+            f = fixed_norm(f, self.out_norm)
+        cache["calls"] = cache.get("calls", 0) + 1
+        checked = cache.setdefault("checked", set())
+        if kept.numel() and (new.shape[0] not in checked or cache["calls"] % cache.get("check_every", 1024) == 0):
+            full = self(obs)
+            if not torch.equal(full, f):  # this build's kernels depend on the batch size: no reuse
+                cache.clear()
+                cache["disabled"] = True
+                return full
+            checked.add(new.shape[0])
+        cache.update(stacks=stacks.clone(), frames=frames, key=key,
+                     encoded=cache.get("encoded", 0) + new.shape[0], reused=cache.get("reused", 0) + (S - 1) * kept.numel())
         return f
 
     def _check_shape(self, obs: torch.Tensor) -> None:

@@ -98,6 +98,7 @@ class LandmarkGraphTransform(Transform):
         if median_rule not in ("lower", "authors"):
             raise ValueError(f"median_rule={median_rule!r}: use 'lower' or 'authors'")
         self.median_rule = median_rule
+        self._step_cache: dict = {}  # the SF model's per-step encoder cache (SuccessorFeatureModel.step_sf)
 
     # ------------------------------------------------------------------ core
     def _compute(self, obs_td: TensorDictBase, prev: TensorDictBase | None, fresh: torch.Tensor | None) -> dict:
@@ -106,8 +107,10 @@ class LandmarkGraphTransform(Transform):
             was = model.training
             model.eval()
             try:
-                with torch.no_grad():
-                    sf = model(obs_td.get(self.in_key))
+                with torch.no_grad():  # (a frame-stack encoder reuses the frames of the previous step)
+                    step = getattr(model, "step_sf", None)
+                    obs = obs_td.get(self.in_key)
+                    sf = model(obs) if step is None else step(obs, self._step_cache)
                     if hasattr(model, "used_sf"):  # centred SFs (SuccessorFeatureModel(center=True))
                         sf = model.used_sf(sf)
             finally:
