@@ -106,8 +106,10 @@ class RandomCollection:
         self.env.set_seed(seed)
         self.collector = Collector(self.env, None, frames_per_batch=frames_per_batch, total_frames=-1)
         self.frames, self.wall, self.cpu = 0, 0.0, 0.0
+        self.env_step = time_env_steps(self.collector)
         self._it = iter(self.collector)
         next(self._it)  # warm-up batch
+        self.env_step[0] = 0.0
 
     def batch(self) -> None:
         t, c = time.perf_counter(), time.thread_time()
@@ -119,6 +121,22 @@ class RandomCollection:
     def close(self) -> None:
         self.collector.shutdown()
         self.env.close(raise_if_closed=False)
+
+
+def time_env_steps(collector) -> list[float]:
+    """Time the env steps of ``collector`` (``step_and_maybe_reset``: the env, its transforms,
+    ``step_mdp``): returns the one-element list their seconds are summed in."""
+    env, seconds = collector.env, [0.0]
+    step = env.step_and_maybe_reset
+
+    def timed_step(td):
+        t = time.perf_counter()
+        out = step(td)
+        seconds[0] += time.perf_counter() - t
+        return out
+
+    env.step_and_maybe_reset = timed_step
+    return seconds
 
 
 def freezes_encoder(preset: str) -> bool:
@@ -142,6 +160,7 @@ def bench(preset: str, *, frames: int, warmup: int, seed: int, phase: str = "lea
     counts = {"learn": 0}
     clock = {"measuring": False, "wall": 0.0, "cpu": 0.0, "t": 0.0, "c": 0.0}
     random: list[RandomCollection] = []
+    env_step: list[list[float]] = []  # seconds in the loop's env steps (time_env_steps)
 
     def timed(part, fn, *args):
         t, c = time.perf_counter(), time.thread_time()
@@ -164,6 +183,7 @@ def bench(preset: str, *, frames: int, warmup: int, seed: int, phase: str = "lea
         def _start_collector(self, remaining):
             out = super()._start_collector(remaining)
             if clock["measuring"]:  # the loop's clock starts once its envs and collector are up
+                env_step[:] = [time_env_steps(out[0])]
                 for k in timers:
                     timers[k] = cpu_timers[k] = 0.0
                 counts["learn"] = 0
@@ -239,9 +259,13 @@ def bench(preset: str, *, frames: int, warmup: int, seed: int, phase: str = "lea
         # each part as the collection time it costs: its share of the loop times loop / random speed
         "cost_in_random_collections": {k: round(v * rand_fps / loop_fps, 3) for k, v in share.items()},
         # milliseconds per vectorised step (one step of every env): the whole loop, random collection, each part
+        # (env_step: the part of env spent in the env's step_and_maybe_reset, the rest being the
+        # collector's and the trainer's bookkeeping; random_env_step: the same in random collection)
         "ms_per_vector_step": {"loop": round(wall / steps * 1e3, 3),
                                "random": round(rand.wall / (rand.frames / cfg.num_envs) * 1e3, 3),
-                               **{k: round(v * wall / steps * 1e3, 3) for k, v in share.items()}},
+                               **{k: round(v * wall / steps * 1e3, 3) for k, v in share.items()},
+                               "env_step": round(env_step[0][0] / steps * 1e3, 3),
+                               "random_env_step": round(rand.env_step[0] / (rand.frames / cfg.num_envs) * 1e3, 3)},
         # the same in thread CPU time (MiniGrid only: ViZDoom's engine runs in another process)
         "cpu_ms_per_vector_step": {"loop": round(clock["cpu"] / steps * 1e3, 3),
                                    "random": round(rand.cpu / (rand.frames / cfg.num_envs) * 1e3, 3),
