@@ -1,0 +1,39 @@
+"""The whole-loop benchmark at a tiny size: it runs, its shares and ratios add up, and
+``--num-envs`` fits the scaling exponents."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from benchmarks.bench_loop import main, render, scaling_exponents
+
+
+def test_bench_loop_runs_fourroom_at_two_env_counts(tmp_path):
+    path = tmp_path / "b.json"
+    results = main(["--preset", "minigrid-fourroom", "--phase", "learning", "--frames", "128", "--warmup", "128",
+                    "--num-envs", "2", "4", "--json", str(path)])
+    assert [(r["num_envs"], r["phase"]) for r in results] == [(2, "learning"), (4, "learning")]
+    for r in results:
+        assert r["frames"] == 128 and r["random_frames"] == 128  # one random batch after each loop batch
+        assert r["learner_steps"] == 128 // 8 and r["learner_steps_per_env_step"] == pytest.approx(1 / 8)
+        assert sum(r["share"].values()) == pytest.approx(1.0, abs=3e-3) and all(v >= 0 for v in r["share"].values())
+        assert r["ratio_to_random"] == pytest.approx(r["loop_steps_per_s"] / r["random_collection_steps_per_s"],
+                                                     rel=1e-2)
+        ms = r["ms_per_vector_step"]
+        assert ms["loop"] == pytest.approx(sum(ms[k] for k in ("env", "policy", "learner", "graph", "replay")),
+                                           rel=1e-2)
+        assert 0 < ms["env_step"] <= ms["env"] + 1e-3 and r["cpu_ratio_to_random"] > 0
+    saved = json.loads(path.read_text())
+    assert set(saved["scaling_exponents"]) == {"minigrid-fourroom/learning"}
+    assert "k (loop)" in render(results) and "| minigrid-fourroom | learning | 4 |" in render(results)
+
+
+def test_scaling_exponents_fit_power_laws_per_preset_and_phase():
+    rows = [{"preset": "p", "phase": ph, "num_envs": n, "ms_per_vector_step": {"loop": 3.0 * n ** 0.5, "env": 1.0 * n}}
+            for ph in ("learning", "frozen") for n in (4, 8, 16)]
+    rows.append({"preset": "q", "phase": "learning", "num_envs": 8, "ms_per_vector_step": {"loop": 1.0, "env": 1.0}})
+    fits = scaling_exponents(rows)
+    assert set(fits) == {"p/learning", "p/frozen"}  # one env count: nothing to fit
+    assert fits["p/frozen"]["loop"] == pytest.approx(0.5) and fits["p/frozen"]["env"] == pytest.approx(1.0)
