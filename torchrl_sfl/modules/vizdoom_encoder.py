@@ -289,19 +289,26 @@ class ViZDoomEncoder(nn.Module):
             keep = (stacks[:, :-1] == prev[:, 1:]).flatten(1).all(dim=1)
         else:
             keep = torch.zeros(B, dtype=torch.bool, device=obs.device)
-        kept, fresh = keep.nonzero().squeeze(1), (~keep).nonzero().squeeze(1)
-        new = torch.cat([stacks[kept, -1], stacks[fresh].flatten(0, 1)])  # kept envs' newest, others' stacks
-        f_new = self.frame_features(new)
-        frames = f_new.new_empty(B, S, f_new.shape[-1])
-        frames[fresh] = f_new[kept.numel():].reshape(fresh.numel(), S, f_new.shape[-1])
-        if kept.numel():
-            frames[kept] = torch.cat([cache["frames"][kept, 1:], f_new[: kept.numel()].unsqueeze(1)], dim=1)
+        n_kept = int(keep.sum())
+        if n_kept == B:  # every env goes on: its newest frame
+            new = stacks[:, -1]
+            frames = torch.cat([cache["frames"][:, 1:], self.frame_features(new).unsqueeze(1)], dim=1)
+        elif n_kept == 0:  # every stack, as forward encodes them
+            new = stacks.flatten(0, 1)
+            frames = self.frame_features(new).reshape(B, S, -1)
+        else:
+            kept, fresh = keep.nonzero().squeeze(1), (~keep).nonzero().squeeze(1)
+            new = torch.cat([stacks[kept, -1], stacks[fresh].flatten(0, 1)])  # kept envs' newest, others' stacks
+            f_new = self.frame_features(new)
+            frames = f_new.new_empty(B, S, f_new.shape[-1])
+            frames[fresh] = f_new[n_kept:].reshape(fresh.numel(), S, f_new.shape[-1])
+            frames[kept] = torch.cat([cache["frames"][kept, 1:], f_new[:n_kept].unsqueeze(1)], dim=1)
         f = frames.reshape(B, self.feature_dim)
         if self.out_norm is not None:
             f = fixed_norm(f, self.out_norm)
         cache["calls"] = cache.get("calls", 0) + 1
         checked = cache.setdefault("checked", set())
-        if kept.numel() and (new.shape[0] not in checked or cache["calls"] % cache.get("check_every", 1024) == 0):
+        if n_kept and (new.shape[0] not in checked or cache["calls"] % cache.get("check_every", 1024) == 0):
             full = self(obs)
             if not torch.equal(full, f):  # this build's kernels depend on the batch size: no reuse
                 cache.clear()
@@ -309,7 +316,7 @@ class ViZDoomEncoder(nn.Module):
                 return full
             checked.add(new.shape[0])
         cache.update(stacks=stacks.clone(), frames=frames, key=key,
-                     encoded=cache.get("encoded", 0) + new.shape[0], reused=cache.get("reused", 0) + (S - 1) * kept.numel())
+                     encoded=cache.get("encoded", 0) + new.shape[0], reused=cache.get("reused", 0) + (S - 1) * n_kept)
         return f
 
     def _check_shape(self, obs: torch.Tensor) -> None:
