@@ -14,9 +14,10 @@ from typing import Sequence
 
 import torch
 from torch import nn
-from torchrl.data import LazyTensorStorage, SliceSampler, TensorDictReplayBuffer
+from torchrl.data import SliceSampler, TensorDictReplayBuffer
 
 from torchrl_sfl.agents.config import SFLConfig
+from torchrl_sfl.agents.replay_storage import RowCopyTensorStorage
 from torchrl_sfl.landmarks.graph import LandmarkGraph
 from torchrl_sfl.modules.successor import SuccessorFeatureModel, SuccessorFeatureNetwork
 from torchrl_sfl.objectives.contrastive import TimeContrastiveLoss
@@ -175,9 +176,11 @@ def build_sfl_replay(config: SFLConfig) -> TensorDictReplayBuffer:
     single-trajectory slices of ``config.slice_len`` steps keyed by the collector's
     ``("collector", "traj_ids")`` (reshape a sample of ``batch_size`` to
     ``[batch_size // slice_len, slice_len]``). The losses read ``obs_key``, ``action``,
-    ``exploring``, ``("next", obs_key)`` and ``("next", "terminated")``."""
+    ``exploring``, ``("next", obs_key)`` and ``("next", "terminated")``. The storage is a
+    :class:`~torchrl_sfl.agents.replay_storage.RowCopyTensorStorage` (``LazyTensorStorage`` with
+    block copies)."""
     return TensorDictReplayBuffer(
-        storage=LazyTensorStorage(config.replay_size),
+        storage=RowCopyTensorStorage(config.replay_size),
         sampler=SliceSampler(slice_len=config.slice_len, traj_key=("collector", "traj_ids"), strict_length=True),
     )
 
