@@ -20,7 +20,7 @@ def test_bench_loop_runs_fourroom_at_two_env_counts(tmp_path):
         assert r["learner_steps"] == 128 // 8 and r["learner_steps_per_env_step"] == pytest.approx(1 / 8)
         assert sum(r["share"].values()) == pytest.approx(1.0, abs=3e-3) and all(v >= 0 for v in r["share"].values())
         assert r["ratio_to_random"] == pytest.approx(r["loop_steps_per_s"] / r["random_collection_steps_per_s"],
-                                                     rel=1e-2)
+                                                     rel=1e-2, abs=1e-3)  # (rounded to 3 decimals)
         ms = r["ms_per_vector_step"]
         assert ms["loop"] == pytest.approx(sum(ms[k] for k in ("env", "policy", "learner", "graph", "replay")),
                                            rel=1e-2)
