@@ -34,8 +34,8 @@ import numbers
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any, NamedTuple
 
-__all__ = ["Rule", "CrossRule", "validate", "check_types", "value_kind", "INT", "FLOAT", "BOOL", "STR", "NONE",
-           "INTS"]
+__all__ = ["Rule", "CrossRule", "validate", "check_types", "value_kind", "described", "field_help", "INT", "FLOAT",
+           "BOOL", "STR", "NONE", "INTS"]
 
 #: value kinds a :class:`Rule` can accept
 INT, FLOAT, BOOL, STR, NONE, INTS = "int", "float", "bool", "str", "none", "ints"
@@ -66,6 +66,25 @@ class CrossRule(NamedTuple):
     field: str
     ok: Callable[[Any], bool]
     hint: str
+
+
+def described(default: Any, help: str) -> Any:
+    """A dataclass field with a default and its meaning in one line (``metadata["help"]``):
+    the command line's ``--help`` shows it beside the field's type and default.
+
+    Example:
+        >>> @dataclasses.dataclass
+        ... class Tiny:
+        ...     lr: float = described(0.1, "learning rate")
+        >>> field_help(Tiny)
+        {'lr': 'learning rate'}
+    """
+    return dataclasses.field(default=default, metadata={"help": help})
+
+
+def field_help(cls: Any) -> dict[str, str]:
+    """``{field: its one-line meaning}`` of a config dataclass (``""`` for a field without one)."""
+    return {f.name: f.metadata.get("help", "") for f in dataclasses.fields(cls)}
 
 
 def value_kind(value: Any) -> str | None:

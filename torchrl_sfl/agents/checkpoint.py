@@ -414,23 +414,26 @@ def delete_checkpoint(path: str | os.PathLike) -> None:
 
 def trim_csv_log(logger, step: float) -> None:
     """Drop the rows past ``step`` (logged after the resumed checkpoint by a run that was
-    killed) and a last line cut off mid-write from every ``scalars/*.csv`` file of torchrl's
-    ``CSVLogger``, so that a resumed run continues its log without repeated steps (any other
-    logger: nothing is done).
+    killed) and a last line cut off mid-write from every CSV file of torchrl's ``CSVLogger``,
+    ``scalars/**/*.csv`` (nested metric names such as ``train/loss_sf`` are folders), so that
+    a resumed run continues its log without repeated steps. A logger holding several
+    (``loggers``, e.g. :class:`~torchrl_sfl.recipes.run_folder.FanOutLogger`) has each of its
+    CSV loggers trimmed; any other logger: nothing is done.
     """
     from torchrl.record.loggers import CSVLogger
 
-    if not isinstance(logger, CSVLogger):
-        return
-    exp = logger.experiment
-    for f in sorted((Path(exp.log_dir) / "scalars").rglob("*.csv")):
-        lines = f.read_text().splitlines(keepends=True)
-        keep = [line for line in lines if line.endswith("\n") and _csv_step(line) <= step]
-        if len(keep) == len(lines):
+    for lg in getattr(logger, "loggers", [logger]):
+        if not isinstance(lg, CSVLogger):
             continue
-        for name in [n for n in exp.files if Path(n) == f]:  # reopened (appending) at the next row
-            exp.files.pop(name).close()
-        atomic_write_text("".join(keep), f)
+        exp = lg.experiment
+        for f in sorted((Path(exp.log_dir) / "scalars").rglob("*.csv")):
+            lines = f.read_text().splitlines(keepends=True)
+            keep = [line for line in lines if line.endswith("\n") and _csv_step(line) <= step]
+            if len(keep) == len(lines):
+                continue
+            for name in [n for n in exp.files if Path(n).resolve() == f.resolve()]:  # reopened at the next row
+                exp.files.pop(name).close()
+            atomic_write_text("".join(keep), f)
 
 
 def _csv_step(line: str) -> float:

@@ -12,9 +12,11 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Any, Mapping, Sequence
 
-from torchrl_sfl.agents._validation import BOOL, FLOAT, INT, INTS, NONE, STR, CrossRule, Rule, check_types, validate
+from torchrl_sfl.agents._validation import (BOOL, FLOAT, INT, INTS, NONE, STR, CrossRule, Rule, check_types, described,
+                                            validate)
 
-__all__ = ["SFLConfig", "PRESETS", "SFL_RULES", "SFL_CROSS_RULES", "format_overrides", "parse_overrides"]
+__all__ = ["SFLConfig", "PRESETS", "SFL_RULES", "SFL_CROSS_RULES", "SFL_FIELD_GROUPS", "format_overrides",
+           "parse_overrides"]
 
 
 def parse_overrides(items: Sequence[str]) -> dict:
@@ -84,68 +86,84 @@ class SFLConfig:
     """
 
     # --- SF learning (table 5)
-    sf_hidden: tuple[int, ...] = (512,)
-    sf_batch_norm: bool = False
-    lr: float = 5e-4
-    batch_size: int = 128
-    n_steps: int = 1
-    gamma: float = 0.99
-    replay_size: int = 20_000
-    target_update: int = 250
-    grad_clip: float = 1.0
-    sf_delta_clip: float = 1.0  # Huber threshold of the SF loss (the authors' delta_clip; table 5's "gradient clip")
-    sf_output_scale: float | str = 1.0  # ours: "horizon" = 1 / (1 - gamma) (SuccessorFeatureNetwork)
-    sf_center: bool = False  # ours: SFS/navigation on psi minus the replay's mean state SF
+    sf_hidden: tuple[int, ...] = described((512,), "hidden layer widths of the SF network psi(s, a) on top of the "
+                                           "features (empty: linear)")
+    sf_batch_norm: bool = described(False, "BatchNorm after each hidden layer of the SF network")
+    lr: float = described(5e-4, "Adam learning rate of the SF network")
+    batch_size: int = described(128, "transitions per gradient step (batch_size / slice_len replay slices)")
+    n_steps: int = described(1, "bootstrap steps of the SF TD target (1: one-step TD)")
+    gamma: float = described(0.99, "discount of the successor features")
+    replay_size: int = described(20_000, "replay buffer capacity in transitions")
+    target_update: int = described(250, "SF gradient steps between copies to the target network")
+    grad_clip: float = described(1.0, "gradient-norm clip of the SF network")
+    sf_delta_clip: float = described(1.0, "Huber threshold of the SF loss (the authors' delta_clip; table 5's "
+                                     "'gradient clip')")
+    sf_output_scale: float | str = described(1.0, "scale of the SF network's output; 'horizon' = 1 / (1 - gamma) "
+                                             "(ours, SuccessorFeatureNetwork)")
+    sf_center: bool = described(False, "ours: SFS and navigation on psi minus the replay's mean state SF")
     # --- features (supplement C.2)
-    feature_dim: int = 64
-    tcl_triplets_per_slice: int | None = None  # anchors per replay slice (None: slice_len)
-    feature_train_frames: int | None = None  # freeze the encoder after this many frames (0: fixed encoder)
+    feature_dim: int = described(64, "size of the encoder's features phi(s)")
+    tcl_triplets_per_slice: int | None = described(None, "time-contrastive anchors per replay slice (None: "
+                                                   "slice_len)")
+    feature_train_frames: int | None = described(None, "freeze the encoder after this many env steps (0: a fixed "
+                                                 "encoder; None: train it throughout)")
     # --- landmark graph (table 6, D.1-D.3)
-    max_landmarks: int = 10
-    delta_add: float = 0.99
-    delta_local: float | None = None  # MiniGrid's delta_local = 1: always localise (argmax)
-    delta_edge: float | str = 1.0
-    n_cand: int = 1
-    n_add: int = 3_000
-    n_update: int = 1_000
-    n_form_edges: int = 1_000
-    window: int = 1
-    # D.3: k (keep each vertex's k most travelled edges, random spawn), "temporal" (edges between
-    # landmarks at most max(|L|/10, 10) insertions apart, fixed spawn), "temporal-slot" (the authors'
-    # code: storage indices instead of insertion order), or None
-    edge_filter: int | str | None = None
-    # "authors" (their ViZDoom code): SFS traversal (reach a waypoint when its SFS exceeds delta_local,
-    # re-plan on failure), >= median edges, 1/N weights, failure penalty, true window median, one rebuild
-    rules: str = "ours"
-    symmetric_counts: bool = False
-    max_transition_gap: int | None = None  # ours: count a transition only this many unlocalised steps after the last
-    edge_min_sfs: float | None = None  # ours: an edge also needs its landmarks' SFS >= this (None: no floor)
-    replace: str = "least_visited"  # the authors' code; "redundant" is ours (see LandmarkGraph)
-    candidate_order: str = "newest"  # "novel" is ours: farthest-point choice among buffered candidates
-    candidate_capacity: int = 256  # candidates kept between additions (ring buffer)
+    max_landmarks: int = described(10, "capacity of the landmark graph")
+    delta_add: float = described(0.99, "a state whose SFS to every landmark is below this becomes a landmark "
+                                 "candidate (D.1)")
+    delta_local: float | None = described(None, "SFS a state needs to be localised at its most similar landmark "
+                                          "(None: always localise, MiniGrid's delta_local = 1)")
+    delta_edge: float | str = described(1.0, "transitions between two landmarks that make an edge, or 'median' "
+                                        "(the median non-zero count, D.2)")
+    n_cand: int = described(1, "candidates added to the graph at each addition")
+    n_add: int = described(3_000, "env steps between landmark additions")
+    n_update: int = described(1_000, "env steps between refreshes of the landmarks' SFs")
+    n_form_edges: int = described(1_000, "env steps between edge rebuilds")
+    window: int = described(1, "steps in the median window of the SFS (D.1)")
+    edge_filter: int | str | None = described(
+        None, "D.3 edge filter: k (each vertex keeps its k most travelled edges, random spawn), 'temporal' (edges "
+        "between landmarks at most max(|L|/10, 10) insertions apart, fixed spawn), 'temporal-slot' (the authors' "
+        "code: storage indices instead of insertion order), or None")
+    rules: str = described("ours", "'ours', or 'authors' (their ViZDoom code: SFS traversal that re-plans on "
+                           "failure, >= median edges, 1/N weights, failure penalty, true window median, one rebuild)")
+    symmetric_counts: bool = described(False, "count each landmark transition in both directions")
+    max_transition_gap: int | None = described(None, "ours: count a transition only this many unlocalised steps "
+                                               "after the last (None: no limit)")
+    edge_min_sfs: float | None = described(None, "ours: an edge also needs its landmarks' SFS >= this (None: no "
+                                           "floor)")
+    replace: str = described("least_visited", "landmark a full graph replaces: 'least_visited' (the authors' "
+                             "code) or 'redundant' (ours, see LandmarkGraph)")
+    candidate_order: str = described("newest", "candidate added next: 'newest', or 'novel' (ours: farthest-point "
+                                     "choice among the buffered candidates)")
+    candidate_capacity: int = described(256, "candidates kept between additions (ring buffer)")
     # --- navigation (table 6, C.5)
-    n_front: int = 40
-    n_explore: int = 40
-    n_land: int = 8
-    eps_train: float = 0.1
+    n_front: int = described(40, "step limit for reaching the frontier landmark")
+    n_explore: int = described(40, "random exploration steps at the frontier")
+    n_land: int = described(8, "steps allowed per landmark hop on a planned path")
+    eps_train: float = described(0.1, "epsilon-greedy probability of the training navigation policy")
     # --- evaluation (ours unless noted; FrontierExplorationPolicy)
-    eps_eval: float = 0.05
-    eval_goal_link: str = "nearest"  # the code: the goal joins its most similar landmark; "reachable" is ours
-    eval_replan: bool = False  # avoid a failed hop for the rest of an evaluation episode
-    eval_goal_steps: int | None = None  # unstick after this many goal-mode steps (None: 2 n_land w/o progress)
-    eval_n_land: int | None = None  # n_land of the evaluation policy (steps per hop, unstick length); None: n_land
-    eval_avoid_loops: int = 0  # mask an action already taken from the same observation within this many steps
+    eps_eval: float = described(0.05, "epsilon-greedy probability of the evaluation policy")
+    eval_goal_link: str = described("nearest", "landmark the goal joins: 'nearest' (the code: its most similar "
+                                    "landmark) or 'reachable' (ours)")
+    eval_replan: bool = described(False, "avoid a failed hop for the rest of an evaluation episode")
+    eval_goal_steps: int | None = described(None, "unstick after this many goal-mode steps (None: 2 n_land "
+                                            "without progress)")
+    eval_n_land: int | None = described(None, "n_land of the evaluation policy (steps per hop, unstick length; "
+                                        "None: n_land)")
+    eval_avoid_loops: int = described(0, "mask an action already taken from the same observation within this "
+                                      "many steps (0: off)")
     # --- run
-    train_terminate_on_goal: bool = True  # False (ours): training episodes run on over the goal (the example's env)
-    num_envs: int = 8
-    frames_per_batch: int = 128
-    total_frames: int = 60_000
-    frames_per_update: int = 32  # env steps per gradient step
-    init_random_frames: int = 1_000
-    slice_len: int = 16
-    eval_interval: int = 0  # frames between evaluations (0: only at the end)
-    checkpoint_interval: int = 0
-    seed: int = 0
+    train_terminate_on_goal: bool = described(True, "training episodes end at the goal cell (False, ours: they "
+                                              "run on over it)")
+    num_envs: int = described(8, "training envs collected side by side")
+    frames_per_batch: int = described(128, "env steps per collected batch (a multiple of num_envs)")
+    total_frames: int = described(60_000, "training budget in env steps")
+    frames_per_update: int = described(32, "env steps per gradient step")
+    init_random_frames: int = described(1_000, "env steps before learning starts")
+    slice_len: int = described(16, "steps per replay slice (one trajectory each)")
+    eval_interval: int = described(0, "env steps between evaluations during training (0: only at the end)")
+    checkpoint_interval: int = described(0, "env steps between checkpoints (0: only at the end)")
+    seed: int = described(0, "seed of torch, the envs and the run")
 
     def __post_init__(self) -> None:
         validate(self, SFL_RULES, SFL_CROSS_RULES)
@@ -161,6 +179,17 @@ class SFLConfig:
             raise ValueError(f"unknown SFLConfig fields {bad}; see SFLConfig for the fields (docs/ablations.md "
                              "lists the options that were removed)")
         return cls(**{**PRESETS[name], **overrides})
+
+
+#: The sections of :class:`SFLConfig` as ``--help`` groups them: (title, first field of the section).
+SFL_FIELD_GROUPS: tuple[tuple[str, str], ...] = (
+    ("SF learning (table 5)", "sf_hidden"),
+    ("features (supplement C.2)", "feature_dim"),
+    ("landmark graph (table 6, D.1-D.3)", "max_landmarks"),
+    ("navigation (table 6, C.5)", "n_front"),
+    ("evaluation (ours unless noted)", "eps_eval"),
+    ("run", "train_terminate_on_goal"),
+)
 
 
 def _cosine(v: float) -> bool:

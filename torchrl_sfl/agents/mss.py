@@ -25,7 +25,7 @@ from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.envs import Compose, EnvBase, InitTracker, TensorDictPrimer, TransformedEnv
 from torchrl.objectives import DQNLoss, HardUpdate
 
-from torchrl_sfl.agents._validation import FLOAT, INT, STR, CrossRule, Rule, validate
+from torchrl_sfl.agents._validation import FLOAT, INT, STR, CrossRule, Rule, described, validate
 from torchrl_sfl.agents.finite import check_finite
 from torchrl_sfl.landmarks.fps import farthest_point_sampling
 from torchrl_sfl.modules.uvfa import UVFANetwork, make_uvfa_actor
@@ -46,29 +46,31 @@ class MSSConfig:
     """
 
     # --- supplement table 8 (MiniGrid columns)
-    lr: float = 1e-4
-    batch_size: int = 256
-    buffer_size: int = 100_000
-    gamma: float = 0.99
-    target_update_interval: int = 50
-    clip_threshold: float = -3.0
-    max_landmarks: int = 10
-    her_future_limit: int = 10
-    eps_plan: float = 0.75
-    eps_explore: float = 0.1
-    eps_eval: float = 0.1
+    lr: float = described(1e-4, "Adam learning rate of the UVFA")
+    batch_size: int = described(256, "HER-relabelled transitions per DQN step")
+    buffer_size: int = described(100_000, "replay buffer capacity in transitions")
+    gamma: float = described(0.99, "discount of the UVFA Q(s, g)")
+    target_update_interval: int = described(50, "DQN steps between copies to the target network")
+    clip_threshold: float = described(-3.0, "UVFA values below this are no graph edge (clipped distances)")
+    max_landmarks: int = described(10, "landmarks chosen by farthest point sampling")
+    her_future_limit: int = described(10, "HER relabels with goals at most this many steps ahead")
+    eps_plan: float = described(0.75, "training: probability of acting on the plan to the planner goal (else on the "
+                                          "exploration goal)")
+    eps_explore: float = described(0.1, "training: epsilon-greedy probability when acting on the exploration goal")
+    eps_eval: float = described(0.1, "epsilon-greedy probability of the evaluation policy")
     # --- not given by the paper: our choices
-    her_relabel_ratio: float = 0.8  # MSS/HER code: replay_k = 4 -> 1 - 1/(1+4)
-    landmark_pool_size: int = 1000  # random replay subset for FPS and exploration goals
-    landmark_interval: int = 1000  # env steps between landmark/graph refreshes
-    warmup_steps: int = 1000  # uniform random actions before the first refresh
-    frames_per_batch: int = 16  # collector batch; one extend per batch
-    updates_per_step: float = 0.25  # gradient updates per env step after warm-up
-    loss_function: str = "l2"
-    grad_clip: float = 10.0
-    feature_dim: int = 64
-    hidden: int = 512
-    reach_distance: float = 1.0
+    her_relabel_ratio: float = described(0.8, "fraction of sampled transitions relabelled by HER (MSS/HER code: "
+                                         "replay_k = 4 -> 1 - 1/(1+4))")
+    landmark_pool_size: int = described(1000, "random replay subset for FPS and the exploration goals")
+    landmark_interval: int = described(1000, "env steps between landmark and graph refreshes")
+    warmup_steps: int = described(1000, "uniform random actions before the first refresh")
+    frames_per_batch: int = described(16, "collector batch in env steps; one replay extend per batch")
+    updates_per_step: float = described(0.25, "gradient updates per env step after the warm-up")
+    loss_function: str = described("l2", "DQN loss: 'l2', 'l1' or 'smooth_l1'")
+    grad_clip: float = described(10.0, "gradient-norm clip of the UVFA")
+    feature_dim: int = described(64, "size of the UVFA encoder's features")
+    hidden: int = described(512, "hidden width of the UVFA head")
+    reach_distance: float = described(1.0, "UVFA distance at which a landmark counts as reached")
 
     def __post_init__(self) -> None:
         validate(self, MSS_RULES, MSS_CROSS_RULES)

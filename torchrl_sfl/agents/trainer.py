@@ -47,7 +47,25 @@ from torchrl_sfl.objectives.contrastive import TimeContrastiveLoss
 from torchrl_sfl.objectives.successor import SuccessorFeatureLoss
 from torchrl_sfl.policies.frontier import FrontierExplorationPolicy
 
-__all__ = ["SFLTrainer", "check_categorical_actions", "with_shared_features"]
+__all__ = ["SFLTrainer", "check_categorical_actions", "metric_name", "with_shared_features"]
+
+
+def metric_name(key: str) -> str:
+    """The logged name of a trainer row's key, as TorchRL's examples name metrics:
+    ``landmarks`` -> ``train/landmarks``, ``fps`` -> ``time/fps``, ``eval_success`` ->
+    ``eval/success``; a key holding ``/`` (``eval/success/fourroom``) is kept.
+
+    Example:
+        >>> [metric_name(k) for k in ("loss_sf", "fps", "eval_success", "eval/success/fourroom")]
+        ['train/loss_sf', 'time/fps', 'eval/success', 'eval/success/fourroom']
+    """
+    if "/" in key:
+        return key
+    if key == "fps":
+        return "time/fps"
+    if key.startswith("eval_"):
+        return "eval/" + key[len("eval_"):]
+    return "train/" + key
 
 
 def check_categorical_actions(env: EnvBase) -> None:
@@ -103,7 +121,8 @@ class SFLTrainer:
         eval_fn: optional ``callable(trainer) -> dict`` run every ``config.eval_interval``
             frames; its result is logged.
         logger: optional ``torchrl.record.loggers.Logger``. Every numeric value of a row is
-            logged, NaN and infinities included. With a ``CSVLogger`` and a
+            logged, NaN and infinities included, under the names of :func:`metric_name`
+            (``train/...``, ``time/...``, ``eval/...``) at step = env steps. With a ``CSVLogger`` and a
             ``checkpoint_path``, the rows logged past the resumed checkpoint (by a run killed
             after it) are dropped from the CSV files when the trainer is made, so that a
             resumed run logs each step once.
@@ -195,6 +214,7 @@ class SFLTrainer:
         self._resume: dict | None = None
         self._live: tuple | None = None  # (collector, env, traj offset) while training
         self._stats: dict = {}
+        self._last_success: float | None = None  # the last evaluation's success (progress bar)
         self.resumed_exactly = False
         if self.checkpoint_path is not None and self.checkpoint_path.exists():
             self.load(self.checkpoint_path)
@@ -549,21 +569,34 @@ class SFLTrainer:
             self._last["eval"] = self.frames
             row.update(self.eval_fn(self))
         self._log(row)
+        success = [v for k, v in row.items() if k.startswith(("eval/success", "eval_success"))]
+        if success:
+            self._last_success = sum(success) / len(success)
         if bar is not None:
             bar.update(batch.numel())
-            bar.set_postfix(L=row["landmarks"], E=row["edges"], fps=int(row["fps"]))
+            post = dict(L=row["landmarks"], E=row["edges"], fps=int(row["fps"]))
+            if self._last_success is not None:
+                post["success"] = f"{self._last_success:.0%}"
+            bar.set_postfix(post)
         if self.checkpoint_path and c.checkpoint_interval and self.frames - self._last["ckpt"] >= c.checkpoint_interval:
             self._last["ckpt"] = self.frames
             self.save(self.checkpoint_path)
 
     def _log(self, row: dict) -> None:
-        """Keep and log a row: every number, NaN and infinities included (they show divergence)."""
+        """Keep and log a row: every number, NaN and infinities included (they show divergence).
+
+        Logged names follow TorchRL's examples (:func:`metric_name`): ``train/<key>``,
+        ``time/fps``, ``eval/<key>`` for an ``eval_<key>`` of ``eval_fn`` and a key holding
+        ``/`` as it is (``eval/success/<level>``); ``time/train_s`` is the training time so
+        far; the step is the env steps."""
         self.history.append(row)
         self.last_row = {k: v for k, v in row.items() if isinstance(v, (int, float))}
         if self.logger is not None:
+            step = row["frames"]
             for k, v in row.items():
                 if k != "frames" and isinstance(v, (int, float)):
-                    self.logger.log_scalar(k, v, step=row["frames"])
+                    self.logger.log_scalar(metric_name(k), v, step=step)
+            self.logger.log_scalar("time/train_s", self.train_time + self._segment_elapsed(), step=step)
 
     def check_run_args(self) -> None:
         """Refuse to train on a resumed checkpoint that was saved with other ``run_args``.

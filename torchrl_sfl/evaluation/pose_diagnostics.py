@@ -256,6 +256,7 @@ def build_vizdoom_agent(
     geometry=None,
     encoder_weights: str | os.PathLike | None = None,
     run_args: Mapping[str, Any] | None = None,
+    logger=None,
 ) -> tuple[PoseDiagnosticsTrainer, Any]:
     """The trainer and the eval-mode frontier policy of one seed of a ViZDoom run.
 
@@ -287,6 +288,7 @@ def build_vizdoom_agent(
         geometry: the map's :class:`~torchrl_sfl.envs.geometry.MapGeometry` (needed by the
             oracle encoder).
         encoder_weights: the weights file of the ``"pretrained"`` encoder.
+        logger: the run's torchrl logger (default: a ``CSVLogger`` writing ``out_dir/log/scalars/``).
 
     Returns:
         ``(trainer, eval_policy)``.
@@ -318,7 +320,8 @@ def build_vizdoom_agent(
         shutil.rmtree(out / "log", ignore_errors=True)
     trainer = PoseDiagnosticsTrainer(
         config, env_fn=env_fn, sf_model=sf_model, graph=graph, policy=train_policy,
-        logger=CSVLogger(exp_name="log", log_dir=str(out)), checkpoint_path=ckpt, progress=progress,
+        logger=logger if logger is not None else CSVLogger(exp_name="log", log_dir=str(out)), checkpoint_path=ckpt,
+        progress=progress,
         obs_key=choice.obs_key, run_args=run_args,
     )
     return trainer, eval_policy

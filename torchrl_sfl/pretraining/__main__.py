@@ -39,9 +39,10 @@ _FLAGS = {
 }
 
 
-def parse_args(argv=None) -> tuple[argparse.Namespace, PretrainConfig]:
+def parse_args(argv=None, *, prog: str = "python -m torchrl_sfl.pretraining") -> tuple[argparse.Namespace,
+                                                                                     PretrainConfig]:
     p = argparse.ArgumentParser(
-        prog="python -m torchrl_sfl.pretraining",
+        prog=prog,
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
@@ -52,6 +53,7 @@ def parse_args(argv=None) -> tuple[argparse.Namespace, PretrainConfig]:
     p.add_argument("--maze-rows", default=None, help="row range LO,HI of the generated mazes")
     p.add_argument("--maze-cols", default=None, help="column range LO,HI of the generated mazes")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.add_argument("--verbose", action="store_true", help="show torchrl's INFO messages")
     args = p.parse_args(argv)
     overrides = {name: getattr(args, name) for name, _ in _FLAGS.values() if getattr(args, name) is not None}
     try:
@@ -65,11 +67,14 @@ def parse_args(argv=None) -> tuple[argparse.Namespace, PretrainConfig]:
     return args, config
 
 
-def main(argv=None) -> dict:
-    args, config = parse_args(argv)
+def main(argv=None, *, prog: str = "python -m torchrl_sfl.pretraining") -> dict:
+    import logging
+
+    args, config = parse_args(argv, prog=prog)
+    logging.getLogger("torchrl").setLevel(logging.INFO if args.verbose else logging.WARNING)
     res = pretrain(config, out=args.out, progress=not args.no_progress)
     summary = dict(
-        command="python -m torchrl_sfl.pretraining " + " ".join(sys.argv[1:] if argv is None else argv),
+        command=prog + " " + " ".join(sys.argv[1:] if argv is None else argv),
         weights=str(res.path),
         weights_sha256=res.weights_sha256,
         val_accuracy_init=round(res.val_accuracy_init, 4),
