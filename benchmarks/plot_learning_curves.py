@@ -1,12 +1,15 @@
 """Learning curves (a logged metric against env steps) from run directories, headless.
 
-Reads the scalar logs that the examples write with torchrl's ``CSVLogger``: one file per
-metric, ``<run>/log/scalars/<metric>.csv``, one ``step,value`` line per logged point and no
-header. ``examples/sfl_minigrid.py`` (and so ``benchmarks/sfl_minigrid.py``) logs
-``eval_success``, a fraction, at the env step of each evaluation during training when
-``--eval-interval N`` (or ``--set eval_interval=N``) is set. A log at
-``<run>/scalars/<metric>.csv`` (CSVLogger's ``<log_dir>/<exp_name>/scalars/``, as the MSS
-example writes it) is read too, and a metric may name a sub-path (``eval/success_rate``).
+Reads the scalar logs that the recipes (``torchrl-sfl train``, ``examples/*.py``) write with
+torchrl's ``CSVLogger``: one file per metric, ``<run>/log/scalars/<metric>.csv``, one
+``step,value`` line per logged point and no header. Metric names hold folders, as in
+TorchRL's examples: ``train/landmarks``, ``time/fps``, ``eval/success/<level>`` (the
+evaluation's success rate at the env step of each evaluation during training, with
+``--eval-interval N``, and of the final one). ``--metric eval/success`` (the default) takes the
+one level a MiniGrid run logs; a run with several levels (ViZDoom's easy / medium / hard)
+needs the level named. Logs of older runs, with flat names (``eval_success``,
+``landmarks``), are read under either name. A log at ``<run>/scalars/<metric>.csv``
+(CSVLogger's ``<log_dir>/<exp_name>/scalars/``, as the MSS recipe writes it) is read too.
 
 Runs are grouped by a label: the parent folder's name for a run folder named ``seed<k>``
 (``runs/curves/<layout>/seed<k>`` gives the label ``<layout>``), ``<name>`` for a folder
@@ -15,7 +18,7 @@ for all the runs below it. Each group gets one panel: every run as a thin line, 
 (at the steps all of them logged) as a thick one.
 
     python benchmarks/plot_learning_curves.py runs/curves/fourroom runs/curves/multiroom-3 \\
-        --metric eval_success --out docs/images/curves_minigrid.png --title "SFL on MiniGrid"
+        --out docs/images/curves_minigrid.png --title "SFL on MiniGrid"
 """
 
 from __future__ import annotations
@@ -56,31 +59,67 @@ def _steps_label(x: float, _pos=None) -> str:
     return f"{x / 1e3:g}K" if abs(x) >= 1e3 else f"{x:g}"
 
 
-def metric_file(run: Path, metric: str) -> Path | None:
-    """``run/log/scalars/<metric>.csv`` (the SFL examples) or ``run/scalars/<metric>.csv``."""
-    for f in (run / "log" / "scalars" / f"{metric}.csv", run / "scalars" / f"{metric}.csv"):
-        if f.is_file():
-            return f
+def metric_names(metric: str) -> list[str]:
+    """``metric`` and the names older runs logged it under (flat names before the ``train/``,
+    ``time/`` and ``eval/`` folders), or the other way round.
+
+    Example:
+        >>> metric_names("eval/success/fourroom"), metric_names("landmarks")
+        (['eval/success/fourroom', 'eval_success'], ['landmarks', 'train/landmarks'])
+    """
+    if metric == "eval_success":
+        return [metric, "eval/success"]
+    if metric == "eval/success" or metric.startswith("eval/success/"):
+        return [metric, "eval_success"]
+    if metric.startswith("train/"):
+        return [metric, metric[len("train/"):]]
+    if metric == "time/fps":
+        return [metric, "fps"]
+    if "/" not in metric:
+        return [metric, "time/fps" if metric == "fps" else f"train/{metric}"]
+    return [metric]
+
+
+def _in_scalars(scalars: Path, name: str) -> Path | None:
+    """``scalars/<name>.csv``, or the one CSV in the folder ``scalars/<name>/`` (one level)."""
+    f = scalars / f"{name}.csv"
+    if f.is_file():
+        return f
+    folder = scalars / name
+    if folder.is_dir():
+        csvs = sorted(folder.glob("*.csv"))
+        if len(csvs) == 1:
+            return csvs[0]
+        if csvs:
+            raise SystemExit(f"{folder} holds {len(csvs)} metrics ({', '.join(c.stem for c in csvs)}): name one, "
+                             f"e.g. --metric {name}/{csvs[0].stem}")
     return None
 
 
-def _run_of(csv: Path, metric: str) -> Path:
-    scalars = csv
-    for _ in metric.split("/"):  # the metric may name a sub-path (the MSS example's "eval/success_rate")
-        scalars = scalars.parent
-    folder = scalars.parent
-    return folder.parent if folder.name == "log" else folder
+def metric_file(run: Path, metric: str) -> Path | None:
+    """``run/log/scalars/<metric>.csv`` (the SFL recipes) or ``run/scalars/<metric>.csv`` (MSS),
+    under ``metric``'s name or an older one (:func:`metric_names`)."""
+    for name in metric_names(metric):
+        for scalars in (run / "log" / "scalars", run / "scalars"):
+            f = _in_scalars(scalars, name)
+            if f is not None:
+                return f
+    return None
 
 
 def find_runs(path: Path, metric: str) -> list[Path]:
     """The runs at or below ``path`` with a log of ``metric``: the folders holding
-    ``log/scalars/<metric>.csv`` (or ``scalars/<metric>.csv``), in natural order (seed2 before
-    seed10)."""
+    ``log/scalars/`` (or ``scalars/``) with that metric, in natural order (seed2 before seed10)."""
     path = Path(path)
-    name = metric.split("/")[-1] + ".csv"
-    files = [f for f in path.rglob(name) if f.as_posix().endswith(f"scalars/{metric}.csv")]
-    runs = {_run_of(f, metric) for f in files}
-    return sorted((r for r in runs if metric_file(r, metric) is not None), key=_natural)
+    folders = [path / "scalars"] if (path / "scalars").is_dir() else []
+    runs = set()
+    for scalars in [*folders, *path.rglob("scalars")]:
+        if not scalars.is_dir():
+            continue
+        run = scalars.parent.parent if scalars.parent.name == "log" else scalars.parent
+        if metric_file(run, metric) is not None:
+            runs.add(run)
+    return sorted(runs, key=_natural)
 
 
 def label_of(run: Path) -> str:
@@ -100,7 +139,7 @@ def load_groups(paths: list[Path], metric: str) -> dict[str, dict[str, Series]]:
         runs = find_runs(Path(path), metric)
         if not runs:
             raise SystemExit(f"no log of {metric!r} (log/scalars/{metric}.csv) at or below {path}: "
-                             "was the run trained with an evaluation interval?")
+                             "is it a run folder, and does its run log that metric?")
         for run in runs:
             group = groups.setdefault(label_of(run), {})
             name = run.name
@@ -158,7 +197,9 @@ def main(argv=None) -> Path:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("runs", nargs="+", type=Path, metavar="RUN_DIR",
                    help="run folders, or folders holding them (e.g. runs/curves/fourroom with seed<k>/ inside)")
-    p.add_argument("--metric", default="eval_success", help="the CSVLogger scalar to plot (default eval_success)")
+    p.add_argument("--metric", default="eval/success",
+                   help="the CSVLogger scalar to plot (default eval/success: the evaluation success of a run's "
+                        "one level; older runs' eval_success too)")
     p.add_argument("--out", type=Path, required=True, help="the image to write, e.g. docs/images/curves_minigrid.png")
     p.add_argument("--title", default=None)
     p.add_argument("--scale", type=float, default=100.0, help="multiply values by this (default 100: fraction -> %%)")

@@ -48,46 +48,42 @@ from torchrl_sfl.policies.frontier import LANDMARK
 R = 96.0  # the ground-truth diagnostics' radius (map units)
 
 
-def run_parser() -> argparse.ArgumentParser:
-    """The flags of ``examples/sfl_vizdoom.py`` (same names and defaults) that rebuild a run:
-    its map and protocol, agent and evaluation envs; the others are ignored."""
-    p = argparse.ArgumentParser(prog="examples/sfl_vizdoom.py")
-    p.add_argument("--wad", default=None)
-    p.add_argument("--map", default=None)
-    p.add_argument("--maze", default="5x5")
-    p.add_argument("--maze-seed", type=int, default=0)
-    p.add_argument("--protocol", default="fixed", choices=["fixed", "random"])
-    p.add_argument("--start", default=None)
-    p.add_argument("--frames", type=int, default=None)
-    p.add_argument("--preset", default=None)
-    p.add_argument("--encoder", default=None)
-    p.add_argument("--pairs", type=int, default=50)
-    p.add_argument("--num-envs", type=int, default=8)
-    p.add_argument("--eval-envs", type=int, default=8)
-    p.add_argument("--out", default="runs/sfl_vizdoom")
-    p.add_argument("--set", action="append", default=[])
-    return p
+def run_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
+    """The parser of the ViZDoom recipe (``examples/sfl_vizdoom.py``, ``torchrl-sfl train --env
+    vizdoom``): the same flags, defaults and config fields as the run had."""
+    from torchrl_sfl.recipes.sfl_vizdoom import build_parser
+
+    return build_parser(argv)
 
 
 def parse_run_args(argv: list[str]) -> argparse.Namespace:
-    """A run's example argv (:func:`run_args`) as the example reads the flags of :func:`run_parser`."""
-    return run_parser().parse_known_args(argv)[0]
+    """A run's argv (:func:`run_args`) as the recipe reads it: its flags, and its field options
+    and ``--set`` items resolved into ``overrides``, ``seed``, ``num_envs`` and ``frames``
+    (:func:`torchrl_sfl.recipes.sfl_vizdoom.resolve`); flags of the command around it
+    (``--env vizdoom``) are ignored."""
+    from torchrl_sfl.recipes.options import normalize_argv
+    from torchrl_sfl.recipes.sfl_vizdoom import resolve
+
+    p = run_parser(argv)
+    return resolve(p.parse_known_args(normalize_argv(p, argv))[0])
 
 
 def run_args(run_dir: Path) -> list[str]:
-    """The example's argv of a run, from its ``summary.json``, never with ``--fresh``."""
+    """The recipe's argv of a run, from its ``summary.json``, never with ``--fresh``."""
     summary = run_dir / "summary.json"
     if not summary.exists():
         raise FileNotFoundError(f"{summary} not found: pass the --out folder of a finished examples/sfl_vizdoom.py run")
-    cmd = json.loads(summary.read_text()).get("command")
-    if not cmd:
-        raise ValueError(f"{summary} has no 'command' (made by older code); rerun the example to record it")
-    argv = shlex.split(cmd)[2:]  # drop "python examples/sfl_vizdoom.py"
+    record = json.loads(summary.read_text())
+    argv = record.get("argv")
+    if argv is None:  # runs from before "argv" was recorded: the command after "python examples/sfl_vizdoom.py"
+        cmd = record.get("command")
+        if not cmd:
+            raise ValueError(f"{summary} has no 'command' (made by older code); rerun the example to record it")
+        argv = shlex.split(cmd)[2:]
     return [a for a in argv if a != "--fresh"]
 
 
 def diagnose(run_dir: Path, seed: int) -> dict:
-    from torchrl_sfl.agents import parse_overrides
     from torchrl_sfl.envs.vizdoom import ViZDoomGoalEnv
     from torchrl_sfl.envs.vizdoom_protocol import vizdoom_protocol
     from torchrl_sfl.evaluation import Evaluator
@@ -102,7 +98,7 @@ def diagnose(run_dir: Path, seed: int) -> dict:
     trainer, eval_policy = build_vizdoom_agent(
         preset=preset, encoder_preset=encoder_preset, env_kwargs=env_kwargs, seed=seed,
         out_dir=Path(args.out) / f"seed{seed}", num_envs=args.num_envs, total_frames=args.frames,
-        overrides=parse_overrides(args.set), progress=False, geometry=geometry)
+        overrides=args.overrides, progress=False, geometry=geometry)
     last_batch = trainer.config.total_frames - trainer.config.frames_per_batch
     if not trainer.checkpoint_path.exists() or trainer.frames < last_batch:
         raise ValueError(f"{trainer.checkpoint_path}: not a finished run ({trainer.frames} env steps)")

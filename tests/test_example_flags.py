@@ -1,180 +1,146 @@
-"""The examples refuse bad flags and ``--set`` values before any env or engine starts.
+"""The recipes (``examples/*.py``, ``torchrl-sfl train``) refuse bad flags, field options and
+``--set`` values before any env or engine starts.
 
-Each example's check raises a ``ValueError`` naming the flag (or the ``SFLConfig`` field);
-its command line turns that into argparse's exit status 2 with the message. The envs and the
-ViZDoom protocol are replaced by functions that fail, so a check that came too late fails
-the test instead of starting an engine.
+Each check raises a ``ValueError`` naming the flag (or the config field); the command line
+turns that into argparse's exit status 2 with the message. The envs and the ViZDoom protocol
+are replaced by functions that fail, so a check that came too late fails the test instead of
+starting an engine.
 """
 
 from __future__ import annotations
 
-import importlib.util
-import sys
-from pathlib import Path
+import re
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
-
-
-def _load(name: str):
-    """``examples/<name>.py`` as a module (the examples are scripts, not a package)."""
-    spec = importlib.util.spec_from_file_location(f"_example_{name}", ROOT / "examples" / f"{name}.py")
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod
-    spec.loader.exec_module(mod)
-    return mod
-
-
-def _id(changes: dict) -> str:
-    """A test id from flag changes: ``num_envs=0``, ``set:lr=abc``."""
-    return ",".join(f"set:{' '.join(v)}" if k == "set" else f"{k}={v}" for k, v in changes.items())
+import torchrl_sfl.recipes.mss_minigrid as _mss
+import torchrl_sfl.recipes.sfl_minigrid as _minigrid
+import torchrl_sfl.recipes.sfl_vizdoom as _vizdoom
 
 
 def _no_engine(*args, **kwargs):
     raise AssertionError("an env or engine was started before the flags were checked")
 
 
-@pytest.fixture(scope="module")
-def vizdoom_example():
-    return _load("sfl_vizdoom")
+@pytest.fixture
+def vizdoom_example(monkeypatch):
+    monkeypatch.setattr(_vizdoom, "vizdoom_protocol", _no_engine)
+    monkeypatch.setattr(_vizdoom, "build_vizdoom_agent", _no_engine)
+    return _vizdoom
 
 
-@pytest.fixture(scope="module")
-def minigrid_example():
-    return _load("sfl_minigrid")
+@pytest.fixture
+def minigrid_example(monkeypatch):
+    monkeypatch.setattr(_minigrid, "MiniGridGoalEnv", _no_engine)
+    return _minigrid
 
 
-@pytest.fixture(scope="module")
-def mss_example():
-    return _load("mss_minigrid")
+@pytest.fixture
+def mss_example(monkeypatch):
+    monkeypatch.setattr(_mss, "MiniGridGoalEnv", _no_engine)
+    return _mss
+
+
+def _refused(recipe, argv, match, capsys) -> None:
+    """``main(argv)`` exits with status 2 and ``match`` (a regex) in its message, starting nothing."""
+    with pytest.raises(SystemExit) as info:
+        recipe.main(argv)
+    assert info.value.code == 2
+    err = capsys.readouterr().err
+    assert re.search(match, err), err
 
 
 # ------------------------------------------------------------------------------ sfl_vizdoom
 VIZDOOM_BAD = [
-    ({"num_envs": 0}, r"--num-envs 0: must be >= 1"),
-    ({"eval_envs": 0}, r"--eval-envs 0: must be >= 1"),
-    ({"pairs": 0}, r"--pairs 0: must be >= 1"),
-    ({"seeds": 0}, r"--seeds 0: must be >= 1"),
-    ({"seed": -1}, r"--seed -1: must be >= 0"),
-    ({"threads": 0}, r"--threads 0: must be >= 1"),
-    ({"frames": -10}, r"--frames -10: must be >= 1"),
-    ({"start": "128,-64"}, r"--start '128,-64': expected three numbers"),
-    ({"start": "a,b,c"}, r"--start 'a,b,c': expected three numbers"),
-    ({"preset": "minigrid-fourroom"}, r"preset='minigrid-fourroom' is a MiniGrid preset.*vizdoom-cpu-fixed"),
-    ({"preset": "vizdoom-big"}, r"preset='vizdoom-big' is not an SFL preset"),
-    ({"maze": "5x"}, r"maze='5x': expected ROWSxCOLS"),
-    ({"set": ["lr=abc"]}, r"SFLConfig\.lr='abc' must be a number"),
-    ({"set": ["gamma=1.0"]}, r"SFLConfig\.gamma=1\.0 is invalid"),
-    ({"set": ["replay_size=0"]}, r"SFLConfig\.replay_size=0 is invalid"),
-    ({"set": ["n_steps=0"]}, r"SFLConfig\.n_steps=0 is invalid"),
-    ({"set": ["edge_filter=0"]}, r"SFLConfig\.edge_filter=0 is invalid"),
-    ({"set": ["top_k=none"]}, r"unknown SFLConfig fields \['top_k'\]"),
-    ({"num_envs": 3, "set": ["frames_per_batch=100"]}, r"SFLConfig\.frames_per_batch=100 is invalid"),
-    ({"encoder": "oracle", "set": ["feature_train_frames=1000"]}, r"oracle encoder is fixed"),
-    ({"encoder_weights": "w.pt"}, r"--encoder-weights 'w.pt' is for --encoder pretrained only"),
-    ({"encoder": "pretrained", "set": ["feature_train_frames=1000"]}, r"encoder is fixed \(pretrained and frozen\)"),
+    (["--num-envs", "0"], r"--num-envs 0: SFLConfig\.num_envs=0 is invalid; expected a number of envs >= 1"),
+    (["--eval-envs", "0"], r"--eval-envs 0: must be >= 1"),
+    (["--pairs", "0"], r"--pairs 0: must be >= 1"),
+    (["--seeds", "0"], r"--seeds 0: must be >= 1"),
+    (["--seed", "-1"], r"--seed -1: SFLConfig\.seed=-1 is invalid"),
+    (["--threads", "0"], r"--threads 0: must be >= 1"),
+    (["--frames", "-10"], r"--total-frames -10: SFLConfig\.total_frames=-10 is invalid"),
+    (["--start", "128,-64"], r"--start '128,-64': expected three numbers"),
+    (["--start", "a,b,c"], r"--start 'a,b,c': expected three numbers"),
+    (["--preset", "minigrid-fourroom"], r"preset='minigrid-fourroom' is a MiniGrid preset.*vizdoom-cpu-fixed"),
+    (["--preset", "vizdoom-big"], r"preset='vizdoom-big' is not an SFL preset"),
+    (["--maze", "5x"], r"maze='5x': expected ROWSxCOLS"),
+    (["--set", "lr=abc"], r"SFLConfig\.lr='abc' must be a number"),
+    (["--lr", "abc"], r"argument --lr: SFLConfig\.lr='abc' must be a number"),
+    (["--set", "gamma=1.0"], r"SFLConfig\.gamma=1\.0 is invalid"),
+    (["--gamma", "1.0"], r"--gamma 1\.0: SFLConfig\.gamma=1\.0 is invalid"),
+    (["--set", "replay_size=0"], r"SFLConfig\.replay_size=0 is invalid"),
+    (["--set", "n_steps=0"], r"SFLConfig\.n_steps=0 is invalid"),
+    (["--set", "edge_filter=0"], r"SFLConfig\.edge_filter=0 is invalid"),
+    (["--set", "top_k=none"], r"unknown SFLConfig fields \['top_k'\]"),
+    (["--top-k", "3"], r"unrecognized arguments: --top-k 3"),
+    (["--num-envs", "3", "--set", "frames_per_batch=100"], r"SFLConfig\.frames_per_batch=100 is invalid"),
+    (["--encoder", "oracle", "--set", "feature_train_frames=1000"], r"oracle encoder is fixed"),
+    (["--encoder-weights", "w.pt"], r"--encoder-weights 'w.pt' is for --encoder pretrained only"),
+    (["--encoder", "pretrained", "--feature-train-frames", "1000"], r"encoder is fixed \(pretrained and frozen\)"),
+    (["--logger", "csv,nope"], r"--logger 'csv,nope': choose from csv, wandb, tensorboard, none"),
 ]
 
 
-@pytest.mark.parametrize("changes,match", VIZDOOM_BAD, ids=[_id(c) for c, _ in VIZDOOM_BAD])
-def test_vizdoom_example_checks_each_flag(vizdoom_example, changes, match):
-    args = vizdoom_example.parse_args([])
-    vars(args).update(changes)
-    with pytest.raises(ValueError, match=match):
-        vizdoom_example.check_args(args)
+@pytest.mark.parametrize("argv,match", VIZDOOM_BAD, ids=[" ".join(a) for a, _ in VIZDOOM_BAD])
+def test_vizdoom_example_refuses_each_bad_flag_before_the_engine_starts(vizdoom_example, capsys, argv, match):
+    _refused(vizdoom_example, argv, match, capsys)
 
 
-def test_vizdoom_example_refuses_a_missing_wad(vizdoom_example, tmp_path):
-    args = vizdoom_example.parse_args([])
-    args.wad = str(tmp_path / "missing.wad")
-    with pytest.raises(FileNotFoundError, match="missing.wad"):
-        vizdoom_example.check_args(args)
-    args = vizdoom_example.parse_args([])
-    args.encoder, args.encoder_weights = "pretrained", str(tmp_path / "missing.pt")
-    with pytest.raises(FileNotFoundError, match=r"missing\.pt': no such file \(make it with python -m torchrl_sfl"):
-        vizdoom_example.check_args(args)
-
-
-@pytest.mark.parametrize("argv,match", [
-    (["--pairs", "0"], "--pairs 0"),
-    (["--eval-envs", "0"], "--eval-envs 0"),
-    (["--preset", "minigrid-fourroom"], "MiniGrid preset"),
-    (["--set", "lr=abc"], "SFLConfig.lr='abc'"),
-], ids=["pairs=0", "eval_envs=0", "preset=minigrid-fourroom", "set:lr=abc"])
-def test_vizdoom_example_exits_before_the_engine_starts(vizdoom_example, monkeypatch, capsys, argv, match):
-    monkeypatch.setattr(vizdoom_example, "vizdoom_protocol", _no_engine)
-    monkeypatch.setattr(vizdoom_example, "build_vizdoom_agent", _no_engine)
-    with pytest.raises(SystemExit) as info:
-        vizdoom_example.main(argv)
-    assert info.value.code == 2
-    assert match in capsys.readouterr().err
+def test_vizdoom_example_refuses_a_missing_wad(vizdoom_example, tmp_path, capsys):
+    _refused(vizdoom_example, ["--wad", str(tmp_path / "missing.wad")], "missing.wad': no such file", capsys)
+    _refused(vizdoom_example, ["--encoder", "pretrained", "--encoder-weights", str(tmp_path / "missing.pt")],
+             r"missing\.pt': no such file \(make it with python -m torchrl_sfl", capsys)
 
 
 # ------------------------------------------------------------------------------ sfl_minigrid
 MINIGRID_BAD = [
-    ({"num_envs": 0}, r"--num-envs 0: must be >= 1"),
-    ({"eval_episodes": 0}, r"--eval-episodes 0: must be >= 1"),
-    ({"frames": 0}, r"--frames 0: must be >= 1"),
-    ({"eval_interval": -1}, r"--eval-interval -1: must be >= 0"),
-    ({"seed": -1}, r"--seed -1: must be >= 0"),
-    ({"layout": "multiroom", "num_rooms": 9}, r"--num-rooms 9: MultiRoom takes 2..8 rooms"),
-    ({"set": ["lr=abc"]}, r"SFLConfig\.lr='abc' must be a number"),
-    ({"set": ["gamma=1.0"]}, r"SFLConfig\.gamma=1\.0 is invalid"),
-    ({"set": ["target_update=0"]}, r"SFLConfig\.target_update=0 is invalid"),
-    ({"set": ["checkpoint_interval=-1"]}, r"SFLConfig\.checkpoint_interval=-1 is invalid"),
-    ({"frames": 64}, r"SFLConfig\.total_frames=64 is invalid; expected >= frames_per_batch=128"),
+    (["--num-envs", "0"], r"--num-envs 0: SFLConfig\.num_envs=0 is invalid; expected a number of envs >= 1"),
+    (["--eval-episodes", "0"], r"--eval-episodes 0: must be >= 1"),
+    (["--frames", "0"], r"--total-frames 0: SFLConfig\.total_frames=0 is invalid"),
+    (["--eval-interval", "-1"], r"--eval-interval -1: SFLConfig\.eval_interval=-1 is invalid"),
+    (["--seed", "-1"], r"--seed -1: SFLConfig\.seed=-1 is invalid"),
+    (["--seed", "1.5"], r"argument --seed: SFLConfig\.seed=1\.5 must be an integer"),
+    (["--layout", "multiroom", "--num-rooms", "9"], r"--num-rooms 9: MultiRoom takes 2\.\.8 rooms"),
+    (["--set", "lr=abc"], r"SFLConfig\.lr='abc' must be a number"),
+    (["--lr", "abc"], r"argument --lr: SFLConfig\.lr='abc' must be a number"),
+    (["--sf-center", "maybe"], r"argument --sf-center: SFLConfig\.sf_center='maybe' must be True or False"),
+    (["--set", "gamma=1.0"], r"SFLConfig\.gamma=1\.0 is invalid"),
+    (["--set", "target_update=0"], r"SFLConfig\.target_update=0 is invalid"),
+    (["--set", "checkpoint_interval=-1"], r"SFLConfig\.checkpoint_interval=-1 is invalid"),
+    (["--set", "top_k=none"], r"unknown SFLConfig fields \['top_k'\]"),
+    (["--set", "n_ad=3"], r"unknown SFLConfig fields \['n_ad'\] \(n_ad: did you mean n_add"),
+    (["--n-ad", "3"], r"unrecognized arguments: --n-ad 3"),  # no abbreviations: --n-ad is not --n-add
+    (["--set", "n_add"], r"--set 'n_add': expected FIELD=VALUE"),
+    (["--frames", "64"], r"SFLConfig\.total_frames=64 is invalid; expected >= frames_per_batch=128"),
+    (["--logger", "bogus"], r"--logger 'bogus': choose from"),
 ]
 
 
-@pytest.mark.parametrize("changes,match", MINIGRID_BAD, ids=[_id(c) for c, _ in MINIGRID_BAD])
-def test_minigrid_example_checks_each_flag(minigrid_example, changes, match):
-    args = minigrid_example.parse_args([])
-    vars(args).update(changes)
-    with pytest.raises(ValueError, match=match):
-        minigrid_example.make_config(args)
-
-
-@pytest.mark.parametrize("argv,match", [
-    (["--eval-episodes", "0"], "--eval-episodes 0"),
-    (["--num-envs", "0"], "--num-envs 0"),
-    (["--set", "top_k=none"], "unknown SFLConfig fields ['top_k']"),
-    (["--set", "lr=abc"], "SFLConfig.lr='abc'"),
-], ids=["eval_episodes=0", "num_envs=0", "set:top_k=none", "set:lr=abc"])
-def test_minigrid_example_exits_before_an_env_is_made(minigrid_example, monkeypatch, capsys, argv, match):
-    monkeypatch.setattr(minigrid_example, "MiniGridGoalEnv", _no_engine)
-    with pytest.raises(SystemExit) as info:
-        minigrid_example.main(argv)
-    assert info.value.code == 2
-    assert match in capsys.readouterr().err
+@pytest.mark.parametrize("argv,match", MINIGRID_BAD, ids=[" ".join(a) for a, _ in MINIGRID_BAD])
+def test_minigrid_example_refuses_each_bad_flag_before_an_env_is_made(minigrid_example, capsys, argv, match):
+    _refused(minigrid_example, argv, match, capsys)
 
 
 # ------------------------------------------------------------------------------ mss_minigrid
 MSS_BAD = [
-    ({"total_steps": -10}, r"--total-steps -10: must be >= 1"),
-    ({"total_steps": 0}, r"--total-steps 0: must be >= 1"),
-    ({"eval_episodes": 0}, r"--eval-episodes 0: must be >= 1"),
-    ({"threads": 0}, r"--threads 0: must be >= 1"),
-    ({"seed": -1}, r"--seed -1: must be >= 0"),
-    ({"layout": "multiroom", "num_rooms": 1}, r"--num-rooms 1: MultiRoom takes 2..8 rooms"),
-    ({"checkpoint_interval": -1}, r"--checkpoint-interval -1: must be >= 0"),
+    (["--total-steps", "-10"], r"--total-steps -10: must be >= 1"),  # the collector would run without end
+    (["--total-steps", "0"], r"--total-steps 0: must be >= 1"),
+    (["--eval-episodes", "0"], r"--eval-episodes 0: must be >= 1"),
+    (["--threads", "0"], r"--threads 0: must be >= 1"),
+    (["--seed", "-1"], r"--seed -1: must be >= 0"),
+    (["--layout", "multiroom", "--num-rooms", "1"], r"--num-rooms 1: MultiRoom takes 2\.\.8 rooms"),
+    (["--checkpoint-interval", "-1"], r"--checkpoint-interval -1: must be >= 0"),
+    (["--lr", "-1"], r"--lr -1: MSSConfig\.lr=-1 is invalid"),
+    (["--batch-size", "8.5"], r"argument --batch-size: MSSConfig\.batch_size=8\.5 must be an integer"),
+    (["--set", "loss_function=l3"], r"MSSConfig\.loss_function='l3' is invalid; expected 'l2', 'l1' or 'smooth_l1'"),
+    (["--set", "foo=1"], r"unknown MSSConfig fields \['foo'\]"),
+    (["--buffer-size", "10"], r"MSSConfig\.buffer_size=10 is invalid; expected >= batch_size=256"),
 ]
 
 
-@pytest.mark.parametrize("changes,match", MSS_BAD, ids=[_id(c) for c, _ in MSS_BAD])
-def test_mss_example_checks_each_flag(mss_example, changes, match):
-    args = mss_example.parse_args([])
-    vars(args).update(changes)
-    with pytest.raises(ValueError, match=match):
-        mss_example.check_args(args)
-
-
-def test_mss_example_exits_before_an_env_is_made(mss_example, monkeypatch, capsys):
-    monkeypatch.setattr(mss_example, "MiniGridGoalEnv", _no_engine)
-    with pytest.raises(SystemExit) as info:
-        mss_example.main(["--total-steps", "-10"])  # the collector would run without end
-    assert info.value.code == 2
-    assert "--total-steps -10" in capsys.readouterr().err
+@pytest.mark.parametrize("argv,match", MSS_BAD, ids=[" ".join(a) for a, _ in MSS_BAD])
+def test_mss_example_refuses_each_bad_flag_before_an_env_is_made(mss_example, capsys, argv, match):
+    _refused(mss_example, argv, match, capsys)
 
 
 # ------------------------------------------------------------------------ resuming a ViZDoom run

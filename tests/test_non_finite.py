@@ -98,8 +98,8 @@ def test_a_nan_weight_stops_training_by_loss_and_step_and_the_last_good_checkpoi
     assert _trainer(SFLTrainer, _config(), ckpt).frames == 256  # and it resumes
     # the logger kept the non-finite values of step 384 (torchrl's CSVLogger writes 'nan' / 'inf')
     scalars = tmp_path / "log" / "scalars"
-    assert (scalars / "eval_probe.csv").read_text() == "384,nan\n"
-    assert (scalars / "eval_big.csv").read_text() == "384,inf\n"
+    assert (scalars / "eval" / "probe.csv").read_text() == "384,nan\n"
+    assert (scalars / "eval" / "big.csv").read_text() == "384,inf\n"
     assert trainer.history[-1]["eval_probe"] != trainer.history[-1]["eval_probe"]  # NaN kept in the history too
 
 

@@ -49,8 +49,27 @@ def test_groups_by_layout_in_natural_seed_order(tmp_path):
     assert plc.mean_curve(groups["fourroom"]) == ([100, 200], [0.1, 0.8])
 
 
+def test_the_recipes_metric_folders_and_older_flat_names(tmp_path):
+    # the recipes log eval/success/<level> (a folder per name part); older runs logged eval_success
+    new, old = tmp_path / "runs" / "fourroom" / "seed0", tmp_path / "runs" / "fourroom" / "seed1"
+    _run(new, ["100,0.5", "200,1.0"], metric="eval/success/fourroom")
+    _run(old, ["100,0.0", "200,0.5"])
+    for metric in ("eval/success", "eval/success/fourroom", "eval_success"):
+        groups = plc.load_groups([tmp_path / "runs"], metric)
+        assert groups == {"fourroom": {"seed0": ([100, 200], [0.5, 1.0]), "seed1": ([100, 200], [0.0, 0.5])}}, metric
+    assert plc.metric_file(old, "train/landmarks") == old / "log" / "scalars" / "landmarks.csv"  # an older name
+    # a run with several levels needs one named
+    vz = tmp_path / "vz" / "seed0"
+    _run(vz, ["100,0.5"], metric="eval/success/easy")
+    (vz / "log" / "scalars" / "eval" / "success" / "hard.csv").write_text("100,0.25\n")
+    with pytest.raises(SystemExit, match=r"holds 2 metrics \(easy, hard\): name one, e.g. --metric eval/success/easy"):
+        plc.load_groups([vz], "eval/success")
+    assert plc.load_groups([vz], "eval/success/hard") == {"vz": {"seed0": ([100], [0.25])}}
+
+
 def test_mss_layout_and_sub_path_metric(tmp_path):
-    # the MSS example: CSVLogger(exp_name=f"mss_{name}_seed{k}", log_dir=...) and "eval/success_rate"
+    # the MSS recipe: CSVLogger(exp_name=f"mss_{name}_seed{k}", log_dir=...) and "eval/success/<layout>"
+    # (older runs: "eval/success_rate")
     for k, v in ((0, "0.25"), (1, "0.75")):
         _run(tmp_path / "mss_logs" / f"mss_fourroom_seed{k}", [f"120000,{v}"], metric="eval/success_rate", log="")
     groups = plc.load_groups([tmp_path / "mss_logs"], "eval/success_rate")

@@ -4,10 +4,8 @@ the graph, replay, weights and losses of the uninterrupted run; so does the MSS 
 from __future__ import annotations
 
 import functools
-import importlib.util
 import os
 import signal
-import sys
 from pathlib import Path
 
 import pytest
@@ -198,11 +196,9 @@ def test_collection_state_is_exact_only_when_every_env_and_transform_can_be_rest
 
 # ---------------------------------------------------------------------------------- MSS example
 def _mss_example():
-    spec = importlib.util.spec_from_file_location("_example_mss_resume", ROOT / "examples" / "mss_minigrid.py")
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod
-    spec.loader.exec_module(mod)
-    return mod
+    import torchrl_sfl.recipes.mss_minigrid as recipe  # what examples/mss_minigrid.py runs
+
+    return recipe
 
 
 def test_the_mss_example_checkpoints_and_a_resumed_run_is_the_uninterrupted_one(tmp_path, threads, capsys):

@@ -128,14 +128,10 @@ def test_diagnostics_failure_filter_stats_counts_cut_pairs_off_the_diagonal():
 
 
 def _load_example():
-    """``examples/sfl_minigrid.py`` as a module, to run its ``main`` in this process."""
-    import importlib.util
+    """The recipe ``examples/sfl_minigrid.py`` runs, to run its ``main`` in this process."""
+    import torchrl_sfl.recipes.sfl_minigrid as recipe
 
-    spec = importlib.util.spec_from_file_location("_example_sfl_minigrid_resume", ROOT / "examples" / "sfl_minigrid.py")
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod
-    spec.loader.exec_module(mod)
-    return mod
+    return recipe
 
 
 def test_a_resume_continues_the_log_refuses_other_flags_and_fresh_starts_a_new_log(tmp_path, capsys):
@@ -147,7 +143,7 @@ def test_a_resume_continues_the_log_refuses_other_flags_and_fresh_starts_a_new_l
     out = tmp_path / "run"
     base = ["--num-envs", "1", "--eval-episodes", "1", "--eval-interval", "16", "--out", str(out), "--no-progress",
             "--set", "checkpoint_interval=16"]
-    log = out / "log" / "scalars" / "eval_success.csv"
+    log = out / "log" / "scalars" / "eval" / "success" / "fourroom.csv"
 
     def steps() -> list[int]:
         return [int(line.split(",")[0]) for line in log.read_text().split()]

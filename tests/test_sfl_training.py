@@ -164,8 +164,9 @@ def test_killed_run_resumes_from_its_last_checkpoint_with_its_training_time(tmp_
         return SFLTrainer(cfg, env_fn=env_fn, sf_model=m, graph=g, policy=p, progress=False, checkpoint_path=ckpt,
                           eval_fn=eval_fn, logger=CSVLogger(exp_name="log", log_dir=str(tmp_path)))
 
-    def logged_steps(name="landmarks"):
-        return [int(line.split(",")[0]) for line in (tmp_path / "log" / "scalars" / f"{name}.csv").read_text().split()]
+    def logged_steps(name="landmarks"):  # (train/<name>: the trimming on resume goes into metric folders)
+        csv = tmp_path / "log" / "scalars" / "train" / f"{name}.csv"
+        return [int(line.split(",")[0]) for line in csv.read_text().split()]
 
     ckpt = tmp_path / "checkpoint.pt"
     first = trainer(ckpt, eval_fn=kill_at_512)
@@ -174,7 +175,7 @@ def test_killed_run_resumes_from_its_last_checkpoint_with_its_training_time(tmp_
     saved = load_checkpoint(ckpt)
     assert saved["frames"] == 256 and saved["train_time"] > 0 and saved["last_row"]["frames"] == 256
     assert logged_steps() == [128, 256, 384]  # the row of step 384 was logged after the last checkpoint
-    with open(tmp_path / "log" / "scalars" / "edges.csv", "a") as f:
+    with open(tmp_path / "log" / "scalars" / "train" / "edges.csv", "a") as f:
         f.write("128,0.")  # and a row cut off mid-write
     resumed = trainer(ckpt)
     assert resumed.frames == 256 and resumed.train_time == saved["train_time"]

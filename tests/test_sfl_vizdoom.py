@@ -292,7 +292,8 @@ def test_example_resumes_a_finished_run_with_its_training_stats(tmp_path, monkey
     # --fresh starts over: a new training segment with a measured time, and a new log
     third = _example(argv + ["--fresh"])["runs"][0]
     assert third["env_steps"] == 256 and third["train_wall_s"] is not None and third["train_wall_s"] > 0
-    steps = [int(line.split(",")[0]) for line in (seed_dir / "log" / "scalars" / "landmarks.csv").read_text().split()]
+    log = seed_dir / "log" / "scalars" / "train" / "landmarks.csv"
+    steps = [int(line.split(",")[0]) for line in log.read_text().split()]
     assert steps == list(range(32, 257, 32))  # 2 envs x 16 steps per batch
 
 
@@ -437,14 +438,19 @@ def test_vizdoom_diagnostics_reads_a_run_command_as_the_example_does(tmp_path):
     import benchmarks.sfl_vizdoom_diagnostics as diag
 
     cmd = ("python examples/sfl_vizdoom.py --wad m.wad --map map05 --protocol random --frames 1000 --seeds 2 "
-           "--set n_add=4 --set sf_lr=0.1 --random-baseline --eval-envs 4 --fresh --out runs/x")
-    (tmp_path / "summary.json").write_text(json.dumps({"command": cmd}))
+           "--set n_add=4 --set lr=0.1 --random-baseline --eval-envs 4 --fresh --out runs/x")
+    (tmp_path / "summary.json").write_text(json.dumps({"command": cmd}))  # an older run: no "argv"
     argv = diag.run_args(tmp_path)
     assert "--fresh" not in argv
     args = diag.parse_run_args(argv)
     assert (args.wad, args.map, args.protocol, args.frames, args.eval_envs, args.out) == (
         "m.wad", "map05", "random", 1000, 4, "runs/x")
-    assert args.set == ["n_add=4", "sf_lr=0.1"] and (args.num_envs, args.pairs, args.maze) == (8, 50, "5x5")
+    assert args.overrides == {"n_add": 4, "lr": 0.1} and (args.num_envs, args.pairs, args.maze) == (8, 50, "5x5")
+    # a run of torchrl-sfl records its argv; field options count as --set does
+    rec = ["--env", "vizdoom", "--protocol", "random", "--n-add", "4", "--num-envs", "2", "--set", "lr=0.1"]
+    (tmp_path / "summary.json").write_text(json.dumps({"command": "torchrl-sfl train " + " ".join(rec), "argv": rec}))
+    args = diag.parse_run_args(diag.run_args(tmp_path))
+    assert args.overrides == {"n_add": 4, "lr": 0.1} and (args.num_envs, args.protocol) == (2, "random")
     # every flag it reads is one of the example's
     helptext = subprocess.run([sys.executable, str(ROOT / "examples" / "sfl_vizdoom.py"), "--help"],
                               capture_output=True, text=True, check=True).stdout

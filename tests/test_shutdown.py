@@ -4,7 +4,6 @@ evaluation envs."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import os
 import signal
@@ -29,14 +28,6 @@ ROOT = Path(__file__).resolve().parents[1]
 def _env() -> dict:
     """The environment of a command run by a test: this checkout first on the path."""
     return dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]))
-
-
-def _load(name: str):
-    spec = importlib.util.spec_from_file_location(f"_example_{name}_shutdown", ROOT / "examples" / f"{name}.py")
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod
-    spec.loader.exec_module(mod)
-    return mod
 
 
 def _logged_steps(path: Path) -> list[int]:
@@ -83,7 +74,7 @@ def test_minigrid_example_checkpoints_on_a_signal_and_the_same_command_resumes(t
     out = tmp_path / "run"
     argv = ["--num-envs", "2", "--eval-episodes", "1", "--out", str(out), "--no-progress"]
     cmd = [sys.executable, str(ROOT / "examples" / "sfl_minigrid.py"), *argv]
-    log = out / "log" / "scalars" / "landmarks.csv"
+    log = out / "log" / "scalars" / "train" / "landmarks.csv"
     proc = subprocess.Popen(
         [*cmd, "--frames", "200000"], env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
     )
@@ -137,7 +128,8 @@ def _raising_evaluator(seen: list, *, signal_to_send=None):
 def test_an_error_or_a_signal_during_evaluation_closes_the_evaluation_envs(tmp_path, monkeypatch, capsys):
     import torch
 
-    example = _load("sfl_minigrid")
+    import torchrl_sfl.recipes.sfl_minigrid as example  # what examples/sfl_minigrid.py runs
+
     argv = [
         "--num-envs",
         "1",

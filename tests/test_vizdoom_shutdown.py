@@ -9,7 +9,6 @@ Each run trains on a generated 3x3 maze with 2 envs; its temp folders go to a pr
 
 from __future__ import annotations
 
-import importlib.util
 import os
 import signal
 import subprocess
@@ -112,7 +111,7 @@ def _start_training(tmp_path: Path) -> tuple[subprocess.Popen, Path, Path, dict[
         text=True,
         start_new_session=True,
     )
-    log = out / "seed0" / "log" / "scalars" / "landmarks.csv"
+    log = out / "seed0" / "log" / "scalars" / "train" / "landmarks.csv"
     deadline = time.monotonic() + 300
     while not (log.exists() and log.read_text().count("\n") >= 2):
         if proc.poll() is not None or time.monotonic() > deadline:
@@ -197,10 +196,8 @@ def test_engines_and_temp_folders_of_a_run_killed_with_its_watchdog_are_reclaime
 def test_an_error_during_evaluation_closes_the_evaluation_engines(tmp_path, monkeypatch):
     import torch
 
-    spec = importlib.util.spec_from_file_location("_example_sfl_vizdoom_shutdown", ROOT / "examples" / "sfl_vizdoom.py")
-    example = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = example
-    spec.loader.exec_module(example)
+    import torchrl_sfl.recipes.sfl_vizdoom as example  # what examples/sfl_vizdoom.py runs
+
     seen = []
 
     class Failing(example.Evaluator):
