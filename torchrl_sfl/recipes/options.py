@@ -233,12 +233,22 @@ def explain(error: ValueError, given: Mapping[str, Any], owner: str) -> ValueErr
     return error
 
 
+class HelpFormatter(argparse.RawDescriptionHelpFormatter):
+    """The description as written; option help wrapped at spaces only (never inside
+    ``--edge-filter`` or ``time-contrastive``)."""
+
+    def _split_lines(self, text: str, width: int) -> list[str]:
+        import textwrap
+
+        return textwrap.wrap(" ".join(text.split()), width, break_on_hyphens=False)
+
+
 def command_parser(prog: str, description: str,
                    parents: Sequence[argparse.ArgumentParser] = ()) -> argparse.ArgumentParser:
     """A recipe's parser: its description as written, a short usage line, and no abbreviated
     options (``--n-ad`` must not silently mean ``--n-add``)."""
     return argparse.ArgumentParser(prog=prog, usage=USAGE, description=description, allow_abbrev=False,
-                                   formatter_class=argparse.RawDescriptionHelpFormatter, parents=list(parents))
+                                   formatter_class=HelpFormatter, parents=list(parents))
 
 
 def normalize_argv(parser: argparse.ArgumentParser, argv: Sequence[str]) -> list[str]:
