@@ -35,7 +35,7 @@ from __future__ import annotations
 import json
 import math
 import os
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -123,6 +123,7 @@ def random_spawn_pairs(
     resolution: float = 8.0,
     max_starts: int | None = None,
     metric: str = "geodesic",
+    on_pair: Callable[[str], None] | None = None,
 ) -> Pairs:
     """Random-spawn start-goal pairs binned by geodesic distance (SGM protocol).
 
@@ -150,6 +151,8 @@ def random_spawn_pairs(
             uniform direction, as the SFL authors' env code samples goals; this favours
             goals near the ring's inner edge). Euclidean goals are still restricted to free
             positions reachable from the start. For checking how the choice changes difficulty.
+        on_pair: called with the level of each pair found (e.g. a progress bar's update; one
+            distance field per start makes large maps take a while).
 
     Returns:
         ``{level: [(start_pose, goal_pose), ...]}`` in the order of ``levels``.
@@ -187,6 +190,8 @@ def random_spawn_pairs(
             goal = draw(geometry, rng, grid, field, start, ring, metric, player_radius, resolution)
             if goal is not None:
                 out[lv].append((start, goal))
+                if on_pair is not None:
+                    on_pair(lv)
     return out
 
 

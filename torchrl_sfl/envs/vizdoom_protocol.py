@@ -152,6 +152,7 @@ def vizdoom_protocol_pairs(
     spawn: Sequence[float],
     start: Sequence[float] | None = None,
     pairs: int = 50,
+    progress: bool = False,
 ) -> tuple[Pairs, dict[str, int], Pose | None]:
     """The start-goal pairs (pairs seed 0) and budgets of a protocol on a map.
 
@@ -166,6 +167,8 @@ def vizdoom_protocol_pairs(
         spawn: the map's own player spawn ``[x, y, angle]``.
         start: fixed-spawn start ``[x, y, angle]``, or ``None`` for the default.
         pairs: start-goal pairs per difficulty (paper 50).
+        progress: a progress bar while random-spawn pairs are drawn (one distance field per
+            start: seconds to minutes on a large map).
 
     Returns:
         ``(pairs, budgets, default_start)``: ``default_start`` is the fixed-spawn start
@@ -180,7 +183,12 @@ def vizdoom_protocol_pairs(
         ((48.0, 48.0, 0.0), True, [2, 2, 2])
     """
     if protocol == "random":
-        return random_spawn_pairs(geometry, n_per_level=pairs, seed=0), RANDOM_SPAWN_BUDGETS, None
+        from tqdm.auto import tqdm
+
+        with tqdm(total=pairs * len(RANDOM_SPAWN_BUDGETS), desc="start-goal pairs", unit="pair", leave=False,
+                  disable=not progress) as bar:
+            found = random_spawn_pairs(geometry, n_per_level=pairs, seed=0, on_pair=lambda _: bar.update(1))
+        return found, RANDOM_SPAWN_BUDGETS, None
     test1_discs = TEST1_MAP in name and start is None  # the published discs need Test-1's own start
     if start is not None:
         start = tuple(float(v) for v in start)
@@ -205,13 +213,15 @@ def vizdoom_protocol(
     encoder: str | None = None,
     pairs: int = 50,
     encoder_weights: str | os.PathLike | None = None,
+    progress: bool = False,
 ) -> ViZDoomProtocol:
     """Env settings, evaluation tasks, map geometry, map name, SFL preset and encoder preset
     of a ViZDoom map and protocol (as ``examples/sfl_vizdoom.py`` runs them).
 
     The map is probed once (a :class:`~torchrl_sfl.envs.vizdoom.ViZDoomGoalEnv`) for its
     geometry and player spawn; the pairs use seed 0, so every training seed meets the same
-    tasks. Arguments as :func:`vizdoom_env_settings` and :func:`vizdoom_protocol_pairs`.
+    tasks. Arguments as :func:`vizdoom_env_settings` and :func:`vizdoom_protocol_pairs`
+    (``progress``: a progress bar while random-spawn pairs are drawn).
 
     Returns:
         A :class:`ViZDoomProtocol`; with fixed spawn its ``env_kwargs`` hold
@@ -227,7 +237,7 @@ def vizdoom_protocol(
     spawn = probe.reset()["pose"].tolist()
     probe.close()
     task_pairs, budgets, default_start = vizdoom_protocol_pairs(
-        geometry, protocol=protocol, name=name, spawn=spawn, start=start, pairs=pairs)
+        geometry, protocol=protocol, name=name, spawn=spawn, start=start, pairs=pairs, progress=progress)
     if default_start is not None:
         env_kwargs["default_start"] = default_start  # training resets start here
     return ViZDoomProtocol(env_kwargs, pairs_to_tasks(task_pairs, budgets), geometry, name, preset, encoder_preset)

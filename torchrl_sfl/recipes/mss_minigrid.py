@@ -27,7 +27,8 @@ run, here one). The checkpoint (atomic and checksummed, the one before it kept a
 training; rerunning the same command resumes it (the RNGs and the episodes under way included,
 so the resumed run is the uninterrupted one), its log continuing without repeated steps. A
 resume must ask the same ``--layout``, ``--num-rooms``, ``--seed`` and field overrides
-(``--total-steps`` may grow); ``--fresh`` starts over. SIGINT (Ctrl-C) or SIGTERM stops
+(``--total-steps`` may grow; the overrides may change when nothing is left to train);
+``--fresh`` starts over. SIGINT (Ctrl-C) or SIGTERM stops
 training at the next batch with a checkpoint (anywhere else at once), closes the envs and
 exits with status 130 or 143.
 
@@ -126,7 +127,7 @@ def parse_args(argv: list[str] | None = None, *, prog: str = PROG, evaluate: boo
             args.total_steps = int(read_checkpoint_meta(ckpt).get("frames") or 0)
         if not args.fresh:  # a resume asks the run's own flags (the checkpoint's meta, read before any env)
             check_resume(checkpoint_path(args), run_args(args), total_frames=args.total_steps,
-                         frames_per_batch=cfg.frames_per_batch)
+                         frames_per_batch=cfg.frames_per_batch, evaluation_only=("--set",))
     except ValueError as e:
         p.error(str(e))  # exit 2 with the usage line, before any env is made
     return args

@@ -316,7 +316,7 @@ def protocol(args):
     weights = encoder_weights(args) if args.encoder == PRETRAINED_ENCODER else None
     return vizdoom_protocol(protocol=args.protocol, wad=args.wad, map_name=args.map, maze=args.maze,
                             maze_seed=args.maze_seed, start=start, preset=args.preset, encoder=args.encoder,
-                            pairs=args.pairs, encoder_weights=weights)
+                            pairs=args.pairs, encoder_weights=weights, progress=not args.no_progress)
 
 
 # ------------------------------------------------------------------------------------ main
