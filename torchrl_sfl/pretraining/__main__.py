@@ -4,8 +4,9 @@
     python -m torchrl_sfl.pretraining --preset cpu --out /tmp/pt --mazes 4 --steps 500 --episode-steps 300
     python -m torchrl_sfl.pretraining --preset paper --out runs/pretrain_paper --steps 20000 --device cuda
 
-Writes ``OUT/encoder.pt`` (weights, config, data source, SHA-256 of the weights) and
-``OUT/encoder.json`` (the same record without tensors), and prints a JSON summary. The
+Writes ``OUT/encoder.pt`` (weights, config, data source, SHA-256 of the weights),
+``OUT/encoder.json`` (the same record without tensors), ``OUT/config.json`` and
+``OUT/run.json`` (command line, version, git commit), and prints a JSON summary. The
 data are random-action frames from generated mazes with seeds >= 1000 only (no WAD, no
 evaluation map); docs/pretraining.md.
 """
@@ -70,8 +71,14 @@ def parse_args(argv=None, *, prog: str = "python -m torchrl_sfl.pretraining") ->
 def main(argv=None, *, prog: str = "python -m torchrl_sfl.pretraining") -> dict:
     import logging
 
+    import shlex
+
+    from torchrl_sfl.recipes.run_folder import write_run_metadata
+
     args, config = parse_args(argv, prog=prog)
     logging.getLogger("torchrl").setLevel(logging.INFO if args.verbose else logging.WARNING)
+    # the run folder: the resolved config, the command line, the version and the git commit
+    write_run_metadata(args.out, config, command=[*shlex.split(prog), *(sys.argv[1:] if argv is None else argv)])
     res = pretrain(config, out=args.out, progress=not args.no_progress)
     summary = dict(
         command=prog + " " + " ".join(sys.argv[1:] if argv is None else argv),
