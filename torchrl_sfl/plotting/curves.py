@@ -61,6 +61,7 @@ __all__ = [
     "Series",
     "read_scalar_csv",
     "metric_file",
+    "metric_names",
     "find_runs",
     "run_metrics",
     "label_of",
@@ -131,12 +132,56 @@ def _scalar_dirs(run: Path) -> list[Path]:
     return [run / "log" / "scalars", run / "scalars"]
 
 
+def metric_names(metric: str) -> list[str]:
+    """``metric`` and the names older runs logged it under (flat names before the ``train/``,
+    ``time/`` and ``eval/`` folders), or the other way round.
+
+    Example:
+        >>> metric_names("eval/success/fourroom"), metric_names("landmarks")
+        (['eval/success/fourroom', 'eval_success'], ['landmarks', 'train/landmarks'])
+    """
+    if metric == "eval_success":
+        return [metric, "eval/success"]
+    if metric == "eval/success" or metric.startswith("eval/success/"):
+        return [metric, "eval_success"]
+    if metric.startswith("train/"):
+        return [metric, metric[len("train/"):]]
+    if metric == "time/fps":
+        return [metric, "fps"]
+    if "/" not in metric:
+        return [metric, "time/fps" if metric == "fps" else f"train/{metric}"]
+    return [metric]
+
+
+def _in_scalars(scalars: Path, name: str) -> Path | None:
+    """``scalars/<name>.csv``, or the one CSV in the folder ``scalars/<name>/`` (one level)."""
+    f = scalars / f"{name}.csv"
+    if f.is_file():
+        return f
+    folder = scalars / name
+    if folder.is_dir():
+        csvs = sorted(folder.glob("*.csv"))
+        if len(csvs) == 1:
+            return csvs[0]
+        if csvs:
+            raise ValueError(f"{folder} holds {len(csvs)} metrics ({', '.join(c.stem for c in csvs)}): name one, "
+                             f"e.g. --metric {name}/{csvs[0].stem}")
+    return None
+
+
 def metric_file(run: str | os.PathLike, metric: str) -> Path | None:
-    """``run/log/scalars/<metric>.csv`` (the SFL examples) or ``run/scalars/<metric>.csv``; ``None`` if neither."""
-    for d in _scalar_dirs(Path(run)):
-        f = d / f"{metric}.csv"
-        if f.is_file():
-            return f
+    """``run/log/scalars/<metric>.csv`` (the SFL recipes) or ``run/scalars/<metric>.csv`` (MSS),
+    under ``metric``'s name or an older one (:func:`metric_names`); a metric naming a folder
+    of one CSV (``eval/success`` of a MiniGrid run) is that CSV; ``None`` if none.
+
+    Raises:
+        ValueError: the metric names a folder of several CSVs (name one of them).
+    """
+    for name in metric_names(metric):
+        for d in _scalar_dirs(Path(run)):
+            f = _in_scalars(d, name)
+            if f is not None:
+                return f
     return None
 
 
@@ -183,17 +228,24 @@ def find_runs(path: str | os.PathLike, metric: str) -> list[Path]:
     the folders holding ``log/scalars/<metric>.csv`` (or ``scalars/<metric>.csv``), in natural
     order (seed2 before seed10)."""
     path = Path(path)
-    depth = metric.count("/")
+    glob = "*" in metric or "?" in metric
+    # a plain name is also found under its older names, and as a folder of one CSV (metric_file)
+    patterns = [metric] if glob else [p for n in metric_names(metric) for p in (n, n + "/*")]
+    csvs = list(path.rglob("*.csv"))
     runs: set[Path] = set()
-    for f in path.rglob("*.csv"):
-        parts = f.with_suffix("").parts
-        if len(parts) < depth + 2:
-            continue
-        name = "/".join(parts[len(parts) - depth - 1 :])
-        if parts[len(parts) - depth - 2] != "scalars" or not fnmatch.fnmatchcase(name, metric):
-            continue
-        runs.add(_run_of(f, name))
-    return sorted((r for r in runs if run_metrics(r, metric)), key=_natural)
+    for pattern in patterns:
+        depth = pattern.count("/")
+        for f in csvs:
+            parts = f.with_suffix("").parts
+            if len(parts) < depth + 2:
+                continue
+            name = "/".join(parts[len(parts) - depth - 1 :])
+            if parts[len(parts) - depth - 2] != "scalars" or not fnmatch.fnmatchcase(name, pattern):
+                continue
+            runs.add(_run_of(f, name))
+    if glob:
+        return sorted((r for r in runs if run_metrics(r, metric)), key=_natural)
+    return sorted((r for r in runs if metric_file(r, metric) is not None), key=_natural)
 
 
 def label_of(run: str | os.PathLike) -> str:

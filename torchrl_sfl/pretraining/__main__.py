@@ -4,8 +4,9 @@
     python -m torchrl_sfl.pretraining --preset cpu --out /tmp/pt --mazes 4 --steps 500 --episode-steps 300
     python -m torchrl_sfl.pretraining --preset paper --out runs/pretrain_paper --steps 20000 --device cuda
 
-Writes ``OUT/encoder.pt`` (weights, config, data source, SHA-256 of the weights) and
-``OUT/encoder.json`` (the same record without tensors), and prints a JSON summary. The
+Writes ``OUT/encoder.pt`` (weights, config, data source, SHA-256 of the weights),
+``OUT/encoder.json`` (the same record without tensors), ``OUT/config.json`` and
+``OUT/run.json`` (command line, version, git commit), and prints a JSON summary. The
 data are random-action frames from generated mazes with seeds >= 1000 only (no WAD, no
 evaluation map); docs/pretraining.md.
 """
@@ -42,9 +43,10 @@ _FLAGS = {
 }
 
 
-def parse_args(argv=None) -> tuple[argparse.Namespace, PretrainConfig]:
+def parse_args(argv=None, *, prog: str = "python -m torchrl_sfl.pretraining") -> tuple[argparse.Namespace,
+                                                                                     PretrainConfig]:
     p = argparse.ArgumentParser(
-        prog="python -m torchrl_sfl.pretraining",
+        prog=prog,
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
@@ -55,6 +57,7 @@ def parse_args(argv=None) -> tuple[argparse.Namespace, PretrainConfig]:
     p.add_argument("--maze-rows", default=None, help="row range LO,HI of the generated mazes")
     p.add_argument("--maze-cols", default=None, help="column range LO,HI of the generated mazes")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.add_argument("--verbose", action="store_true", help="show torchrl's INFO messages")
     args = p.parse_args(argv)
     overrides = {name: getattr(args, name) for name, _ in _FLAGS.values() if getattr(args, name) is not None}
     try:
@@ -68,11 +71,20 @@ def parse_args(argv=None) -> tuple[argparse.Namespace, PretrainConfig]:
     return args, config
 
 
-def main(argv=None) -> dict:
-    args, config = parse_args(argv)
+def main(argv=None, *, prog: str = "python -m torchrl_sfl.pretraining") -> dict:
+    import logging
+
+    import shlex
+
+    from torchrl_sfl.recipes.run_folder import write_run_metadata
+
+    args, config = parse_args(argv, prog=prog)
+    logging.getLogger("torchrl").setLevel(logging.INFO if args.verbose else logging.WARNING)
+    # the run folder: the resolved config, the command line, the version and the git commit
+    write_run_metadata(args.out, config, command=[*shlex.split(prog), *(sys.argv[1:] if argv is None else argv)])
     res = pretrain(config, out=args.out, progress=not args.no_progress)
     summary = dict(
-        command="python -m torchrl_sfl.pretraining " + " ".join(sys.argv[1:] if argv is None else argv),
+        command=prog + " " + " ".join(sys.argv[1:] if argv is None else argv),
         weights=str(res.path),
         weights_sha256=res.weights_sha256,
         val_accuracy_init=round(res.val_accuracy_init, 4),
