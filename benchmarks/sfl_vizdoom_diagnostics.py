@@ -92,13 +92,16 @@ def diagnose(run_dir: Path, seed: int) -> dict:
 
     args = parse_run_args(run_args(run_dir))
     start = None if args.start is None else tuple(float(v) for v in args.start.split(","))
+    from torchrl_sfl.recipes.sfl_vizdoom import encoder_weights
+
+    weights = encoder_weights(args) if args.encoder == "pretrained" else None  # the run's frozen encoder
     env_kwargs, tasks, geometry, name, preset, encoder_preset = vizdoom_protocol(
         protocol=args.protocol, wad=args.wad, map_name=args.map, maze=args.maze, maze_seed=args.maze_seed,
-        start=start, preset=args.preset, encoder=args.encoder, pairs=args.pairs)
+        start=start, preset=args.preset, encoder=args.encoder, pairs=args.pairs, encoder_weights=weights)
     trainer, eval_policy = build_vizdoom_agent(
         preset=preset, encoder_preset=encoder_preset, env_kwargs=env_kwargs, seed=seed,
         out_dir=Path(args.out) / f"seed{seed}", num_envs=args.num_envs, total_frames=args.frames,
-        overrides=args.overrides, progress=False, geometry=geometry)
+        overrides=args.overrides, progress=False, geometry=geometry, encoder_weights=weights)
     last_batch = trainer.config.total_frames - trainer.config.frames_per_batch
     if not trainer.checkpoint_path.exists() or trainer.frames < last_batch:
         raise ValueError(f"{trainer.checkpoint_path}: not a finished run ({trainer.frames} env steps)")
