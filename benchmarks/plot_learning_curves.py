@@ -44,7 +44,7 @@ def load_groups(paths: list[Path], metric: str) -> dict[str, dict[str, Series]]:
     a path without a log of ``metric`` ends the command with a message naming it."""
     try:
         return _curves.load_groups(paths, metric)
-    except FileNotFoundError as e:
+    except (FileNotFoundError, ValueError) as e:
         raise SystemExit(str(e)) from None
 
 
