@@ -178,6 +178,91 @@ def test_step_features_reuse_the_previous_frames_and_equal_encoding_the_stacks()
         assert torch.equal(Shifted(enc, model.sf_net).step_sf(obs, {}), model(obs) + 1.0)
 
 
+def _bn_encoder() -> ViZDoomEncoder:
+    """The "cpu" encoder with a BatchNorm in front of its trunk (a batch-dependent frame network in training mode)."""
+    torch.manual_seed(3)
+    enc = ViZDoomEncoder.preset("cpu")
+    enc.trunk = torch.nn.Sequential(torch.nn.BatchNorm2d(1), *enc.trunk)
+    return enc
+
+
+def test_slice_features_batchnorm_resets_and_fixed_encoders_are_exact():
+    from torchrl_sfl.modules import OraclePoseEncoder, SuccessorFeatureModel, SuccessorFeatureNetwork
+    from torchrl_sfl.objectives._common import encode_slices
+    from torchrl_sfl.pretraining.encoder import FrameEmbedding, FrozenStackEncoder
+
+    torch.set_num_threads(1)
+    B, L = 2, 7
+    slices = _overlapping_slices(B, L, seed=4)
+    # BatchNorm in training mode: the stacks are encoded as before (same batch statistics, same
+    # running statistics afterwards); in eval mode the frames are shared, with the same features
+    train, ref = _bn_encoder().train(), _bn_encoder().train()
+    got, want = train.slice_features(slices), ref(slices.flatten(0, 1))
+    assert torch.equal(got, want)
+    for a, b in zip(train.buffers(), ref.buffers()):
+        assert torch.equal(a, b)
+    train.eval(), ref.eval()
+    with torch.no_grad():
+        assert torch.equal(train.slice_features(slices), ref(slices.flatten(0, 1)))
+    # an episode reset inside a slice (CatFrames repeats the first frame): no shift, stacks encoded
+    enc = ViZDoomEncoder.preset("cpu")
+    reset = slices.clone()
+    reset[0, 3:] = reset[0, 3:, -1:].expand(-1, 4, -1, -1).clone()  # a stack [f, f, f, f], then more of it
+    with torch.no_grad():
+        assert torch.equal(enc.slice_features(reset), enc(reset.flatten(0, 1)))
+        index = torch.tensor([1, 5, 9])
+        assert torch.equal(enc.slice_features(reset, index), enc(reset.flatten(0, 1)[index]))
+    # the frozen pretrained encoder and the oracle have no frame sharing: encoded as given
+    frozen = FrozenStackEncoder(FrameEmbedding(embedding_dim=4, device="cpu"), frame_stack=4)
+    oracle = OraclePoseEncoder(torch.tensor([[0.0, 0.0], [40.0, 0.0]]), sigma=20.0)
+    poses = torch.rand(B, L, 3) * 100
+    with torch.no_grad():
+        for e, x in ((frozen, slices), (oracle, poses)):
+            assert torch.equal(encode_slices(e, x), e(x.flatten(0, 1)))
+            assert torch.equal(encode_slices(e, x, torch.tensor([0, 3])), e(x.flatten(0, 1)[[0, 3]]))
+            model = SuccessorFeatureModel(e, SuccessorFeatureNetwork(feature_dim=e(x[0, :1]).shape[-1], num_actions=3))
+            cache = {}
+            assert torch.equal(model.step_sf(x[:, 0], cache), model(x[:, 0])) and not cache
+
+
+def test_step_features_follow_every_weight_change_and_batchnorm_mode():
+    # a weight change, however written (load_state_dict, a collector's sync through .data, a buffer),
+    # makes every stack be encoded again; BatchNorm in training mode is never regrouped
+    torch.set_num_threads(1)
+    enc = _bn_encoder().eval()
+    B, T = 4, 8
+    raw = torch.randint(0, 256, (B, T + 3, 1, 60, 80), dtype=torch.uint8, generator=torch.Generator().manual_seed(5))
+    other = _bn_encoder()
+    with torch.no_grad():
+        for p in other.parameters():
+            p.add_(0.01)
+    changes = {
+        2: lambda: enc.load_state_dict(other.state_dict()),
+        3: lambda: [p.data.mul_(1.5) for p in enc.parameters()],
+        4: lambda: enc.trunk[0].running_mean.data.add_(0.25),
+        5: lambda: enc.train(),  # BatchNorm in training mode: the stacks, as forward
+        6: lambda: enc.eval(),
+    }
+    cache = {}
+    for t in range(T):
+        obs = raw[:, t : t + 4].flatten(1, 2)
+        if t in changes:
+            changes[t]()
+        before = cache.get("encoded", 0)
+        with torch.no_grad():
+            want = enc(obs) if t != 5 else None
+            got = enc.step_features(obs, cache)
+            if t == 5:  # (training mode: forward updated the running statistics; compare with a copy)
+                assert cache.get("encoded", 0) == before
+                continue
+            assert torch.equal(got, want), t
+        if t in changes or t in (0, 6):
+            assert cache["encoded"] - before == 4 * B, t
+        else:
+            assert cache["encoded"] - before == B, t
+    assert not cache.get("disabled")
+
+
 def test_encoder_paper_preset_is_resnet18_2048():
     cfg = VIZDOOM_ENCODER_PRESETS["paper"]
     assert cfg["frame_channels"] == 3 and cfg["frame_size"] == (120, 160)

@@ -193,7 +193,7 @@ class ViZDoomEncoder(nn.Module):
         """Whether a frame's features do not depend on the other frames of its batch (no
         BatchNorm in training mode, no dropout): then frames may be encoded in any grouping."""
         return not any(m.training and isinstance(m, (nn.modules.batchnorm._BatchNorm, nn.modules.dropout._DropoutNd))
-                       for m in self.trunk.modules())
+                       for m in self.modules())
 
     def slice_features(self, slices: torch.Tensor, index: torch.Tensor | None = None) -> torch.Tensor:
         """Features of the stacks of time-contiguous slices, each distinct frame encoded once.
@@ -252,10 +252,10 @@ class ViZDoomEncoder(nn.Module):
         features are kept in ``cache`` (a dict owned by the caller, e.g. a policy's localiser,
         that sees its envs step after step) and only each env's newest frame is encoded. An env
         whose stack is not its previous one shifted by one frame (a new episode, another env,
-        the first call) gets its whole stack encoded. The reuse is checked on the pixels, and
-        tied to the weights: parameters or buffers changed in place (an optimiser step,
-        ``load_state_dict``) or replaced clear it (writes through ``.data`` do not show: call
-        ``cache.clear()`` after those).
+        the first call) gets its whole stack encoded. The reuse is checked on the pixels and on
+        the weights: the cache keeps a copy of the parameters and buffers, and any difference
+        (an optimiser step, ``load_state_dict``, a collector's weight sync through ``.data``,
+        replaced tensors) makes every stack be encoded again.
 
         The result is ``self(obs)``, bit for bit: the first time each number of frames is
         encoded, and every ``cache["check_every"]`` calls (default 1024), it is compared with
@@ -283,9 +283,12 @@ class ViZDoomEncoder(nn.Module):
             return self(obs)
         B = obs.shape[0]
         stacks = obs.reshape(B, S, self.frame_channels, *self.frame_size)
-        key = tuple((t.data_ptr(), t._version) for t in itertools.chain(self.parameters(), self.buffers()))
-        prev = cache.get("stacks")
-        if prev is not None and prev.shape == stacks.shape and cache.get("key") == key:
+        weights = list(itertools.chain(self.parameters(), self.buffers()))
+        prev, seen = cache.get("stacks"), cache.get("weights")
+        same_weights = seen is not None and len(seen) == len(weights) and all(
+            a.shape == b.shape and a.dtype == b.dtype and a.device == b.device and torch.equal(a, b)
+            for a, b in zip(seen, weights))
+        if prev is not None and prev.shape == stacks.shape and same_weights:
             keep = (stacks[:, :-1] == prev[:, 1:]).flatten(1).all(dim=1)
         else:
             keep = torch.zeros(B, dtype=torch.bool, device=obs.device)
@@ -315,7 +318,9 @@ class ViZDoomEncoder(nn.Module):
                 cache["disabled"] = True
                 return full
             checked.add(new.shape[0])
-        cache.update(stacks=stacks.clone(), frames=frames, key=key,
+        if not same_weights:
+            seen = [t.detach().clone() for t in weights]  # (the weights these frame features are of)
+        cache.update(stacks=stacks.clone(), frames=frames, weights=seen,
                      encoded=cache.get("encoded", 0) + new.shape[0], reused=cache.get("reused", 0) + (S - 1) * n_kept)
         return f
 
