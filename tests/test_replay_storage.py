@@ -47,3 +47,40 @@ def test_row_copy_storage_holds_and_samples_what_lazy_storage_does():
 
 def test_the_trainer_replay_uses_it():
     assert isinstance(build_sfl_replay(SFLConfig.preset("minigrid-fourroom")).storage, RowCopyTensorStorage)
+
+
+def test_row_copy_storage_other_layouts_and_checkpoints_match_lazy_storage():
+    # nested tensordicts with extra batch dims and non-tensor leaves are read as LazyTensorStorage
+    # reads them; a checkpoint of either storage loads into the other, wrapped around, and writing
+    # goes on at the same place
+    def data(i, n):
+        td = TensorDict({"x": torch.arange(n) + 100 * i,
+                         "grid": TensorDict({"y": torch.arange(n * 3).reshape(n, 3)}, [n, 3])}, [n])
+        return td
+
+    ref, fast = LazyTensorStorage(50), RowCopyTensorStorage(50)
+    rbs = [TensorDictReplayBuffer(storage=s) for s in (ref, fast)]
+    for i in range(4):  # 4 x 17 rows into 50
+        for rb in rbs:
+            rb.extend(data(i, 17))
+    index = torch.tensor([49, 0, 16, 33])
+    a, b = ref.get(index), fast.get(index)
+    assert a["grid"].batch_size == b["grid"].batch_size == (4, 3) and (a == b).all()
+    for src, dst_cls in ((rbs[1], LazyTensorStorage), (rbs[0], RowCopyTensorStorage), (rbs[1], RowCopyTensorStorage)):
+        loaded = TensorDictReplayBuffer(storage=dst_cls(50))
+        loaded.load_state_dict(src.state_dict())
+        assert len(loaded) == 50 and (loaded.storage.get(torch.arange(50)) == ref.get(torch.arange(50))).all()
+        loaded.extend(data(9, 7))
+        twin = TensorDictReplayBuffer(storage=LazyTensorStorage(50))
+        twin.load_state_dict(rbs[0].state_dict())
+        twin.extend(data(9, 7))
+        assert (loaded.storage.get(torch.arange(50)) == twin.storage.get(torch.arange(50))).all()
+    plain = RowCopyTensorStorage(8)
+    rb = TensorDictReplayBuffer(storage=plain)
+    td = TensorDict({"x": torch.arange(5)}, [5])
+    td.set_non_tensor("tag", "a")
+    rb.extend(td)
+    lazy = TensorDictReplayBuffer(storage=LazyTensorStorage(8))
+    lazy.extend(td)
+    got, want = plain.get(torch.tensor([4, 0])), lazy.storage.get(torch.tensor([4, 0]))
+    assert torch.equal(got["x"], want["x"]) and list(got.get_non_tensor("tag")) == list(want.get_non_tensor("tag")) == ["a", "a"]

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import torch
-from tensordict import TensorDict
+from tensordict import TensorDict, TensorDictBase, is_tensor_collection
 from torchrl.data import LazyTensorStorage
 
 __all__ = ["RowCopyTensorStorage"]
@@ -19,6 +19,19 @@ def _as_run(cursor) -> slice | None:
     return slice(first, first + cursor.numel())
 
 
+def _plain(storage: TensorDict) -> bool:
+    """Whether every leaf of ``storage`` is a tensor and every nested tensordict has its batch
+    size: then ``apply(index_select)`` gives what indexing does (whose nested tensordicts keep
+    their own extra batch dims, which ``apply`` would not)."""
+    for value in storage.values(True):
+        if isinstance(value, TensorDictBase):
+            if type(value) is not TensorDict or value.batch_size != storage.batch_size:
+                return False
+        elif not isinstance(value, torch.Tensor):
+            return False
+    return True
+
+
 class RowCopyTensorStorage(LazyTensorStorage):
     """``LazyTensorStorage`` that writes a run of consecutive rows as a slice and reads rows
     with ``index_select``: the same data and bookkeeping, without advanced indexing.
@@ -28,8 +41,9 @@ class RowCopyTensorStorage(LazyTensorStorage):
     ``index_put_``; a slice is a block copy. Reading a sample's rows with a 1-D index tensor
     goes through ``index_select`` instead of ``__getitem__``. On 4 x 60 x 80 uint8 frame stacks
     (the ViZDoom CPU presets) writing 128 rows is about 25 times faster and reading them about
-    2 times (1 torch thread, 2-core CPU). Any other cursor or index is handled by
-    ``LazyTensorStorage``.
+    2 times (1 torch thread, 2-core CPU). Any other cursor, index or layout (a storage of
+    more than one dim, non-tensor leaves, nested tensordicts with extra batch dims, an index on
+    another device) is handled by ``LazyTensorStorage``.
 
     Args: those of ``LazyTensorStorage``.
 
@@ -45,7 +59,8 @@ class RowCopyTensorStorage(LazyTensorStorage):
 
     def set(self, cursor, data, *, set_cursor: bool = True):
         run = _as_run(cursor)
-        if run is None or run.stop > self.max_size:
+        if (run is None or run.stop > self.max_size or self.ndim != 1
+                or not (isinstance(data, torch.Tensor) or is_tensor_collection(data))):
             return super().set(cursor, data, set_cursor=set_cursor)
         if set_cursor:  # the base class's bookkeeping, with the cursor it was given
             self._set_last_cursor(cursor)
@@ -56,8 +71,10 @@ class RowCopyTensorStorage(LazyTensorStorage):
         storage, given = self._storage, index
         if isinstance(index, tuple) and len(index) == 1:  # (the samplers' form of a 1-D index)
             index = index[0]
-        if (not self.initialized or type(storage) is not TensorDict or not isinstance(index, torch.Tensor)
-                or index.dim() != 1 or index.dtype != torch.long or not index.numel() or int(index.min()) < 0):
+        if (not self.initialized or self.ndim != 1 or type(storage) is not TensorDict
+                or not isinstance(index, torch.Tensor) or index.dim() != 1 or index.dtype != torch.long
+                or index.device != storage.device or not index.numel() or int(index.min()) < 0
+                or not _plain(storage)):
             return super().get(given)
         if not self._is_full:
             storage = storage[: self._len_along_dim0]
