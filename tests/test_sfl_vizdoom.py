@@ -132,6 +132,32 @@ def test_losses_encode_frame_stacks_once_with_the_same_values():
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
 
 
+def test_with_shared_features_same_features_gradient_up_to_rounding():
+    # the trainer's shared pass (with gradient) over the T + 1 stacks of each slice
+    from torchrl_sfl.agents.trainer import with_shared_features
+
+    torch.set_num_threads(1)
+    torch.manual_seed(0)
+    B, T = 3, 12
+    enc = ViZDoomEncoder.preset("cpu")
+    slices = _overlapping_slices(B, T + 1, seed=6)
+    td = TensorDict({"pixels": slices[:, :T], "next": {"pixels": slices[:, 1:]}}, [B, T])
+
+    def run():
+        enc.zero_grad()
+        out = with_shared_features(td, enc)
+        (out["features"].square().sum() + out["next", "features"].sin().sum()).backward()
+        return out["features"].detach(), out["next", "features"].detach(), [p.grad.clone() for p in enc.parameters()]
+
+    new = run()
+    enc.slice_features = None
+    old = run()
+    assert torch.equal(new[0], old[0]) and torch.equal(new[1], old[1])
+    assert torch.equal(new[0][:, 1:], new[1][:, :-1])
+    for a, b in zip(new[2], old[2]):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
+
+
 def test_step_features_reuse_the_previous_frames_and_equal_encoding_the_stacks():
     # CatFrames-like stacks of 5 envs that reset at random: each step encodes the newest frame of
     # every continuing env and the whole stack of the others; the features are those of the stacks

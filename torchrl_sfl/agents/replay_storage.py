@@ -39,9 +39,7 @@ class RowCopyTensorStorage(LazyTensorStorage):
     The round-robin writer extends with a tensor of consecutive storage indices (two runs when
     it wraps around), and ``torch.Tensor.__setitem__`` with an index tensor is an element-wise
     ``index_put_``; a slice is a block copy. Reading a sample's rows with a 1-D index tensor
-    goes through ``index_select`` instead of ``__getitem__``. On 4 x 60 x 80 uint8 frame stacks
-    (the ViZDoom CPU presets) writing 128 rows is about 25 times faster and reading them about
-    2 times (1 torch thread, 2-core CPU). Any other cursor, index or layout (a storage of
+    goes through ``index_select`` instead of ``__getitem__``. Any other cursor, index or layout (a storage of
     more than one dim, non-tensor leaves, nested tensordicts with extra batch dims, an index on
     another device) is handled by ``LazyTensorStorage``.
 
