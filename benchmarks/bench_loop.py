@@ -38,7 +38,9 @@ Presets (``--preset``): ``minigrid-fourroom``, ``minigrid-multiroom`` (3 rooms),
 ``vizdoom-cpu-fixed`` and ``vizdoom-cpu-random`` (generated 5x5 maze, grayscale 80x60, the
 ``cpu`` encoder) and the paper-scale ``vizdoom-fixed`` / ``vizdoom-random`` (RGB 160x120,
 ResNet-18 encoder, 2048-d features; the trainer runs on the CPU, so these are slow here).
-``all`` runs the four CPU presets one after the other. ``--phase both`` measures the phases a
+``all`` runs the four CPU presets one after the other. ``--stack-encoding`` runs the loop as it
+was before frame sharing: every stack encoded whole, the replay in a plain ``LazyTensorStorage``
+(the features and replay contents are the same; the time is not). ``--phase both`` measures the phases a
 preset goes through: ``frozen`` only where it freezes its encoder (the MiniGrid presets; the
 ViZDoom presets train it throughout).
 
@@ -327,6 +329,18 @@ def render(results: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def _stack_encoding() -> None:
+    """Switch off frame sharing and the row-copy replay storage in this process (``--stack-encoding``)."""
+    from torchrl.data import LazyTensorStorage
+
+    import torchrl_sfl.agents.build as build
+    from torchrl_sfl.modules.vizdoom_encoder import ViZDoomEncoder
+
+    ViZDoomEncoder.slice_features = None  # encode_slices and step_sf then call the encoder on the stacks
+    ViZDoomEncoder.step_features = None
+    build.RowCopyTensorStorage = LazyTensorStorage
+
+
 def main(argv=None) -> list[dict]:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--preset", default="all", choices=("all",) + PRESETS)
@@ -340,8 +354,14 @@ def main(argv=None) -> list[dict]:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--json", default=None, help="write the results here")
+    p.add_argument("--stack-encoding", action="store_true",
+                   help="encode every frame stack whole (no ViZDoomEncoder.slice_features / step_features) "
+                        "and store the replay in a plain LazyTensorStorage: the loop without those two, "
+                        "for a comparison")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
+    if args.stack_encoding:
+        _stack_encoding()
     presets = CPU_PRESETS if args.preset == "all" else (args.preset,)
     results = []
     for preset in presets:
