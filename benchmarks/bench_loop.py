@@ -53,6 +53,7 @@ Usage (heavy: wrap in the lock):
 from __future__ import annotations
 
 import argparse
+import contextlib
 import functools
 import json
 import platform
@@ -329,16 +330,26 @@ def render(results: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def _stack_encoding() -> None:
-    """Switch off frame sharing and the row-copy replay storage in this process (``--stack-encoding``)."""
+@contextlib.contextmanager
+def stack_encoding(on: bool = True):
+    """While inside (``on``): no frame sharing and no row-copy replay storage (``--stack-encoding``);
+    restored on exit."""
+    if not on:
+        yield
+        return
     from torchrl.data import LazyTensorStorage
 
     import torchrl_sfl.agents.build as build
     from torchrl_sfl.modules.vizdoom_encoder import ViZDoomEncoder
 
+    saved = ViZDoomEncoder.slice_features, ViZDoomEncoder.step_features, build.RowCopyTensorStorage
     ViZDoomEncoder.slice_features = None  # encode_slices and step_sf then call the encoder on the stacks
     ViZDoomEncoder.step_features = None
     build.RowCopyTensorStorage = LazyTensorStorage
+    try:
+        yield
+    finally:
+        ViZDoomEncoder.slice_features, ViZDoomEncoder.step_features, build.RowCopyTensorStorage = saved
 
 
 def main(argv=None) -> list[dict]:
@@ -360,8 +371,6 @@ def main(argv=None) -> list[dict]:
                         "for a comparison")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
-    if args.stack_encoding:
-        _stack_encoding()
     presets = CPU_PRESETS if args.preset == "all" else (args.preset,)
     results = []
     for preset in presets:
@@ -369,7 +378,10 @@ def main(argv=None) -> list[dict]:
                   else (args.phase,))
         for phase in phases:
             for n in args.num_envs or (None,):
-                r = bench(preset, frames=args.frames, warmup=args.warmup, seed=args.seed, phase=phase, num_envs=n)
+                with stack_encoding(args.stack_encoding):
+                    r = bench(preset, frames=args.frames, warmup=args.warmup, seed=args.seed, phase=phase,
+                              num_envs=n)
+                r["stack_encoding"] = args.stack_encoding
                 print(json.dumps(r), flush=True)
                 results.append(r)
     meta = {

@@ -37,3 +37,20 @@ def test_scaling_exponents_fit_power_laws_per_preset_and_phase():
     fits = scaling_exponents(rows)
     assert set(fits) == {"p/learning", "p/frozen"}  # one env count: nothing to fit
     assert fits["p/frozen"]["loop"] == pytest.approx(0.5) and fits["p/frozen"]["env"] == pytest.approx(1.0)
+
+
+def test_stack_encoding_switches_frame_sharing_and_the_row_copy_storage_off_and_back():
+    from benchmarks.bench_loop import stack_encoding
+
+    import torchrl_sfl.agents.build as build
+    from torchrl_sfl.agents.replay_storage import RowCopyTensorStorage
+    from torchrl_sfl.modules.vizdoom_encoder import ViZDoomEncoder
+
+    before = ViZDoomEncoder.slice_features, ViZDoomEncoder.step_features
+    with stack_encoding():
+        assert ViZDoomEncoder.slice_features is None and ViZDoomEncoder.step_features is None
+        assert type(build.build_sfl_replay(build.SFLConfig.preset("minigrid-fourroom")).storage) is not RowCopyTensorStorage
+    assert (ViZDoomEncoder.slice_features, ViZDoomEncoder.step_features) == before
+    assert build.RowCopyTensorStorage is RowCopyTensorStorage
+    with stack_encoding(False):
+        assert ViZDoomEncoder.slice_features is before[0]
