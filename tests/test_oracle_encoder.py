@@ -210,17 +210,23 @@ def test_example_runs_the_oracle_and_labels_its_rows(tmp_path):
     assert set(run["success"]) == {"easy", "medium", "hard"} and run["landmarks"] >= 1
 
 
-def test_oracle_runs_get_the_oracle_agent_settings_and_overrides_win():
-    """``vizdoom_config(oracle=True)`` applies ``ORACLE_AGENT_SETTINGS``; ``--set`` values win;
-    a learned-encoder run keeps the preset's values."""
+def test_fixed_feature_runs_get_the_fixed_feature_agent_settings_and_overrides_win():
+    """``vizdoom_config(oracle=True)`` and ``vizdoom_config(fixed_encoder=True)`` (the frozen
+    pretrained encoder) apply ``FIXED_FEATURE_AGENT_SETTINGS``; ``--set`` values win; a
+    learned-encoder run keeps the preset's values."""
     from torchrl_sfl.agents import SFLConfig
+    from torchrl_sfl.agents.config import FIXED_FEATURE_AGENT_SETTINGS
     from torchrl_sfl.evaluation.pose_diagnostics import vizdoom_config
     from torchrl_sfl.modules.oracle import ORACLE_AGENT_SETTINGS
 
+    assert ORACLE_AGENT_SETTINGS is FIXED_FEATURE_AGENT_SETTINGS
     oracle = vizdoom_config("vizdoom-cpu-fixed", seed=0, oracle=True, feature_dim=16)
+    frozen = vizdoom_config("vizdoom-cpu-fixed", seed=0, fixed_encoder=True, feature_dim=16)
     for name, value in ORACLE_AGENT_SETTINGS.items():
-        assert getattr(oracle, name) == value
-    assert oracle.feature_train_frames == 0
+        assert getattr(oracle, name) == value and getattr(frozen, name) == value
+    assert oracle.feature_train_frames == 0 and frozen.feature_train_frames == 0
+    assert vizdoom_config("vizdoom-cpu-fixed", seed=0, fixed_encoder=True, feature_dim=16,
+                          overrides={"frames_per_update": 128}).frames_per_update == 128
     assert vizdoom_config("vizdoom-cpu-fixed", seed=0, oracle=True, feature_dim=16,
                           overrides={"delta_add": 0.8}).delta_add == 0.8
     learned = vizdoom_config("vizdoom-cpu-fixed", seed=0)

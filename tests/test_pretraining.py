@@ -388,8 +388,6 @@ def test_pretrained_weights_give_the_trained_branch_as_a_fixed_sfl_encoder(tiny_
     assert config.feature_train_frames == 0 and config.feature_dim == 4 * 64
     with pytest.raises(ValueError, match="feature_train_frames must be 0"):
         vizdoom_config("vizdoom-cpu-fixed", seed=0, fixed_encoder=True, overrides={"feature_train_frames": 10})
-    with pytest.raises(ValueError, match="needs its weights file"):
-        vizdoom_encoder("pretrained")
 
 
 def test_vizdoom_run_settings_read_the_frame_format_from_the_weights(tiny_run):
@@ -398,8 +396,6 @@ def test_vizdoom_run_settings_read_the_frame_format_from_the_weights(tiny_run):
     res, _ = tiny_run
     env_kwargs, _, _, encoder = vizdoom_env_settings(maze="3x3", encoder="pretrained", encoder_weights=res.path)
     assert encoder == "pretrained" and (env_kwargs["grayscale"], env_kwargs["downsample"]) == (True, 2)
-    with pytest.raises(ValueError, match="needs encoder_weights"):
-        vizdoom_env_settings(encoder="pretrained")
 
 
 def test_every_pretrain_config_field_has_a_rule():

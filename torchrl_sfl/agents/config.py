@@ -15,8 +15,8 @@ from typing import Any, Mapping, Sequence
 from torchrl_sfl.agents._validation import (BOOL, FLOAT, INT, INTS, NONE, STR, CrossRule, Rule, check_types, described,
                                             validate)
 
-__all__ = ["SFLConfig", "PRESETS", "SFL_RULES", "SFL_CROSS_RULES", "SFL_FIELD_GROUPS", "format_overrides",
-           "parse_overrides"]
+__all__ = ["SFLConfig", "PRESETS", "FIXED_FEATURE_AGENT_SETTINGS", "SFL_RULES", "SFL_CROSS_RULES", "SFL_FIELD_GROUPS",
+           "format_overrides", "parse_overrides"]
 
 
 def parse_overrides(items: Sequence[str]) -> dict:
@@ -328,3 +328,15 @@ PRESETS["vizdoom-cpu-fixed"] = dict(PRESETS["vizdoom-fixed"], **_VIZDOOM_CPU, ma
                                     lr=1e-3, sf_delta_clip=1000.0)
 # a 2-core CPU budget: 500 landmarks (docs/ablations.md)
 PRESETS["vizdoom-cpu-random"] = dict(PRESETS["vizdoom-random"], **_VIZDOOM_CPU, max_landmarks=500)
+
+#: The agent settings of a ViZDoom run whose features are fixed (the ``"oracle"`` and the
+#: frozen ``"pretrained"`` encoders; SFLConfig fields applied over the preset, ``--set`` wins):
+#: a denser graph whose edges join landmarks the SF calls neighbours (``delta_add`` 0.9 and an
+#: SFS floor of 0.5 on edges; without the floor the first landmarks' long edges, counted before
+#: the SF was fitted, stay the plan's first hop), one SF update per 8 env steps (the authors'
+#: ratio; fixed features are computed once per transition, so an SF update is a small MLP step),
+#: and evaluation hops of 15 steps that avoid an edge that failed earlier in the episode
+#: (docs/sfl_vizdoom.md, "Short edges"; docs/ablations.md). The online-encoder preset keeps one
+#: update per 128 env steps: its conv learner would dominate the loop.
+FIXED_FEATURE_AGENT_SETTINGS: dict = dict(delta_add=0.9, edge_min_sfs=0.5, frames_per_update=8, eval_n_land=15,
+                                          eval_replan=True)

@@ -83,7 +83,9 @@ def vizdoom_env_settings(
             (:class:`~torchrl_sfl.pretraining.FrozenStackEncoder`: a frozen siamese branch
             pretrained on generated mazes; its frame format is read from ``encoder_weights``).
         encoder_weights: the weights file of the ``"pretrained"`` encoder
-            (``python -m torchrl_sfl.pretraining ... --out DIR`` writes ``DIR/encoder.pt``).
+            (``python -m torchrl_sfl.pretraining ... --out DIR`` writes ``DIR/encoder.pt``;
+            ``None``: the shipped CPU weights,
+            :data:`~torchrl_sfl.pretraining.weights.SHIPPED_WEIGHTS`).
 
     Returns:
         ``(env_kwargs, name, preset, encoder_preset)``: the frames follow the encoder preset
@@ -91,9 +93,9 @@ def vizdoom_env_settings(
 
     Raises:
         ValueError: an unknown protocol or encoder preset, a preset that is not an SFL preset
-            or is a MiniGrid one, a maze size that is not ``ROWSxCOLS``, or ``"pretrained"``
-            without ``encoder_weights``.
-        FileNotFoundError: ``encoder_weights`` does not exist.
+            or is a MiniGrid one, or a maze size that is not ``ROWSxCOLS``.
+        FileNotFoundError: ``encoder_weights`` does not exist (or, without it, the shipped
+            weights are missing).
 
     Example:
         >>> env_kwargs, name, preset, encoder = vizdoom_env_settings(maze="3x4", maze_seed=2)
@@ -117,11 +119,10 @@ def vizdoom_env_settings(
                          f"{[*sorted(VIZDOOM_ENCODER_PRESETS), ORACLE_ENCODER, PRETRAINED_ENCODER]}")
     encoder_preset = encoder or ("cpu" if preset.startswith("vizdoom-cpu") else "paper")
     if encoder_preset == PRETRAINED_ENCODER:
-        if encoder_weights is None:
-            raise ValueError("encoder 'pretrained' needs encoder_weights=PATH (examples/sfl_vizdoom.py: "
-                             "--encoder-weights DIR/encoder.pt), the file `python -m torchrl_sfl.pretraining "
-                             "--preset cpu --out DIR` writes")
-        from torchrl_sfl.pretraining.weights import read_record
+        from torchrl_sfl.pretraining.weights import read_record, shipped_weights
+
+        if encoder_weights is None:  # the CPU-size weights shipped in the package
+            encoder_weights = shipped_weights()
 
         enc_cfg = read_record(encoder_weights)["net_kwargs"]
     else:

@@ -160,7 +160,8 @@ def vizdoom_encoder(encoder_preset: str, geometry=None, *, weights=None) -> Vizd
     preset on 4 stacked frames, ``"pretrained"``
     (:data:`~torchrl_sfl.pretraining.encoder.PRETRAINED_ENCODER`): the fixed
     :class:`~torchrl_sfl.pretraining.FrozenStackEncoder` of the weights file ``weights`` (hash
-    checked; CUDA when present) on 4 stacked frames, or ``"oracle"``
+    checked; CUDA when present; ``None``: the package's shipped CPU weights,
+    :data:`~torchrl_sfl.pretraining.weights.SHIPPED_WEIGHTS`) on 4 stacked frames, or ``"oracle"``
     (:data:`~torchrl_sfl.modules.ORACLE_ENCODER`):
     :class:`~torchrl_sfl.modules.OraclePoseEncoder` with the settings of
     :data:`~torchrl_sfl.modules.oracle.ORACLE_SETTINGS` over ``geometry``,
@@ -184,9 +185,10 @@ def vizdoom_encoder(encoder_preset: str, geometry=None, *, weights=None) -> Vizd
     from torchrl_sfl.pretraining.encoder import PRETRAINED_ENCODER, FrozenStackEncoder
 
     if encoder_preset == PRETRAINED_ENCODER:
-        if weights is None:
-            raise ValueError("the pretrained encoder needs its weights file (weights=DIR/encoder.pt, made by "
-                             "python -m torchrl_sfl.pretraining --preset cpu --out DIR)")
+        if weights is None:  # the CPU-size weights shipped in the package
+            from torchrl_sfl.pretraining.weights import shipped_weights
+
+            weights = shipped_weights()
         return VizdoomEncoderChoice(FrozenStackEncoder.from_file(weights, frame_stack=4), "pixels", "goal_pixels",
                                     torch.uint8, 4, False, True)
     return VizdoomEncoderChoice(ViZDoomEncoder.preset(encoder_preset), "pixels", "goal_pixels", torch.uint8, 4, False)
@@ -207,10 +209,10 @@ def vizdoom_config(
 
     ``num_envs`` envs of 16 steps per batch, a checkpoint every :data:`VIZDOOM_CHECKPOINT_INTERVAL`
     env steps, ``total_frames`` (``None``: the preset's), then ``overrides``;
-    ``feature_train_frames=0`` and :data:`~torchrl_sfl.modules.oracle.ORACLE_AGENT_SETTINGS`
-    with the fixed ``oracle`` encoder (``feature_train_frames=0`` alone with another fixed
-    encoder, ``fixed_encoder=True``: the pretrained one) and ``feature_dim`` the encoder's
-    unless an override names them. Needs no engine, so a run can check its
+    ``feature_train_frames=0`` and
+    :data:`~torchrl_sfl.agents.config.FIXED_FEATURE_AGENT_SETTINGS` with a fixed encoder (the
+    ``oracle`` one, or another with ``fixed_encoder=True``: the frozen pretrained one) and
+    ``feature_dim`` the encoder's, unless an override names them. Needs no engine, so a run can check its
     settings before it starts one (``examples/sfl_vizdoom.py`` does).
 
     Raises:
@@ -231,10 +233,10 @@ def vizdoom_config(
         raise ValueError("the oracle encoder is fixed: feature_train_frames must be 0")
     if fixed_encoder and fields.setdefault("feature_train_frames", 0) != 0:
         raise ValueError("the encoder is fixed (pretrained and frozen): feature_train_frames must be 0")
-    if oracle:
-        from torchrl_sfl.modules.oracle import ORACLE_AGENT_SETTINGS
+    if oracle or fixed_encoder:
+        from torchrl_sfl.agents.config import FIXED_FEATURE_AGENT_SETTINGS
 
-        for name, value in ORACLE_AGENT_SETTINGS.items():
+        for name, value in FIXED_FEATURE_AGENT_SETTINGS.items():
             fields.setdefault(name, value)
     if feature_dim is not None:
         fields.setdefault("feature_dim", feature_dim)

@@ -17,6 +17,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from torchrl_sfl.agents.config import FIXED_FEATURE_AGENT_SETTINGS
 from torchrl_sfl.modules.encoders import fixed_norm
 
 __all__ = ["ORACLE_AGENT_SETTINGS", "ORACLE_ENCODER", "ORACLE_SETTINGS", "OraclePoseEncoder", "geodesic_rbf_table",
@@ -31,13 +32,9 @@ ORACLE_ENCODER = "oracle"
 #: docs/ablations.md has the position-and-heading code it replaced (centres every 40 units,
 #: straight-line distances, no gaze block).
 ORACLE_SETTINGS = dict(spacing=80.0, gaze=80.0, geodesic=True)
-# The agent settings of the oracle rows (SFLConfig fields; ``--set`` overrides win): a denser
-# graph whose edges join landmarks the SF calls neighbours (SFS floor 0.5; without it the
-# first landmarks' long edges, counted before the SF was fitted, stay the plan's first hop),
-# one SF update per 8 env steps (the authors' ratio; the oracle's features cost nothing to compute), and
-# evaluation hops of 15 steps that avoid an edge that failed earlier in the episode
-# (docs/sfl_vizdoom.md, "Short edges").
-ORACLE_AGENT_SETTINGS = dict(delta_add=0.9, edge_min_sfs=0.5, frames_per_update=8, eval_n_land=15, eval_replan=True)
+#: The agent settings of the oracle rows: those of every fixed-feature run,
+#: :data:`~torchrl_sfl.agents.config.FIXED_FEATURE_AGENT_SETTINGS` (the same dict).
+ORACLE_AGENT_SETTINGS = FIXED_FEATURE_AGENT_SETTINGS
 
 
 def oracle_centers(geometry, spacing: float = 40.0) -> torch.Tensor:

@@ -43,6 +43,10 @@ __all__ = [
     "save_pretrained",
     "load_pretrained",
     "read_record",
+    "SHIPPED_WEIGHTS",
+    "SHIPPED_COMMAND",
+    "SHIPPED_SHA256",
+    "shipped_weights",
 ]
 
 #: The ``format`` entry of a weights file.
@@ -51,6 +55,35 @@ WEIGHTS_FORMAT = "torchrl_sfl.pretrained_encoder"
 WEIGHTS_FORMAT_VERSION = 1
 #: How to make a weights file (quoted in error messages).
 PRETRAIN_COMMAND = "python -m torchrl_sfl.pretraining --preset cpu --out DIR"
+
+#: The CPU-size weights that ship in the package (1.2 MB): the ViZDoom CPU presets' default
+#: encoder, so that ``examples/sfl_vizdoom.py`` needs no pretraining on first run. Made by
+#: :data:`SHIPPED_COMMAND` (64 generated mazes, never an evaluation map; docs/pretraining.md),
+#: the file ``DIR/encoder.pt`` copied here with its JSON record beside it.
+SHIPPED_WEIGHTS = Path(__file__).with_name("assets") / "vizdoom_cpu_infonce.pt"
+#: The command that made :data:`SHIPPED_WEIGHTS` (10K steps of the InfoNCE objective).
+SHIPPED_COMMAND = ("python -m torchrl_sfl.pretraining --preset cpu --steps 10000 --objective infonce --lr 0.0003 "
+                   "--threads 1 --out DIR")
+#: The weights hash of :data:`SHIPPED_WEIGHTS` (``weights_sha256`` of its record): a file that
+#: does not match it is not the one the docs measured.
+SHIPPED_SHA256 = "9e8b45c76bbe9e2fe1bd541a89e560d9776a5346067cde6558c36340984efa82"
+
+
+def shipped_weights() -> Path:
+    """The path of the weights shipped in the package (:data:`SHIPPED_WEIGHTS`).
+
+    Raises:
+        FileNotFoundError: the package was installed without them (a source tree that lacks
+            ``torchrl_sfl/pretraining/assets``), with the command that makes them.
+
+    Example:
+        >>> shipped_weights().name
+        'vizdoom_cpu_infonce.pt'
+    """
+    if not SHIPPED_WEIGHTS.is_file():
+        raise FileNotFoundError(f"the shipped encoder weights {str(SHIPPED_WEIGHTS)!r} are missing from this "
+                                f"installation; make a file with {SHIPPED_COMMAND} and pass DIR/encoder.pt")
+    return SHIPPED_WEIGHTS
 
 
 def weights_sha256(state_dict: dict[str, torch.Tensor]) -> str:

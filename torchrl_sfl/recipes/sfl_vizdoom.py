@@ -1,18 +1,20 @@
 """Train and evaluate SFL on ViZDoom with features learned in-project.
 
 Reads top to bottom: the environment (4 stacked frames, goal frame stacked 4 times), the
-start-goal tasks of the chosen protocol, the per-frame encoder (trained by the
-time-contrastive loss on the agent's own data, in place of SPTM's frozen ResNet-18), the
-SF network, landmark graph and frontier policy, the training loop (8 envs as the paper's 8
-samplers), then the evaluation (success within 63 map units of the goal inside the step
-budget) and ground-truth diagnostics of the landmark graph (landmark coverage of the map and
+start-goal tasks of the chosen protocol, the per-frame encoder (by default a frozen siamese
+branch pretrained in-project on generated mazes, shipped with the package, in place of SPTM's
+frozen ResNet-18), the SF network, landmark graph and frontier policy, the training loop
+(8 envs as the paper's 8 samplers), then the evaluation (success within 63 map units of the
+goal inside the step budget, beside uniform random actions on the same tasks) and
+ground-truth diagnostics of the landmark graph (landmark coverage of the map and
 localisation error against the true poses).
 
-    torchrl-sfl train --env vizdoom                      # demo: generated 5x5 maze, ~10 min
+    torchrl-sfl train --env vizdoom                      # demo: generated 5x5 maze, ~15 min
     torchrl-sfl train --env vizdoom --wad ../shared/maps/sptm/deepmind_small.wad_manymaps_test.wad \\
         --map map05 --protocol fixed --frames 200000     # Test-1, fixed spawn (disc protocol)
     torchrl-sfl train --env vizdoom --wad ../shared/maps/sptm/office2.wad_manymaps_test.wad \\
         --map map05 --protocol random --frames 2000000 --preset vizdoom-random --encoder paper
+    torchrl-sfl train --env vizdoom --encoder cpu        # the CPU encoder learned online instead
     torchrl-sfl train --env vizdoom --encoder oracle     # diagnostic: features of the true pose
     torchrl-sfl train --env vizdoom --encoder pretrained --encoder-weights runs/pretrain_cpu/encoder.pt
     torchrl-sfl eval --env vizdoom                       # evaluate the trained checkpoints again
@@ -21,11 +23,16 @@ localisation error against the true poses).
 Every SFLConfig field is an option (``--n-add 4000``; ``--help`` lists them with the preset's
 default); ``--set n_add=4000`` sets one too and wins over the option.
 
-``--encoder pretrained`` uses a frozen siamese branch pretrained on generated mazes
-(``python -m torchrl_sfl.pretraining``, docs/pretraining.md), its features standardised per
-frame and concatenated over the 4 frames, as SFL used SPTM's. Without ``--encoder-weights`` it
-reads ``<out>/pretrained/encoder.pt`` and, when that file is missing, pretrains it first (the
-``cpu`` pretraining preset, about an hour on a 2-core CPU, with a progress bar).
+``--encoder pretrained`` (the default of the ``vizdoom-cpu-*`` presets) uses a frozen siamese
+branch pretrained on generated mazes (``python -m torchrl_sfl.pretraining``,
+docs/pretraining.md), its features standardised per frame and concatenated over the 4 frames,
+as SFL used SPTM's, with the fixed-feature agent settings
+(:data:`~torchrl_sfl.agents.config.FIXED_FEATURE_AGENT_SETTINGS`). Without
+``--encoder-weights`` it reads the weights shipped in the package
+(:data:`~torchrl_sfl.pretraining.weights.SHIPPED_WEIGHTS`, made by
+:data:`~torchrl_sfl.pretraining.weights.SHIPPED_COMMAND`); an installation without them reads
+``<out>/pretrained/encoder.pt`` and, when that file is missing, pretrains it first (the ``cpu``
+pretraining preset, about an hour on a 2-core CPU, with a progress bar).
 
 ``--encoder oracle`` replaces the image encoder by a fixed feature map of the ground-truth pose
 (:class:`~torchrl_sfl.modules.OraclePoseEncoder`; the goal of each task is its goal pose). It
@@ -115,12 +122,14 @@ def build_parser(argv: list[str] | None = None, *, prog: str = PROG, evaluate: b
     p.add_argument("--preset", default=None, help="SFLConfig preset (default vizdoom-cpu-<protocol>)")
     p.add_argument("--encoder", default=None,
                    choices=[*sorted(VIZDOOM_ENCODER_PRESETS), ORACLE_ENCODER, PRETRAINED_ENCODER],
-                   help="encoder preset (default: cpu for vizdoom-cpu-* presets, else paper); oracle: "
-                   "fixed features of the true pose, a privileged diagnostic (rows are 'oracle features', not SFL); "
-                   "pretrained: a frozen encoder pretrained on generated mazes (--encoder-weights)")
+                   help="encoder preset (default: pretrained, the shipped weights, for vizdoom-cpu-* presets, else "
+                   "paper); pretrained: a frozen encoder pretrained on generated mazes (--encoder-weights); cpu: "
+                   "the CPU encoder learned online by the time-contrastive loss; oracle: fixed features of the true "
+                   "pose, a privileged diagnostic (rows are 'oracle features', not SFL)")
     p.add_argument("--encoder-weights", default=None,
                    help="weights of --encoder pretrained (python -m torchrl_sfl.pretraining writes DIR/encoder.pt); "
-                   "default <out>/pretrained/encoder.pt, pretrained first when missing")
+                   "default: the CPU weights shipped in the package, else <out>/pretrained/encoder.pt, pretrained "
+                   "first when missing")
     p.add_argument("--seeds", type=int, default=1, help="number of training seeds (--seed, --seed + 1, ...)")
     p.add_argument("--pairs", type=int, default=50, help="start-goal pairs per difficulty (paper 50)")
     p.add_argument("--eval-envs", type=int, default=8,
@@ -168,11 +177,26 @@ def parse_args(argv: list[str] | None = None, *, prog: str = PROG, evaluate: boo
     args.fresh = getattr(args, "fresh", False)
     try:
         args.loggers = parse_loggers(args.logger)
+        default_encoder(args)
         resolve(args)
         check_args(args)
     except (ValueError, FileNotFoundError) as e:
         p.error(str(e))  # exit 2 with the usage line, before any engine starts
     return args
+
+
+def default_encoder(args: argparse.Namespace) -> None:
+    """Without ``--encoder``, the ``vizdoom-cpu-*`` presets take the frozen ``pretrained``
+    encoder with the weights shipped in the package
+    (:data:`~torchrl_sfl.pretraining.weights.SHIPPED_WEIGHTS`; the online ``cpu`` encoder when
+    an installation lacks them); other presets keep their own (``paper``)."""
+    from torchrl_sfl.pretraining.weights import SHIPPED_WEIGHTS
+
+    if args.encoder is not None:
+        return
+    preset = args.preset or f"vizdoom-cpu-{args.protocol}"
+    if preset.startswith("vizdoom-cpu") and SHIPPED_WEIGHTS.is_file():
+        args.encoder = PRETRAINED_ENCODER
 
 
 def check_args(args: argparse.Namespace) -> None:
@@ -259,15 +283,20 @@ def make_config(args: argparse.Namespace, preset: str, *, seed, oracle: bool = F
 
 
 def encoder_weights(args: argparse.Namespace) -> Path:
-    """The weights file of ``--encoder pretrained``: ``--encoder-weights``, else
-    ``<out>/pretrained/encoder.pt``."""
+    """The weights file of ``--encoder pretrained``: ``--encoder-weights``, else the weights
+    shipped in the package, else ``<out>/pretrained/encoder.pt`` (pretrained first when missing)."""
+    from torchrl_sfl.pretraining.weights import SHIPPED_WEIGHTS
+
     if args.encoder_weights is not None:
         return Path(args.encoder_weights).expanduser()
+    if SHIPPED_WEIGHTS.is_file():
+        return SHIPPED_WEIGHTS
     return Path(args.out) / "pretrained" / "encoder.pt"
 
 
 def ensure_pretrained(args: argparse.Namespace) -> Path | None:
-    """With ``--encoder pretrained`` and no weights file yet, pretrain one first (the ``cpu``
+    """With ``--encoder pretrained`` and no weights file yet (no ``--encoder-weights`` and an
+    installation without the shipped weights), pretrain one first (the ``cpu``
     pretraining preset on generated mazes, seeds >= 1000; a progress bar unless
     ``--no-progress``); returns the weights path (``None`` for other encoders)."""
     if args.encoder != PRETRAINED_ENCODER:
