@@ -8,13 +8,15 @@ plots and pretraining.
     torchrl-sfl eval --env minigrid --out runs/sfl_minigrid
     torchrl-sfl plot curves ...                         # torchrl_sfl.plotting's commands
     torchrl-sfl pretrain --preset cpu --out runs/pretrain_cpu
+    torchrl-sfl sweep --storage runs/sweep --axis layout=fourroom,multiroom --axis seed=0,1,2 -- --frames 20000
     torchrl-sfl train --env minigrid --help             # every flag and config field
 
 ``train`` and ``eval`` run the recipes of :mod:`torchrl_sfl.recipes` (``examples/*.py`` run
 the same): ``--agent sfl`` (default) with ``--env minigrid`` (default) or ``--env vizdoom``,
 ``--agent mss`` with ``--env minigrid``. ``eval`` trains nothing: it loads the run's checkpoint
 and runs the paper's evaluation protocol again. ``plot`` forwards its arguments to
-``python -m torchrl_sfl.plotting``, ``pretrain`` to ``python -m torchrl_sfl.pretraining``.
+``python -m torchrl_sfl.plotting``, ``pretrain`` to ``python -m torchrl_sfl.pretraining``, ``sweep``
+to ``python -m torchrl_sfl.sweep`` (a grid of ``train`` runs on Ray).
 """
 
 from __future__ import annotations
@@ -40,6 +42,7 @@ COMMANDS = {
     "eval": "evaluate a trained run's checkpoint again (no training)",
     "plot": "figures from runs (python -m torchrl_sfl.plotting)",
     "pretrain": "pretrain the ViZDoom reachability encoder (python -m torchrl_sfl.pretraining)",
+    "sweep": "a grid of train-and-evaluate runs on Ray, and their table over seeds (python -m torchrl_sfl.sweep)",
 }
 
 
@@ -118,4 +121,8 @@ def main(argv: list[str] | None = None) -> int:
         return _run(command, rest, prog)
     if command == "plot":
         return _plot(rest, prog)
+    if command == "sweep":
+        from torchrl_sfl.sweep.__main__ import main as sweep_main
+
+        return sweep_main(rest, prog=f"{prog} sweep")
     return _pretrain(rest, prog)
