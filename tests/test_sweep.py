@@ -120,9 +120,9 @@ def _kill_after_first_checkpoint(storage: Path, killed: dict, stop: threading.Ev
 def test_a_grid_on_ray_resumes_a_killed_trial_from_its_checkpoint_and_tables_both(tmp_path, capsys):
     ray = pytest.importorskip("ray")
     storage = tmp_path / "sweep"
-    frames = 2048
+    frames = 1024
     argv = ["sweep", "--storage", str(storage), "--axis", "seed=0,1", "--max-retries", "2", "--",
-            "--frames", str(frames), "--num-envs", "2", "--eval-episodes", "4", "--checkpoint-interval", "256"]
+            "--frames", str(frames), "--num-envs", "2", "--eval-episodes", "4", "--checkpoint-interval", "128"]
     path = os.pathsep.join([str(ROOT), *filter(None, [os.environ.get("PYTHONPATH")])])
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False,
              runtime_env={"env_vars": {"PYTHONPATH": path}})
@@ -140,7 +140,7 @@ def test_a_grid_on_ray_resumes_a_killed_trial_from_its_checkpoint_and_tables_bot
         first, second = record["attempts"]
         assert first["pid"] == killed["pid"] and "exit_status" not in first and second["pid"] != killed["pid"]
         assert first["resume_env_steps"] == 0
-        assert 0 < second["resume_env_steps"] < frames and second["resume_env_steps"] % 256 == 0
+        assert 0 < second["resume_env_steps"] < frames and second["resume_env_steps"] % 128 == 0
         assert record["status"] == "done"
         assert "resuming the checkpoint at" in (killed["folder"] / "trial.log").read_text()
         run = json.loads((killed["folder"] / "run.json").read_text())
