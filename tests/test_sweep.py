@@ -16,7 +16,6 @@ import pytest
 
 from torchrl_sfl.cli import main as cli_main
 from torchrl_sfl.sweep import Cell, aggregate, expand, load_grid, parse_axis, prepare, to_markdown
-from torchrl_sfl.sweep.__main__ import main as sweep_main
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ["--frames", "512", "--num-envs", "2", "--eval-episodes", "4"]

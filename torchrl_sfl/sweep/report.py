@@ -74,7 +74,8 @@ def aggregate(entries: Sequence[tuple[Cell, dict | None]]) -> list[dict]:
 def to_markdown(rows: Sequence[dict]) -> str:
     """The rows as a markdown table (success in %, mean ± SE over seeds)."""
     axis_names = list(dict.fromkeys(k for r in rows for k in r["axes"]))
-    head = ["recipe", *axis_names, "level", "seeds", "success % (mean ± SE)", "per seed %", "env steps", "missing seeds"]
+    head = ["recipe", *axis_names, "level", "seeds", "success % (mean ± SE)", "per seed %", "env steps",
+            "missing seeds"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
         per_seed = ", ".join(f"{s}: {100 * v:.0f}" for s, v in zip(r["seeds"], r["success"])) or "-"

@@ -218,9 +218,9 @@ def run_trial(cell_dir: str, run_folder: str, argv: list[str], cell_argv: list[s
     write_record(cell_dir, record)
     code: int | str | None = 0
     with _output_to(cell_dir / "trial.log"):
-        print(f"=== attempt {len(record['attempts'])} (pid {attempt['pid']} on {attempt['host']}, {attempt['started_utc']})"
-              f": {'resuming the checkpoint at ' + str(resume) + ' env steps' if resume else 'from the start'}",
-              flush=True)
+        where = f"resuming the checkpoint at {resume} env steps" if resume else "from the start"
+        print(f"=== attempt {len(record['attempts'])} (pid {attempt['pid']} on {attempt['host']}, "
+              f"{attempt['started_utc']}): {where}", flush=True)
         try:
             code = cli_main(["train", *argv])
         except SystemExit as e:  # the recipe's exit (interrupted: 130 / 143; a refused flag: 2)
