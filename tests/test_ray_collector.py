@@ -46,7 +46,7 @@ def test_ray_collector_workers_act_on_a_graph_update_made_after_they_started():
         # each worker holds its own copy: until the update is sent they act on the old graph
         batch = next(it)
         assert (batch["landmark"] == -1).all()
-        collector.update_policy_weights_(policy)  # as the trainer does after each graph update
+        collector.update_policy_weights_(policy)  # SFLTrainer calls update_policy_weights_() after each update
         batch = next(it)  # (a sync RayCollector asks each worker for its batch after the update)
         _assert_localised_with(policy, batch)  # with the learner's SF model and graph
         for w in range(2):  # each worker localises and plans on the new graph
