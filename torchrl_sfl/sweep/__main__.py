@@ -39,8 +39,8 @@ def build_parser(prog: str = "torchrl-sfl sweep") -> argparse.ArgumentParser:
     p.add_argument("--axis", action="append", default=[], metavar="NAME=V1,V2",
                    help="an axis of the grid (repeatable): NAME is a torchrl-sfl train flag without its dashes "
                         "(layout, seed, agent, env, n_add, ...); replaces the grid file's axis of that name")
-    p.add_argument("--address", help="a running Ray cluster (auto, HOST:6379, ray://HOST:10001); "
-                                     "default: start a local instance on this machine")
+    p.add_argument("--address", help="a running Ray cluster (auto, HOST:6379, ray://HOST:10001); default: "
+                                     "$RAY_ADDRESS when set, else start a local instance on this machine")
     p.add_argument("--num-cpus", type=int, help="CPUs of the local Ray instance (default: this machine's)")
     p.add_argument("--cpus-per-trial", type=float, default=1.0,
                    help="CPUs each trial asks of Ray (default 1; the recipes train on one thread)")

@@ -10,6 +10,7 @@ SIGINT / SIGTERM after a checkpoint is retried too. A recipe that exits with an 
 
 from __future__ import annotations
 
+import os
 import time
 from collections.abc import Callable, Sequence
 
@@ -39,13 +40,15 @@ def run_trials(trials: Sequence[Trial], *, address: str | None = None, num_cpus:
 
     Args:
         trials: the trials to run (the finished ones already left out).
-        address: a running cluster's address; ``None`` starts a local instance.
+        address: a running cluster's address; ``None``: ``$RAY_ADDRESS`` when set (``ray job submit``
+            sets it), else a local instance.
         num_cpus: CPUs of the local instance (default: this machine's).
         cpus_per_trial: CPUs each trial asks of Ray.
         max_retries: how often a trial whose worker died (or that was stopped by a signal) runs again.
         report: called as each trial ends, with its result or error.
     """
     ray = import_ray()
+    address = address or os.environ.get("RAY_ADDRESS") or None  # set by ray job submit, for one
     if not ray.is_initialized():
         if address:
             ray.init(address=address)
