@@ -50,10 +50,10 @@ def run_trials(trials: Sequence[Trial], *, address: str | None = None, num_cpus:
     ray = import_ray()
     address = address or os.environ.get("RAY_ADDRESS") or None  # set by ray job submit, for one
     if not ray.is_initialized():
+        # the trials write their output to <cell>/trial.log; the console keeps the progress lines
         if address:
-            ray.init(address=address)
+            ray.init(address=address, log_to_driver=False)
         else:
-            # the trials write their output to <cell>/trial.log; the console keeps the progress lines
             ray.init(num_cpus=num_cpus, include_dashboard=False, log_to_driver=False)
     # max_calls=1: each trial in a fresh worker process (no torch state or signal handlers left over)
     task = ray.remote(max_calls=1)(run_trial).options(num_cpus=cpus_per_trial, max_retries=max_retries,
