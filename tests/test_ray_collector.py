@@ -29,7 +29,7 @@ def test_ray_collector_workers_act_on_a_graph_update_made_after_they_started():
     path = os.pathsep.join([str(ROOT), str(ROOT / "tests"), *filter(None, [os.environ.get("PYTHONPATH")])])
     collector = RayCollector(
         [env_fn, env_fn], policy, frames_per_batch=40, total_frames=40 * 4, sync=True,
-        ray_init_config={"num_cpus": 2, "include_dashboard": False, "log_to_driver": False,
+        ray_init_config={"address": "local", "num_cpus": 2, "include_dashboard": False, "log_to_driver": False,
                          "runtime_env": {"env_vars": {"PYTHONPATH": path}}},
         remote_configs={"num_cpus": 1},
     )

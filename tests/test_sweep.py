@@ -123,7 +123,7 @@ def test_a_grid_on_ray_resumes_a_killed_trial_from_its_checkpoint_and_tables_bot
     argv = ["sweep", "--storage", str(storage), "--axis", "seed=0,1", "--max-retries", "2", "--",
             "--frames", str(frames), "--num-envs", "2", "--eval-episodes", "4", "--checkpoint-interval", "128"]
     path = os.pathsep.join([str(ROOT), *filter(None, [os.environ.get("PYTHONPATH")])])
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False,
+    ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False,
              runtime_env={"env_vars": {"PYTHONPATH": path}})
     killed, stop = {}, threading.Event()
     killer = threading.Thread(target=_kill_after_first_checkpoint, args=(storage, killed, stop), daemon=True)

@@ -54,7 +54,8 @@ def run_trials(trials: Sequence[Trial], *, address: str | None = None, num_cpus:
         if address:
             ray.init(address=address, log_to_driver=False)
         else:
-            ray.init(num_cpus=num_cpus, include_dashboard=False, log_to_driver=False)
+            # address="local": a new instance, even where `ray start` left a cluster running
+            ray.init(address="local", num_cpus=num_cpus, include_dashboard=False, log_to_driver=False)
     # max_calls=1: each trial in a fresh worker process (no torch state or signal handlers left over)
     task = ray.remote(max_calls=1)(run_trial).options(num_cpus=cpus_per_trial, max_retries=max_retries,
                                                       retry_exceptions=[TrialInterrupted], name="torchrl-sfl-trial")
