@@ -112,7 +112,8 @@ def main(argv: list[str] | None = None, *, prog: str = "torchrl-sfl sweep") -> i
 
         def progress(t, result, error) -> None:
             count[0] += 1
-            head = f"[{count[0]}/{len(trials)} {time.perf_counter() - t0:.0f} s] {t.cell.recipe} {t.cell.label()}"
+            label = t.cell.label(without=("agent", "env"))
+            head = f"[{count[0]}/{len(trials)} {time.perf_counter() - t0:.0f} s] {t.cell.recipe} {label}"
             if error is None:
                 rates = ", ".join(f"{k} {100 * v:.0f}%" for k, v in _levels(result).items())
                 print(f"{head}: success {rates}, {result.get('env_steps')} env steps", flush=True)
