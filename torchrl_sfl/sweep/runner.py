@@ -49,13 +49,23 @@ def run_trials(trials: Sequence[Trial], *, address: str | None = None, num_cpus:
     """
     ray = import_ray()
     address = address or os.environ.get("RAY_ADDRESS") or None  # set by ray job submit, for one
-    if not ray.is_initialized():
+    started = not ray.is_initialized()  # an instance (or connection) of our own: shut down at the end
+    if started:
         # the trials write their output to <cell>/trial.log; the console keeps the progress lines
         if address:
             ray.init(address=address, log_to_driver=False)
         else:
             # address="local": a new instance, even where `ray start` left a cluster running
             ray.init(address="local", num_cpus=num_cpus, include_dashboard=False, log_to_driver=False)
+    try:
+        return _run(ray, trials, cpus_per_trial=cpus_per_trial, max_retries=max_retries, report=report)
+    finally:
+        if started:
+            ray.shutdown()
+
+
+def _run(ray, trials: Sequence[Trial], *, cpus_per_trial: float, max_retries: int,
+         report: Callable[[Trial, dict | None, str | None], None] | None) -> dict[str, dict | str]:
     # max_calls=1: each trial in a fresh worker process (no torch state or signal handlers left over)
     task = ray.remote(max_calls=1)(run_trial).options(num_cpus=cpus_per_trial, max_retries=max_retries,
                                                       retry_exceptions=[TrialInterrupted], name="torchrl-sfl-trial")
