@@ -100,6 +100,10 @@ def test_without_ray_the_command_says_how_to_install_it(tmp_path, monkeypatch, c
     # the dry run and the report need no Ray
     assert cli_main(["sweep", "--storage", str(tmp_path), "--axis", "seed=0", "--dry-run", "--", *TINY]) == 0
     assert "1 trials in" in capsys.readouterr().out
+    assert cli_main(["sweep", "--storage", str(tmp_path), "--axis", "seed=0", "--report", "--", *TINY]) == 0
+    out = capsys.readouterr().out
+    assert "| sfl-minigrid | - | 0 | - | - | - | 0 |" in out  # the table of no result yet: seed 0 missing
+    assert "0 of 1 trials finished" in (tmp_path / "sweep_results.md").read_text()
 
 
 def _kill_after_first_checkpoint(storage: Path, killed: dict, stop: threading.Event) -> None:
