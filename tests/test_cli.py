@@ -289,10 +289,16 @@ def test_pretrain_forwards_to_the_pretraining_command(capsys):
     assert "--no-progress" in text and "--verbose" in text
 
 
+def test_sweep_forwards_to_the_sweep_command(capsys):
+    text = _help(capsys, ["sweep", "--help"])
+    assert "sweep --storage PATH [--grid FILE] [--axis NAME=V1,V2 ...]" in " ".join(text.split())
+    assert "--max-retries" in text and "--dry-run" in text
+
+
 def test_the_top_level_command_lists_its_subcommands(capsys):
     assert cli.main([]) == 2
     text = capsys.readouterr().out
-    assert all(c in text for c in ("train", "eval", "plot", "pretrain"))
+    assert all(c in text for c in ("train", "eval", "plot", "pretrain", "sweep"))
     assert _help(capsys, ["--version"]).strip() == f"torchrl-sfl {torchrl_sfl.__version__}"
     with pytest.raises(SystemExit) as info:
         cli.main(["fit"])
@@ -305,3 +311,4 @@ def test_the_console_script_is_declared():
     project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
     assert project["scripts"] == {"torchrl-sfl": "torchrl_sfl.cli:main"}
     assert "wandb" in " ".join(project["optional-dependencies"]["wandb"])
+    assert any(d.startswith("ray") for d in project["optional-dependencies"]["ray"])  # the sweep's extra
