@@ -211,6 +211,24 @@ def test_wandb_logs_offline_inside_the_run_folder(tmp_path, monkeypatch):
     assert any(run_id in r.name for r in runs)  # a resumed run logs to the same wandb run
 
 
+def test_tensorboard_logs_event_files_inside_the_run_folder(tmp_path):
+    pytest.importorskip("tensorboard")
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    from torchrl_sfl.recipes.run_folder import close_logger, make_logger, parse_loggers
+
+    logger = make_logger(parse_loggers("csv,tensorboard"), tmp_path, name="test", config=SFLConfig())
+    logger.log_scalar("eval/success/easy", 0.5, step=256)
+    close_logger(logger)
+    events = list((tmp_path / "tensorboard").rglob("events.out.tfevents.*"))
+    assert events
+    acc = EventAccumulator(str(events[0].parent))
+    acc.Reload()
+    [point] = acc.Scalars("eval/success/easy")
+    assert (point.step, point.value) == (256, 0.5)
+    assert (tmp_path / "log/scalars/eval/success/easy.csv").read_text() == "256,0.5\n"
+
+
 # --------------------------------------------------------------------------- a tiny run
 def test_a_tiny_minigrid_run_end_to_end_and_eval_again(tmp_path):
     out = tmp_path / "run"

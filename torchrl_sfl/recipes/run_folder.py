@@ -233,13 +233,17 @@ def log_config(logger, config: Any) -> None:
 
 
 def close_logger(logger) -> None:
-    """Finish what a logger holds open (the wandb run: its offline files are complete after it)."""
+    """Finish what a logger holds open: the wandb run (its offline files are complete after
+    it) and TensorBoard's event writer (flushed and closed: its scalars are on disk after it)."""
     for lg in getattr(logger, "loggers", [logger] if logger is not None else []):
-        if type(lg).__name__ == "WandbLogger":
+        kind = type(lg).__name__
+        if kind == "WandbLogger":
             try:
                 lg.experiment.finish()
             except Exception:  # a run that failed to start has nothing to finish
                 pass
+        elif kind == "TensorboardLogger":
+            lg.experiment.close()
 
 
 def delete_logs(out: str | os.PathLike, csv_folders: Sequence[str] = ("log",)) -> None:
