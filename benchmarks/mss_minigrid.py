@@ -27,12 +27,27 @@ from pathlib import Path
 
 import torch
 
-from torchrl_sfl.agents.mss import MSS_PRESETS, MSSTrainer
-from torchrl_sfl.agents import atomic_write_text
+from torchrl_sfl.agents import atomic_write_text, format_overrides, parse_overrides
+from torchrl_sfl.agents.mss import MSS_RULES, MSSConfig, MSSTrainer, make_mss_planner, make_mss_policy
 from torchrl_sfl.envs import MiniGridGoalEnv
 from torchrl_sfl.evaluation import Evaluator, Task, mean_se
+from torchrl_sfl.evaluation.mss_diagnostics import mss_diagnostics, noop_share
 
 ENVS = ("fourroom", "multiroom2", "multiroom3", "multiroom4")
+#: ``--variant``: the layout's preset (``default``) or its ``-legacy`` twin (MSS_PRESETS)
+VARIANTS = ("default", "legacy")
+#: further diagnostic rows of the table: (run key, label, format of the mean over seeds)
+EXTRA_ROWS = (
+    ("success_uvfa_only", "success of the UVFA alone on the goal (no planner)", lambda v: f"{100 * v:.1f}%"),
+    ("uvfa_spearman", "Spearman corr(UVFA distance, true steps), all pose pairs", lambda v: f"{v:.2f}"),
+    ("uvfa_negative_share", "share of negative UVFA distances", lambda v: f"{v:.2f}"),
+    ("uvfa_start_goal_uvfa", "UVFA distance start -> goal", lambda v: f"{v:.1f}"),
+    ("uvfa_start_goal_true", "true steps start -> goal pose", lambda v: f"{v:.0f}"),
+    ("noop_share", "no-op share of the whole replay", lambda v: f"{v:.2f}"),
+    ("goal_exact_goal_obs", "replay states equal to the goal observation", lambda v: f"{v:.0f}"),
+    ("goal_near_goal", "replay states within 2 moves of the goal cell", lambda v: f"{v:.0f}"),
+    ("trusted_edges", "trusted landmark edges", lambda v: f"{v:.1f}"),
+)
 COLUMNS = {"fourroom": "FourRoom", "multiroom2": "MultiRoom-2", "multiroom3": "MultiRoom-3",
            "multiroom4": "MultiRoom-4"}
 SECTION = "## MSS (MiniGrid)"
@@ -48,61 +63,46 @@ def env_factory(name: str, seed: int):
 
 
 @torch.no_grad()
-def diagnostics(trainer: MSSTrainer, env: MiniGridGoalEnv, *, pairs: int = 400) -> dict:
-    """Cheap learning diagnostics (ground truth used for metrics only).
+def diagnostics(trainer: MSSTrainer, env: MiniGridGoalEnv, *, max_pairs: int | None = None) -> dict:
+    """Ground-truth diagnostics of a trained agent (metrics only; :func:`mss_diagnostics`).
 
-    ``noop_frac``: share of the last 5000 stored transitions whose next state equals the
-    state. ``uvfa_dist_corr``: Pearson correlation between the UVFA distance and the true
-    shortest-path step count over random pairs of (cell, heading) states; door-free layouts
-    (FourRoom) only.
+    ``noop_frac``: share of the last 5000 stored transitions whose next state equals the state
+    (the figure of the rows before ``mss_diagnostics``). ``uvfa_dist_corr``: Pearson correlation
+    of the UVFA distance with the exact step count over every ordered pair of poses of the layout
+    (doors open). The rest is :func:`~torchrl_sfl.evaluation.mss_diagnostics.mss_diagnostics` over
+    the whole replay (``noop_share``, ``goal_*``, ``uvfa_*``, ``landmark_*``, ``trusted_edges``).
     """
-    st = trainer.rb.storage[:]
-    n = len(trainer.rb)
-    last = st[max(0, n - 5000):n]
-    out = {"noop_frac": round(float(
-        (last["pixels"] == last["next", "pixels"]).flatten(1).all(1).float().mean()), 3)}
-    if env.door_positions:
-        return out
-    free = env.free_cells()
-    fset = set(free)
-    dx, dy = (1, 0, -1, 0), (0, 1, 0, -1)
-    states = [(x, y, d) for (x, y) in free for d in range(4)]
-
-    def nbrs(s):
-        x, y, d = s
-        fwd = (x + dx[d], y + dy[d], d) if (x + dx[d], y + dy[d]) in fset else s
-        return [(x, y, (d - 1) % 4), (x, y, (d + 1) % 4), fwd]
-
-    def obs(s):
-        g = [1, 1] if s[:2] != (1, 1) else [1, 2]
-        return env.reset(env.reset_tensordict(start=list(s), goal=g))["pixels"]
-
-    gen = torch.Generator().manual_seed(0)
-    a_obs, b_obs, true = [], [], []
-    for _ in range(pairs):
-        a = states[int(torch.randint(len(states), (), generator=gen))]
-        b = states[int(torch.randint(len(states), (), generator=gen))]
-        dist, frontier = {a: 0}, [a]
-        while frontier and b not in dist:
-            nxt = []
-            for u in frontier:
-                for v in nbrs(u):
-                    if v not in dist:
-                        dist[v] = dist[u] + 1
-                        nxt.append(v)
-            frontier = nxt
-        a_obs.append(obs(a))
-        b_obs.append(obs(b))
-        true.append(float(dist[b]))
-    ud = trainer.uvfa.distance(torch.stack(a_obs), torch.stack(b_obs))
-    corr = torch.corrcoef(torch.stack([ud, torch.tensor(true)]))[0, 1]
-    out["uvfa_dist_corr"] = round(float(corr), 3)
+    replay = trainer.rb.storage[: len(trainer.rb)]
+    out = mss_diagnostics(trainer.uvfa, trainer.planner, replay, env, max_pairs=max_pairs)
+    last = noop_share(replay["pixels"][-5000:], replay["next", "pixels"][-5000:])
+    out["noop_frac"] = round(last["noop_share"], 3)
+    out["uvfa_dist_corr"] = round(out["uvfa_pearson"], 3)
     return out
 
 
-def run_one(name: str, seed: int, *, steps: int, time_budget: float, episodes: int) -> dict:
+def config_for(name: str, variant: str, overrides: dict | None = None):
+    """The MSS config of env ``name``: its layout's preset (``variant="default"``) or that
+    preset's ``-legacy`` twin, with ``overrides``."""
+    if variant not in VARIANTS:
+        raise ValueError(f"unknown variant {variant!r}; choose one of {VARIANTS}")
+    base = "fourroom" if name == "fourroom" else "multiroom"
+    preset = base if variant == "default" else f"{base}-{variant}"
+    return preset, MSSConfig.preset(preset, **(overrides or {}))
+
+
+@torch.no_grad()
+def uvfa_only_success(trainer: MSSTrainer, env: MiniGridGoalEnv, task: Task, *, episodes: int, seed: int) -> float:
+    """Success of the same UVFA acting ``eps_eval``-greedily on the goal itself, without the planner."""
+    cfg = trainer.cfg
+    empty = make_mss_planner(cfg, trainer.obs_shape)  # no landmarks: every waypoint is the goal
+    policy = make_mss_policy(trainer.uvfa, empty, cfg).eval()
+    return Evaluator(env, [task], episodes_per_task=episodes).run(policy, seed=seed).success_rate
+
+
+def run_one(name: str, seed: int, *, steps: int, time_budget: float, episodes: int, variant: str = "default",
+            overrides: dict | None = None) -> dict:
     make_env = env_factory(name, seed)
-    cfg = MSS_PRESETS["fourroom" if name == "fourroom" else "multiroom"]
+    preset, cfg = config_for(name, variant, overrides)
     t0 = time.perf_counter()
     trainer = MSSTrainer(make_env, cfg, seed=seed)
     log = trainer.train(steps, progress=False, time_budget_s=time_budget)
@@ -115,8 +115,10 @@ def run_one(name: str, seed: int, *, steps: int, time_budget: float, episodes: i
     res = Evaluator(env, [task], episodes_per_task=episodes).run(trainer.policy, seed=seed)
     eval_s = time.perf_counter() - t1
     diag = diagnostics(trainer, make_env())
+    uvfa_only = uvfa_only_success(trainer, make_env(), task, episodes=episodes, seed=seed)
     return {
-        "env": name, "seed": seed, "success_rate": res.success_rate, **diag,
+        "env": name, "seed": seed, "success_rate": res.success_rate, "success_uvfa_only": uvfa_only,
+        "preset": preset, "overrides": format_overrides(overrides or {}), **diag,
         "env_steps": log["env_steps"], "updates": log["updates"],
         "train_s": round(train_s, 1), "eval_s": round(eval_s, 1),
         "landmarks": trainer.planner.n, "cells_visited": log.get("cells_visited"),
@@ -133,13 +135,17 @@ def write_results(runs: list[dict], path: Path, command: str, threads: int) -> s
         by_env.setdefault(r["env"], []).append(r)
     cells, steps, walls, seeds = [], [], [], []
     diag_noop, diag_cells, diag_corr = [], [], []
+    extra = {key: [] for key, _, _ in EXTRA_ROWS}
     for e in ENVS:
         rs = sorted(by_env.get(e, []), key=lambda r: r["seed"])
         if not rs:
             cells.append("not run")
-            for column in (steps, walls, seeds, diag_noop, diag_cells, diag_corr):
+            for column in (steps, walls, seeds, diag_noop, diag_cells, diag_corr, *extra.values()):
                 column.append("-")
             continue
+        for key, _, fmt in EXTRA_ROWS:
+            vals = [r[key] for r in rs if isinstance(r.get(key), (int, float))]
+            extra[key].append(fmt(sum(vals) / len(vals)) if vals else "-")
         m, se = mean_se([100.0 * r["success_rate"] for r in rs])
         cells.append(f"{m:.1f} +- {se:.1f}%" if len(rs) > 1 else f"{m:.1f}% (1 seed, no SE)")
         steps.append(f"{sum(r['env_steps'] for r in rs) // len(rs)}")
@@ -174,7 +180,8 @@ def write_results(runs: list[dict], path: Path, command: str, threads: int) -> s
         "| seeds | " + " | ".join(seeds) + " |",
         "| diag: no-op share of last 5K transitions | " + " | ".join(diag_noop) + " |",
         "| diag: cells visited in training | " + " | ".join(diag_cells) + " |",
-        "| diag: corr(UVFA distance, true steps), 400 random pairs | " + " | ".join(diag_corr) + " |",
+        "| diag: corr(UVFA distance, true steps), Pearson, all pose pairs | " + " | ".join(diag_corr) + " |",
+        *[f"| diag: {label} | " + " | ".join(extra[key]) + " |" for key, label, _ in EXTRA_ROWS],
         "",
     ])
     text = path.read_text() if path.exists() else "# Results\n\n"
@@ -199,16 +206,24 @@ def write_results(runs: list[dict], path: Path, command: str, threads: int) -> s
 
 
 def check_resume(runs: list[dict], out: Path, *, steps: int, time_budget: float,
-                 episodes: int) -> None:
+                 episodes: int, variant: str | None = None, overrides: list[str] | None = None) -> None:
     """Refuse to resume into ``out`` when its runs were made with other settings.
 
     ``--resume`` skips a finished (env, seed); a run of another step budget, time budget or
-    episode count would otherwise stand in the table beside the new ones unnoticed. Records
-    written before the settings were stored carry only ``episodes`` and are checked on that.
+    episode count would otherwise stand in the table beside the new ones unnoticed; so would a
+    run of another ``--variant`` or ``--set`` (checked when given; a record without them is of the
+    default variant without overrides). Records written before the settings were stored carry
+    only ``episodes`` and are checked on that.
     """
     asked = {"max_steps": steps, "time_budget_s": time_budget, "episodes": episodes}
     flags = {"max_steps": "--steps", "time_budget_s": "--time-budget", "episodes": "--eval-episodes"}
     for r in runs:
+        for key, want in (("variant", variant), ("overrides", overrides)):
+            have = r.get(key, "default" if key == "variant" else [])
+            if want is not None and have != want:
+                flag = "--variant" if key == "variant" else "--set"
+                raise SystemExit(f"{out} holds {r['env']} seed {r['seed']} run with {flag} {have}, but this "
+                                 f"command asks {flag} {want}: write to another --out.")
         for key, want in asked.items():
             if key in r and float(r[key]) != float(want):
                 raise SystemExit(
@@ -231,14 +246,24 @@ def main() -> None:
     p.add_argument("--command", default=None, help="the command to cite in docs (default: this one)")
     p.add_argument("--report-only", action="store_true",
                    help="run nothing; write the table from the runs already in --out")
+    p.add_argument("--variant", choices=VARIANTS, default="default",
+                   help="the layout's preset ('default': fourroom / multiroom) or its '-legacy' twin")
+    p.add_argument("--set", dest="overrides", nargs="*", default=[], metavar="FIELD=VALUE",
+                   help="MSSConfig overrides, e.g. --set eps_plan_act=0.0 planner_rule=ours")
     args = p.parse_args()
+    try:
+        overrides = parse_overrides(args.overrides, owner="MSSConfig", rules=MSS_RULES)
+        for e in args.envs:
+            config_for(e, args.variant, overrides)  # refuse a bad field before any run
+    except ValueError as err:
+        p.error(str(err))
     torch.set_num_threads(args.threads)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     runs = json.loads(out.read_text()) if (args.resume and out.exists()) else []
     if args.resume and not args.report_only:
         check_resume(runs, out, steps=args.steps, time_budget=args.time_budget,
-                     episodes=args.eval_episodes)
+                     episodes=args.eval_episodes, variant=args.variant, overrides=format_overrides(overrides))
     done = {(r["env"], r["seed"]) for r in runs}
     if args.report_only:
         runs = json.loads(out.read_text())
@@ -247,7 +272,7 @@ def main() -> None:
             if (e, s) in done:
                 continue
             r = run_one(e, s, steps=args.steps, time_budget=args.time_budget,
-                        episodes=args.eval_episodes)
+                        episodes=args.eval_episodes, variant=args.variant, overrides=overrides)
             runs.append(r)
             atomic_write_text(json.dumps(runs, indent=1), out)
             print(json.dumps(r), flush=True)

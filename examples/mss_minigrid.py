@@ -2,8 +2,10 @@
 
 Supplement C.6 / table 8 of Hoang et al. (2021): a UVFA Q(s, g) trained with DQN + HER
 (reward 0 when the next state is the goal exactly, else -1), landmarks by farthest point
-sampling over a random replay subset in the UVFA's feature space, a graph of clipped UVFA
-distances, and a planner-driven epsilon-greedy policy. Evaluation follows the paper's
+sampling over a random replay subset, a graph of clipped UVFA distances, and a planner-driven
+epsilon-greedy policy. Where the paper is silent the presets follow the MSS authors' code
+(docs/mss.md, "Departures"); ``--preset fourroom-legacy`` runs the earlier rules, ``--set
+FIELD=VALUE`` changes one field. Evaluation follows the paper's
 MiniGrid protocol: fixed start and goal (given as the goal observation), 100 episodes,
 the training episode limit as budget.
 
@@ -18,8 +20,8 @@ run, here one). The checkpoint (atomic and checksummed, the one before it kept a
 ``checkpoint.pt.prev``) is written every ``--checkpoint-interval`` env steps and at the end of
 training; rerunning the same command resumes it (the RNGs and the episodes under way included,
 so the resumed run is the uninterrupted one), its log continuing without repeated steps. A
-resume must ask the same ``--layout``, ``--num-rooms`` and ``--seed`` (``--total-steps`` may
-grow); ``--fresh`` starts over. SIGINT (Ctrl-C) or SIGTERM stops training at the next batch with
+resume must ask the same ``--layout``, ``--num-rooms``, ``--seed``, ``--preset`` and ``--set``
+(``--total-steps`` may grow); ``--fresh`` starts over. SIGINT (Ctrl-C) or SIGTERM stops training at the next batch with
 a checkpoint (anywhere else at once), closes the envs and exits with status 130 or 143.
 """
 
@@ -35,21 +37,21 @@ from types import SimpleNamespace
 import torch
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
-from torchrl.objectives import DQNLoss, HardUpdate
+from torchrl.objectives import HardUpdate
 from torchrl.record.loggers import CSVLogger
 from tqdm import tqdm
 
 from torchrl_sfl.agents.checkpoint import (check_resume, delete_checkpoint, load_checkpoint, save_checkpoint,
                                            trim_csv_log)
 from torchrl_sfl.agents.finite import check_finite
-from torchrl_sfl.agents.mss import MSS_PRESETS, make_mss_env
+from torchrl_sfl.agents.config import format_overrides, parse_overrides
+from torchrl_sfl.agents.mss import (MSS_PRESETS, MSS_RULES, MSSConfig, make_mss_env, make_mss_loss, make_mss_planner,
+                                    make_mss_policy, mss_train_env, refresh_mss_landmarks)
 from torchrl_sfl.agents.run_state import collection_state, load_collection_state, rng_state, set_rng_state
 from torchrl_sfl.agents.shutdown import SignalStop, TrainingInterrupted, exit_interrupted
 from torchrl_sfl.envs import MiniGridGoalEnv
 from torchrl_sfl.evaluation import Evaluator, Task, aggregate
-from torchrl_sfl.landmarks.fps import farthest_point_sampling
 from torchrl_sfl.modules.uvfa import UVFANetwork, make_uvfa_actor
-from torchrl_sfl.policies.mss import MSSPlanner, MSSPolicy
 from torchrl_sfl.transforms.her import ExactGoalReward, HERTransform
 
 
@@ -65,12 +67,17 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--checkpoint-interval", type=int, default=10_000,
                    help="env steps between checkpoints (0: at the end of training only)")
     p.add_argument("--fresh", action="store_true", help="start over: delete the checkpoint and the log")
+    p.add_argument("--preset", default=None, choices=sorted(MSS_PRESETS),
+                   help="MSS preset (default: the layout's, fourroom or multiroom)")
+    p.add_argument("--set", dest="overrides", nargs="*", default=[], metavar="FIELD=VALUE",
+                   help="MSSConfig overrides, e.g. --set eps_plan_act=0.0")
     args = p.parse_args(argv)
     try:
         check_args(args)
+        config_of(args)  # a bad preset field is refused here, before any env
         if not args.fresh:  # a resume asks the run's own flags (the checkpoint's meta, read before any env)
             check_resume(checkpoint_path(args), run_args(args), total_frames=args.total_steps,
-                         frames_per_batch=MSS_PRESETS[args.layout].frames_per_batch)
+                         frames_per_batch=config_of(args).frames_per_batch)
     except ValueError as e:
         p.error(str(e))  # exit 2 with the usage line, before any env is made
     return args
@@ -85,10 +92,21 @@ def checkpoint_path(args: argparse.Namespace) -> Path:
     return Path(args.log_dir) / f"mss_{run_name(args)}_seed{args.seed}" / "checkpoint.pt"
 
 
+def config_of(args: argparse.Namespace) -> MSSConfig:
+    """The run's MSS config: ``--preset`` (default: the layout's) with the ``--set`` overrides.
+
+    Raises:
+        ValueError: an override of an unknown field or of a bad value, named.
+    """
+    overrides = parse_overrides(args.overrides, owner="MSSConfig", rules=MSS_RULES)
+    return MSSConfig.preset(args.preset or args.layout, **overrides)
+
+
 def run_args(args: argparse.Namespace) -> dict:
     """The flags that define a run, as its checkpoints record them (``--total-steps`` may grow)."""
+    overrides = format_overrides(parse_overrides(args.overrides, owner="MSSConfig", rules=MSS_RULES))
     return {"--layout": args.layout, "--num-rooms": args.num_rooms if args.layout == "multiroom" else None,
-            "--seed": args.seed}
+            "--seed": args.seed, "--preset": args.preset or args.layout, "--set": overrides}
 
 
 def check_args(args: argparse.Namespace) -> None:
@@ -107,23 +125,12 @@ def check_args(args: argparse.Namespace) -> None:
         raise ValueError(f"--num-rooms {args.num_rooms}: MultiRoom takes 2..8 rooms")
 
 
-@torch.no_grad()
-def refresh_mss_landmarks(rb, uvfa, planner, policy, cfg) -> None:
-    """FPS in UVFA feature space over a random subset of replay states."""
-    n = len(rb)
-    k = min(cfg.landmark_pool_size, n)
-    pool = rb.storage[:].get(("next", "pixels"))[torch.randperm(n)[:k]]
-    chosen = farthest_point_sampling(uvfa.encode(pool), cfg.max_landmarks,
-                                     start_index=int(torch.randint(k, ())))
-    planner.build(pool[chosen], uvfa)  # pairwise clipped UVFA distances + shortest paths
-    policy.set_goal_pool(pool)  # exploration goals: random stored states
-
-
 def dqn_update(rb, loss_fn, optim, target_update, cfg, steps: int = 0) -> dict:
     """One DQN step on a HER-relabelled batch; returns its figures. A non-finite loss or
     gradient norm stops training (NonFiniteError, naming it and the env step) before the step."""
     sample = rb.sample()  # HER-relabelled batch
-    loss = loss_fn(sample)["loss"]
+    terms = loss_fn(sample)  # the TD term ("loss") and, per the config, the forward term
+    loss = sum(v for k, v in terms.items() if k.startswith("loss"))
     check_finite("loss", loss, frames=steps, what="MSS training")
     optim.zero_grad()
     loss.backward()
@@ -131,7 +138,10 @@ def dqn_update(rb, loss_fn, optim, target_update, cfg, steps: int = 0) -> dict:
     check_finite("gradient of loss", norm, frames=steps, what="MSS training")
     optim.step()
     target_update.step()
-    return {"loss": loss.item(), "her_reached_frac": (sample["next", "reward"] == 0).float().mean().item()}
+    out = {"loss": loss.item(), "her_reached_frac": (sample["next", "reward"] == 0).float().mean().item()}
+    if "loss_forward" in terms.keys():
+        out["loss_forward"] = terms["loss_forward"].item()
+    return out
 
 
 def log_train(logger, stats: dict, episodes: int, updates: int, steps: int) -> None:
@@ -188,7 +198,9 @@ def train(args, agent: SimpleNamespace, make_env, run: dict, ckpt: Path, logger,
     """The training loop, from ``run["steps"]`` to ``--total-steps``: a checkpoint every
     ``--checkpoint-interval`` env steps, at the end, and at a stop by SIGINT / SIGTERM."""
     cfg, rb, planner = agent.cfg, agent.rb, agent.planner
-    env = make_mss_env(make_env())  # InitTracker + primers for the per-episode goals
+    # InitTracker + primers for the per-episode goals; with train_terminate_on_goal=False (the
+    # presets) a training episode runs its full length over the evaluation goal
+    env = make_mss_env(mss_train_env(make_env, cfg))
     env.set_seed(args.seed)
     # no total_frames: a collector at its total closes its env before the last batch (saved after it)
     collector = Collector(env, agent.policy, frames_per_batch=cfg.frames_per_batch, total_frames=-1)
@@ -255,14 +267,11 @@ def run_mss(args: argparse.Namespace) -> None:
     torch.manual_seed(args.seed)
 
     # ---- environment and hyperparameters (table 8 preset)
+    cfg = config_of(args)
     if args.layout == "fourroom":
-        cfg = MSS_PRESETS["fourroom"]
-
         def make_env():
             return MiniGridGoalEnv(layout="fourroom")
     else:
-        cfg = MSS_PRESETS["multiroom"]
-
         def make_env():
             return MiniGridGoalEnv(layout="multiroom", num_rooms=args.num_rooms, layout_seed=args.seed)
 
@@ -276,12 +285,11 @@ def run_mss(args: argparse.Namespace) -> None:
         shutil.rmtree(ckpt.parent / "scalars", ignore_errors=True)
     logger = CSVLogger(exp_name=f"mss_{name}_seed{args.seed}", log_dir=args.log_dir)
 
-    # ---- UVFA Q(s, g) and DQN loss with a hard-updated target network
+    # ---- UVFA Q(s, g) and DQN loss (the target clamp and the forward term of the MSS
+    # authors' code, per the config) with a hard-updated target network
     uvfa = UVFANetwork(obs_shape[0], num_actions=num_actions, hidden=cfg.hidden)
     actor = make_uvfa_actor(uvfa, goal_key="mss_goal")  # trained on the behaviour goal
-    loss_fn = DQNLoss(actor, loss_function=cfg.loss_function, delay_value=True,
-                      action_space="categorical")
-    loss_fn.make_value_estimator(gamma=cfg.gamma)
+    loss_fn = make_mss_loss(actor, cfg)
     target_update = HardUpdate(loss_fn, value_network_update_interval=cfg.target_update_interval)
     optim = torch.optim.Adam(loss_fn.parameters(), lr=cfg.lr)
 
@@ -293,11 +301,9 @@ def run_mss(args: argparse.Namespace) -> None:
         observation_key="pixels", goal_key="mss_goal",
     ))
 
-    # ---- landmarks, planner and the MSS policy
-    planner = MSSPlanner(cfg.max_landmarks, obs_shape, clip=cfg.clip_threshold,
-                         reach_distance=cfg.reach_distance)
-    policy = MSSPolicy(uvfa, planner, eps_plan=cfg.eps_plan, eps_explore=cfg.eps_explore,
-                       eps_eval=cfg.eps_eval)
+    # ---- landmarks, planner (its rule per the config) and the MSS policy
+    planner = make_mss_planner(cfg, obs_shape)
+    policy = make_mss_policy(uvfa, planner, cfg)
     agent = SimpleNamespace(cfg=cfg, uvfa=uvfa, loss_fn=loss_fn, optim=optim, target_update=target_update, rb=rb,
                             planner=planner, policy=policy)
 

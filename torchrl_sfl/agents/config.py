@@ -17,8 +17,9 @@ from torchrl_sfl.agents._validation import BOOL, FLOAT, INT, INTS, NONE, STR, Cr
 __all__ = ["SFLConfig", "PRESETS", "SFL_RULES", "SFL_CROSS_RULES", "format_overrides", "parse_overrides"]
 
 
-def parse_overrides(items: Sequence[str]) -> dict:
-    """Command-line ``FIELD=VALUE`` strings to typed :class:`SFLConfig` overrides.
+def parse_overrides(items: Sequence[str], *, owner: str = "SFLConfig", rules: Mapping | None = None) -> dict:
+    """Command-line ``FIELD=VALUE`` strings to typed :class:`SFLConfig` overrides (or another
+    config's: ``owner="MSSConfig", rules=MSS_RULES``).
 
     Values are read as Python literals where possible, else kept as strings; ``true`` /
     ``false`` and ``none`` / ``null`` are read in any case (a string ``"false"`` would be
@@ -51,7 +52,7 @@ def parse_overrides(items: Sequence[str]) -> dict:
         except (ValueError, SyntaxError):
             out[k] = v  # plain strings such as 'median'
         try:
-            check_types("SFLConfig", {k: out[k]}, SFL_RULES)
+            check_types(owner, {k: out[k]}, SFL_RULES if rules is None else rules)
         except ValueError as e:
             raise ValueError(f"--set {item}: {e}") from None
     return out

@@ -3,11 +3,13 @@
 MSS (Mapping State Space, Huang et al. 2019) as the SFL paper ran it on MiniGrid
 (supplement C.6): a UVFA ``Q(s, g)`` trained with DQN + HER on the reward 0 (next state is
 the goal, exactly) / -1, landmarks by farthest point sampling over a random subset of replay
-states in the UVFA encoder's feature space, a landmark graph of clipped UVFA distances,
-and a planner-driven epsilon-greedy policy (:class:`~torchrl_sfl.policies.mss.MSSPolicy`).
+states, a landmark graph of clipped UVFA distances, and a planner-driven epsilon-greedy
+policy (:class:`~torchrl_sfl.policies.mss.MSSPolicy`). Where the supplement is silent the
+presets follow the MSS authors' code (``map_planner``); ``docs/mss.md`` lists each choice.
 
 Pieces: :class:`~torchrl_sfl.modules.uvfa.UVFANetwork` wrapped as a ``QValueActor``,
-:class:`torchrl.objectives.DQNLoss` with a hard target update, a
+:class:`~torchrl_sfl.objectives.goal_dqn.GoalDQNLoss` (``DQNLoss`` with the authors' target
+clamp and forward term) with a hard target update, a
 :class:`~torchrl.data.TensorDictReplayBuffer` with
 :class:`~torchrl_sfl.transforms.her.HERTransform`, a torchrl ``Collector`` over the env with
 ``InitTracker`` + ``TensorDictPrimer`` carrying each episode's training goals.
@@ -15,6 +17,7 @@ Pieces: :class:`~torchrl_sfl.modules.uvfa.UVFANetwork` wrapped as a ``QValueActo
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass
 from typing import Callable
@@ -23,16 +26,19 @@ import torch
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.envs import Compose, EnvBase, InitTracker, TensorDictPrimer, TransformedEnv
-from torchrl.objectives import DQNLoss, HardUpdate
+from torchrl.objectives import HardUpdate
 
-from torchrl_sfl.agents._validation import FLOAT, INT, STR, CrossRule, Rule, validate
+from torchrl_sfl.agents._validation import BOOL, FLOAT, INT, STR, CrossRule, Rule, validate
 from torchrl_sfl.agents.finite import check_finite
 from torchrl_sfl.landmarks.fps import farthest_point_sampling
 from torchrl_sfl.modules.uvfa import UVFANetwork, make_uvfa_actor
-from torchrl_sfl.policies.mss import MSSPlanner, MSSPolicy
+from torchrl_sfl.objectives.goal_dqn import GoalDQNLoss
+from torchrl_sfl.policies.mss import PLANNER_RULES, MSSPlanner, MSSPolicy
 from torchrl_sfl.transforms.her import ExactGoalReward, HERTransform
 
-__all__ = ["MSSConfig", "MSS_PRESETS", "MSS_RULES", "MSS_CROSS_RULES", "MSSTrainer", "make_mss_env", "evaluate_mss"]
+__all__ = ["FPS_SPACES", "MSSConfig", "MSS_PRESETS", "MSS_RULES", "MSS_CROSS_RULES", "MSSTrainer", "make_mss_env",
+           "make_mss_loss", "make_mss_planner", "make_mss_policy", "mss_train_env", "select_mss_landmarks",
+           "refresh_mss_landmarks", "evaluate_mss"]
 
 
 @dataclass(frozen=True)
@@ -57,7 +63,15 @@ class MSSConfig:
     eps_plan: float = 0.75
     eps_explore: float = 0.1
     eps_eval: float = 0.1
-    # --- not given by the paper: our choices
+    # --- not given by the paper: the MSS authors' code (map_planner) unless marked "ours";
+    # docs/mss.md, "Departures", lists each with its evidence
+    eps_plan_act: float = 0.1  # epsilon of the planner steps' actions (their DQN agent acts eps-greedily)
+    target_clamp: bool = True  # TD target clamped to [-1/(1-gamma), 0] (their DQN and DDPG agents)
+    forward_coef: float = 0.5  # their DQN agent's term 0.5 * Q(s, s', a)^2 (GoalDQNLoss)
+    planner_rule: str = "map_planner"  # reserve clip, penalised edges, sampled waypoint (MSSPlanner)
+    planner_heat: float = 0.9  # their waypoint softmax's inverse temperature
+    fps_space: str = "raw"  # FPS over raw observations (their code), or "features" (the UVFA encoder's)
+    train_terminate_on_goal: bool = False  # their training episodes run their full length
     her_relabel_ratio: float = 0.8  # MSS/HER code: replay_k = 4 -> 1 - 1/(1+4)
     landmark_pool_size: int = 1000  # random replay subset for FPS and exploration goals
     landmark_interval: int = 1000  # env steps between landmark/graph refreshes
@@ -81,13 +95,43 @@ class MSSConfig:
     @classmethod
     def multiroom(cls, **overrides) -> "MSSConfig":
         """Table 8, MultiRoom column: batch 128, clip -5, 30 landmarks, HER limit 20, eps_eval 0.05."""
-        base = dict(
-            batch_size=128, clip_threshold=-5.0, max_landmarks=30, her_future_limit=20,
-            eps_eval=0.05,
-        )
-        base.update(overrides)
-        return cls(**base)
+        return cls(**{**_MULTIROOM, **overrides})
 
+    @classmethod
+    def preset(cls, name: str, **overrides) -> "MSSConfig":
+        """A named preset of :data:`MSS_PRESETS` with optional field overrides.
+
+        Example:
+            >>> MSSConfig.preset("fourroom-legacy").planner_rule
+            'ours'
+        """
+        if name not in _PRESET_FIELDS:
+            raise ValueError(f"unknown MSS preset {name!r}; choose one of {sorted(_PRESET_FIELDS)}")
+        fields = {f.name for f in dataclasses.fields(cls)}
+        bad = sorted(set(overrides) - fields)
+        if bad:
+            raise ValueError(f"unknown MSSConfig fields {bad}; see MSSConfig for the fields")
+        return cls(**{**_PRESET_FIELDS[name], **overrides})
+
+
+#: table 8's MultiRoom column
+_MULTIROOM = dict(batch_size=128, clip_threshold=-5.0, max_landmarks=30, her_future_limit=20, eps_eval=0.05)
+#: the rules of the MSS rows measured on 2026-12-15 (docs/results.md): greedy planner steps, no
+#: target clamp and no forward term, a hard clip with a deterministic waypoint, FPS over the UVFA's
+#: features, training episodes ending on the evaluation goal
+_LEGACY = dict(eps_plan_act=0.0, target_clamp=False, forward_coef=0.0, planner_rule="ours",
+               fps_space="features", train_terminate_on_goal=True)
+_PRESET_FIELDS: dict[str, dict] = {
+    "fourroom": {},
+    "multiroom": dict(_MULTIROOM),
+    "fourroom-legacy": dict(_LEGACY),
+    "multiroom-legacy": dict(_MULTIROOM, **_LEGACY),
+}
+
+
+
+#: the spaces FPS can run in: raw observations (the MSS authors' code) or the UVFA encoder's features
+FPS_SPACES = ("raw", "features")
 
 
 def _prob(v: float) -> bool:
@@ -119,6 +163,13 @@ MSS_RULES: dict[str, Rule] = {
     "feature_dim": Rule((INT,), lambda v: v >= 1, "a number of features >= 1"),
     "hidden": Rule((INT,), lambda v: v >= 1, "a layer width >= 1"),
     "reach_distance": Rule((FLOAT,), lambda v: v >= 0, "a UVFA distance >= 0"),
+    "eps_plan_act": Rule((FLOAT,), _prob, "a probability in [0, 1] (0: greedy planner steps)"),
+    "target_clamp": Rule((BOOL,), None, "True or False"),
+    "forward_coef": Rule((FLOAT,), lambda v: v >= 0, "a weight >= 0 (0: no forward term), e.g. 0.5"),
+    "planner_rule": Rule((STR,), lambda v: v in PLANNER_RULES, "one of " + ", ".join(map(repr, PLANNER_RULES))),
+    "planner_heat": Rule((FLOAT,), lambda v: v > 0, "an inverse temperature > 0, e.g. 0.9"),
+    "fps_space": Rule((STR,), lambda v: v in FPS_SPACES, "one of " + ", ".join(map(repr, FPS_SPACES))),
+    "train_terminate_on_goal": Rule((BOOL,), None, "True or False"),
 }
 
 #: Rules between :class:`MSSConfig` fields, checked once every field passes its own rule.
@@ -128,10 +179,10 @@ MSS_CROSS_RULES: tuple[CrossRule, ...] = (
               ">= max_landmarks={c.max_landmarks}"),
 )
 
-MSS_PRESETS: dict[str, MSSConfig] = {
-    "fourroom": MSSConfig.fourroom(),
-    "multiroom": MSSConfig.multiroom(),
-}
+#: named presets: table 8's two columns with the MSS authors' rules where the paper is silent
+#: (``fourroom``, ``multiroom``), and the same columns with the rules of the rows measured on
+#: 2026-12-15 (``*-legacy``), kept for the comparison in docs/mss.md
+MSS_PRESETS: dict[str, MSSConfig] = {name: MSSConfig.preset(name) for name in _PRESET_FIELDS}
 
 
 def make_mss_env(env: EnvBase) -> TransformedEnv:
@@ -144,6 +195,83 @@ def make_mss_env(env: EnvBase) -> TransformedEnv:
             TensorDictPrimer(mss_plan_goal=pix.clone(), mss_explore_goal=pix.clone()),
         ),
     )
+
+
+def make_mss_loss(actor, config: MSSConfig) -> GoalDQNLoss:
+    """The UVFA's DQN loss of ``config``: MSE TD on the relabelled goal ``"mss_goal"``, a delayed
+    target, and (per the config) the target clamp and the forward term."""
+    return GoalDQNLoss(
+        actor, gamma=config.gamma, target_clamp=config.target_clamp, forward_coef=config.forward_coef,
+        goal_key="mss_goal", loss_function=config.loss_function, delay_value=True,
+        action_space="categorical",
+    )
+
+
+def make_mss_planner(config: MSSConfig, obs_shape: tuple[int, ...]) -> MSSPlanner:
+    """The landmark planner of ``config`` (clip, capacity, rule)."""
+    return MSSPlanner(
+        config.max_landmarks, obs_shape, clip=config.clip_threshold, reach_distance=config.reach_distance,
+        rule=config.planner_rule, heat=config.planner_heat,
+    )
+
+
+def make_mss_policy(uvfa: UVFANetwork, planner: MSSPlanner, config: MSSConfig) -> MSSPolicy:
+    """The training / evaluation policy of ``config`` (its four epsilons)."""
+    return MSSPolicy(
+        uvfa, planner, eps_plan=config.eps_plan, eps_explore=config.eps_explore, eps_eval=config.eps_eval,
+        eps_plan_act=config.eps_plan_act,
+    )
+
+
+def mss_train_env(env_fn: Callable[[], EnvBase], config: MSSConfig) -> EnvBase:
+    """``env_fn()`` with the config's ``train_terminate_on_goal`` applied (``MiniGridGoalEnv``'s
+    ``terminate_on_goal``): MSS trains on its own goals, so by default a training episode does
+    not end on the evaluation goal.
+
+    Raises:
+        ValueError: ``train_terminate_on_goal=False`` for an env without ``terminate_on_goal``.
+    """
+    env = env_fn()
+    if hasattr(env, "terminate_on_goal"):
+        env.terminate_on_goal = bool(config.train_terminate_on_goal)
+    elif not config.train_terminate_on_goal:
+        raise ValueError(f"train_terminate_on_goal=False needs an env with a terminate_on_goal attribute "
+                         f"(MiniGridGoalEnv); {type(env).__name__} has none: set train_terminate_on_goal=True")
+    return env
+
+
+@torch.no_grad()
+def select_mss_landmarks(pool: torch.Tensor, uvfa: UVFANetwork, config: MSSConfig, *, start_index: int) -> torch.Tensor:
+    """Indices of ``config.max_landmarks`` landmarks among ``pool`` by farthest point sampling,
+    over the raw observations (``fps_space="raw"``, the MSS authors' code) or the UVFA encoder's
+    features (``"features"``), from ``start_index``.
+
+    Example:
+        >>> import torch
+        >>> cfg = MSSConfig.fourroom(max_landmarks=2)
+        >>> pool = torch.zeros(3, 9, 9, 3, dtype=torch.uint8)
+        >>> pool[1, 0, 0, 0], pool[2, 0, 0, 0] = 1, 9
+        >>> select_mss_landmarks(pool, UVFANetwork(9), cfg, start_index=0).tolist()
+        [0, 2]
+    """
+    points = pool.flatten(1).float() if config.fps_space == "raw" else uvfa.encode(pool)
+    return farthest_point_sampling(points, config.max_landmarks, start_index=start_index)
+
+
+@torch.no_grad()
+def refresh_mss_landmarks(rb, uvfa: UVFANetwork, planner: MSSPlanner, policy: MSSPolicy, config: MSSConfig) -> None:
+    """Draw ``landmark_pool_size`` random replay states, choose the landmarks among them
+    (:func:`select_mss_landmarks`, random first point), rebuild the planner's graph, and make
+    the pool the policy's exploration goals."""
+    n = len(rb)
+    if n == 0:
+        return
+    k = min(config.landmark_pool_size, n)
+    pool = rb.storage[:].get(("next", "pixels"))[torch.randperm(n)[:k]]
+    start = int(torch.randint(k, ()))
+    chosen = select_mss_landmarks(pool, uvfa, config, start_index=start)
+    planner.build(pool[chosen], uvfa)  # pairwise clipped UVFA distances + shortest paths
+    policy.set_goal_pool(pool)  # exploration goals: random stored states
 
 
 class MSSTrainer:
@@ -193,23 +321,13 @@ class MSSTrainer:
             hidden=config.hidden,
         )
         self.actor = make_uvfa_actor(self.uvfa, goal_key="mss_goal")
-        self.loss = DQNLoss(
-            self.actor, loss_function=config.loss_function, delay_value=True,
-            action_space="categorical",
-        )
-        self.loss.make_value_estimator(gamma=config.gamma)
+        self.loss = make_mss_loss(self.actor, config)
         self.target_updater = HardUpdate(
             self.loss, value_network_update_interval=config.target_update_interval
         )
         self.optim = torch.optim.Adam(self.loss.parameters(), lr=config.lr)
-        self.planner = MSSPlanner(
-            config.max_landmarks, pix_shape, clip=config.clip_threshold,
-            reach_distance=config.reach_distance,
-        )
-        self.policy = MSSPolicy(
-            self.uvfa, self.planner, eps_plan=config.eps_plan, eps_explore=config.eps_explore,
-            eps_eval=config.eps_eval,
-        )
+        self.planner = make_mss_planner(config, pix_shape)
+        self.policy = make_mss_policy(self.uvfa, self.planner, config)
         self.rb = TensorDictReplayBuffer(
             storage=LazyTensorStorage(config.buffer_size), batch_size=config.batch_size
         )
@@ -230,18 +348,11 @@ class MSSTrainer:
     # ------------------------------------------------------------- pieces
     @torch.no_grad()
     def refresh_landmarks(self) -> None:
-        """FPS over a random replay subset (UVFA features), rebuild the graph and goal pool."""
+        """FPS over a random replay subset (:func:`refresh_mss_landmarks`): the graph and goal pool."""
         n = len(self.rb)
         if n == 0:
             return
-        k = min(self.cfg.landmark_pool_size, n)
-        idx = torch.randperm(n)[:k]
-        pool = self.rb.storage[:].get(("next", "pixels"))[idx]
-        feats = self.uvfa.encode(pool)
-        start = int(torch.randint(k, ()))
-        chosen = farthest_point_sampling(feats, self.cfg.max_landmarks, start_index=start)
-        self.planner.build(pool[chosen], self.uvfa)
-        self.policy.set_goal_pool(pool)
+        refresh_mss_landmarks(self.rb, self.uvfa, self.planner, self.policy, self.cfg)
 
     def update(self) -> dict[str, float]:
         """One DQN + HER gradient step on a sampled batch.
@@ -250,7 +361,8 @@ class MSSTrainer:
             NonFiniteError: the loss or its gradient norm is not finite; the step is not taken.
         """
         batch = self.rb.sample()
-        loss = self.loss(batch)["loss"]
+        terms = self.loss(batch)
+        loss = sum(v for k, v in terms.items() if k.startswith("loss"))
         check_finite("loss", loss, frames=self.env_steps, what="MSS training")
         self.optim.zero_grad()
         loss.backward()
@@ -259,11 +371,11 @@ class MSSTrainer:
         self.optim.step()
         self.target_updater.step()
         self.updates += 1
-        return {
-            "loss": float(loss.detach()),
-            "grad_norm": float(gn),
-            "her_success_frac": float((batch["next", "reward"] == 0).float().mean()),
-        }
+        out = {"loss": float(loss.detach())}
+        if "loss_forward" in terms.keys():
+            out["loss_forward"] = float(terms["loss_forward"].detach())
+        out.update(grad_norm=float(gn), her_success_frac=float((batch["next", "reward"] == 0).float().mean()))
+        return out
 
     # ------------------------------------------------------------- loops
     def train(
@@ -293,7 +405,7 @@ class MSSTrainer:
             raise ValueError(f"total_steps={total_steps} must be >= 1")
         fpb = self.cfg.frames_per_batch
         total = -(-int(total_steps) // fpb) * fpb
-        env = make_mss_env(self.env_fn())
+        env = make_mss_env(mss_train_env(self.env_fn, self.cfg))
         env.set_seed(self.seed)
         self.policy.train()
         collector = Collector(env, self.policy, frames_per_batch=fpb, total_frames=total)

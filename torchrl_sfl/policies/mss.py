@@ -12,6 +12,23 @@ path ``s -> l_i -> ... -> l_j -> g``, or for ``g`` itself when the direct distan
 longer than that path (or no path exists). When ``s`` is already at its first landmark
 (distance below ``reach_distance``) the next landmark of the path is used instead.
 
+With ``rule="map_planner"`` the graph and the waypoint follow the MSS authors' planner
+(``map_planner``, ``planner/goal_plan.py``) instead:
+
+* *reserve*: a landmark (or the goal) whose every incoming edge is beyond the clip keeps its
+  nearest incoming edge(s) (:func:`mss_edge_weights` with ``reserve=True``);
+* edges beyond the clip are not removed but cost :data:`CLIP_PENALTY` extra, so a path
+  always exists and prefers the fewest untrusted edges (the authors subtract ``1e6``);
+* the goal is *trusted* when ``d(s, g) <= min(-clip, 10)``: the agent then heads for it
+  directly; otherwise the waypoint is *sampled* among the landmarks and the goal with
+  probabilities ``softmax(-heat * (d(s, l) + D(l, g)))``, redrawn at every step (``heat``
+  0.9), where ``d(s, l)`` is penalised beyond the clip and ``D`` is the path cost to the goal.
+  When every landmark is beyond the clip this still ranks them by their unclipped cost: the
+  authors' fallback for a goal in an untrusted region.
+
+The authors compute ``D`` by a soft (softmax-weighted, heat 0.9) value iteration; here it is
+the hard shortest path (its limit for a large heat), as in the ``"ours"`` rule.
+
 :class:`MSSPolicy` acts on it:
 
 * evaluation: every step, plan towards the episode goal (``"goal_pixels"``) and act
@@ -19,9 +36,9 @@ longer than that path (or no path exists). When ``s`` is already at its first la
 * training (supplement C.6, MiniGrid): at each episode start draw a *planner goal* (a random
   landmark) and an *exploration goal* (a random stored state), each redrawn once reached
   (our reading: a reached goal would otherwise pin the agent in place); at every step, with
-  probability ``eps_plan`` act greedily on ``Q(s, subgoal)`` of the plan to the planner
-  goal, otherwise ``eps_explore``-greedily on ``Q(s, exploration goal)``. Before any
-  landmark exists it acts uniformly at random.
+  probability ``eps_plan`` act ``eps_plan_act``-greedily on ``Q(s, subgoal)`` of the plan to
+  the planner goal, otherwise ``eps_explore``-greedily on ``Q(s, exploration goal)``. Before
+  any landmark exists it acts uniformly at random.
 
 The goal the action was conditioned on is written to ``"mss_goal"``: HER relabels that key.
 """
@@ -37,16 +54,66 @@ from torch import nn
 from torchrl_sfl.landmarks.planning import extract_path, shortest_path_tables
 from torchrl_sfl.modules.uvfa import UVFANetwork
 
-__all__ = ["mss_edge_weights", "MSSPlanner", "MSSPolicy"]
+__all__ = ["CLIP_PENALTY", "PLANNER_RULES", "mss_edge_weights", "reserve_clip_mask", "MSSPlanner", "MSSPolicy"]
+
+#: planner rules: ours (hard clip, deterministic waypoint) and the MSS authors'
+PLANNER_RULES = ("ours", "map_planner")
+#: extra cost of an edge beyond the clip under ``rule="map_planner"`` (the authors: 1e6)
+CLIP_PENALTY = 1e6
+#: the authors' planner trusts the goal only within this distance, whatever the clip
+_UNTRUSTED = 10.0
 
 
-def mss_edge_weights(distance: torch.Tensor, clip: float) -> torch.Tensor:
+def reserve_clip_mask(distance: torch.Tensor, clip: float, *, dim: int = -2,
+                      exclude_diagonal: bool = True) -> torch.Tensor:
+    """Which distances survive the MSS authors' clip with reserve (``clip_dist(reserve=True)``).
+
+    An entry survives when it is within the clip (``d <= -clip``) or, for a target none of
+    whose entries is within the clip, when it is that target's smallest one: every target
+    keeps at least its nearest source.
+
+    Args:
+        distance: distances whose ``dim`` indexes the sources (``(L, L)``: ``d[i, j]`` from
+            ``i`` to ``j``, sources along dim 0; ``(B, L)`` landmark-to-goal rows: ``dim=-1``).
+        clip: the clip threshold on Q (negative).
+
+    Keyword Args:
+        dim: the sources' dimension.
+        exclude_diagonal: for a square matrix, ignore ``d[j, j]`` when finding the nearest source.
+
+    Returns:
+        a bool tensor of ``distance``'s shape.
+
+    Example:
+        >>> import torch
+        >>> d = torch.tensor([[0.0, 2.0, 7.0], [2.0, 0.0, 9.0], [8.0, 6.0, 0.0]])
+        >>> reserve_clip_mask(d, -3).int().tolist()  # landmark 2's nearest source (0, at 7) is kept
+        [[1, 1, 1], [1, 1, 0], [0, 0, 1]]
+    """
+    if clip >= 0:
+        raise ValueError(f"clip={clip} must be negative (a Q-value threshold, e.g. -3)")
+    d = distance.detach().float()
+    probe = d
+    if exclude_diagonal and d.ndim == 2 and d.shape[0] == d.shape[1]:
+        probe = d + torch.diag(torch.full((d.shape[0],), float("inf")))
+    nearest = probe.min(dim=dim, keepdim=True).values
+    return d <= torch.maximum(nearest, torch.full_like(nearest, -clip))
+
+
+def mss_edge_weights(distance: torch.Tensor, clip: float, *, reserve: bool = False,
+                     penalty: float | None = None) -> torch.Tensor:
     """Clip UVFA distances into graph edge weights.
 
     Args:
         distance: ``(L, L)`` distances ``d[i, j] = -max_a Q(l_i, l_j, a)``.
         clip: the clip threshold on Q (negative, table 8: -3 FourRoom, -5 MultiRoom); edges
             with ``d > -clip`` are removed.
+
+    Keyword Args:
+        reserve: keep each landmark's nearest incoming edge when none is within the clip
+            (the MSS authors' ``clip_dist(reserve=True)``, :func:`reserve_clip_mask`).
+        penalty: ``None`` removes a clipped edge (``inf``); a number keeps it at
+            ``d + penalty`` (the authors: 1e6, :data:`CLIP_PENALTY`).
 
     Returns:
         ``(L, L)`` non-negative weights, ``inf`` for missing edges and on the diagonal.
@@ -55,11 +122,17 @@ def mss_edge_weights(distance: torch.Tensor, clip: float) -> torch.Tensor:
         >>> import torch
         >>> mss_edge_weights(torch.tensor([[0.0, 2.0], [4.0, 0.0]]), clip=-3).tolist()
         [[inf, 2.0], [inf, inf]]
+        >>> mss_edge_weights(torch.tensor([[0.0, 2.0], [4.0, 0.0]]), clip=-3, reserve=True).tolist()
+        [[inf, 2.0], [4.0, inf]]
     """
     if clip >= 0:
         raise ValueError(f"clip={clip} must be negative (a Q-value threshold, e.g. -3)")
+    keep = reserve_clip_mask(distance, clip) if reserve else distance <= -clip
     w = distance.detach().float().clamp_min(0.0).clone()
-    w[distance > -clip] = float("inf")
+    if penalty is None:
+        w[~keep] = float("inf")
+    else:
+        w = w + float(penalty) * (~keep).float()
     w.fill_diagonal_(float("inf"))
     return w
 
@@ -74,7 +147,10 @@ class MSSPlanner(nn.Module):
     Keyword Args:
         clip: clip threshold on Q (negative).
         reach_distance: a state whose UVFA distance to a landmark is below this counts as
-            being at that landmark (the plan then continues from it).
+            being at that landmark (the plan then continues from it; ``rule="ours"`` only).
+        rule: ``"ours"`` (hard clip, deterministic waypoint) or ``"map_planner"`` (the MSS
+            authors' reserve, penalised clip and sampled waypoint; see the module docs).
+        heat: inverse temperature of the sampled waypoint (``rule="map_planner"``; 0.9).
 
     State (module buffers, so ``state_dict`` carries the graph): ``landmarks`` (L, *obs_shape),
     ``num_landmarks``, ``edge_weight``, ``path_dist``, ``next_hop``.
@@ -95,11 +171,19 @@ class MSSPlanner(nn.Module):
         *,
         clip: float,
         reach_distance: float = 1.0,
+        rule: str = "ours",
+        heat: float = 0.9,
         obs_dtype: torch.dtype = torch.uint8,
     ) -> None:
         super().__init__()
         if max_landmarks < 1:
             raise ValueError(f"max_landmarks={max_landmarks} must be >= 1")
+        if rule not in PLANNER_RULES:
+            raise ValueError(f"rule={rule!r} is not a planner rule; choose one of {PLANNER_RULES}")
+        if not heat > 0:
+            raise ValueError(f"heat={heat} must be > 0 (the waypoint softmax's inverse temperature)")
+        self.rule = rule
+        self.heat = float(heat)
         if clip >= 0:
             raise ValueError(f"clip={clip} must be negative (a Q-value threshold, e.g. -3)")
         if reach_distance < 0:
@@ -118,6 +202,12 @@ class MSSPlanner(nn.Module):
     def n(self) -> int:
         return int(self.num_landmarks)
 
+    def trusted_edges(self) -> int:
+        """Landmark edges within the clip (with ``rule="map_planner"`` the reserved ones too)."""
+        n = self.n
+        w = self.edge_weight[:n, :n]
+        return int((torch.isfinite(w) & (w < CLIP_PENALTY)).sum())
+
     def set_graph(self, landmarks: torch.Tensor, distance: torch.Tensor) -> None:
         """Install ``landmarks`` (n, *obs_shape) and their pairwise UVFA ``distance`` (n, n)."""
         n = landmarks.shape[0]
@@ -125,7 +215,10 @@ class MSSPlanner(nn.Module):
             raise ValueError(f"got {n} landmarks; allowed 1..{self.max_landmarks}")
         if distance.shape != (n, n):
             raise ValueError(f"distance must be ({n}, {n}); got {tuple(distance.shape)}")
-        w = mss_edge_weights(distance, self.clip)
+        if self.rule == "map_planner":
+            w = mss_edge_weights(distance, self.clip, reserve=True, penalty=CLIP_PENALTY)
+        else:
+            w = mss_edge_weights(distance, self.clip)
         nh, _, dist = shortest_path_tables(w)
         self.landmarks.zero_()
         self.landmarks[:n] = landmarks.to(self.landmarks.dtype)
@@ -253,8 +346,14 @@ class MSSPlanner(nn.Module):
     def choose(
         self, d_sg: torch.Tensor, d_sl: torch.Tensor, d_lg: torch.Tensor, thr: float | None = None
     ) -> torch.Tensor:
-        """Pick the waypoint index from distances (``-1``: the goal). See the module docs."""
+        """Pick the waypoint index from distances (``-1``: the goal). See the module docs.
+
+        ``rule="map_planner"`` draws the waypoint from the global torch RNG (seed it for a
+        reproducible rollout).
+        """
         thr = -self.clip if thr is None else thr
+        if self.rule == "map_planner":
+            return self._choose_map_planner(d_sg, d_sl, d_lg, thr)
         n = self.n
         inf = torch.tensor(float("inf"))
         e_sl = torch.where(d_sl <= thr, d_sl.clamp_min(0.0), inf)
@@ -277,6 +376,26 @@ class MSSPlanner(nn.Module):
         return out
 
 
+    def _choose_map_planner(self, d_sg, d_sl, d_lg, thr: float) -> torch.Tensor:
+        n = self.n
+        pen = CLIP_PENALTY
+        # landmark -> goal: the goal keeps its nearest landmark when none is within the clip
+        keep_lg = reserve_clip_mask(d_lg, -thr, dim=-1, exclude_diagonal=False)
+        c_lg = d_lg.double().clamp_min(0.0) + pen * (~keep_lg).double()
+        pd = self.path_dist[:n, :n].double().clone()
+        pd.fill_diagonal_(0.0)
+        to_goal = (pd.unsqueeze(0) + c_lg.unsqueeze(1)).min(-1).values  # (B, n)
+        # state -> landmark / goal: a hard clip, penalised rather than removed
+        c_sl = d_sl.double().clamp_min(0.0) + pen * (d_sl > thr).double()
+        c_sg = d_sg.double().clamp_min(0.0) + pen * (d_sg > thr).double()
+        total = torch.cat([c_sl + to_goal, c_sg.unsqueeze(-1)], dim=-1)  # (B, n + 1), goal last
+        logits = -self.heat * (total - total.min(-1, keepdim=True).values)
+        pick = torch.multinomial(torch.softmax(logits, -1).float(), 1).squeeze(-1)
+        out = torch.where(pick == n, torch.full_like(pick, -1), pick)
+        trusted = d_sg <= min(thr, _UNTRUSTED)
+        return torch.where(trusted, torch.full_like(out, -1), out)
+
+
 class MSSPolicy(TensorDictModuleBase):
     """Epsilon-greedy UVFA policy steered by an :class:`MSSPlanner` (training and evaluation).
 
@@ -286,6 +405,7 @@ class MSSPolicy(TensorDictModuleBase):
 
     Keyword Args:
         eps_plan: probability of a planner step during training (0.75).
+        eps_plan_act: epsilon of the planner steps' actions during training (0: greedy).
         eps_explore: epsilon of the exploration-goal steps during training (0.1).
         eps_eval: epsilon during evaluation (0.1 FourRoom, 0.05 MultiRoom).
         observation_key, goal_key: current observation and episode goal.
@@ -308,6 +428,7 @@ class MSSPolicy(TensorDictModuleBase):
         eps_plan: float = 0.75,
         eps_explore: float = 0.1,
         eps_eval: float = 0.05,
+        eps_plan_act: float = 0.0,
         observation_key: NestedKey = "pixels",
         goal_key: NestedKey = "goal_pixels",
         plan_goal_key: NestedKey = "mss_plan_goal",
@@ -318,12 +439,14 @@ class MSSPolicy(TensorDictModuleBase):
         reached_fn=None,
     ) -> None:
         super().__init__()
-        for name, v in (("eps_plan", eps_plan), ("eps_explore", eps_explore), ("eps_eval", eps_eval)):
+        for name, v in (("eps_plan", eps_plan), ("eps_explore", eps_explore), ("eps_eval", eps_eval),
+                        ("eps_plan_act", eps_plan_act)):
             if not 0.0 <= v <= 1.0:
                 raise ValueError(f"{name}={v} must lie in [0, 1]")
         self.uvfa = uvfa
         self.planner = planner
         self.eps_plan, self.eps_explore, self.eps_eval = eps_plan, eps_explore, eps_eval
+        self.eps_plan_act = eps_plan_act
         self.observation_key, self.goal_key = observation_key, goal_key
         self.plan_goal_key, self.explore_goal_key = plan_goal_key, explore_goal_key
         self.out_goal_key, self.is_init_key, self.action_key = out_goal_key, is_init_key, action_key
@@ -412,7 +535,9 @@ class MSSPolicy(TensorDictModuleBase):
                 q = uvfa.q_from_features(fs, fsub)
                 action = torch.empty(B, dtype=torch.long)
                 if planned.any():
-                    action[planned] = q[planned].argmax(-1)
+                    qp = q[planned]  # greedy draws nothing (the RNG stream of eps_plan_act = 0 runs)
+                    eps = self.eps_plan_act
+                    action[planned] = self._eps_greedy(qp, eps) if eps > 0 else qp.argmax(-1)
                 if ex.any():
                     action[ex] = self._eps_greedy(q[ex], self.eps_explore)
             put(self.plan_goal_key, pg)
