@@ -287,7 +287,7 @@ def run_mss(args: argparse.Namespace) -> None:
 
     # ---- UVFA Q(s, g) and DQN loss (the target clamp and the forward term of the MSS
     # authors' code, per the config) with a hard-updated target network
-    uvfa = UVFANetwork(obs_shape[0], num_actions=num_actions, hidden=cfg.hidden)
+    uvfa = UVFANetwork(obs_shape[0], num_actions=num_actions, hidden=cfg.hidden, feature_dim=cfg.feature_dim)
     actor = make_uvfa_actor(uvfa, goal_key="mss_goal")  # trained on the behaviour goal
     loss_fn = make_mss_loss(actor, cfg)
     target_update = HardUpdate(loss_fn, value_network_update_interval=cfg.target_update_interval)

@@ -198,7 +198,8 @@ MSS_BAD = [
     ("her_relabel_ratio", 1.5), ("landmark_pool_size", 5), ("landmark_interval", 0), ("warmup_steps", -1),
     ("warmup_steps", 1.5), ("frames_per_batch", 0), ("updates_per_step", -1), ("updates_per_step", "1"),
     ("loss_function", "l3"), ("grad_clip", 0.0), ("feature_dim", 0), ("hidden", 0), ("hidden", 512.0),
-    ("reach_distance", -1.0),
+    ("reach_distance", -1.0), ("eps_plan_act", 1.2), ("target_clamp", 1), ("forward_coef", -0.5),
+    ("planner_rule", "soft"), ("planner_heat", 0.0), ("fps_space", "pixels"), ("train_terminate_on_goal", "no"),
 ]
 
 

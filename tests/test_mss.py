@@ -288,3 +288,161 @@ def test_mss_benchmark_resume_refuses_runs_of_other_settings(tmp_path):
         bench.check_resume(loaded, out, steps=120000, time_budget=240.0, episodes=100)
     with pytest.raises(SystemExit, match="--eval-episodes"):
         bench.check_resume(loaded, out, steps=120000, time_budget=1e9, episodes=10)
+
+
+# ------------------------------------------------------------ the MSS authors' rules
+def test_reserve_clip_keeps_each_landmarks_nearest_incoming_edge():
+    from torchrl_sfl.policies.mss import CLIP_PENALTY, reserve_clip_mask
+
+    d = _chain_distances()
+    d[3, 4] = d[4, 3] = 7.0  # landmark 4 is now beyond the clip from every landmark (0 -> 4 is 6)
+    keep = reserve_clip_mask(d, -3)
+    assert keep[0, 4] and not keep[3, 4] and not keep[1, 4]  # its nearest source (0, at 6) is kept
+    assert keep[0, 1] and keep[1, 3] and not keep[0, 2]  # columns with an edge within the clip: the hard clip
+    w = mss_edge_weights(d, clip=-3, reserve=True)
+    assert w[0, 4] == 6.0 and torch.isinf(w[3, 4]) and torch.isinf(w[0, 0])
+    wp = mss_edge_weights(d, clip=-3, reserve=True, penalty=CLIP_PENALTY)
+    assert wp[3, 4] == 7.0 + CLIP_PENALTY and wp[0, 1] == 2.0 and torch.isinf(wp[2, 2])
+    p = MSSPlanner(8, (1,), clip=-3)
+    p.set_graph(torch.arange(5.0).unsqueeze(-1), d)
+    assert p.plan_path(0, 4) == []  # the hard clip cuts landmark 4 off
+    pm = MSSPlanner(8, (1,), clip=-3, rule="map_planner")
+    pm.set_graph(torch.arange(5.0).unsqueeze(-1), d)
+    assert pm.plan_path(0, 4) == [0, 4] and torch.isclose(pm.path_dist[0, 4], torch.tensor(6.0))
+    assert pm.trusted_edges() == p.trusted_edges() + 1  # the reserved edge 0 -> 4
+    with pytest.raises(ValueError, match="rule"):
+        MSSPlanner(8, (1,), clip=-3, rule="soft")
+
+
+def test_map_planner_waypoint_trusted_goal_sampled_landmark_and_fallback():
+    pm = MSSPlanner(8, (1,), clip=-3, rule="map_planner", heat=0.9)
+    d = torch.full((2, 2), 50.0)
+    d.fill_diagonal_(0.0)
+    pm.set_graph(torch.zeros(2, 1), d)  # two landmarks, no trusted edge between them
+    B = 4000
+    big = torch.full((B,), 50.0)
+    # goal within the clip: head for it
+    assert (pm.choose(torch.full((B,), 2.5), torch.full((B, 2), 50.0), torch.full((B, 2), 1.0)) == -1).all()
+    # goal beyond it: landmark 0 costs 1 + 2, landmark 1 costs 2 + 2.5, the goal 50 + penalty
+    torch.manual_seed(0)
+    d_sl = torch.tensor([1.0, 2.0]).expand(B, 2)
+    d_lg = torch.tensor([2.0, 2.5]).expand(B, 2)
+    pick = pm.choose(big, d_sl, d_lg)
+    p0 = 1.0 / (1.0 + torch.exp(torch.tensor(-0.9 * 1.5)))
+    assert set(pick.unique().tolist()) <= {0, 1}
+    assert abs(float((pick == 0).float().mean()) - float(p0)) < 0.03
+    # every landmark beyond the clip from the state (and the goal too): still ranked by their
+    # unclipped cost, the authors' fallback for a goal in an untrusted region
+    pm.heat = 50.0
+    pick = pm.choose(big, torch.tensor([9.0, 4.0]).expand(B, 2), torch.tensor([20.0, 30.0]).expand(B, 2))
+    # landmark 0: 9 + 20; landmark 1: 4 + 70 (through landmark 0: its own goal edge, 30, is beyond
+    # the goal's reserve); the goal: 50; each plus one penalty
+    assert (pick == 0).all()
+    # the goal itself can win the draw when it is nearer than any landmark path
+    pick = pm.choose(torch.full((B,), 5.0), torch.tensor([9.0, 9.0]).expand(B, 2), torch.full((B, 2), 9.0))
+    assert (pick == -1).all()
+
+
+def test_goal_dqn_loss_clamps_the_target_and_adds_the_forward_term():
+    from torchrl_sfl.modules.uvfa import make_uvfa_actor
+    from torchrl_sfl.objectives import GoalDQNLoss
+
+    net = UVFANetwork(9, hidden=8)
+    last = net.head[-1]
+    with torch.no_grad():
+        last.weight.zero_()
+        last.bias.fill_(50.0)  # Q = 50 everywhere: a distance of -50
+    actor = make_uvfa_actor(net, goal_key="mss_goal")
+    obs = torch.randint(0, 11, (6, 9, 9, 3), dtype=torch.uint8)
+    f = torch.zeros(6, 1, dtype=torch.bool)
+    td = TensorDict(pixels=obs, mss_goal=obs, action=torch.randint(4, (6,)),
+                    next=TensorDict(pixels=obs.flip(0), mss_goal=obs, reward=-torch.ones(6, 1), done=f,
+                                    terminated=f, batch_size=[6]), batch_size=[6])
+    plain = GoalDQNLoss(actor, gamma=0.99, target_clamp=False, goal_key="mss_goal")
+    assert plain(td.clone())["loss"].item() == pytest.approx((50 - (-1 + 0.99 * 50)) ** 2)
+    assert "loss_forward" not in plain(td.clone()).keys()
+    clamped = GoalDQNLoss(actor, gamma=0.99, target_clamp=True, forward_coef=0.5, goal_key="mss_goal")
+    out = clamped(td.clone())
+    assert out["loss"].item() == pytest.approx(50.0 ** 2)  # the target -1 + 49.5 is clamped to 0
+    assert out["loss_forward"].item() == pytest.approx(0.5 * 50.0 ** 2)
+    with torch.no_grad():
+        last.bias.fill_(-500.0)  # below -1/(1-gamma) = -100: the target is clamped to -100
+    clamped = GoalDQNLoss(actor, gamma=0.99, target_clamp=True, goal_key="mss_goal")  # its target copies -500
+    assert clamped(td.clone())["loss"].item() == pytest.approx((-500.0 + 100.0) ** 2, rel=1e-5)
+    with pytest.raises(ValueError, match="forward_coef"):
+        GoalDQNLoss(actor, gamma=0.99, forward_coef=-1.0)
+
+
+def test_presets_follow_the_authors_code_and_keep_legacy_twins():
+    from torchrl_sfl.agents.mss import FPS_SPACES
+
+    for name in ("fourroom", "multiroom"):
+        c = MSS_PRESETS[name]
+        assert (c.eps_plan_act, c.target_clamp, c.forward_coef) == (0.2, True, 0.5)
+        assert (c.planner_rule, c.planner_heat, c.fps_space, c.train_terminate_on_goal) == ("map_planner", 0.9,
+                                                                                             "raw", False)
+        legacy = MSS_PRESETS[f"{name}-legacy"]
+        assert (legacy.eps_plan_act, legacy.target_clamp, legacy.forward_coef) == (0.0, False, 0.0)
+        assert (legacy.planner_rule, legacy.fps_space, legacy.train_terminate_on_goal) == ("ours", "features", True)
+        # table 8's fields are the same in both
+        same = ("lr", "batch_size", "gamma", "target_update_interval", "clip_threshold", "max_landmarks",
+                "her_future_limit", "eps_plan", "eps_explore", "eps_eval")
+        assert all(getattr(c, k) == getattr(legacy, k) for k in same)
+    assert MSSConfig.preset("multiroom", max_landmarks=5).max_landmarks == 5
+    assert set(FPS_SPACES) == {"raw", "features"}
+    with pytest.raises(ValueError, match="unknown MSS preset"):
+        MSSConfig.preset("fourroom-v2")
+    with pytest.raises(ValueError, match="unknown MSSConfig fields"):
+        MSSConfig.preset("fourroom", clip=-3)
+
+
+def test_raw_fps_picks_distinct_cells_and_training_runs_past_the_goal():
+    from torchrl_sfl.agents.mss import mss_train_env, select_mss_landmarks
+    from torchrl_sfl.evaluation.mss_diagnostics import agent_cells, pose_observation
+
+    env = MiniGridGoalEnv(layout="fourroom")
+    # a pool with many copies of two states and one of each other cell: raw FPS takes distinct cells
+    cells = env.free_cells()[:12]
+    pool = torch.stack([pose_observation(env, *cells[0], 0)] * 20 + [pose_observation(env, *cells[1], 1)] * 20
+                       + [pose_observation(env, x, y, 0) for x, y in cells[2:]])
+    idx = select_mss_landmarks(pool, UVFANetwork(9), MSSConfig.fourroom(), start_index=0)
+    assert torch.unique(agent_cells(pool[idx]), dim=0).shape[0] == 10
+    # the training env does not end on the evaluation goal unless the config says so
+    tr_env = mss_train_env(lambda: MiniGridGoalEnv(layout="fourroom"), MSSConfig.fourroom())
+    td = tr_env.reset(tr_env.reset_tensordict(start=[5, 7, 0]))
+    td["action"] = torch.tensor(2)
+    out = tr_env.step(td)["next"]
+    assert bool(out["success"]) and not bool(out["done"])
+    assert mss_train_env(lambda: MiniGridGoalEnv(layout="fourroom"), MSS_PRESETS["fourroom-legacy"]).terminate_on_goal
+
+    class _NoFlag:
+        pass
+
+    with pytest.raises(ValueError, match="train_terminate_on_goal"):
+        mss_train_env(_NoFlag, MSSConfig.fourroom())
+    assert isinstance(mss_train_env(_NoFlag, MSS_PRESETS["fourroom-legacy"]), _NoFlag)
+
+
+def test_planner_steps_act_eps_greedily():
+    torch.manual_seed(0)
+    net = _MetricUVFA(9, hidden=32)
+    planner = MSSPlanner(4, (9, 9, 3), clip=-1e-3)
+    env = MiniGridGoalEnv(layout="fourroom")
+    r = env.rollout(30, lambda td: td.set("action", torch.randint(4, ())))
+    planner.build(r["next", "pixels"][:4], net)
+    B = 2000
+    obs = r["pixels"][:1].expand(B, 9, 9, 3).clone()
+    td = lambda: TensorDict(pixels=obs, goal_pixels=obs, mss_plan_goal=torch.zeros_like(obs),  # noqa: E731
+                            mss_explore_goal=torch.zeros_like(obs), is_init=torch.ones(B, 1, dtype=torch.bool),
+                            batch_size=[B])
+    greedy = MSSPolicy(net, planner, eps_plan=1.0, eps_plan_act=0.0)
+    greedy.set_goal_pool(r["next", "pixels"])
+    a0 = greedy(td())["action"]
+    noisy = MSSPolicy(net, planner, eps_plan=1.0, eps_plan_act=0.4)
+    noisy.set_goal_pool(r["next", "pixels"])
+    out = noisy(td())
+    assert out["mss_planned"].all()
+    q = net(obs, out["mss_goal"])
+    frac = float((out["action"] != q.argmax(-1)).float().mean())
+    assert abs(frac - 0.4 * 3 / 4) < 0.05  # a random action differs from the greedy one 3 times in 4
+    assert a0.shape == (B,)

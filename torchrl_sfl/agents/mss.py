@@ -65,7 +65,7 @@ class MSSConfig:
     eps_eval: float = 0.1
     # --- not given by the paper: the MSS authors' code (map_planner) unless marked "ours";
     # docs/mss.md, "Departures", lists each with its evidence
-    eps_plan_act: float = 0.1  # epsilon of the planner steps' actions (their DQN agent acts eps-greedily)
+    eps_plan_act: float = 0.2  # epsilon of the planner steps' actions (their DQN agent: eps-greedy, --eps 0.2)
     target_clamp: bool = True  # TD target clamped to [-1/(1-gamma), 0] (their DQN and DDPG agents)
     forward_coef: float = 0.5  # their DQN agent's term 0.5 * Q(s, s', a)^2 (GoalDQNLoss)
     planner_rule: str = "map_planner"  # reserve clip, penalised edges, sampled waypoint (MSSPlanner)
