@@ -11,6 +11,13 @@ Run it under the shared lock (2-core machine, other jobs):
 
     flock /tmp/heavy.lock python benchmarks/mss_minigrid.py --envs fourroom --seeds 0 1 2 3 4
 
+``--variant legacy`` trains the ``*-legacy`` presets (the rules before the MSS authors' were
+adopted) and ``--set FIELD=VALUE`` overrides one field, e.g. ``--set planner_rule='ours'``.
+Each run also records the ground-truth diagnostics of
+:func:`~torchrl_sfl.evaluation.mss_diagnostics.mss_diagnostics` (UVFA distance against the
+exact step count over every pose pair, the replay's no-op share, goal coverage, landmarks) and
+the success of the UVFA alone on the goal, without the planner (``success_uvfa_only``).
+
 Per-run results go to ``--out`` (JSON, appended run by run, so an interrupted benchmark
 keeps what it finished; ``--resume`` skips runs already there, and refuses an ``--out`` whose
 runs had another ``--steps``, ``--time-budget`` or ``--eval-episodes``). ``--write-results`` puts the
@@ -43,6 +50,9 @@ EXTRA_ROWS = (
     ("uvfa_negative_share", "share of negative UVFA distances", lambda v: f"{v:.2f}"),
     ("uvfa_start_goal_uvfa", "UVFA distance start -> goal", lambda v: f"{v:.1f}"),
     ("uvfa_start_goal_true", "true steps start -> goal pose", lambda v: f"{v:.0f}"),
+    ("uvfa_greedy_optimal_share", "greedy action starts a shortest path, all pose pairs", lambda v: f"{v:.2f}"),
+    ("uvfa_greedy_random_optimal_share", "the same for a random action", lambda v: f"{v:.2f}"),
+    ("uvfa_greedy_noop_share", "greedy action is a no-op, all pose pairs", lambda v: f"{v:.2f}"),
     ("noop_share", "no-op share of the whole replay", lambda v: f"{v:.2f}"),
     ("goal_exact_goal_obs", "replay states equal to the goal observation", lambda v: f"{v:.0f}"),
     ("goal_near_goal", "replay states within 2 moves of the goal cell", lambda v: f"{v:.0f}"),

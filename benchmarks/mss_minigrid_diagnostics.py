@@ -7,7 +7,8 @@ prints what a baseline author checks before a success rate
 
 * the UVFA distance against the exact step count over every pair of poses (cell, heading) of
   the layout, doors open: Pearson and Spearman correlations, mean error, share of negative
-  distances, mean UVFA distance per true distance, start -> goal distance;
+  distances, mean UVFA distance per true distance, start -> goal distance; how often the
+  greedy action starts a shortest path or does nothing, beside a random action;
 * the share of no-op transitions in the replay (whole replay and its last 5K), per action;
 * goal coverage: replay states equal to the goal observation, on the goal cell, within
   ``--radius`` moves of it; distinct cells visited;
@@ -93,6 +94,10 @@ def main(argv=None) -> None:
           + ", ".join(f"{k}: {v:.1f}" for k, v in diag["uvfa_by_true_distance"].items()))
     print(f"  start -> goal: UVFA {diag['uvfa_start_goal_uvfa']:.1f}, true {diag['uvfa_start_goal_true']} steps "
           f"to the goal pose, {diag['uvfa_start_goal_cell_true']} to the goal cell")
+    print(f"  greedy action: starts a shortest path in {100 * diag['uvfa_greedy_optimal_share']:.1f} % of the pairs "
+          f"(a random action {100 * diag['uvfa_greedy_random_optimal_share']:.1f} %), does nothing in "
+          f"{100 * diag['uvfa_greedy_noop_share']:.1f} % (a random action "
+          f"{100 * diag['uvfa_greedy_random_noop_share']:.1f} %)")
     names = ("turn left", "turn right", "forward", "toggle")
     by_action = ", ".join(f"{names[a] if a < len(names) else a}: {100 * s:.0f} % of {100 * f:.0f} %"
                           for a, (s, f) in enumerate(zip(diag["noop_share_by_action"], diag["noop_action_share"])))

@@ -15,6 +15,7 @@ import torch
 
 from torchrl_sfl.envs import MiniGridGoalEnv
 from torchrl_sfl.evaluation.mss_diagnostics import (
+    _pose_graph,
     agent_cells,
     cell_distances_from,
     distance_correlation,
@@ -137,7 +138,7 @@ def test_distance_correlation_exact_values():
 
 
 class _OracleUVFA(torch.nn.Module):
-    """Q(s, g, a) = -(exact steps from s to g) for every action: a perfect distance."""
+    """Q(s, g, a) = -(1 + exact steps from a's successor of s to g): a perfect Q (goal g != s)."""
 
     num_actions = 4
 
@@ -145,6 +146,8 @@ class _OracleUVFA(torch.nn.Module):
         super().__init__()
         self.poses, self.table = pose_distance_table(env)
         self.index = {p: i for i, p in enumerate(self.poses)}
+        all_poses, succ, _ = _pose_graph(env)  # FourRoom: every passable cell is a free cell
+        self.succ = torch.tensor([[self.index[all_poses[k]] for k in succ[all_poses.index(p)]] for p in self.poses])
 
     def encode(self, obs):
         cells = agent_cells(obs)
@@ -153,8 +156,9 @@ class _OracleUVFA(torch.nn.Module):
 
     def q_from_features(self, fs, fg):
         fs, fg = torch.broadcast_tensors(fs, fg)
-        d = torch.as_tensor(self.table)[fs[..., 0].long(), fg[..., 0].long()].float()
-        return -d.unsqueeze(-1).expand(*d.shape, 4)
+        s, g = fs[..., 0].long(), fg[..., 0].long()
+        nxt = self.succ[s]  # (..., 4)
+        return -(1.0 + torch.as_tensor(self.table)[nxt, g.unsqueeze(-1)].float())
 
     def forward(self, obs, goal):
         return self.q_from_features(self.encode(obs), self.encode(goal))
@@ -170,6 +174,10 @@ def test_uvfa_distance_report_of_a_perfect_distance():
     assert r["mean_abs_error"] == pytest.approx(0.0) and r["negative_share"] == 0.0
     assert all(k == pytest.approx(v) for k, v in r["by_true_distance"].items())
     assert r["start_goal_uvfa"] == pytest.approx(13.0) and r["start_goal_true"] == 13
+    # its greedy action always starts a shortest path and never stays put; a random one does less
+    assert r["greedy_optimal_share"] == 1.0 and r["greedy_noop_share"] == 0.0
+    assert 0.25 < r["greedy_random_optimal_share"] < 0.5
+    assert 0.0 < r["greedy_random_noop_share"] < 0.5
     sub = uvfa_distance_report(net, env, max_pairs=300, seed=1)
     assert sub["pairs"] == 300 and sub["pearson"] == pytest.approx(1.0)
 

@@ -5,8 +5,9 @@ What a baseline author checks before reading a success rate:
 * :func:`uvfa_distance_report`: the UVFA distance ``-max_a Q(s, g, a)`` against the exact
   number of steps from ``s`` to ``g``, over *every* pair of poses (cell, heading) of the layout
   (or a seeded subset): Pearson and Spearman correlations, the mean error, the share of
-  negative distances, the mean UVFA distance per true distance, and the start-to-goal
-  distance of the evaluation task.
+  negative distances, the mean UVFA distance per true distance, the start-to-goal distance of
+  the evaluation task, and how often the greedy action starts a shortest path or does nothing
+  (:func:`greedy_action_quality`), beside a uniformly random action.
 * :func:`noop_share`: the share of stored transitions whose next observation equals the
   observation (a turn always changes the heading, so these are forward steps into a wall or
   a closed door, and toggles that change nothing), per action too.
@@ -41,6 +42,7 @@ __all__ = [
     "pose_distance_table",
     "cell_distances_from",
     "distance_correlation",
+    "greedy_action_quality",
     "uvfa_distance_report",
     "noop_share",
     "goal_coverage",
@@ -119,23 +121,11 @@ def pose_distance_table(env, cells: Sequence[tuple[int, int]] | None = None) -> 
         >>> int(d[poses.index((2, 1, 0)), poses.index((1, 1, 0))])  # turn, turn, forward, turn, turn
         5
     """
-    passable = _passable(env)
-    w, h = passable.shape
-    all_cells = [(x, y) for x in range(w) for y in range(h) if passable[x, y]]
-    index = {(x, y, d): 4 * k + d for k, (x, y) in enumerate(all_cells) for d in range(4)}
-    src, dst = [], []
-    for (x, y, d), i in index.items():
-        fx, fy = x + _DX[d], y + _DY[d]
-        fwd = (fx, fy, d) if (0 <= fx < w and 0 <= fy < h and passable[fx, fy]) else (x, y, d)
-        for nxt in ((x, y, (d - 1) % 4), (x, y, (d + 1) % 4), fwd):
-            if nxt != (x, y, d):
-                src.append(i)
-                dst.append(index[nxt])
-    n = len(index)
-    graph = csr_matrix((np.ones(len(src)), (src, dst)), shape=(n, n))
+    all_poses, succ, graph = _pose_graph(env)
+    index = {p: i for i, p in enumerate(all_poses)}
     cells = [tuple(c) for c in (env.free_cells() if cells is None else cells)]
     for c in cells:
-        if c not in {(x, y) for x, y in all_cells}:
+        if (c[0], c[1], 0) not in index:
             raise ValueError(f"cell {c} is not a passable cell of this layout")
     poses = [(x, y, d) for (x, y) in cells for d in range(4)]
     rows = [index[p] for p in poses]
@@ -143,6 +133,28 @@ def pose_distance_table(env, cells: Sequence[tuple[int, int]] | None = None) -> 
     table = full[:, rows]
     out = np.where(np.isfinite(table), table, -1).astype(np.int64)
     return poses, out
+
+
+def _pose_graph(env) -> tuple[list, np.ndarray, csr_matrix]:
+    """Every pose of the passable cells, its successor under each of the 4 actions (turn left,
+    turn right, forward, toggle: with doors open a toggle changes nothing worth having, so it
+    stays), and the transition graph."""
+    passable = _passable(env)
+    w, h = passable.shape
+    all_cells = [(x, y) for x in range(w) for y in range(h) if passable[x, y]]
+    poses = [(x, y, d) for (x, y) in all_cells for d in range(4)]
+    index = {p: i for i, p in enumerate(poses)}
+    succ = np.empty((len(poses), 4), np.int64)
+    for (x, y, d), i in index.items():
+        fx, fy = x + _DX[d], y + _DY[d]
+        fwd = (fx, fy, d) if (0 <= fx < w and 0 <= fy < h and passable[fx, fy]) else (x, y, d)
+        succ[i] = [index[(x, y, (d - 1) % 4)], index[(x, y, (d + 1) % 4)], index[fwd], i]
+    src = np.repeat(np.arange(len(poses)), 4)
+    dst = succ.reshape(-1)
+    moved = src != dst
+    n = len(poses)
+    graph = csr_matrix((np.ones(int(moved.sum())), (src[moved], dst[moved])), shape=(n, n))
+    return poses, succ, graph
 
 
 def cell_distances_from(env, cell: Sequence[int]) -> np.ndarray:
@@ -195,14 +207,49 @@ def distance_correlation(estimate, truth) -> dict:
 
 
 @torch.no_grad()
-def _uvfa_pair_distances(uvfa, obs: torch.Tensor, i: np.ndarray, j: np.ndarray, chunk: int = 8192) -> np.ndarray:
+def _uvfa_pair_q(uvfa, obs: torch.Tensor, i: np.ndarray, j: np.ndarray, chunk: int = 8192) -> np.ndarray:
     f = uvfa.encode(obs)
     out = []
     for k in range(0, len(i), chunk):
         a = torch.as_tensor(i[k:k + chunk])
         b = torch.as_tensor(j[k:k + chunk])
-        out.append(-uvfa.q_from_features(f[a], f[b]).max(-1).values)
+        out.append(uvfa.q_from_features(f[a], f[b]))
     return torch.cat(out).double().numpy()
+
+
+def greedy_action_quality(q: np.ndarray, succ: np.ndarray, table: np.ndarray, i: np.ndarray, j: np.ndarray) -> dict:
+    """How good the greedy action ``argmax_a q`` is on pose pairs ``(i, j)``, by the exact table.
+
+    Args:
+        q: ``(N, A)`` action values of the pairs (state ``i[n]``, goal ``j[n]``).
+        succ: ``(P, A)`` successor pose of each pose under each action.
+        table: ``(P, P)`` exact steps between poses.
+
+    Returns:
+        ``optimal_share``: the greedy action starts a shortest path (the step count to the goal
+        drops by one); ``noop_share``: it leaves the pose unchanged (forward into a wall, or a
+        toggle); ``random_optimal_share`` / ``random_noop_share``: the same for a uniformly random
+        action, the floor to compare with.
+
+    Example:
+        >>> import numpy as np
+        >>> succ = np.array([[1, 0], [1, 0]])  # pose 0: action 0 -> 1, action 1 stays; pose 1: 0 stays
+        >>> table = np.array([[0, 1], [1, 0]])
+        >>> r = greedy_action_quality(np.array([[0.0, -1.0]]), succ, table, np.array([0]), np.array([1]))
+        >>> r["optimal_share"], r["noop_share"], r["random_optimal_share"]
+        (1.0, 0.0, 0.5)
+    """
+    a = q.argmax(-1)
+    s_next = succ[i]  # (N, A)
+    good = table[s_next, j[:, None]] == (table[i, j] - 1)[:, None]  # (N, A)
+    stay = s_next == i[:, None]
+    rows = np.arange(len(i))
+    return {
+        "optimal_share": float(good[rows, a].mean()),
+        "noop_share": float(stay[rows, a].mean()),
+        "random_optimal_share": float(good.mean()),
+        "random_noop_share": float(stay.mean()),
+    }
 
 
 @torch.no_grad()
@@ -226,6 +273,7 @@ def uvfa_distance_report(uvfa, env, *, max_pairs: int | None = None, seed: int =
         goal cell, any heading: what success needs).
     """
     poses, table = pose_distance_table(env)
+    all_poses, succ_all, _ = _pose_graph(env)
     obs = torch.stack([pose_observation(env, *p) for p in poses])
     P = len(poses)
     i, j = np.nonzero(~np.eye(P, dtype=bool) & (table >= 0))
@@ -234,9 +282,18 @@ def uvfa_distance_report(uvfa, env, *, max_pairs: int | None = None, seed: int =
             raise ValueError(f"max_pairs={max_pairs} must be >= 2 (or None: every pair)")
         pick = np.random.default_rng(seed).choice(len(i), size=min(max_pairs, len(i)), replace=False)
         i, j = i[pick], j[pick]
-    ud = _uvfa_pair_distances(uvfa, obs, i, j)
+    q = _uvfa_pair_q(uvfa, obs, i, j)
+    ud = -q.max(-1)
     true = table[i, j]
     out = {"pairs": int(len(i)), **distance_correlation(ud, true)}
+    # the greedy action, judged on the poses' own table: a successor on a door cell (MultiRoom)
+    # lies outside it and counts as not optimal
+    local = {p: k for k, p in enumerate(poses)}
+    succ = np.array([[local.get(all_poses[s], -1) for s in row] for row in succ_all[[all_poses.index(p)
+                                                                                   for p in poses]]])
+    padded = np.pad(table, ((0, 1), (0, 1)), constant_values=-10**6)  # index -1: an outside pose
+    for k, v in greedy_action_quality(q, succ, padded, i, j).items():
+        out[f"greedy_{k}"] = v
     out["by_true_distance"] = {int(t): round(float(ud[true == t].mean()), 3) for t in np.unique(true)}
     sx, sy, sd = env.default_start_pose
     gx, gy = env.default_goal_pos

@@ -389,6 +389,9 @@ class MSSPlanner(nn.Module):
         c_sl = d_sl.double().clamp_min(0.0) + pen * (d_sl > thr).double()
         c_sg = d_sg.double().clamp_min(0.0) + pen * (d_sg > thr).double()
         total = torch.cat([c_sl + to_goal, c_sg.unsqueeze(-1)], dim=-1)  # (B, n + 1), goal last
+        # a non-finite distance (a diverged UVFA) costs more than any finite one: the draw stays
+        # defined, and the trainer's finite-loss check is what stops such a run
+        total = torch.nan_to_num(total, nan=4 * pen, posinf=4 * pen, neginf=4 * pen)
         logits = -self.heat * (total - total.min(-1, keepdim=True).values)
         pick = torch.multinomial(torch.softmax(logits, -1).float(), 1).squeeze(-1)
         out = torch.where(pick == n, torch.full_like(pick, -1), pick)
