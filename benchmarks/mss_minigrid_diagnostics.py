@@ -53,7 +53,8 @@ def load_run(run_dir: Path) -> tuple[MSSConfig, MiniGridGoalEnv, UVFANetwork, ob
                                 "(--log-dir/mss_<layout>_seed<seed>) or its checkpoint.pt")
     run = read_checkpoint_meta(ckpt).get("run_args", {})
     layout = run.get("--layout", "fourroom")
-    preset = run.get("--preset") or layout  # checkpoints written before --preset: the layout's preset
+    # checkpoints written before --preset ran the earlier rules: the layout's -legacy preset
+    preset = run.get("--preset") or f"{layout}-legacy"
     cfg = MSSConfig.preset(preset, **_overrides(run.get("--set") or []))
     if layout == "fourroom":
         env = MiniGridGoalEnv(layout="fourroom")
