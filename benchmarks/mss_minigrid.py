@@ -259,7 +259,7 @@ def main() -> None:
     p.add_argument("--variant", choices=VARIANTS, default="default",
                    help="the layout's preset ('default': fourroom / multiroom) or its '-legacy' twin")
     p.add_argument("--set", dest="overrides", nargs="*", default=[], metavar="FIELD=VALUE",
-                   help="MSSConfig overrides, e.g. --set eps_plan_act=0.0 planner_rule=ours")
+                   help="MSSConfig overrides, e.g. --set eps_plan_act=0.0 planner_rule=ours (one or more items)")
     args = p.parse_args()
     try:
         overrides = parse_overrides(args.overrides, owner="MSSConfig", rules=MSS_RULES)

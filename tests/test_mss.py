@@ -446,3 +446,36 @@ def test_planner_steps_act_eps_greedily():
     frac = float((out["action"] != q.argmax(-1)).float().mean())
     assert abs(frac - 0.4 * 3 / 4) < 0.05  # a random action differs from the greedy one 3 times in 4
     assert a0.shape == (B,)
+
+
+def test_recipe_takes_the_preset_and_the_new_fields_as_options(tmp_path, capsys):
+    import dataclasses
+
+    import torchrl_sfl.recipes.mss_minigrid as recipe
+
+    out = ["--log-dir", str(tmp_path)]
+    a = recipe.parse_args(out)
+    assert recipe.make_config(a) == MSS_PRESETS["fourroom"] and recipe.run_args(a)["--preset"] == "fourroom"
+    legacy = recipe.parse_args(out + ["--preset", "fourroom-legacy"])
+    assert recipe.make_config(legacy) == MSS_PRESETS["fourroom-legacy"]
+    assert recipe.run_args(legacy)["--preset"] == "fourroom-legacy"
+    m = recipe.parse_args(out + ["--layout", "multiroom", "--num-rooms", "3"])
+    assert recipe.make_config(m) == MSS_PRESETS["multiroom"]
+    # each new field is an option, typed by its rule; --set wins over the option
+    opt = recipe.parse_args(out + ["--planner-rule", "ours", "--eps-plan-act", "0.05", "--target-clamp", "false",
+                                   "--fps-space", "features", "--train-terminate-on-goal", "true",
+                                   "--forward-coef", "0", "--set", "eps_plan_act=0.1"])
+    assert recipe.make_config(opt) == dataclasses.replace(
+        MSS_PRESETS["fourroom"], planner_rule="ours", eps_plan_act=0.1, target_clamp=False, fps_space="features",
+        train_terminate_on_goal=True, forward_coef=0.0)
+    for bad, match in ((["--preset", "multiroom"], "is not a preset of --layout fourroom"),
+                       (["--planner-rule", "soft"], "planner_rule='soft' is invalid"),
+                       (["--fps-space", "pixels"], "fps_space='pixels' is invalid")):
+        with pytest.raises(SystemExit):
+            recipe.parse_args(out + bad)
+        assert match in capsys.readouterr().err
+    # the help's defaults are the chosen preset's
+    with pytest.raises(SystemExit):
+        recipe.parse_args(out + ["--preset", "fourroom-legacy", "--help"])
+    text = capsys.readouterr().out
+    assert "--eps-plan-act" in text and "--planner-rule" in text and "default 'ours'" in text

@@ -202,8 +202,8 @@ def test_mss_diagnostics_of_a_tiny_replay():
 
 def test_diagnostics_script_reads_an_example_checkpoint(tmp_path):
     run = [sys.executable, str(ROOT / "examples" / "mss_minigrid.py"), "--layout", "fourroom", "--total-steps", "600",
-           "--eval-episodes", "1", "--log-dir", str(tmp_path), "--set", "warmup_steps=256", "landmark_interval=128",
-           "batch_size=32", "landmark_pool_size=64"]
+           "--eval-episodes", "1", "--log-dir", str(tmp_path), "--no-progress", "--set", "warmup_steps=256",
+           "--set", "landmark_interval=128", "--set", "batch_size=32", "--set", "landmark_pool_size=64"]
     env = {**os.environ, "PYTHONPATH": str(ROOT), "RL_WARNINGS": "False"}
     subprocess.run(run, check=True, capture_output=True, env=env, cwd=tmp_path, timeout=600)
     run_dir = tmp_path / "mss_fourroom_seed0"
