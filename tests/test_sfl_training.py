@@ -310,7 +310,7 @@ def test_removed_options_are_refused_by_name():
             SFLConfig.preset("minigrid-fourroom", **{name: 1})
     import dataclasses
 
-    assert len(dataclasses.fields(SFLConfig)) <= 52
+    assert len(dataclasses.fields(SFLConfig)) <= 53
     with pytest.raises(ValueError, match="max_transition_gap=-1.*or None"):
         SFLConfig(max_transition_gap=-1)
     with pytest.raises(ValueError, match="feature_train_frames=-1.*0: a fixed encoder"):

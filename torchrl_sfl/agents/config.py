@@ -108,6 +108,9 @@ class SFLConfig:
                                                    "slice_len)")
     feature_train_frames: int | None = described(None, "freeze the encoder after this many env steps (0: a fixed "
                                                  "encoder; None: train it throughout)")
+    replay_features: bool | None = described(None, "the replay keeps features phi(s) instead of observations "
+                                             "(None: with a fixed encoder when phi(s) takes fewer bytes than an "
+                                             "observation; True needs a fixed encoder)")
     # --- landmark graph (table 6, D.1-D.3)
     max_landmarks: int = described(10, "capacity of the landmark graph")
     delta_add: float = described(0.99, "a state whose SFS to every landmark is below this becomes a landmark "
@@ -227,6 +230,8 @@ SFL_RULES: dict[str, Rule] = {
                                    "a number of anchors per slice >= 1, or None (slice_len)"),
     "feature_train_frames": Rule((INT, NONE), lambda v: v >= 0, "a number of frames >= 0 (0: a fixed encoder), "
                                  "or None (train the encoder throughout)"),
+    "replay_features": Rule((BOOL, NONE), None, "True, False, or None (features when the encoder is fixed and "
+                            "they are smaller than an observation)"),
     # --- landmark graph
     "max_landmarks": Rule((INT,), lambda v: v >= 1, "a number of landmarks >= 1"),
     "delta_add": Rule((FLOAT,), _cosine, "an SFS (cosine similarity) threshold in [-1, 1]"),
@@ -284,6 +289,9 @@ SFL_CROSS_RULES: tuple[CrossRule, ...] = (
     CrossRule("slice_len", lambda c: c.slice_len > c.n_steps,
               "> max(n_steps={c.n_steps}, 10) so that time-contrastive negatives exist"),
     CrossRule("batch_size", lambda c: c.batch_size % c.slice_len == 0, "a multiple of slice_len={c.slice_len}"),
+    CrossRule("replay_features", lambda c: not c.replay_features or c.feature_train_frames == 0,
+              "False or None while the encoder trains (feature_train_frames={c.feature_train_frames}): a replay of "
+              "features has no frames to train it on"),
     CrossRule("replay_size", lambda c: c.replay_size >= c.batch_size and c.replay_size > 4 * c.slice_len,
               ">= batch_size={c.batch_size} and > 4 * slice_len={c.slice_len} (learning starts once the replay "
               "holds more than four slices)"),

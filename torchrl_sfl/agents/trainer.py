@@ -198,6 +198,9 @@ class SFLTrainer:
         #: phi(obs) and phi(next obs) of every replay entry, ``[replay_size, 2, d]``, kept once
         #: the encoder is frozen (see :meth:`features_frozen`), so SF steps skip the encoder
         self._feature_cache: torch.Tensor | None = None
+        #: whether the replay keeps features ``phi(s)`` (``"features"``, ``("next", "features")``)
+        #: in place of the observations; decided at the first extend (see :meth:`replay_features`)
+        self._replay_features: bool | None = None
         self.frames = 0
         self.updates = 0
         self._tcl_stats: dict = {}
@@ -268,9 +271,55 @@ class SFLTrainer:
             cache[:n, 1] = self._encode(data.get(("next", self.obs_key)))
         self._feature_cache = cache
 
+    def replay_features(self, data: TensorDictBase | None = None) -> bool:
+        """Whether the replay keeps features ``phi(s)`` in place of observations.
+
+        A replay that holds entries keeps what it holds (a resumed checkpoint's). An empty
+        one follows ``config.replay_features``; ``None`` chooses features when the encoder is
+        fixed (no feature loss: ``feature_train_frames=0``) and a feature vector takes fewer
+        bytes than one observation of ``data`` (a frozen image encoder: 1 KB of features
+        against 19 KB of 4 stacked 80x60 frames; not the oracle's 3-number poses). The SF
+        loss and the SF centre then read the stored features, which are the same numbers the
+        feature cache of a frozen encoder would hold, so training is unchanged.
+
+        Raises:
+            ValueError: ``config.replay_features`` asks the other kind than a loaded replay
+                holds, or features while the encoder trains.
+        """
+        if self._replay_features is not None:
+            return self._replay_features
+        c = self.config
+        if len(self.replay):
+            held = "features" in self.replay.storage[:1].keys()
+            if c.replay_features is not None and c.replay_features != held:
+                raise ValueError(f"replay_features={c.replay_features} but the loaded replay keeps "
+                                 f"{'features' if held else 'observations'}: resume with --set "
+                                 f"replay_features={held}, or start over with --fresh")
+            self._replay_features = held
+        elif c.replay_features is not None:
+            if c.replay_features and self.tcl_loss is not None:
+                raise ValueError("replay_features=True needs a fixed encoder (feature_train_frames=0): the feature "
+                                 "loss trains on frames")
+            self._replay_features = bool(c.replay_features)
+        elif self.tcl_loss is not None or data is None:
+            return False  # undecided until the first extend (or frames: the encoder trains)
+        else:
+            obs = data.get(self.obs_key)
+            obs_bytes = obs[0].numel() * obs.element_size()
+            self._replay_features = c.feature_dim * 4 < obs_bytes
+        return self._replay_features
+
     def add_to_replay(self, data: TensorDictBase) -> torch.Tensor:
         """Extend the replay with flat transitions (and the feature cache, once built);
-        returns their storage indices. Extend the trainer's replay only through here."""
+        returns their storage indices. Extend the trainer's replay only through here: with
+        :meth:`replay_features`, the observations are encoded here and stored as features."""
+        if self.replay_features(data):
+            k = self.obs_key
+            feats, next_feats = self._encode(data.get(k)), self._encode(data.get(("next", k)))
+            data = data.exclude(k, ("next", k))
+            data.set("features", feats)
+            data.set(("next", "features"), next_feats)
+            return self.replay.extend(data)
         index = self.replay.extend(data)
         if self._feature_cache is not None:
             self._feature_cache[index, 0] = self._encode(data.get(self.obs_key))
@@ -541,9 +590,10 @@ class SFLTrainer:
         if traj_offset:
             batch.set(("collector", "traj_ids"), batch.get(("collector", "traj_ids")) + traj_offset)
         self.update_graph(batch)
-        if self._feature_cache is None and self.features_frozen():
+        flat = batch.select(*self._replay_keys()).reshape(-1)
+        if self._feature_cache is None and self.features_frozen() and not self.replay_features(flat):
             self._build_feature_cache()
-        self.add_to_replay(batch.select(*self._replay_keys()).reshape(-1))
+        self.add_to_replay(flat)
         if self.frames >= c.init_random_frames and len(self.replay) > c.slice_len * 4:
             n = max(1, batch.numel() // c.frames_per_update)
             minibatches = self.sample(n)  # one sampler call for the batch's n steps
@@ -683,6 +733,7 @@ class SFLTrainer:
         self.target_updater.counter = sd["target_counter"]
         self.replay.load_state_dict(sd["replay"])
         self._feature_cache = None  # rebuilt from the loaded replay when training goes on
+        self._replay_features = None  # what the loaded replay keeps (decided at the next extend)
         if self.feature_optim is not None:
             self.feature_optim.load_state_dict(sd["feature_optim"])
         self.train_time = float(sd["train_time"])

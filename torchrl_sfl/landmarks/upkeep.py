@@ -234,7 +234,11 @@ class LandmarkGraphUpkeep:
             return
         n = min(SF_CENTER_SAMPLES, len(replay))
         idx = torch.randint(len(replay), (n,), generator=self.generator)
-        self.center_model.set_offset(replay.storage[idx].get(self.obs_key))
+        states = replay.storage[idx]
+        if self.obs_key in states.keys():
+            self.center_model.set_offset(states.get(self.obs_key))
+        else:  # a replay that keeps features phi(s) instead of observations (SFLTrainer.replay_features)
+            self.center_model.set_offset(states.get("features"), features=True)
 
     def state_dict(self) -> dict:
         """The schedule's counters and the centre's generator state."""

@@ -136,14 +136,16 @@ class SuccessorFeatureModel(nn.Module):
         return sf - self.sf_offset if self.center else sf
 
     @torch.no_grad()
-    def set_offset(self, obs: torch.Tensor, batch_size: int = 1024) -> None:
-        """Set ``sf_offset`` to the mean (uncentred) state SF of ``obs`` (e.g. a replay sample)."""
+    def set_offset(self, obs: torch.Tensor, batch_size: int = 1024, *, features: bool = False) -> None:
+        """Set ``sf_offset`` to the mean (uncentred) state SF of ``obs`` (e.g. a replay sample);
+        ``features=True``: ``obs`` are already features ``phi(s)`` (a replay that keeps features)."""
         from torchrl_sfl.landmarks.sfs import state_sf
 
+        psi = self.sf_from_features if features else self
         was = self.training
         self.eval()
         try:
-            parts = [state_sf(self(obs[i : i + batch_size]), normalized=False)
+            parts = [state_sf(psi(obs[i : i + batch_size]), normalized=False)
                      for i in range(0, obs.shape[0], batch_size)]
         finally:
             self.train(was)
