@@ -211,6 +211,24 @@ def test_wandb_logs_offline_inside_the_run_folder(tmp_path, monkeypatch):
     assert any(run_id in r.name for r in runs)  # a resumed run logs to the same wandb run
 
 
+def test_tensorboard_logs_event_files_inside_the_run_folder(tmp_path):
+    pytest.importorskip("tensorboard")
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    from torchrl_sfl.recipes.run_folder import close_logger, make_logger, parse_loggers
+
+    logger = make_logger(parse_loggers("csv,tensorboard"), tmp_path, name="test", config=SFLConfig())
+    logger.log_scalar("eval/success/easy", 0.5, step=256)
+    close_logger(logger)
+    events = list((tmp_path / "tensorboard").rglob("events.out.tfevents.*"))
+    assert events
+    acc = EventAccumulator(str(events[0].parent))
+    acc.Reload()
+    [point] = acc.Scalars("eval/success/easy")
+    assert (point.step, point.value) == (256, 0.5)
+    assert (tmp_path / "log/scalars/eval/success/easy.csv").read_text() == "256,0.5\n"
+
+
 # --------------------------------------------------------------------------- a tiny run
 def test_a_tiny_minigrid_run_end_to_end_and_eval_again(tmp_path):
     out = tmp_path / "run"
@@ -289,10 +307,16 @@ def test_pretrain_forwards_to_the_pretraining_command(capsys):
     assert "--no-progress" in text and "--verbose" in text
 
 
+def test_sweep_forwards_to_the_sweep_command(capsys):
+    text = _help(capsys, ["sweep", "--help"])
+    assert "sweep --storage PATH [--grid FILE] [--axis NAME=V1,V2 ...]" in " ".join(text.split())
+    assert "--max-retries" in text and "--dry-run" in text
+
+
 def test_the_top_level_command_lists_its_subcommands(capsys):
     assert cli.main([]) == 2
     text = capsys.readouterr().out
-    assert all(c in text for c in ("train", "eval", "plot", "pretrain"))
+    assert all(c in text for c in ("train", "eval", "plot", "pretrain", "sweep"))
     assert _help(capsys, ["--version"]).strip() == f"torchrl-sfl {torchrl_sfl.__version__}"
     with pytest.raises(SystemExit) as info:
         cli.main(["fit"])
@@ -305,3 +329,4 @@ def test_the_console_script_is_declared():
     project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
     assert project["scripts"] == {"torchrl-sfl": "torchrl_sfl.cli:main"}
     assert "wandb" in " ".join(project["optional-dependencies"]["wandb"])
+    assert any(d.startswith("ray") for d in project["optional-dependencies"]["ray"])  # the sweep's extra

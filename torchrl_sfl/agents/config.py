@@ -15,12 +15,13 @@ from typing import Any, Mapping, Sequence
 from torchrl_sfl.agents._validation import (BOOL, FLOAT, INT, INTS, NONE, STR, CrossRule, Rule, check_types, described,
                                             validate)
 
-__all__ = ["SFLConfig", "PRESETS", "SFL_RULES", "SFL_CROSS_RULES", "SFL_FIELD_GROUPS", "format_overrides",
-           "parse_overrides"]
+__all__ = ["SFLConfig", "PRESETS", "FIXED_FEATURE_AGENT_SETTINGS", "SFL_RULES", "SFL_CROSS_RULES", "SFL_FIELD_GROUPS",
+           "format_overrides", "parse_overrides"]
 
 
-def parse_overrides(items: Sequence[str]) -> dict:
-    """Command-line ``FIELD=VALUE`` strings to typed :class:`SFLConfig` overrides.
+def parse_overrides(items: Sequence[str], *, owner: str = "SFLConfig", rules: Mapping | None = None) -> dict:
+    """Command-line ``FIELD=VALUE`` strings to typed :class:`SFLConfig` overrides (or another
+    config's: ``owner="MSSConfig", rules=MSS_RULES``).
 
     Values are read as Python literals where possible, else kept as strings; ``true`` /
     ``false`` and ``none`` / ``null`` are read in any case (a string ``"false"`` would be
@@ -53,7 +54,7 @@ def parse_overrides(items: Sequence[str]) -> dict:
         except (ValueError, SyntaxError):
             out[k] = v  # plain strings such as 'median'
         try:
-            check_types("SFLConfig", {k: out[k]}, SFL_RULES)
+            check_types(owner, {k: out[k]}, SFL_RULES if rules is None else rules)
         except ValueError as e:
             raise ValueError(f"--set {item}: {e}") from None
     return out
@@ -107,6 +108,9 @@ class SFLConfig:
                                                    "slice_len)")
     feature_train_frames: int | None = described(None, "freeze the encoder after this many env steps (0: a fixed "
                                                  "encoder; None: train it throughout)")
+    replay_features: bool | None = described(None, "the replay keeps features phi(s) instead of observations "
+                                             "(None: with a fixed encoder when phi(s) takes fewer bytes than an "
+                                             "observation; True needs a fixed encoder)")
     # --- landmark graph (table 6, D.1-D.3)
     max_landmarks: int = described(10, "capacity of the landmark graph")
     delta_add: float = described(0.99, "a state whose SFS to every landmark is below this becomes a landmark "
@@ -226,6 +230,8 @@ SFL_RULES: dict[str, Rule] = {
                                    "a number of anchors per slice >= 1, or None (slice_len)"),
     "feature_train_frames": Rule((INT, NONE), lambda v: v >= 0, "a number of frames >= 0 (0: a fixed encoder), "
                                  "or None (train the encoder throughout)"),
+    "replay_features": Rule((BOOL, NONE), None, "True, False, or None (features when the encoder is fixed and "
+                            "they are smaller than an observation)"),
     # --- landmark graph
     "max_landmarks": Rule((INT,), lambda v: v >= 1, "a number of landmarks >= 1"),
     "delta_add": Rule((FLOAT,), _cosine, "an SFS (cosine similarity) threshold in [-1, 1]"),
@@ -283,6 +289,9 @@ SFL_CROSS_RULES: tuple[CrossRule, ...] = (
     CrossRule("slice_len", lambda c: c.slice_len > c.n_steps,
               "> max(n_steps={c.n_steps}, 10) so that time-contrastive negatives exist"),
     CrossRule("batch_size", lambda c: c.batch_size % c.slice_len == 0, "a multiple of slice_len={c.slice_len}"),
+    CrossRule("replay_features", lambda c: not c.replay_features or c.feature_train_frames == 0,
+              "False or None while the encoder trains (feature_train_frames={c.feature_train_frames}): a replay of "
+              "features has no frames to train it on"),
     CrossRule("replay_size", lambda c: c.replay_size >= c.batch_size and c.replay_size > 4 * c.slice_len,
               ">= batch_size={c.batch_size} and > 4 * slice_len={c.slice_len} (learning starts once the replay "
               "holds more than four slices)"),
@@ -328,3 +337,15 @@ PRESETS["vizdoom-cpu-fixed"] = dict(PRESETS["vizdoom-fixed"], **_VIZDOOM_CPU, ma
                                     lr=1e-3, sf_delta_clip=1000.0)
 # a 2-core CPU budget: 500 landmarks (docs/ablations.md)
 PRESETS["vizdoom-cpu-random"] = dict(PRESETS["vizdoom-random"], **_VIZDOOM_CPU, max_landmarks=500)
+
+#: The agent settings of a ViZDoom run whose features are fixed (the ``"oracle"`` and the
+#: frozen ``"pretrained"`` encoders; SFLConfig fields applied over the preset, ``--set`` wins):
+#: a denser graph whose edges join landmarks the SF calls neighbours (``delta_add`` 0.9 and an
+#: SFS floor of 0.5 on edges; without the floor the first landmarks' long edges, counted before
+#: the SF was fitted, stay the plan's first hop), one SF update per 8 env steps (the authors'
+#: ratio; fixed features are computed once per transition, so an SF update is a small MLP step),
+#: and evaluation hops of 15 steps that avoid an edge that failed earlier in the episode
+#: (docs/sfl_vizdoom.md, "Short edges"; docs/ablations.md). The online-encoder preset keeps one
+#: update per 128 env steps: its conv learner would dominate the loop.
+FIXED_FEATURE_AGENT_SETTINGS: dict = dict(delta_add=0.9, edge_min_sfs=0.5, frames_per_update=8, eval_n_land=15,
+                                          eval_replan=True)

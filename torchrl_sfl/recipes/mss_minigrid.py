@@ -2,8 +2,10 @@
 
 Supplement C.6 / table 8 of Hoang et al. (2021): a UVFA Q(s, g) trained with DQN + HER
 (reward 0 when the next state is the goal exactly, else -1), landmarks by farthest point
-sampling over a random replay subset in the UVFA's feature space, a graph of clipped UVFA
-distances, and a planner-driven epsilon-greedy policy. Evaluation follows the paper's
+sampling over a random replay subset, a graph of clipped UVFA distances, and a planner-driven
+epsilon-greedy policy. Where the paper is silent the presets follow the MSS authors' code
+(docs/mss.md, "Departures"); ``--preset fourroom-legacy`` (or ``multiroom-legacy``) runs the
+rules of the earlier MSS rows. Evaluation follows the paper's
 MiniGrid protocol: fixed start and goal (given as the goal observation), 100 episodes,
 the training episode limit as budget.
 
@@ -14,8 +16,9 @@ Run (about 3 minutes on a 2-core CPU):
     torchrl-sfl eval --agent mss --layout fourroom --seed 0      # evaluate the checkpoint again
     python examples/mss_minigrid.py ...                          # the same command
 
-Every MSSConfig field is an option (``--lr 3e-4``; ``--help`` lists them with the layout's
-preset default); ``--set lr=3e-4`` sets one too and wins over the option.
+Every MSSConfig field is an option (``--lr 3e-4``, ``--planner-rule ours``; ``--help`` lists
+them with the preset's default); ``--set lr=3e-4`` sets one too and wins over the option.
+``--preset`` picks the preset (default: the layout's, ``fourroom`` or ``multiroom``).
 
 Outputs: a progress bar (``--no-progress``: none), and in ``--log-dir/mss_<layout>_seed<seed>/``
 a CSV log (torchrl CSVLogger: ``scalars/train/*.csv``, ``scalars/eval/success/<layout>.csv``,
@@ -26,7 +29,7 @@ run, here one). The checkpoint (atomic and checksummed, the one before it kept a
 ``checkpoint.pt.prev``) is written every ``--checkpoint-interval`` env steps and at the end of
 training; rerunning the same command resumes it (the RNGs and the episodes under way included,
 so the resumed run is the uninterrupted one), its log continuing without repeated steps. A
-resume must ask the same ``--layout``, ``--num-rooms``, ``--seed`` and field overrides
+resume must ask the same ``--layout``, ``--num-rooms``, ``--seed``, ``--preset`` and field overrides
 (``--total-steps`` may grow; the overrides may change when nothing is left to train);
 ``--fresh`` starts over. SIGINT (Ctrl-C) or SIGTERM stops
 training at the next batch with a checkpoint (anywhere else at once), closes the envs and
@@ -51,21 +54,20 @@ from types import SimpleNamespace
 import torch
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
-from torchrl.objectives import DQNLoss, HardUpdate
+from torchrl.objectives import HardUpdate
 from tqdm import tqdm
 
 from torchrl_sfl.agents.checkpoint import (atomic_write_text, check_resume, delete_checkpoint, load_checkpoint,
                                            read_checkpoint_meta, save_checkpoint, trim_csv_log)
 from torchrl_sfl.agents.config import format_overrides
 from torchrl_sfl.agents.finite import check_finite
-from torchrl_sfl.agents.mss import MSS_PRESETS, MSS_RULES, MSSConfig, make_mss_env
+from torchrl_sfl.agents.mss import (MSS_PRESETS, MSS_RULES, MSSConfig, make_mss_env, make_mss_loss, make_mss_planner,
+                                    make_mss_policy, mss_train_env, refresh_mss_landmarks)
 from torchrl_sfl.agents.run_state import collection_state, load_collection_state, rng_state, set_rng_state
 from torchrl_sfl.agents.shutdown import SignalStop, TrainingInterrupted, exit_interrupted
 from torchrl_sfl.envs import MiniGridGoalEnv
 from torchrl_sfl.evaluation import Evaluator, Task, aggregate
-from torchrl_sfl.landmarks.fps import farthest_point_sampling
 from torchrl_sfl.modules.uvfa import UVFANetwork, make_uvfa_actor
-from torchrl_sfl.policies.mss import MSSPlanner, MSSPolicy
 from torchrl_sfl.recipes.options import (add_config_options, command_parser, config_overrides, explain,
                                          given_options, normalize_argv, override_items, set_overrides)
 from torchrl_sfl.recipes.progress import EvalProgress
@@ -79,11 +81,13 @@ PROG = "python examples/mss_minigrid.py"
 # ------------------------------------------------------------------------- command line
 def build_parser(argv: list[str] | None = None, *, prog: str = PROG, evaluate: bool = False,
                  parents: tuple = ()) -> argparse.ArgumentParser:
-    """The parser, with the defaults of the table 8 column that ``argv``'s ``--layout`` selects."""
+    """The parser, with the defaults of the preset that ``argv``'s ``--preset`` (else ``--layout``) selects."""
     pre = argparse.ArgumentParser(add_help=False, allow_abbrev=False)
     pre.add_argument("--layout", default="fourroom")
+    pre.add_argument("--preset", default=None)
     known, _ = pre.parse_known_args(argv or [])
-    layout = known.layout if known.layout in MSS_PRESETS else "fourroom"
+    layout = known.layout if known.layout in ("fourroom", "multiroom") else "fourroom"
+    preset = known.preset if known.preset in MSS_PRESETS else layout
 
     what = "Evaluate a trained MSS checkpoint on MiniGrid again" if evaluate else __doc__.split("\n")[0]
     p = command_parser(prog, what + "\n" + "\n".join(__doc__.split("\n")[1:]), parents)
@@ -98,11 +102,15 @@ def build_parser(argv: list[str] | None = None, *, prog: str = PROG, evaluate: b
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     p.add_argument("--checkpoint-interval", type=int, default=10_000,
                    help="env steps between checkpoints (0: at the end of training only)")
+    p.add_argument("--preset", default=None, choices=sorted(MSS_PRESETS),
+                   help="MSS preset: table 8's column with the MSS authors' rules (fourroom, multiroom) or "
+                        "with the earlier rules (*-legacy); default: the layout's")
     add_run_flags(p, evaluate=evaluate, out=None)
-    add_config_options(p, MSSConfig, rules=MSS_RULES, defaults=dataclasses.asdict(MSS_PRESETS[layout]),
+    add_config_options(p, MSSConfig, rules=MSS_RULES, defaults=dataclasses.asdict(MSS_PRESETS[preset]),
                        groups=(("supplement table 8 (MiniGrid columns)", "lr"),
+                               ("not given by the paper: the MSS authors' code (map_planner)", "eps_plan_act"),
                                ("not given by the paper: our choices", "her_relabel_ratio")),
-                       title=f"MSSConfig fields (defaults: table 8, {layout})")
+                       title=f"MSSConfig fields (defaults: preset {preset})")
     return p
 
 
@@ -142,6 +150,11 @@ def checkpoint_path(args: argparse.Namespace) -> Path:
     return Path(args.log_dir) / f"mss_{run_name(args)}_seed{args.seed}" / "checkpoint.pt"
 
 
+def preset_of(args: argparse.Namespace) -> str:
+    """The run's preset: ``--preset``, else the layout's."""
+    return args.preset or args.layout
+
+
 def overrides_of(args: argparse.Namespace) -> list[str]:
     """The MSSConfig overrides of the command line, spelt ``FIELD=VALUE``."""
     return override_items(args, MSSConfig, rules=MSS_RULES)
@@ -149,9 +162,11 @@ def overrides_of(args: argparse.Namespace) -> list[str]:
 
 def run_args(args: argparse.Namespace) -> dict:
     """The flags that define a run, as its checkpoints record them (``--total-steps`` may grow);
-    field overrides only when there are some (checkpoints from before them record none)."""
+    field overrides only when there are some (checkpoints from before them record none). The
+    preset is always recorded: checkpoints from before it ran the ``-legacy`` rules and are
+    refused, rather than resumed under other rules."""
     out = {"--layout": args.layout, "--num-rooms": args.num_rooms if args.layout == "multiroom" else None,
-           "--seed": args.seed}
+           "--seed": args.seed, "--preset": preset_of(args)}
     sets = format_overrides(set_overrides(overrides_of(args), MSSConfig, rules=MSS_RULES))
     if sets:
         out["--set"] = sets
@@ -172,38 +187,33 @@ def check_args(args: argparse.Namespace) -> None:
             raise ValueError(f"{flag} {value}: must be >= {low}")
     if args.layout == "multiroom" and not 2 <= args.num_rooms <= 8:
         raise ValueError(f"--num-rooms {args.num_rooms}: MultiRoom takes 2..8 rooms")
+    if args.preset is not None and not args.preset.startswith(args.layout):
+        raise ValueError(f"--preset {args.preset} is not a preset of --layout {args.layout}")
 
 
 def make_config(args: argparse.Namespace) -> MSSConfig:
-    """Table 8's column of the layout, then the ``--FIELD`` options, then ``--set``.
+    """The preset (default: the layout's table 8 column), then the ``--FIELD`` options, then ``--set``.
 
     Raises:
         ValueError: a field out of its rule (:data:`~torchrl_sfl.agents.mss.MSS_RULES`), named.
     """
     try:
-        return dataclasses.replace(MSS_PRESETS[args.layout], **config_overrides(args, MSSConfig, rules=MSS_RULES))
+        return dataclasses.replace(MSS_PRESETS[preset_of(args)], **config_overrides(args, MSSConfig, rules=MSS_RULES))
     except ValueError as e:
         raise explain(e, given_options(args, MSSConfig), "MSSConfig") from None
 
 
 # ------------------------------------------------------------------------------- agent
-@torch.no_grad()
-def refresh_mss_landmarks(rb, uvfa, planner, policy, cfg) -> None:
-    """FPS in UVFA feature space over a random subset of replay states."""
-    n = len(rb)
-    k = min(cfg.landmark_pool_size, n)
-    pool = rb.storage[:].get(("next", "pixels"))[torch.randperm(n)[:k]]
-    chosen = farthest_point_sampling(uvfa.encode(pool), cfg.max_landmarks,
-                                     start_index=int(torch.randint(k, ())))
-    planner.build(pool[chosen], uvfa)  # pairwise clipped UVFA distances + shortest paths
-    policy.set_goal_pool(pool)  # exploration goals: random stored states
+# refresh_mss_landmarks (torchrl_sfl.agents.mss): FPS over a random replay subset (raw
+# observations, or the UVFA's features per ``fps_space``), the planner's graph and the exploration goals
 
 
 def dqn_update(rb, loss_fn, optim, target_update, cfg, steps: int = 0) -> dict:
     """One DQN step on a HER-relabelled batch; returns its figures. A non-finite loss or
     gradient norm stops training (NonFiniteError, naming it and the env step) before the step."""
     sample = rb.sample()  # HER-relabelled batch
-    loss = loss_fn(sample)["loss"]
+    terms = loss_fn(sample)  # the TD term ("loss") and, per the config, the forward term
+    loss = sum(v for k, v in terms.items() if k.startswith("loss"))
     check_finite("loss", loss, frames=steps, what="MSS training")
     optim.zero_grad()
     loss.backward()
@@ -211,7 +221,10 @@ def dqn_update(rb, loss_fn, optim, target_update, cfg, steps: int = 0) -> dict:
     check_finite("gradient of loss", norm, frames=steps, what="MSS training")
     optim.step()
     target_update.step()
-    return {"loss": loss.item(), "her_reached_frac": (sample["next", "reward"] == 0).float().mean().item()}
+    out = {"loss": loss.item(), "her_reached_frac": (sample["next", "reward"] == 0).float().mean().item()}
+    if "loss_forward" in terms.keys():
+        out["loss_forward"] = terms["loss_forward"].item()
+    return out
 
 
 def log_train(logger, stats: dict, run: dict, fps: float) -> None:
@@ -248,7 +261,7 @@ def evaluate_and_report(make_env, policy, planner, logger, args, name, run: dict
     print(table.to_markdown())
     record = {"layout": name, "seed": args.seed, "success": result.success_rate, "env_steps": run["steps"],
               "updates": run["updates"], "train_wall_s": run["train_s"], "landmarks": planner.n,
-              "overrides": overrides_of(args)}
+              "preset": preset_of(args), "overrides": overrides_of(args)}
     atomic_write_text(json.dumps(record, indent=2), checkpoint_path(args).parent / "result.json")
     return record
 
@@ -281,7 +294,9 @@ def train(args, agent: SimpleNamespace, make_env, run: dict, ckpt: Path, logger,
     """The training loop, from ``run["steps"]`` to ``--total-steps``: a checkpoint every
     ``--checkpoint-interval`` env steps, at the end, and at a stop by SIGINT / SIGTERM."""
     cfg, rb, planner = agent.cfg, agent.rb, agent.planner
-    env = make_mss_env(make_env())  # InitTracker + primers for the per-episode goals
+    # InitTracker + primers for the per-episode goals; with train_terminate_on_goal=False (the
+    # presets) a training episode runs its full length over the evaluation goal
+    env = make_mss_env(mss_train_env(make_env, cfg))
     env.set_seed(args.seed)
     # no total_frames: a collector at its total closes its env before the last batch (saved after it)
     collector = Collector(env, agent.policy, frames_per_batch=cfg.frames_per_batch, total_frames=-1)
@@ -352,7 +367,7 @@ def run_mss(args: argparse.Namespace) -> dict:
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
 
-    # ---- environment and hyperparameters (table 8 preset, the --FIELD options, then --set)
+    # ---- environment and hyperparameters (the preset, the --FIELD options, then --set)
     cfg = make_config(args)
     if args.layout == "fourroom":
         def make_env():
@@ -379,12 +394,11 @@ def run_mss(args: argparse.Namespace) -> dict:
 
 
 def train_and_evaluate(args, cfg, make_env, obs_shape, num_actions, name, ckpt, logger) -> dict:
-    # ---- UVFA Q(s, g) and DQN loss with a hard-updated target network
+    # ---- UVFA Q(s, g) and DQN loss (the target clamp and the forward term of the MSS
+    # authors' code, per the config) with a hard-updated target network
     uvfa = UVFANetwork(obs_shape[0], num_actions=num_actions, feature_dim=cfg.feature_dim, hidden=cfg.hidden)
     actor = make_uvfa_actor(uvfa, goal_key="mss_goal")  # trained on the behaviour goal
-    loss_fn = DQNLoss(actor, loss_function=cfg.loss_function, delay_value=True,
-                      action_space="categorical")
-    loss_fn.make_value_estimator(gamma=cfg.gamma)
+    loss_fn = make_mss_loss(actor, cfg)
     target_update = HardUpdate(loss_fn, value_network_update_interval=cfg.target_update_interval)
     optim = torch.optim.Adam(loss_fn.parameters(), lr=cfg.lr)
 
@@ -396,11 +410,9 @@ def train_and_evaluate(args, cfg, make_env, obs_shape, num_actions, name, ckpt, 
         observation_key="pixels", goal_key="mss_goal",
     ))
 
-    # ---- landmarks, planner and the MSS policy
-    planner = MSSPlanner(cfg.max_landmarks, obs_shape, clip=cfg.clip_threshold,
-                         reach_distance=cfg.reach_distance)
-    policy = MSSPolicy(uvfa, planner, eps_plan=cfg.eps_plan, eps_explore=cfg.eps_explore,
-                       eps_eval=cfg.eps_eval)
+    # ---- landmarks, planner (its rule per the config) and the MSS policy
+    planner = make_mss_planner(cfg, obs_shape)
+    policy = make_mss_policy(uvfa, planner, cfg)
     agent = SimpleNamespace(cfg=cfg, uvfa=uvfa, loss_fn=loss_fn, optim=optim, target_update=target_update, rb=rb,
                             planner=planner, policy=policy)
 
