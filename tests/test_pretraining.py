@@ -261,6 +261,98 @@ def test_frozen_encoder_standardises_each_frame_by_the_moving_statistics():
     assert torch.equal(enc.mean, before) and torch.equal(enc.embedding.norm.running_mean, emb.norm.running_mean)
 
 
+def _catframes_steps(B: int, T: int, seed: int, reset_p: float = 0.25) -> list[torch.Tensor]:
+    """CatFrames-like stacks ``(B, 4, 60, 80)`` of ``B`` envs over ``T`` steps; an env resets at
+    random (its stack is then its first frame 4 times, not the previous stack shifted)."""
+    g = torch.Generator().manual_seed(seed)
+    raw = torch.randint(0, 256, (B, T, 1, 60, 80), dtype=torch.uint8, generator=g)
+    resets = torch.rand(B, T, generator=g) < reset_p
+    stacks, out = [None] * B, []
+    for t in range(T):
+        for b in range(B):
+            stacks[b] = [raw[b, t]] * 4 if t == 0 or resets[b, t] else stacks[b][1:] + [raw[b, t]]
+        out.append(torch.stack([torch.cat(s_, 0) for s_ in stacks]))
+    return out
+
+
+def _tiny_frozen(seed: int = 0) -> FrozenStackEncoder:
+    torch.manual_seed(seed)
+    return FrozenStackEncoder(FrameEmbedding(embedding_dim=8, channels=(4, 8, 8), device="cpu"), frame_stack=4)
+
+
+def _continuing(prev: torch.Tensor | None, obs: torch.Tensor) -> int:
+    if prev is None or prev.shape != obs.shape:
+        return 0
+    return int((obs[:, :-1] == prev[:, 1:]).flatten(1).all(1).sum())
+
+
+def test_frozen_step_features_embed_the_newest_frames_and_equal_encoding_the_stacks():
+    # steps of 5 envs that reset at random, then 3 envs, then 5 again (another batch size: the
+    # cache starts over): each step embeds the newest frame of every continuing env and the
+    # whole stack of the others, and the features are those of the stacks, bit for bit
+    torch.set_num_threads(1)
+    enc = _tiny_frozen()
+    steps = _catframes_steps(5, 9, seed=1)
+    steps += [s[:3] for s in _catframes_steps(3, 4, seed=2)] + _catframes_steps(5, 3, seed=3)
+    cache, prev, n_reset = {}, None, 0
+    for t, obs in enumerate(steps):
+        before = cache.get("encoded", 0)
+        got = enc.step_features(obs, cache)
+        assert torch.equal(got, enc(obs)), t
+        assert not cache.get("disabled"), t
+        kept = _continuing(prev, obs)
+        n_reset += prev is not None and prev.shape == obs.shape and kept < obs.shape[0]
+        assert cache["encoded"] - before == kept + 4 * (obs.shape[0] - kept), t
+        prev = obs
+    assert n_reset > 0 and cache["reused"] > 0 and cache["checked"] >= {5, 3}
+    # the SF model goes through it (the localiser calls step_sf), with the same values
+    from torchrl_sfl.modules import SuccessorFeatureModel, SuccessorFeatureNetwork
+
+    model = SuccessorFeatureModel(enc, SuccessorFeatureNetwork(feature_dim=enc.feature_dim, num_actions=3, hidden=(8,)))
+    cache = {}
+    with torch.no_grad():
+        for obs in steps[:4]:
+            assert torch.equal(model.step_sf(obs, cache), model(obs))
+    assert cache["reused"] > 0
+
+
+def test_frozen_step_features_follow_weight_changes_and_the_self_check_turns_reuse_off():
+    torch.set_num_threads(1)
+    enc, other = _tiny_frozen(0), _tiny_frozen(1)
+    steps = _catframes_steps(4, 8, seed=4, reset_p=0.0)
+    cache = {}
+    weight = enc.embedding.trunk.head.weight
+    changes = {
+        2: lambda: enc.load_state_dict(other.state_dict()),  # in-place copies: new versions
+        3: lambda: setattr(weight, "data", weight.data * 0.5),  # new storage, as .to(device) does
+    }
+    for t, obs in enumerate(steps[:5]):
+        before = cache.get("encoded", 0)
+        if t in changes:  # every stack embedded again
+            changes[t]()
+        assert torch.equal(enc.step_features(obs, cache), enc(obs)), t
+        assert cache["encoded"] - before == (16 if t in (0, 2, 3) else 4), t
+    # a write through .data is not seen by the version check, but by the periodic self-check,
+    # which turns the reuse off for good
+    cache["check_every"] = 1
+    with torch.no_grad():
+        enc.embedding.trunk.head.weight.data.mul_(1.5)
+    assert torch.equal(enc.step_features(steps[5], cache), enc(steps[5]))
+    assert cache == {"disabled": True}
+    for obs in steps[6:]:
+        assert torch.equal(enc.step_features(obs, cache), enc(obs)) and cache == {"disabled": True}
+    # kernels whose bits depend on the batch size (simulated: frames embedded in a batch that is
+    # not a whole number of stacks are off by 1e-3): the first check finds it, then stacks only
+    enc, cache = _tiny_frozen(), {}
+    exact = enc.frame_features
+    enc.frame_features = lambda x: exact(x) + (1e-3 if x.shape[0] % 4 else 0.0)
+    steps = _catframes_steps(3, 4, seed=5, reset_p=0.0)
+    for t, obs in enumerate(steps):
+        assert torch.equal(enc.step_features(obs, cache), enc(obs)), t
+        assert (t == 0) != cache.get("disabled", False), t
+    assert cache == {"disabled": True}
+
+
 # ------------------------------------------------------------------------------ weights file
 def test_weights_file_round_trips_and_refuses_corruption(tmp_path):
     torch.manual_seed(0)

@@ -238,7 +238,9 @@ def test_slice_features_batchnorm_resets_and_fixed_encoders_are_exact():
         assert torch.equal(enc.slice_features(reset), enc(reset.flatten(0, 1)))
         index = torch.tensor([1, 5, 9])
         assert torch.equal(enc.slice_features(reset, index), enc(reset.flatten(0, 1)[index]))
-    # the frozen pretrained encoder and the oracle have no frame sharing: encoded as given
+    # the frozen pretrained encoder and the oracle have no frame sharing in the learner: encoded as
+    # given; in the policy step the oracle is called as given, the frozen encoder reuses frames
+    # (FrozenStackEncoder.step_features, tests/test_pretraining.py) with the same values
     frozen = FrozenStackEncoder(FrameEmbedding(embedding_dim=4, device="cpu"), frame_stack=4)
     oracle = OraclePoseEncoder(torch.tensor([[0.0, 0.0], [40.0, 0.0]]), sigma=20.0)
     poses = torch.rand(B, L, 3) * 100
@@ -248,7 +250,10 @@ def test_slice_features_batchnorm_resets_and_fixed_encoders_are_exact():
             assert torch.equal(encode_slices(e, x, torch.tensor([0, 3])), e(x.flatten(0, 1)[[0, 3]]))
             model = SuccessorFeatureModel(e, SuccessorFeatureNetwork(feature_dim=e(x[0, :1]).shape[-1], num_actions=3))
             cache = {}
-            assert torch.equal(model.step_sf(x[:, 0], cache), model(x[:, 0])) and not cache
+            for t in range(3):
+                assert torch.equal(model.step_sf(x[:, t], cache), model(x[:, t]))
+            # (B = 2 envs: on a CPU whose kernels give other bits for so few rows the self-check turns it off)
+            assert (cache.get("reused", 0) > 0 or cache.get("disabled")) if e is frozen else not cache
 
 
 def test_step_features_follow_every_weight_change_and_batchnorm_mode():

@@ -78,3 +78,22 @@ def test_missing_shipped_weights_name_the_command(monkeypatch, tmp_path):
     monkeypatch.setattr(weights, "SHIPPED_WEIGHTS", tmp_path / "none.pt")
     with pytest.raises(FileNotFoundError, match="python -m torchrl_sfl.pretraining"):
         weights.shipped_weights()
+
+
+def test_shipped_encoder_policy_step_embeds_the_newest_frames_with_the_same_bits():
+    # 8 envs (the ViZDoom CPU presets' policy step), one of which resets: the features equal
+    # encoding the stacks, and each continuing env's newest frame is the only one embedded
+    torch.set_num_threads(1)
+    enc = FrozenStackEncoder.from_file(SHIPPED_WEIGHTS, device="cpu", expected_sha256=SHIPPED_SHA256)
+    g = torch.Generator().manual_seed(0)
+    raw = torch.randint(0, 256, (8, 9, *enc.embedding.frame_shape), dtype=torch.uint8, generator=g)
+    cache = {}
+    with torch.no_grad():
+        for t in range(6):
+            obs = raw[:, t : t + 4].flatten(1, 2).clone()
+            if t == 4:  # env 2 starts an episode: its first frame 4 times
+                obs[2] = raw[2, t + 3].expand(4, -1, -1)
+            before = cache.get("encoded", 0)
+            assert torch.equal(enc.step_features(obs, cache), enc(obs)), t
+            assert cache["encoded"] - before == {0: 32, 4: 7 + 4, 5: 7 + 4}.get(t, 8), t
+    assert not cache.get("disabled") and cache["reused"] == 3 * (8 * 3 + 7 * 2)  # t = 1, 2, 3; t = 4, 5

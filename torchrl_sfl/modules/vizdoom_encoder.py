@@ -20,14 +20,14 @@ Two presets (:data:`VIZDOOM_ENCODER_PRESETS`):
 from __future__ import annotations
 
 import itertools
-from typing import Sequence
+from typing import Any, Callable, Sequence
 
 import torch
 from torch import nn
 
 from torchrl_sfl.modules.encoders import fixed_norm
 
-__all__ = ["ViZDoomEncoder", "VIZDOOM_ENCODER_PRESETS", "ResNet18Trunk"]
+__all__ = ["ViZDoomEncoder", "VIZDOOM_ENCODER_PRESETS", "ResNet18Trunk", "step_stack_features"]
 
 #: Encoder presets: frame format and widths. ``frame_size`` is (H, W).
 VIZDOOM_ENCODER_PRESETS: dict[str, dict] = {
@@ -277,52 +277,20 @@ class ViZDoomEncoder(nn.Module):
             True
         """
         self._check_shape(obs)
-        S = self.frame_stack
-        if (obs.dim() != 4 or S == 1 or torch.is_grad_enabled() or cache.get("disabled")
-                or not self.batch_independent()):
+        if torch.is_grad_enabled() or not self.batch_independent():
             return self(obs)
-        B = obs.shape[0]
-        stacks = obs.reshape(B, S, self.frame_channels, *self.frame_size)
+        return step_stack_features(
+            obs, cache, frame_stack=self.frame_stack, frame_shape=(self.frame_channels, *self.frame_size),
+            frame_features=self.frame_features, encode=self, version=self._weights_version,
+            finish=None if self.out_norm is None else (lambda f: fixed_norm(f, self.out_norm)))
+
+    def _weights_version(self, seen: list | None) -> tuple[bool, list]:
+        """(whether ``seen``, a copy of the parameters and buffers, equals them; the copy to keep)."""
         weights = list(itertools.chain(self.parameters(), self.buffers()))
-        prev, seen = cache.get("stacks"), cache.get("weights")
-        same_weights = seen is not None and len(seen) == len(weights) and all(
+        same = seen is not None and len(seen) == len(weights) and all(
             a.shape == b.shape and a.dtype == b.dtype and a.device == b.device and torch.equal(a, b)
             for a, b in zip(seen, weights))
-        if prev is not None and prev.shape == stacks.shape and same_weights:
-            keep = (stacks[:, :-1] == prev[:, 1:]).flatten(1).all(dim=1)
-        else:
-            keep = torch.zeros(B, dtype=torch.bool, device=obs.device)
-        n_kept = int(keep.sum())
-        if n_kept == B:  # every env goes on: its newest frame
-            new = stacks[:, -1]
-            frames = torch.cat([cache["frames"][:, 1:], self.frame_features(new).unsqueeze(1)], dim=1)
-        elif n_kept == 0:  # every stack, as forward encodes them
-            new = stacks.flatten(0, 1)
-            frames = self.frame_features(new).reshape(B, S, -1)
-        else:
-            kept, fresh = keep.nonzero().squeeze(1), (~keep).nonzero().squeeze(1)
-            new = torch.cat([stacks[kept, -1], stacks[fresh].flatten(0, 1)])  # kept envs' newest, others' stacks
-            f_new = self.frame_features(new)
-            frames = f_new.new_empty(B, S, f_new.shape[-1])
-            frames[fresh] = f_new[n_kept:].reshape(fresh.numel(), S, f_new.shape[-1])
-            frames[kept] = torch.cat([cache["frames"][kept, 1:], f_new[:n_kept].unsqueeze(1)], dim=1)
-        f = frames.reshape(B, self.feature_dim)
-        if self.out_norm is not None:
-            f = fixed_norm(f, self.out_norm)
-        cache["calls"] = cache.get("calls", 0) + 1
-        checked = cache.setdefault("checked", set())
-        if n_kept and (new.shape[0] not in checked or cache["calls"] % cache.get("check_every", 1024) == 0):
-            full = self(obs)
-            if not torch.equal(full, f):  # this build's kernels depend on the batch size: no reuse
-                cache.clear()
-                cache["disabled"] = True
-                return full
-            checked.add(new.shape[0])
-        if not same_weights:
-            seen = [t.detach().clone() for t in weights]  # (the weights these frame features are of)
-        cache.update(stacks=stacks.clone(), frames=frames, weights=seen,
-                     encoded=cache.get("encoded", 0) + new.shape[0], reused=cache.get("reused", 0) + (S - 1) * n_kept)
-        return f
+        return same, (seen if same else [t.detach().clone() for t in weights])
 
     def _check_shape(self, obs: torch.Tensor) -> None:
         if tuple(obs.shape[-3:]) != self.obs_shape:
@@ -340,3 +308,81 @@ class ViZDoomEncoder(nn.Module):
         if self.out_norm is not None:
             f = fixed_norm(f, self.out_norm)
         return f
+
+
+def step_stack_features(
+    obs: torch.Tensor,
+    cache: dict,
+    *,
+    frame_stack: int,
+    frame_shape: Sequence[int],
+    frame_features: Callable[[torch.Tensor], torch.Tensor],
+    encode: Callable[[torch.Tensor], torch.Tensor],
+    version: Callable[[Any], tuple[bool, Any]],
+    finish: Callable[[torch.Tensor], torch.Tensor] | None = None,
+) -> torch.Tensor:
+    """One policy step's features of frame stacks ``(B, frame_stack * C, H, W)``, each env's
+    previous frames reused: the shared part of :meth:`ViZDoomEncoder.step_features` and
+    :meth:`~torchrl_sfl.pretraining.encoder.FrozenStackEncoder.step_features`.
+
+    An env's cached per-frame features are reused only if its stack is its previous stack
+    shifted by one frame (checked on the pixels) and ``version(cache["weights"])`` says the
+    encoder is unchanged; ``version(seen) -> (same, token)`` also gives the token to keep. The
+    result is ``encode(obs)``: the first time each number of new frames is encoded, and every
+    ``cache["check_every"]`` calls (default 1024), it is compared bit for bit with ``encode(obs)``,
+    and a difference turns the reuse off for good (``cache["disabled"]``).
+
+    Args:
+        obs: the stacks, shape already checked by the caller.
+        cache: the caller's dict, kept from step to step (one per set of envs).
+        frame_stack, frame_shape: frames per stack and one frame's ``(C, H, W)``.
+        frame_features: frames ``(N, C, H, W)`` -> per-frame features ``(N, d)``.
+        encode: stacks -> features (the encoder's ``forward``), for the self-checks and fallbacks.
+        version: see above.
+        finish: applied to the concatenated ``(B, frame_stack * d)`` features (a norm, a device move).
+    """
+    S = frame_stack
+    if obs.dim() != 4 or S == 1 or cache.get("disabled"):
+        return encode(obs)
+    B = obs.shape[0]
+    stacks = obs.reshape(B, S, *frame_shape)
+    prev = cache.get("stacks")
+    same_weights, token = version(cache.get("weights"))
+    if prev is not None and prev.shape == stacks.shape and prev.dtype == stacks.dtype and same_weights:
+        a, b = stacks, prev
+        if a.dtype == torch.uint8 and a.shape[-1] % 8 == 0 and all(  # 8 pixels at a time
+                x.is_contiguous() and x.storage_offset() % 8 == 0 for x in (a, b)):
+            a, b = a.view(torch.int64), b.view(torch.int64)
+        keep = (a[:, :-1] == b[:, 1:]).flatten(1).all(dim=1)
+    else:
+        keep = torch.zeros(B, dtype=torch.bool, device=obs.device)
+    n_kept = int(keep.sum())
+    if n_kept == B:  # every env goes on: its newest frame
+        new = stacks[:, -1]
+        frames = torch.cat([cache["frames"][:, 1:], frame_features(new).unsqueeze(1)], dim=1)
+    elif n_kept == 0:  # every stack, as forward encodes them
+        new = stacks.flatten(0, 1)
+        frames = frame_features(new).reshape(B, S, -1)
+    else:
+        kept, fresh = keep.nonzero().squeeze(1), (~keep).nonzero().squeeze(1)
+        new = torch.cat([stacks[kept, -1], stacks[fresh].flatten(0, 1)])  # kept envs' newest, others' stacks
+        f_new = frame_features(new)
+        kept, fresh = kept.to(f_new.device), fresh.to(f_new.device)
+        frames = f_new.new_empty(B, S, f_new.shape[-1])
+        frames[fresh] = f_new[n_kept:].reshape(fresh.numel(), S, f_new.shape[-1])
+        frames[kept] = torch.cat([cache["frames"][kept, 1:], f_new[:n_kept].unsqueeze(1)], dim=1)
+    f = frames.reshape(B, -1)
+    if finish is not None:
+        f = finish(f)
+    cache["calls"] = cache.get("calls", 0) + 1
+    checked = cache.setdefault("checked", set())
+    if n_kept and (new.shape[0] not in checked or cache["calls"] % cache.get("check_every", 1024) == 0):
+        full = encode(obs)
+        if not torch.equal(full, f):  # kernels whose results depend on the batch size: no reuse
+            cache.clear()
+            cache["disabled"] = True
+            return full
+        checked.add(new.shape[0])
+    cache.update(stacks=stacks.clone(), frames=frames, weights=token,
+                 encoded=cache.get("encoded", 0) + new.shape[0], reused=cache.get("reused", 0) + (S - 1) * n_kept)
+    return f

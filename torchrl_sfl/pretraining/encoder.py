@@ -28,12 +28,14 @@ Example:
 from __future__ import annotations
 
 import copy
+import itertools
 import os
 from typing import NamedTuple
 
 import torch
 from torch import nn
 
+from torchrl_sfl.modules.vizdoom_encoder import step_stack_features
 from torchrl_sfl.pretraining.siamese import FrameEmbedding, resolve_device
 
 __all__ = ["PRETRAINED_ENCODER", "PretrainedEncoder", "FrozenStackEncoder", "load_pretrained_encoder"]
@@ -187,13 +189,62 @@ class FrozenStackEncoder(nn.Module):
         z = torch.cat(out) if out else frames.new_zeros((0, self.per_frame_dim), dtype=torch.float32)
         return (z - self.mean) * self.inv_std
 
-    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+    def step_features(self, obs: torch.Tensor, cache: dict) -> torch.Tensor:
+        """Features of one step's observations ``(B, frame_stack * C, H, W)`` of ``B`` envs,
+        reusing the frames of their previous step's stacks (the policy step's encoding, through
+        :meth:`~torchrl_sfl.modules.SuccessorFeatureModel.step_sf`, as
+        :meth:`~torchrl_sfl.modules.ViZDoomEncoder.step_features`).
+
+        ``frame_stack - 1`` frames of an env's stack are those of its previous stack: their
+        features are kept in ``cache`` (a dict owned by the caller, e.g. the localiser) and only
+        each env's newest frame is embedded. An env whose stack is not its previous stack
+        shifted by one frame (checked on the pixels: a new episode, another env, the first call)
+        gets its whole stack embedded. The branch is frozen, so the weights check is light: the
+        cache keeps the parameter and buffer tensors it saw with their version counters and
+        storage pointers, which ``load_state_dict``, in-place updates and ``.to(device)``
+        change (every stack is then embedded again). A write through ``.data`` and a tensor
+        replaced by assignment (``load_state_dict(..., assign=True)``) are not seen by it, only
+        by the periodic self-check below; either way a frame's cached features serve at most
+        ``frame_stack - 1`` more steps of its env.
+
+        The result is ``self(obs)``, bit for bit: the first time each number of frames is
+        embedded, and every ``cache["check_every"]`` calls (default 1024), it is compared with
+        encoding the stacks, and a difference (kernels whose results depend on the batch size)
+        turns the reuse off for good (``cache["disabled"]``).
+
+        Example:
+            >>> enc, cache = FrozenStackEncoder(FrameEmbedding(embedding_dim=4, device="cpu")), {}
+            >>> frames = torch.randint(0, 256, (3, 6, 1, 60, 80), dtype=torch.uint8)  # 3 envs, 6 steps
+            >>> out = [enc.step_features(frames[:, t : t + 4].flatten(1, 2), cache) for t in range(3)]
+            >>> cache["encoded"], cache["reused"]  # 12 frames, then 3 per step; 9 per step reused
+            (18, 18)
+            >>> torch.equal(out[-1], enc(frames[:, 2:6].flatten(1, 2)))
+            True
+        """
+        self._check_shape(obs)
+        dev = obs.device
+        return step_stack_features(
+            obs, cache, frame_stack=self.frame_stack, frame_shape=self.embedding.frame_shape,
+            frame_features=self.frame_features, encode=self, version=self._weights_version,
+            finish=lambda f: f.to(dev))
+
+    def _weights_version(self, seen: list | None) -> tuple[bool, list]:
+        """(whether the tensors in ``seen`` are unchanged: same versions and storage; the token
+        to keep). The parameter and buffer tensors are listed again only when ``seen`` is stale."""
+        if seen is not None and all(t._version == v and t.data_ptr() == p for t, v, p in seen):
+            return True, seen
+        return False, [(t, t._version, t.data_ptr()) for t in itertools.chain(self.parameters(), self.buffers())]
+
+    def _check_shape(self, obs: torch.Tensor) -> None:
         if tuple(obs.shape[-3:]) != self.obs_shape:
             raise ValueError(
                 f"FrozenStackEncoder expects observations (*batch, {', '.join(map(str, self.obs_shape))}) "
                 f"({self.frame_stack} stacked frames of {self.embedding.frame_channels} channels); got "
                 f"{tuple(obs.shape)}. Match the env's grayscale/downsample to the pretrained network's frames."
             )
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        self._check_shape(obs)
         batch = obs.shape[:-3]
         frames = obs.reshape(-1, *self.embedding.frame_shape)
         return self.frame_features(frames).reshape(*batch, self.feature_dim).to(obs.device)
