@@ -75,7 +75,8 @@ VIZDOOM_BAD = [
     (["--top-k", "3"], r"unrecognized arguments: --top-k 3"),
     (["--num-envs", "3", "--set", "frames_per_batch=100"], r"SFLConfig\.frames_per_batch=100 is invalid"),
     (["--encoder", "oracle", "--set", "feature_train_frames=1000"], r"oracle encoder is fixed"),
-    (["--encoder-weights", "w.pt"], r"--encoder-weights 'w.pt' is for --encoder pretrained only"),
+    (["--encoder", "cpu", "--encoder-weights", "w.pt"], r"--encoder-weights 'w.pt' is for --encoder pretrained only"),
+    (["--encoder-weights", "w.pt"], r"--encoder-weights 'w.pt': no such file"),  # the default encoder reads it
     (["--encoder", "pretrained", "--feature-train-frames", "1000"], r"encoder is fixed \(pretrained and frozen\)"),
     (["--logger", "csv,nope"], r"--logger 'csv,nope': choose from csv, wandb, tensorboard, none"),
 ]
@@ -164,7 +165,8 @@ def test_vizdoom_example_refuses_to_resume_under_other_flags_before_the_engine_s
 
     monkeypatch.setattr(vizdoom_example, "vizdoom_protocol", _no_engine)
     monkeypatch.setattr(vizdoom_example, "build_vizdoom_agent", _no_engine)
-    base = ["--maze", "3x3", "--num-envs", "2", "--frames", "640", "--out", str(tmp_path), "--set", "n_add=7"]
+    base = ["--maze", "3x3", "--num-envs", "2", "--frames", "640", "--out", str(tmp_path), "--set", "n_add=7",
+            "--encoder", "cpu"]  # (the resume rules; the default encoder's run_args: test_shipped_weights.py)
     args = vizdoom_example.parse_args(base)  # no checkpoint yet: nothing to compare
     env_kwargs, _, preset, encoder = vizdoom_env_settings(maze="3x3")
     ckpt = tmp_path / "seed0" / "checkpoint.pt"  # a checkpoint of that run at 64 env steps (its meta is read)
@@ -185,7 +187,7 @@ def test_vizdoom_example_evaluates_a_finished_run_again_under_other_evaluation_f
     from torchrl_sfl.agents import save_checkpoint
     from torchrl_sfl.envs.vizdoom_protocol import vizdoom_env_settings
 
-    base = ["--maze", "3x3", "--num-envs", "2", "--frames", "640", "--out", str(tmp_path)]
+    base = ["--maze", "3x3", "--num-envs", "2", "--frames", "640", "--out", str(tmp_path), "--encoder", "cpu"]
     args = vizdoom_example.parse_args(base)
     env_kwargs, _, preset, encoder = vizdoom_env_settings(maze="3x3")
     ckpt = tmp_path / "seed0" / "checkpoint.pt"

@@ -10,8 +10,9 @@ import torch
 
 from torchrl_sfl.pretraining import FrozenStackEncoder
 from torchrl_sfl.pretraining.data import PRETRAIN_SEED_BASE
-from torchrl_sfl.pretraining.weights import (SHIPPED_COMMAND, SHIPPED_SHA256, SHIPPED_WEIGHTS, load_pretrained,
-                                             read_record, shipped_weights)
+from torchrl_sfl.pretraining.weights import (SHIPPED_COMMAND, SHIPPED_LABEL, SHIPPED_SHA256, SHIPPED_WEIGHTS,
+                                             load_pretrained, read_record, resolve_weights, shipped_weights,
+                                             weights_label)
 
 
 def test_shipped_weights_load_with_their_published_hash_and_small():
@@ -68,6 +69,11 @@ def test_the_vizdoom_example_defaults_to_the_shipped_encoder_on_cpu_presets(tmp_
     assert args.overrides == {}  # the fixed-feature agent settings come from vizdoom_config, not --set
     config = recipe.make_config(args, "vizdoom-cpu-fixed", seed=0, fixed_encoder=True)
     assert (config.frames_per_update, config.delta_add, config.feature_train_frames) == (8, 0.9, 0)
+    from torchrl_sfl.envs.vizdoom_protocol import vizdoom_env_settings
+
+    env_kwargs, _, preset, encoder = vizdoom_env_settings(maze="5x5", encoder=args.encoder)
+    recorded = recipe.run_args(args, 0, env_kwargs, preset, encoder)
+    assert recorded["--encoder"] == "pretrained" and recorded["--encoder-weights"] == SHIPPED_LABEL
     assert recipe.parse_args(["--out", str(tmp_path), "--encoder", "cpu"]).encoder == "cpu"
     assert recipe.parse_args(["--out", str(tmp_path), "--preset", "vizdoom-fixed"]).encoder is None  # paper
 
@@ -97,3 +103,14 @@ def test_shipped_encoder_policy_step_embeds_the_newest_frames_with_the_same_bits
             assert torch.equal(enc.step_features(obs, cache), enc(obs)), t
             assert cache["encoded"] - before == {0: 32, 4: 7 + 4, 5: 7 + 4}.get(t, 8), t
     assert not cache.get("disabled") and cache["reused"] == 3 * (8 * 3 + 7 * 2)  # t = 1, 2, 3; t = 4, 5
+
+
+def test_runs_record_the_shipped_weights_by_hash_and_read_them_back(tmp_path):
+    """A run records the shipped file as ``shipped:<hash>`` (it resumes after a reinstall moves
+    the package), any other file by its path; both resolve to the file."""
+    assert weights_label(SHIPPED_WEIGHTS) == SHIPPED_LABEL and resolve_weights(SHIPPED_LABEL) == SHIPPED_WEIGHTS
+    other = tmp_path / "encoder.pt"
+    other.write_bytes(SHIPPED_WEIGHTS.read_bytes())  # the same bytes elsewhere: a user's file, by path
+    assert weights_label(other) == str(other) and resolve_weights(str(other)) == other
+    with pytest.raises(ValueError, match="another torchrl-sfl"):
+        resolve_weights("shipped:000000000000")

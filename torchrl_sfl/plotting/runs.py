@@ -143,9 +143,11 @@ def _encoder(kind: str, run_args: dict, world, obs_shape: tuple, feature_dim: in
         return MiniGridEncoder(grid_size=obs_shape[0], feature_dim=feature_dim), ("pixels", "goal_pixels",
                                                                                   torch.uint8, 1)
     from torchrl_sfl.evaluation.pose_diagnostics import vizdoom_encoder
+    from torchrl_sfl.pretraining.weights import resolve_weights
 
+    weights = run_args.get("--encoder-weights")
     choice = vizdoom_encoder(run_args.get("--encoder") or "cpu", world.geometry,
-                             weights=run_args.get("--encoder-weights"))
+                             weights=resolve_weights(weights) if weights else None)
     return choice.encoder, (choice.obs_key, choice.goal_key, choice.obs_dtype, choice.frame_stack)
 
 

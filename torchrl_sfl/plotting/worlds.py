@@ -378,7 +378,10 @@ def world_from_run_args(run_args: Mapping[str, Any], *, obs_key: str = "pixels",
         from torchrl_sfl.envs.vizdoom_protocol import vizdoom_env_settings
 
         encoder = run_args.get("--encoder")
+        from torchrl_sfl.pretraining.weights import resolve_weights
+
         weights = run_args.get("--encoder-weights")
+        weights = resolve_weights(weights) if weights else None  # (the shipped file is recorded by hash)
         if encoder == "pretrained" and weights and not Path(weights).is_file():
             raise FileNotFoundError(f"the run's pretrained encoder weights {weights} do not exist: put them back "
                                     "there (the checkpoint holds the encoder, but its frame format is read from them)")

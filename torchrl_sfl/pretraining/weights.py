@@ -47,6 +47,9 @@ __all__ = [
     "SHIPPED_COMMAND",
     "SHIPPED_SHA256",
     "shipped_weights",
+    "SHIPPED_LABEL",
+    "weights_label",
+    "resolve_weights",
 ]
 
 #: The ``format`` entry of a weights file.
@@ -67,6 +70,41 @@ SHIPPED_COMMAND = ("python -m torchrl_sfl.pretraining --preset cpu --steps 10000
 #: The weights hash of :data:`SHIPPED_WEIGHTS` (``weights_sha256`` of its record): a file that
 #: does not match it is not the one the docs measured.
 SHIPPED_SHA256 = "9e8b45c76bbe9e2fe1bd541a89e560d9776a5346067cde6558c36340984efa82"
+
+
+#: How a run records the shipped weights (its ``--encoder-weights``): by hash, not by the
+#: installation's path, so that a run resumes after the package moves or is reinstalled.
+SHIPPED_LABEL = "shipped:" + SHIPPED_SHA256[:12]
+
+
+def weights_label(path: str | os.PathLike) -> str:
+    """What a run records for its weights file: :data:`SHIPPED_LABEL` for the shipped file,
+    else the path.
+
+    Example:
+        >>> weights_label(SHIPPED_WEIGHTS) == SHIPPED_LABEL, weights_label("runs/p/encoder.pt")
+        (True, 'runs/p/encoder.pt')
+    """
+    path = Path(path)
+    if path.is_file() and SHIPPED_WEIGHTS.is_file() and path.resolve() == SHIPPED_WEIGHTS.resolve():
+        return SHIPPED_LABEL
+    return str(path)
+
+
+def resolve_weights(label: str | os.PathLike) -> Path:
+    """The weights file a run's recorded ``--encoder-weights`` names (:func:`weights_label`).
+
+    Raises:
+        ValueError: the run used shipped weights of another hash than this installation ships.
+        FileNotFoundError: the shipped weights are missing from this installation.
+    """
+    text = str(label)
+    if text == SHIPPED_LABEL:
+        return shipped_weights()
+    if text.startswith("shipped:"):
+        raise ValueError(f"the run used the weights shipped with another torchrl-sfl ({text}); this installation "
+                         f"ships {SHIPPED_LABEL}: install that version, or pass its weights file")
+    return Path(text)
 
 
 def shipped_weights() -> Path:

@@ -81,6 +81,7 @@ from torchrl_sfl.evaluation.pose_diagnostics import build_vizdoom_agent, make_vi
 from torchrl_sfl.modules.oracle import ORACLE_ENCODER
 from torchrl_sfl.modules.vizdoom_encoder import VIZDOOM_ENCODER_PRESETS
 from torchrl_sfl.pretraining.encoder import PRETRAINED_ENCODER
+from torchrl_sfl.pretraining.weights import weights_label
 from torchrl_sfl.recipes.options import (add_config_options, command_parser, config_overrides, explain,
                                          given_options, normalize_argv, override_items)
 from torchrl_sfl.recipes.progress import EvalProgress
@@ -328,7 +329,8 @@ def run_args(args: argparse.Namespace, seed: int, env_kwargs: dict, preset: str,
         "--start": None if args.start is None else ",".join(f"{float(v):g}" for v in args.start.split(",")),
         "--preset": preset,
         "--encoder": encoder_preset,
-        "--encoder-weights": str(encoder_weights(args)) if encoder_preset == PRETRAINED_ENCODER else None,
+        # the shipped file by its hash (a reinstalled package resumes), another file by its path
+        "--encoder-weights": weights_label(encoder_weights(args)) if encoder_preset == PRETRAINED_ENCODER else None,
         "--seed": seed,
         "--num-envs": args.num_envs,
         "--set": format_overrides(args.overrides),
