@@ -9,7 +9,7 @@ goal inside the step budget, beside uniform random actions on the same tasks) an
 ground-truth diagnostics of the landmark graph (landmark coverage of the map and
 localisation error against the true poses).
 
-    torchrl-sfl train --env vizdoom                      # demo: generated 5x5 maze, ~15 min
+    torchrl-sfl train --env vizdoom                      # demo: generated 5x5 maze, ~7-11 min
     torchrl-sfl train --env vizdoom --wad ../shared/maps/sptm/deepmind_small.wad_manymaps_test.wad \\
         --map map05 --protocol fixed --frames 200000     # Test-1, fixed spawn (disc protocol)
     torchrl-sfl train --env vizdoom --wad ../shared/maps/sptm/office2.wad_manymaps_test.wad \\
