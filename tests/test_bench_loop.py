@@ -49,7 +49,8 @@ def test_stack_encoding_switches_frame_sharing_and_the_row_copy_storage_off_and_
     before = ViZDoomEncoder.slice_features, ViZDoomEncoder.step_features
     with stack_encoding():
         assert ViZDoomEncoder.slice_features is None and ViZDoomEncoder.step_features is None
-        assert type(build.build_sfl_replay(build.SFLConfig.preset("minigrid-fourroom")).storage) is not RowCopyTensorStorage
+        replay = build.build_sfl_replay(build.SFLConfig.preset("minigrid-fourroom"))
+        assert type(replay.storage) is not RowCopyTensorStorage
     assert (ViZDoomEncoder.slice_features, ViZDoomEncoder.step_features) == before
     assert build.RowCopyTensorStorage is RowCopyTensorStorage
     with stack_encoding(False):

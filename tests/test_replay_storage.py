@@ -83,4 +83,5 @@ def test_row_copy_storage_other_layouts_and_checkpoints_match_lazy_storage():
     lazy = TensorDictReplayBuffer(storage=LazyTensorStorage(8))
     lazy.extend(td)
     got, want = plain.get(torch.tensor([4, 0])), lazy.storage.get(torch.tensor([4, 0]))
-    assert torch.equal(got["x"], want["x"]) and list(got.get_non_tensor("tag")) == list(want.get_non_tensor("tag")) == ["a", "a"]
+    assert torch.equal(got["x"], want["x"])
+    assert list(got.get_non_tensor("tag")) == list(want.get_non_tensor("tag")) == ["a", "a"]

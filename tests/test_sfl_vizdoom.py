@@ -59,7 +59,8 @@ def test_encoder_shapes_norm_and_per_frame_sharing():
 
 def _overlapping_slices(B: int, L: int, seed: int = 0) -> torch.Tensor:
     """``(B, L, 4, 60, 80)`` slices of CatFrames-like stacks: stack t + 1 is stack t shifted by a frame."""
-    frames = torch.randint(0, 256, (B, L + 3, 1, 60, 80), dtype=torch.uint8, generator=torch.Generator().manual_seed(seed))
+    gen = torch.Generator().manual_seed(seed)
+    frames = torch.randint(0, 256, (B, L + 3, 1, 60, 80), dtype=torch.uint8, generator=gen)
     return torch.stack([frames[:, t : t + 4].flatten(2, 3) for t in range(L)], 1)
 
 
