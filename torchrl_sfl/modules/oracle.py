@@ -17,10 +17,9 @@ import numpy as np
 import torch
 from torch import nn
 
-from torchrl_sfl.agents.config import FIXED_FEATURE_AGENT_SETTINGS
 from torchrl_sfl.modules.encoders import fixed_norm
 
-__all__ = ["ORACLE_AGENT_SETTINGS", "ORACLE_ENCODER", "ORACLE_SETTINGS", "OraclePoseEncoder", "geodesic_rbf_table",
+__all__ = ["ORACLE_ENCODER", "ORACLE_SETTINGS", "OraclePoseEncoder", "geodesic_rbf_table",
            "oracle_centers"]
 
 #: The name that selects the oracle encoder where an encoder preset is chosen
@@ -32,9 +31,6 @@ ORACLE_ENCODER = "oracle"
 #: docs/ablations.md has the position-and-heading code it replaced (centres every 40 units,
 #: straight-line distances, no gaze block).
 ORACLE_SETTINGS = dict(spacing=80.0, gaze=80.0, geodesic=True)
-#: The agent settings of the oracle rows: those of every fixed-feature run,
-#: :data:`~torchrl_sfl.agents.config.FIXED_FEATURE_AGENT_SETTINGS` (the same dict).
-ORACLE_AGENT_SETTINGS = FIXED_FEATURE_AGENT_SETTINGS
 
 
 def oracle_centers(geometry, spacing: float = 40.0) -> torch.Tensor:
@@ -281,3 +277,14 @@ class OraclePoseEncoder(nn.Module):
         position = torch.cat([share * fixed_norm(b, 1.0) for b in blocks], dim=-1)
         feats = torch.cat([math.sqrt(1.0 - w) * position, math.sqrt(w) * fixed_norm(head, 1.0)], dim=-1)
         return (self.out_norm * feats).reshape(*batch, self.feature_dim)
+
+
+def __getattr__(name: str):
+    # ORACLE_AGENT_SETTINGS, the agent settings of the oracle rows: those of every fixed-feature
+    # run, :data:`~torchrl_sfl.agents.config.FIXED_FEATURE_AGENT_SETTINGS` (the same dict), read
+    # when asked for (torchrl_sfl.agents imports this package: no import at load time)
+    if name == "ORACLE_AGENT_SETTINGS":
+        from torchrl_sfl.agents.config import FIXED_FEATURE_AGENT_SETTINGS
+
+        return FIXED_FEATURE_AGENT_SETTINGS
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
