@@ -382,3 +382,45 @@ def test_geodesic_vs_visibility_graph(seed, loops, objects, max_err):
     err = ours - truth
     assert err.min() >= -1e-6
     assert err.max() <= max_err
+
+
+def test_a_pillar_closed_by_two_sided_impassable_lines_is_not_free_space():
+    # a room and a pillar whose walls are two-sided (no orientation): the ray test alone calls
+    # the pillar's inside "inside"; reachability from a point in the room puts it in the void
+    outer = _box(512, 512)
+    p0, p1 = 192.0, 320.0
+    pillar = np.array([[[p0, p0], [p1, p0]], [[p1, p0], [p1, p1]], [[p1, p1], [p0, p1]], [[p0, p1], [p0, p0]]])
+    walls = np.concatenate([outer, pillar])
+    one_sided = np.array([True] * 4 + [False] * 4)
+    plain = MapGeometry(walls, one_sided=one_sided)
+    assert plain.is_free(256, 256), "without reachability the pillar's inside counts as free"
+    geo = MapGeometry(walls, one_sided=one_sided, reachable_from=(64, 64))
+    assert not geo.is_free(256, 256) and geo.is_free(64, 64) and geo.is_free(400, 256)
+    assert geo.reachable(256, 256) is False and geo.reachable(100, 100) is True
+    grid = geo.occupancy(resolution=8.0, player_radius=16.0)
+    iy, ix = grid.world_to_cell((256, 256))
+    assert not grid.inside[iy, ix] and not grid.free[iy, ix]
+    assert grid.largest_component().sum() == grid.free.sum() == plain.occupancy(8.0, 16.0).largest_component().sum()
+    # a point on the pillar's wall cells counts when the room beside it is reachable (r = 0 grids)
+    assert geo.reachable(p0 - 1.0, 256.0)
+    with pytest.raises(ValueError, match="reachable_from"):
+        MapGeometry(walls, reachable_from=(1.0, float("nan")))
+
+
+@needs_sptm
+@pytest.mark.parametrize("name,pillar", [("office1.wad_manymaps_test.wad", (1172.0, -508.0))])
+def test_sptm_pillars_and_closed_rooms_are_not_free(name, pillar):
+    # office1 (Test-4) has sectors closed by impassable two-sided lines: before reachability
+    # they were free islands (10 components); the start's component is now all the free space
+    from scipy import ndimage
+
+    geo = MapGeometry.from_wad(SPTM / name, "MAP05")
+    assert geo.reachable_from is not None
+    grid = geo.occupancy(8.0, 16.0)
+    _, n = ndimage.label(grid.free)
+    assert n == 1
+    assert not geo.is_free(*pillar)
+    data = read_map(SPTM / name, "MAP05")
+    plain = MapGeometry(*data.blocking_walls()[:1], one_sided=data.blocking_walls()[1], bbox=geo.bbox)
+    assert plain.is_free(*pillar)
+    assert int(grid.free.sum()) == int(plain.occupancy(8.0, 16.0).largest_component().sum())

@@ -177,6 +177,17 @@ def test_pose_outside_free_space_raises(train_env):
         train_env.reset(TensorDict({"start_pose": torch.tensor([1.0, 2.0])}, batch_size=[]))
 
 
+@pytest.mark.skipif(not (SPTM / "office1.wad_manymaps_test.wad").is_file(), reason="SPTM maps not found")
+def test_a_start_pose_inside_a_pillar_is_refused():
+    # office1 (Test-4): a sector closed by impassable two-sided lines; the ray test alone said "free"
+    env = ViZDoomGoalEnv(wad=SPTM / "office1.wad_manymaps_test.wad", map="MAP05", seed=0)
+    try:
+        with pytest.raises(ValueError, match=r"start_pose=\[1172.0, -508.0.*not in free space"):
+            _reset(env, start=(1172.0, -508.0, 0.0))
+    finally:
+        env.close()
+
+
 def test_bad_construction_arguments(tmp_path):
     with pytest.raises(FileNotFoundError, match="does not exist"):
         ViZDoomGoalEnv(wad=tmp_path / "missing.wad")

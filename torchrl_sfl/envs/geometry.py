@@ -35,6 +35,7 @@ from pathlib import Path
 from typing import Sequence
 
 import numpy as np
+from scipy import ndimage
 
 from torchrl_sfl.envs.occupancy import OccupancyGrid, _label_components, grid_adjacency
 from torchrl_sfl.envs.wad import read_map
@@ -61,6 +62,10 @@ class MapGeometry:
             outside.
         obstacles: ``(M, 3)`` solid things ``x, y, radius`` (square, like Doom's collision).
         things: ``(T, 4)`` ``x, y, angle, type`` of the map's things (informational).
+        reachable_from: ``(x, y)``: free space is only the part a player can walk to from this
+            point (so the inside of a solid pillar drawn as a sector closed by impassable
+            two-sided lines, or a closed-off room, is not free). :meth:`from_wad` sets the map's
+            player-1 start. None: every inside point counts.
 
     Example:
         >>> import numpy as np
@@ -80,6 +85,7 @@ class MapGeometry:
         one_sided: np.ndarray | None = None,
         obstacles: np.ndarray | None = None,
         things: np.ndarray | None = None,
+        reachable_from: Sequence[float] | None = None,
     ) -> None:
         walls = np.asarray(walls, float)
         if walls.ndim != 3 or walls.shape[1:] != (2, 2):
@@ -99,6 +105,12 @@ class MapGeometry:
         if len(bbox) != 4 or bbox[2] <= bbox[0] or bbox[3] <= bbox[1]:
             raise ValueError(f"bbox={bbox} must be (xmin, ymin, xmax, ymax) with xmax > xmin, ymax > ymin")
         self.bbox: tuple[float, float, float, float] = bbox  # type: ignore[assignment]
+        if reachable_from is not None:
+            reachable_from = tuple(float(v) for v in np.asarray(reachable_from, float).reshape(-1))
+            if len(reachable_from) != 2 or not all(math.isfinite(v) for v in reachable_from):
+                raise ValueError(f"reachable_from={reachable_from} must be a finite point (x, y)")
+        self.reachable_from: tuple[float, float] | None = reachable_from  # type: ignore[assignment]
+        self._reach: tuple[np.ndarray, np.ndarray, tuple[float, float]] | None = None
         self._grids: dict[tuple[float, float], OccupancyGrid] = {}
         self._fields: dict[tuple, np.ndarray] = {}
 
@@ -116,7 +128,9 @@ class MapGeometry:
         walls, one_sided = data.blocking_walls()
         v = data.vertices
         bbox = (v[:, 0].min(), v[:, 1].min(), v[:, 0].max(), v[:, 1].max())
-        geo = cls(walls, bbox=bbox, one_sided=one_sided, things=data.things)
+        starts = data.things[data.things[:, 3] == 1] if len(data.things) else data.things
+        geo = cls(walls, bbox=bbox, one_sided=one_sided, things=data.things,
+                  reachable_from=tuple(starts[0, :2]) if len(starts) else None)
         geo.source = (str(path), map_name.upper())
         return geo
 
@@ -169,15 +183,73 @@ class MapGeometry:
             res |= ((np.abs(x - o[:, 0]) < r + o[:, 2]) & (np.abs(y - o[:, 1]) < r + o[:, 2])).any(-1)
         return res
 
+    #: Cell size (map units) of the raster that :meth:`reachable` reads.
+    REACH_RESOLUTION = 8.0
+
+    def _reach_mask(self) -> tuple[np.ndarray, np.ndarray, tuple[float, float]]:
+        """(reachable, open, origin) on a :attr:`REACH_RESOLUTION` raster (cached).
+
+        ``open`` cells are inside the map and crossed by no blocking wall; walls are drawn as
+        the cells they cross, a 4-connected barrier, so the 4-connected component of open
+        cells that holds :attr:`reachable_from` is the space a player can walk to from there.
+        """
+        if self._reach is None:
+            h = self.REACH_RESOLUTION
+            xmin, ymin, xmax, ymax = self.bbox
+            xs = xmin + (np.arange(int(math.ceil((xmax - xmin) / h))) + 0.5) * h
+            ys = ymin + (np.arange(int(math.ceil((ymax - ymin) / h))) + 0.5) * h
+            if self.one_sided.any():
+                inside = self._inside(*np.meshgrid(xs, ys))
+            else:
+                inside = self._border_outside(xs, ys)
+            open_ = inside & ~self._wall_mask(xs, ys, 0.5 * h * (1 + 1e-9))
+            lab, _ = ndimage.label(open_)
+            c = np.floor((np.asarray(self.reachable_from) - (xmin, ymin)) / h).astype(int)[::-1]
+            cy, cx = np.clip(c[0], 0, len(ys) - 1), np.clip(c[1], 0, len(xs) - 1)
+            if not open_[cy, cx]:  # the point lies on a wall's cells: its nearest open cell
+                fy, fx = np.nonzero(open_)
+                if len(fy) == 0:
+                    raise ValueError("the map has no open space to reach")
+                k = int(np.argmin((fy - cy) ** 2 + (fx - cx) ** 2))
+                cy, cx = fy[k], fx[k]
+            self._reach = (lab == lab[cy, cx], open_, (xmin, ymin))
+        return self._reach
+
+    def reachable(self, x: np.ndarray | float, y: np.ndarray | float) -> np.ndarray | bool:
+        """Whether a player could walk from :attr:`reachable_from` to ``(x, y)`` (True
+        everywhere when it is None), read from a :attr:`REACH_RESOLUTION`-unit raster.
+
+        A point on a cell that a wall crosses counts when a cell next to it is reachable.
+        """
+        xa, ya = np.broadcast_arrays(np.asarray(x, float), np.asarray(y, float))
+        if self.reachable_from is None:
+            out = np.ones(xa.shape, bool)
+            return out if out.ndim else bool(out)
+        reach, open_, (x0, y0) = self._reach_mask()
+        h = self.REACH_RESOLUTION
+        ny, nx = reach.shape
+        ix = np.floor((xa - x0) / h).astype(np.int64)
+        iy = np.floor((ya - y0) / h).astype(np.int64)
+        inb = (ix >= 0) & (ix < nx) & (iy >= 0) & (iy < ny)
+        ixc, iyc = np.clip(ix, 0, nx - 1), np.clip(iy, 0, ny - 1)
+        out = inb & reach[iyc, ixc]
+        crossed = inb & ~open_[iyc, ixc]
+        if crossed.any():
+            near = ndimage.binary_dilation(reach, structure=np.ones((3, 3), bool))
+            out |= crossed & near[iyc, ixc]
+        return out if out.ndim else bool(out)
+
     def is_free(self, x: float, y: float, player_radius: float = 16.0) -> bool:
-        """Whether a player (square of half-side ``player_radius``) fits at ``(x, y)`` (exact)."""
+        """Whether a player (square of half-side ``player_radius``) fits at ``(x, y)`` (exact),
+        at a point it can walk to (:meth:`reachable`)."""
         if self.one_sided.any():
             inside = bool(self._inside(np.float64(x), np.float64(y)))
         else:  # unoriented walls: outside = connected to the border, read from an 8-unit grid
             grid = self.occupancy(8.0, 0.0)
             c = grid.world_to_cell(np.array([x, y], float))
             inside = bool(grid.in_bounds(c)) and bool(grid.inside[c[0], c[1]])
-        return inside and not bool(self._touches_wall(np.float64(x), np.float64(y), float(player_radius)))
+        return (inside and not bool(self._touches_wall(np.float64(x), np.float64(y), float(player_radius)))
+                and bool(self.reachable(x, y)))
 
     # -- occupancy ---------------------------------------------------------------------------
     def occupancy(self, resolution: float = 8.0, player_radius: float = 16.0) -> OccupancyGrid:
@@ -200,7 +272,10 @@ class MapGeometry:
         blocked = self._wall_mask(xs, ys, r)
         for ox, oy, orad in self.obstacles:
             blocked |= (np.abs(X - ox) < r + orad) & (np.abs(Y - oy) < r + orad)
-        grid = OccupancyGrid(free=inside & ~blocked, inside=inside, origin=(xmin, ymin),
+        if self.reachable_from is not None:
+            inside = inside & self.reachable(X, Y)
+        free = inside & ~blocked
+        grid = OccupancyGrid(free=free, inside=inside, origin=(xmin, ymin),
                              resolution=float(resolution), player_radius=r)
         self._grids[key] = grid
         return grid
