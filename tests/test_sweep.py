@@ -163,6 +163,18 @@ def test_a_grid_on_ray_resumes_a_killed_trial_from_its_checkpoint_and_tables_bot
         assert row["level"] == "fourroom" and row["seeds"] == ["0", "1"] and row["env_steps"] == [frames, frames]
         md = (storage / "sweep_results.md").read_text()
         assert "| sfl-minigrid | fourroom | 2 |" in md and "2 of 2 trials finished" in md
+        # and the learning curves of both seeds, from their logs (torchrl-sfl plot curves <storage>)
+        from PIL import Image
+
+        from torchrl_sfl.plotting.curves import curves_figure_size
+        from torchrl_sfl.sweep import expand, write_curves
+
+        with Image.open(storage / "sweep_curves.png") as im:  # one panel: the row of two seeds
+            assert im.format == "PNG" and im.size == curves_figure_size(1)
+        cells = expand({"seed": [0, 1]}, argv[argv.index("--") + 1:])
+        assert write_curves(storage, cells) == storage / "sweep_curves.png"
+        assert write_curves(tmp_path / "empty", expand({"seed": [0]})) is None  # no logs: no picture
+        assert "sweep_curves.png" in out
         assert "[2/2" in out
         # the same command again reruns nothing
         assert cli_main(argv) == 0

@@ -7,8 +7,8 @@ and ``docs/sweep.md``). Ray is an optional dependency: ``pip install 'torchrl-sf
 """
 
 from torchrl_sfl.sweep.grid import Cell, expand, load_grid, parse_axis
-from torchrl_sfl.sweep.report import aggregate, to_markdown, write_report
+from torchrl_sfl.sweep.report import aggregate, to_markdown, write_curves, write_report
 from torchrl_sfl.sweep.trial import Trial, prepare, run_trial
 
 __all__ = ["Cell", "Trial", "aggregate", "expand", "load_grid", "parse_axis", "prepare", "run_trial", "to_markdown",
-           "write_report"]
+           "write_curves", "write_report"]

@@ -129,12 +129,13 @@ def main(argv: list[str] | None = None, *, prog: str = "torchrl-sfl sweep") -> i
                 raise
             print(f"{prog}: {e}", file=sys.stderr)
             return 2
-    from torchrl_sfl.sweep.report import write_report
+    from torchrl_sfl.sweep.report import write_curves, write_report
 
     entries = [(t.cell, t.result()) for t in trials]
     md, js, table = write_report(storage, entries, folders=names, extra={"failed": failed})
+    png = write_curves(storage, [t.cell for t in trials])
     print(table)
-    print(f"written: {md}, {js}")
+    print(f"written: {md}, {js}" + (f", {png}" if png else ""))
     missing = [t.cell.name for t, (_, r) in zip(trials, entries) if r is None]
     if missing and not args.report:
         print(f"{len(missing)} trials did not finish: {', '.join(missing)}; the same command resumes them",

@@ -114,3 +114,32 @@ def write_report(storage: str | Path, entries: Sequence[tuple[Cell, dict | None]
                **(extra or {})}
     atomic_write_text(json.dumps(_jsonable(payload), indent=2, default=str) + "\n", json_path)
     return md_path, json_path, table
+
+
+def write_curves(storage: str | Path, cells: Sequence[Cell]) -> Path | None:
+    """``<storage>/sweep_curves.png``: learning curves of the grid, a panel per row group of the
+    table (cells alike but for the seed), a thin line per seed and the mean, per evaluation
+    level (:func:`torchrl_sfl.plotting.curves.load_curves` of each cell's run folder, drawn by
+    ``plot_curves`` as ``torchrl-sfl plot curves`` draws them); None when no cell has logged an
+    evaluation yet. Written to a temporary name first, then moved into place.
+    """
+    from torchrl_sfl.plotting.curves import load_curves, plot_curves
+
+    storage = Path(storage)
+    curves: dict = {}
+    for cell in cells:
+        try:
+            found = load_curves([storage / cell.name])
+        except FileNotFoundError:
+            continue
+        group = " ".join([cell.recipe, *(f"{k}={v}" for k, v in _group(cell)[1:])])
+        seed = cell.label(without=[k for k in cell.axes if k != "seed"])
+        for by_metric in found.values():
+            for metric, series in by_metric.items():
+                for values in series.values():
+                    curves.setdefault(group, {}).setdefault(metric, {})[seed] = values
+    if not curves:
+        return None
+    out = storage / "sweep_curves.png"
+    plot_curves(curves, storage / ".sweep_curves.tmp.png", title=f"sweep {storage.name}").replace(out)
+    return out
