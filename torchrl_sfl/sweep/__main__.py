@@ -5,7 +5,7 @@ runs on Ray, and their success table over seeds.
         -- --frames 20000 --eval-episodes 20
     torchrl-sfl sweep --storage /shared/sweep --grid grid.yaml --address auto   # a running cluster
     torchrl-sfl sweep --storage runs/sweep --grid grid.json --dry-run           # the cells, their folders
-    torchrl-sfl sweep --storage runs/sweep --grid grid.json --report            # the table only
+    torchrl-sfl sweep --storage runs/sweep --grid grid.json --report            # the table and curves only
 
 Each cell of the grid (every combination of the axes' values) is one ``torchrl-sfl train`` run
 with the cell's flags and the arguments after ``--``, in its own folder
@@ -47,7 +47,7 @@ def build_parser(prog: str = "torchrl-sfl sweep") -> argparse.ArgumentParser:
     p.add_argument("--max-retries", type=int, default=3,
                    help="how often a trial whose worker died runs again, from its checkpoint (default 3)")
     p.add_argument("--dry-run", action="store_true", help="list the cells, their folders and state; run nothing")
-    p.add_argument("--report", action="store_true", help="write the results table from the run folders; run nothing")
+    p.add_argument("--report", action="store_true", help="write the results table and curves from the run folders; run nothing")
     return p
 
 
