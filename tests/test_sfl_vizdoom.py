@@ -155,8 +155,10 @@ def test_with_shared_features_same_features_gradient_up_to_rounding():
     old = run()
     assert torch.equal(new[0], old[0]) and torch.equal(new[1], old[1])
     assert torch.equal(new[0][:, 1:], new[1][:, :-1])
+    # the gradients sum the same terms in another order: float32 rounding, relative to their size
+    # (they reach hundreds to thousands here; a wrong gradient differs by O(1) of its norm)
     for a, b in zip(new[2], old[2]):
-        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
+        assert (a - b).norm() <= 1e-5 * a.norm(), float((a - b).norm() / a.norm())
 
 
 def test_step_features_reuse_the_previous_frames_and_equal_encoding_the_stacks():
