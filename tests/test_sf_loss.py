@@ -526,3 +526,84 @@ def test_precomputed_features_give_the_same_losses_and_gradients():
     torch.testing.assert_close(got_t["loss_tcl"], ref_t["loss_tcl"])
     for g, p in zip(ref_enc, enc.parameters()):
         torch.testing.assert_close(p.grad, g, rtol=1e-4, atol=1e-6)
+
+
+class _FullHead(SuccessorFeatureNetwork):
+    """The SF network without its per-action shortcuts: the loss falls back to the full forward."""
+
+    def __getattribute__(self, name):
+        if name in ("action_mean", "at_actions"):
+            raise AttributeError(name)
+        return super().__getattribute__(name)
+
+
+@pytest.mark.parametrize("batch_norm", [False, True])
+def test_per_action_head_gives_the_losses_and_gradients_of_the_full_forward(batch_norm):
+    # the loss reads mean_a psi(s', a) through the averaged head and psi(s, a_t) through the
+    # taken action's rows only; both must equal the full (A, d) forward up to rounding,
+    # BatchNorm in train mode (online) and eval mode (target) included
+    torch.manual_seed(3)
+    B, T, A, d = 4, 12, 7, 40
+    fast = SuccessorFeatureNetwork(feature_dim=d, num_actions=A, hidden=(32, 16), batch_norm=batch_norm,
+                                   output_scale=10.0)
+    full = _FullHead(feature_dim=d, num_actions=A, hidden=(32, 16), batch_norm=batch_norm, output_scale=10.0)
+    full.load_state_dict(fast.state_dict())
+    assert not hasattr(full, "at_actions") and hasattr(fast, "at_actions")
+    td = TensorDict({"pixels": torch.zeros(B, T, 1), "action": torch.randint(0, A, (B, T)),
+                     "exploring": torch.rand(B, T) < 0.8, "features": torch.randn(B, T, d),
+                     "next": {"pixels": torch.zeros(B, T, 1), "features": torch.randn(B, T, d),
+                              "terminated": torch.rand(B, T, 1) < 0.1}}, [B, T])
+    td["next", "features"][:, :-1] = td["features"][:, 1:]
+    out, grads = [], []
+    for net in (fast, full):
+        loss_fn = SuccessorFeatureLoss(SuccessorFeatureModel(nn.Identity(), net), gamma=0.95, n_steps=3,
+                                       delta_clip=1000.0)
+        with torch.no_grad():  # a target different from the online net, BatchNorm statistics included
+            for p in loss_fn.target_sf_net_params.values(True, True):
+                if p.is_floating_point():
+                    p.mul_(0.5).add_(0.1)
+        res = loss_fn(td)
+        res["loss_sf"].backward()
+        out.append(res)
+        grads.append({k: v.grad.clone() for k, v in loss_fn.sf_net_params.items(True, True) if v.grad is not None})
+    torch.testing.assert_close(out[0]["loss_sf"], out[1]["loss_sf"], rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(out[0]["sf_td_error"], out[1]["sf_td_error"], rtol=1e-5, atol=1e-6)
+    assert grads[0].keys() == grads[1].keys() and len(grads[0]) > 0
+    for k in grads[0]:  # by norm: a linear bias before BatchNorm has a gradient of rounding noise only
+        assert float((grads[0][k] - grads[1][k]).norm()) <= 1e-5 * float(grads[1][k].norm()) + 1e-5, k
+
+
+def test_per_action_head_methods_match_the_forward_and_refuse_bad_input():
+    torch.manual_seed(0)
+    net = SuccessorFeatureNetwork(feature_dim=8, num_actions=3, hidden=(16,), output_scale=5.0).eval()
+    x = torch.randn(2, 5, 8)
+    a = torch.tensor([[0, 2, 2, 1, 0], [1, 1, 1, 1, 1]])  # every action, and a batch row with one only
+    ref = net(x)
+    torch.testing.assert_close(net.action_mean(x), ref.mean(-2))
+    torch.testing.assert_close(net.at_actions(x, a), ref.gather(-2, a[..., None, None].expand(2, 5, 1, 8)).squeeze(-2))
+    with pytest.raises(ValueError, match="width 8"):
+        net.action_mean(torch.randn(3, 7))
+    with pytest.raises(ValueError, match="does not match"):
+        net.at_actions(x, a[:, :4])
+    with pytest.raises(ValueError, match=r"0\.\.2"):
+        net.at_actions(x, torch.full((2, 5), 3))
+
+
+def test_make_adam_is_fused_and_steps_like_the_default():
+    from torchrl_sfl.agents.build import make_adam
+
+    torch.manual_seed(0)
+    a, b = nn.Linear(6, 4), nn.Linear(6, 4)
+    b.load_state_dict(a.state_dict())
+    opt_a, opt_b = make_adam(a.parameters(), lr=1e-2), torch.optim.Adam(b.parameters(), lr=1e-2)
+    assert opt_a.defaults["fused"] is True
+    x = torch.randn(16, 6)
+    for _ in range(5):
+        for net, opt in ((a, opt_a), (b, opt_b)):
+            opt.zero_grad()
+            (net(x) ** 2).mean().backward()
+            opt.step()
+    for p, q in zip(a.parameters(), b.parameters()):
+        torch.testing.assert_close(p, q, rtol=1e-5, atol=1e-6)
+    with pytest.raises(ValueError):
+        make_adam(nn.Linear(2, 2).parameters(), lr=-1.0)

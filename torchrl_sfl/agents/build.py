@@ -26,7 +26,7 @@ from torchrl_sfl.objectives.target import HardUpdateWithBuffers
 from torchrl_sfl.policies.frontier import FrontierExplorationPolicy
 from torchrl_sfl.transforms.landmark import LandmarkGraphTransform
 
-__all__ = ["FEATURE_LR", "build_sfl_modules", "build_sfl_losses", "build_sfl_replay", "build_sfl_optimizers",
+__all__ = ["FEATURE_LR", "make_adam", "build_sfl_modules", "build_sfl_losses", "build_sfl_replay", "build_sfl_optimizers",
            "build_sfl_target_updater"]
 
 #: learning rate of the feature (time-contrastive) optimiser; pass your own optimiser for another
@@ -185,15 +185,34 @@ def build_sfl_replay(config: SFLConfig) -> TensorDictReplayBuffer:
     )
 
 
+def make_adam(params, *, lr: float) -> torch.optim.Adam:
+    """``torch.optim.Adam`` with the fused kernel where every parameter allows it (floating
+    point, on the CPU or CUDA), else the default implementation: the same update up to float
+    rounding. On the CPU the fused step of the ViZDoom SF network (2.7M parameters) takes a
+    fraction of the default's time (``docs/benchmarks.md``, "The SF learner step").
+
+    Example:
+        >>> import torch
+        >>> make_adam(torch.nn.Linear(4, 2).parameters(), lr=1e-3).defaults["fused"]
+        True
+    """
+    params = list(params)
+    fused = bool(params) and all(
+        p.is_floating_point() and p.device.type in ("cpu", "cuda") for p in params
+        if isinstance(p, torch.Tensor))
+    return torch.optim.Adam(params, lr=lr, fused=True if fused else None)
+
+
 def build_sfl_optimizers(
     config: SFLConfig, sf_model: SuccessorFeatureModel
 ) -> tuple[torch.optim.Optimizer, torch.optim.Optimizer | None]:
     """Adam on the SF head (``config.lr``) and, unless the encoder is fixed
-    (``feature_train_frames == 0``), Adam on the encoder (:data:`FEATURE_LR`)."""
-    sf_optim = torch.optim.Adam(sf_model.sf_net.parameters(), lr=config.lr)
+    (``feature_train_frames == 0``), Adam on the encoder (:data:`FEATURE_LR`), each fused
+    where the parameters allow it (:func:`make_adam`)."""
+    sf_optim = make_adam(sf_model.sf_net.parameters(), lr=config.lr)
     feature_optim = None
     if config.feature_train_frames != 0:
-        feature_optim = torch.optim.Adam(sf_model.encoder.parameters(), lr=FEATURE_LR)
+        feature_optim = make_adam(sf_model.encoder.parameters(), lr=FEATURE_LR)
     return sf_optim, feature_optim
 
 

@@ -79,6 +79,85 @@ class SuccessorFeatureNetwork(nn.Module):
             out = out * self.output_scale
         return out.reshape(*batch, self.num_actions, self.feature_dim)
 
+    def _check(self, features: torch.Tensor, name: str) -> None:
+        if features.shape[-1] != self.feature_dim:
+            raise ValueError(
+                f"SuccessorFeatureNetwork.{name} expects features of width {self.feature_dim}; "
+                f"got shape {tuple(features.shape)}"
+            )
+
+    def _head(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The output layer's weight and bias as ``(A, d, H)`` and ``(A, d)``."""
+        head = self.net[-1]
+        return (head.weight.view(self.num_actions, self.feature_dim, -1),
+                head.bias.view(self.num_actions, self.feature_dim))
+
+    def action_mean(self, features: torch.Tensor) -> torch.Tensor:
+        """``mean_a psi(s, a)``, ``(*batch, d)``: what :meth:`forward` gives averaged over the
+        actions (the SF of the state under uniform random actions), up to float rounding.
+
+        The output layer is linear, so the mean over actions is the hidden layer times the
+        action-averaged output weights: one ``(H, d)`` product instead of ``(H, A d)``, ``A``
+        times less work in the largest layer (the SF loss's bootstrap target).
+
+        Example:
+            >>> import torch
+            >>> net = SuccessorFeatureNetwork(feature_dim=16, num_actions=3, hidden=(32,)).eval()
+            >>> x = torch.randn(5, 16)
+            >>> torch.allclose(net.action_mean(x), net(x).mean(-2), atol=1e-6)
+            True
+        """
+        self._check(features, "action_mean")
+        batch = features.shape[:-1]
+        hidden = self.net[:-1](features.reshape(-1, self.feature_dim))
+        weight, bias = self._head()
+        out = nn.functional.linear(hidden, weight.mean(0), bias.mean(0))
+        if self.output_scale != 1.0:
+            out = out * self.output_scale
+        return out.reshape(*batch, self.feature_dim)
+
+    def at_actions(self, features: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """``psi(s, a)`` for one action per row, ``(*batch, d)``: :meth:`forward` gathered at
+        ``action`` (integers in ``0..A-1``, shape ``batch``), up to float rounding, with the
+        same gradients.
+
+        Rows are grouped by action and each group goes through its action's ``d`` rows of
+        the output layer (one product per action present, ``A`` at most), so the largest
+        layer costs what one action's output costs instead of ``A``'s.
+
+        Example:
+            >>> import torch
+            >>> net = SuccessorFeatureNetwork(feature_dim=16, num_actions=3, hidden=(32,)).eval()
+            >>> x, a = torch.randn(5, 16), torch.tensor([0, 2, 2, 1, 0])
+            >>> ref = net(x)[torch.arange(5), a]
+            >>> torch.allclose(net.at_actions(x, a), ref, atol=1e-6)
+            True
+        """
+        self._check(features, "at_actions")
+        batch = features.shape[:-1]
+        if tuple(action.shape) != tuple(batch):
+            raise ValueError(
+                f"SuccessorFeatureNetwork.at_actions: action of shape {tuple(action.shape)} does not "
+                f"match the features' batch shape {tuple(batch)}"
+            )
+        action = action.reshape(-1).long()
+        if action.numel() and (int(action.min()) < 0 or int(action.max()) >= self.num_actions):
+            raise ValueError(f"actions must lie in 0..{self.num_actions - 1}; got {action.min()}..{action.max()}")
+        hidden = self.net[:-1](features.reshape(-1, self.feature_dim))
+        weight, bias = self._head()
+        order = torch.argsort(action, stable=True)
+        counts = torch.bincount(action, minlength=self.num_actions).tolist()
+        # unbind, not weight[k]: its backward writes the A blocks into one gradient, where each
+        # indexing would fill and add a full-size zero gradient per action
+        ws, bs = weight.unbind(0), bias.unbind(0)
+        parts = [nn.functional.linear(h, ws[k], bs[k])
+                 for k, h in enumerate(hidden[order].split(counts)) if counts[k]]
+        out = torch.empty(hidden.shape[0], self.feature_dim, dtype=hidden.dtype, device=hidden.device)
+        out = out.index_copy(0, order, torch.cat(parts)) if parts else out
+        if self.output_scale != 1.0:
+            out = out * self.output_scale
+        return out.reshape(*batch, self.feature_dim)
+
 
 class SuccessorFeatureModel(nn.Module):
     """Encoder ``phi`` followed by the SF network: observations -> ``psi(s, .)``.

@@ -188,16 +188,22 @@ class SuccessorFeatureLoss(LossModule):
         with torch.no_grad(), self.target_sf_net_params.to_module(self.sf_net, preserve_module_state=False):
             was = self.sf_net.training
             self.sf_net.eval()
-            boot = self.sf_net(boot_phi.reshape(-1, d)).mean(dim=-2).reshape(B, S, d)
+            if hasattr(self.sf_net, "action_mean"):  # mean_a psi(s', a), A times cheaper in the head
+                boot = self.sf_net.action_mean(boot_phi.reshape(-1, d)).reshape(B, S, d)
+            else:
+                boot = self.sf_net(boot_phi.reshape(-1, d)).mean(dim=-2).reshape(B, S, d)
             self.sf_net.train(was)
         not_term = 1.0 - term[:, n - 1 : n - 1 + S]
         if self.ignore_terminal:
             not_term = torch.ones_like(not_term)
         target = cumulant + (self.gamma**n) * not_term.unsqueeze(-1) * boot
-        with self.sf_net_params.to_module(self.sf_net, preserve_module_state=False):
-            psi = self.sf_net(phi[:, :S].reshape(-1, d)).reshape(B, S, -1, d)
         a = action[:, :S]
-        pred = psi.gather(2, a.view(B, S, 1, 1).expand(B, S, 1, d)).squeeze(2)
+        with self.sf_net_params.to_module(self.sf_net, preserve_module_state=False):
+            if hasattr(self.sf_net, "at_actions"):  # psi(s, a) of the taken action only
+                pred = self.sf_net.at_actions(phi[:, :S].reshape(-1, d), a.reshape(-1)).reshape(B, S, d)
+            else:
+                psi = self.sf_net(phi[:, :S].reshape(-1, d)).reshape(B, S, -1, d)
+                pred = psi.gather(2, a.view(B, S, 1, 1).expand(B, S, 1, d)).squeeze(2)
         mask = torch.stack([exploring[:, k : k + S] for k in range(n)], dim=2).all(dim=2).float()
         if not self.random_steps_only:
             mask = torch.ones_like(mask)
