@@ -70,8 +70,12 @@ PRESETS = CPU_PRESETS + ("vizdoom-fixed", "vizdoom-random")
 PARTS = ("policy", "learner", "graph", "replay")
 
 
-def make_setup(preset: str, *, seed: int):
-    """``(env_fn, encoder, num_actions, overrides)`` for a preset (the examples' envs)."""
+def make_setup(preset: str, *, seed: int, encoder: str = "pretrained"):
+    """``(env_fn, encoder, num_actions, overrides)`` for a preset (the examples' envs).
+
+    ``encoder`` (the ``vizdoom-cpu-*`` presets only): ``"pretrained"``, the frozen encoder of
+    the shipped weights with the fixed-feature agent settings, as ``examples/sfl_vizdoom.py``
+    runs these presets by default; ``"cpu"``, the CPU encoder learned online."""
     if preset.startswith("minigrid"):
         from torchrl_sfl.envs.minigrid import MiniGridGoalEnv
         from torchrl_sfl.modules.encoders import MiniGridEncoder
@@ -90,10 +94,30 @@ def make_setup(preset: str, *, seed: int):
     from torchrl_sfl.modules.vizdoom_encoder import ViZDoomEncoder
 
     paper = not preset.startswith("vizdoom-cpu")
+    if not paper and encoder == "pretrained":
+        from torchrl_sfl.agents.config import FIXED_FEATURE_AGENT_SETTINGS
+        from torchrl_sfl.envs.vizdoom_protocol import vizdoom_env_settings
+        from torchrl_sfl.pretraining import FrozenStackEncoder
+        from torchrl_sfl.pretraining.weights import shipped_weights
+
+        weights = shipped_weights()
+        env_kwargs, *_ = vizdoom_env_settings(protocol="random" if preset.endswith("random") else "fixed",
+                                              preset=preset, encoder="pretrained", encoder_weights=weights)
+        env_fn = functools.partial(make_vizdoom_env, init_tracker=False, seed=seed, **env_kwargs)
+        frozen = FrozenStackEncoder.from_file(weights, frame_stack=4)
+        extra = dict(FIXED_FEATURE_AGENT_SETTINGS, feature_train_frames=0, feature_dim=frozen.feature_dim)
+        return env_fn, (lambda cfg: frozen), 7, extra
+    if encoder not in ("pretrained", "cpu"):
+        raise ValueError(f"--encoder {encoder!r}: use 'pretrained' or 'cpu'")
     env_kwargs = dict(grayscale=not paper, downsample=1 if paper else 2, random_start=preset.endswith("random"),
                       maze_kwargs=dict(rows=5, cols=5, seed=0))
     env_fn = functools.partial(make_vizdoom_env, init_tracker=False, seed=seed, **env_kwargs)
     return env_fn, (lambda cfg: ViZDoomEncoder.preset("paper" if paper else "cpu")), 7, {}
+
+
+def uses_pretrained(preset: str, encoder: str) -> bool:
+    """Whether a preset runs here with the frozen pretrained encoder (:func:`make_setup`)."""
+    return preset.startswith("vizdoom-cpu") and encoder == "pretrained"
 
 
 class RandomCollection:
@@ -150,14 +174,15 @@ def freezes_encoder(preset: str) -> bool:
 
 
 def bench(preset: str, *, frames: int, warmup: int, seed: int, phase: str = "learning",
-          num_envs: int | None = None) -> dict:
+          num_envs: int | None = None, encoder: str = "pretrained") -> dict:
     """One preset's loop speed, its time shares and the random-collection ratio.
 
     ``num_envs``: that many envs and ``frames_per_batch = 16 * num_envs`` (``None``: the preset's).
+    ``encoder``: see :func:`make_setup` (phase ``"fixed"`` with the pretrained encoder).
     """
     from torchrl_sfl.agents import SFLConfig, SFLTrainer, build_sfl_modules
 
-    env_fn, make_encoder, num_actions, extra = make_setup(preset, seed=seed)
+    env_fn, make_encoder, num_actions, extra = make_setup(preset, seed=seed, encoder=encoder)
     timers = dict.fromkeys(PARTS, 0.0)
     cpu_timers = dict.fromkeys(PARTS, 0.0)  # thread CPU time of each part
     counts = {"learn": 0}
@@ -204,7 +229,7 @@ def bench(preset: str, *, frames: int, warmup: int, seed: int, phase: str = "lea
     def config(total: int) -> SFLConfig:
         base = SFLConfig.preset(preset)
         over = dict(extra)
-        if phase == "frozen":
+        if phase == "frozen" and "feature_train_frames" not in over:
             over["feature_train_frames"] = warmup // 2
         if num_envs is not None:
             over.update(num_envs=num_envs, frames_per_batch=16 * num_envs)
@@ -245,6 +270,8 @@ def bench(preset: str, *, frames: int, warmup: int, seed: int, phase: str = "lea
     steps = measured / cfg.num_envs  # vectorised steps (one step of every env)
     return {
         "preset": preset,
+        "encoder": ("pretrained" if uses_pretrained(preset, encoder) else
+                    ("cpu" if preset.startswith("vizdoom-cpu") else ("paper" if preset.startswith("vizdoom") else "minigrid"))),
         "phase": phase,
         "num_envs": cfg.num_envs,
         "frames": measured,
@@ -305,6 +332,12 @@ def scaling_exponents(results: list[dict]) -> dict:
     return out
 
 
+def features(r: dict) -> str:
+    """The features column of a result: the phase, with the encoder for ViZDoom."""
+    enc = r.get("encoder")
+    return r["phase"] if enc in (None, "minigrid") else f"{enc} encoder, {r['phase']}"
+
+
 def render(results: list[dict]) -> str:
     """A markdown table of :func:`bench` results (and of their scaling exponents, if any)."""
     lines = [
@@ -316,7 +349,7 @@ def render(results: list[dict]) -> str:
         s = r["share"]
         cpu = "" if r.get("cpu_ratio_to_random") is None else f"{r['cpu_ratio_to_random']:.2f}"
         lines.append(
-            f"| {r['preset']} | {r['phase']} | {r['num_envs']} | {r['loop_steps_per_s']:.0f} "
+            f"| {r['preset']} | {features(r)} | {r['num_envs']} | {r['loop_steps_per_s']:.0f} "
             f"| {r['random_collection_steps_per_s']:.0f} | {r['ratio_to_random']:.2f} | {cpu} | "
             + " | ".join(f"{100 * s[k]:.0f} %" for k in ("env",) + PARTS)
             + f" | {r['ms_per_learner_step']:.1f} ms | {r['learner_steps_per_env_step']:.3g} |"
@@ -365,6 +398,9 @@ def main(argv=None) -> list[dict]:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--json", default=None, help="write the results here")
+    p.add_argument("--encoder", default="pretrained", choices=("pretrained", "cpu"),
+                   help="the vizdoom-cpu-* presets' encoder: the frozen shipped one with the fixed-feature agent "
+                        "settings (their default in examples/sfl_vizdoom.py), or the CPU encoder learned online")
     p.add_argument("--stack-encoding", action="store_true",
                    help="encode every frame stack whole (no ViZDoomEncoder.slice_features / step_features) "
                         "and store the replay in a plain LazyTensorStorage: the loop without those two, "
@@ -376,11 +412,13 @@ def main(argv=None) -> list[dict]:
     for preset in presets:
         phases = ((("learning", "frozen") if freezes_encoder(preset) else ("learning",)) if args.phase == "both"
                   else (args.phase,))
+        if uses_pretrained(preset, args.encoder):
+            phases = ("fixed",)  # a frozen encoder throughout
         for phase in phases:
             for n in args.num_envs or (None,):
                 with stack_encoding(args.stack_encoding):
                     r = bench(preset, frames=args.frames, warmup=args.warmup, seed=args.seed, phase=phase,
-                              num_envs=n)
+                              num_envs=n, encoder=args.encoder)
                 r["stack_encoding"] = args.stack_encoding
                 print(json.dumps(r), flush=True)
                 results.append(r)

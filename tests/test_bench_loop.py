@@ -55,3 +55,25 @@ def test_stack_encoding_switches_frame_sharing_and_the_row_copy_storage_off_and_
     assert build.RowCopyTensorStorage is RowCopyTensorStorage
     with stack_encoding(False):
         assert ViZDoomEncoder.slice_features is before[0]
+
+
+def test_vizdoom_cpu_presets_bench_with_the_shipped_frozen_encoder_by_default():
+    # as examples/sfl_vizdoom.py runs them: the frozen pretrained encoder, fixed-feature agent settings
+    from benchmarks.bench_loop import features, make_setup, uses_pretrained
+
+    from torchrl_sfl.agents.config import FIXED_FEATURE_AGENT_SETTINGS
+    from torchrl_sfl.pretraining import FrozenStackEncoder
+
+    env_fn, make_encoder, num_actions, extra = make_setup("vizdoom-cpu-fixed", seed=0)  # no engine started
+    enc = make_encoder(None)
+    assert isinstance(enc, FrozenStackEncoder) and num_actions == 7
+    assert extra["feature_train_frames"] == 0 and extra["feature_dim"] == enc.feature_dim
+    assert {k: extra[k] for k in FIXED_FEATURE_AGENT_SETTINGS} == FIXED_FEATURE_AGENT_SETTINGS
+    assert env_fn.keywords["grayscale"] and not env_fn.keywords["random_start"]
+    _, make_cpu, _, extra_cpu = make_setup("vizdoom-cpu-random", seed=0, encoder="cpu")
+    assert extra_cpu == {} and not isinstance(make_cpu(None), FrozenStackEncoder)
+    assert uses_pretrained("vizdoom-cpu-random", "pretrained") and not uses_pretrained("minigrid-fourroom", "pretrained")
+    assert features({"encoder": "pretrained", "phase": "fixed"}) == "pretrained encoder, fixed"
+    assert features({"encoder": "minigrid", "phase": "frozen"}) == "frozen"
+    with pytest.raises(ValueError, match="--encoder"):
+        make_setup("vizdoom-cpu-fixed", seed=0, encoder="paper")
