@@ -120,6 +120,22 @@ def uses_pretrained(preset: str, encoder: str) -> bool:
     return preset.startswith("vizdoom-cpu") and encoder == "pretrained"
 
 
+def encoder_label(preset: str, encoder: str) -> str:
+    """The encoder a preset runs with here, for the result rows.
+
+    Example:
+        >>> encoder_label("vizdoom-cpu-fixed", "pretrained"), encoder_label("vizdoom-cpu-fixed", "cpu")
+        ('pretrained', 'cpu')
+        >>> encoder_label("vizdoom-random", "pretrained"), encoder_label("minigrid-fourroom", "pretrained")
+        ('paper', 'minigrid')
+    """
+    if uses_pretrained(preset, encoder):
+        return "pretrained"
+    if preset.startswith("vizdoom"):
+        return "cpu" if preset.startswith("vizdoom-cpu") else "paper"
+    return "minigrid"
+
+
 class RandomCollection:
     """Uniform random actions through a ``Collector`` (no learning) on ``num_envs`` envs of
     ``env_fn``, one batch of ``frames_per_batch`` frames per :meth:`batch` call (the first one,
@@ -237,13 +253,13 @@ def bench(preset: str, *, frames: int, warmup: int, seed: int, phase: str = "lea
                                 init_random_frames=min(base.init_random_frames, warmup // 2), **over)
 
     cfg = config(warmup)
-    encoder = make_encoder(cfg)
-    obs_shape = tuple(encoder.obs_shape) if hasattr(encoder, "obs_shape") else None
+    module = make_encoder(cfg)
+    obs_shape = tuple(module.obs_shape) if hasattr(module, "obs_shape") else None
     if obs_shape is None:
         probe = env_fn()
         obs_shape = tuple(probe.observation_spec["pixels"].shape)
         probe.close()
-    sf_model, graph, policy, _ = build_sfl_modules(cfg, encoder=encoder, obs_shape=obs_shape,
+    sf_model, graph, policy, _ = build_sfl_modules(cfg, encoder=module, obs_shape=obs_shape,
                                                    num_actions=num_actions)
     fwd = policy.forward
     policy.forward = lambda td: timed("policy", fwd, td)
@@ -270,8 +286,7 @@ def bench(preset: str, *, frames: int, warmup: int, seed: int, phase: str = "lea
     steps = measured / cfg.num_envs  # vectorised steps (one step of every env)
     return {
         "preset": preset,
-        "encoder": ("pretrained" if uses_pretrained(preset, encoder) else
-                    ("cpu" if preset.startswith("vizdoom-cpu") else ("paper" if preset.startswith("vizdoom") else "minigrid"))),
+        "encoder": encoder_label(preset, encoder),
         "phase": phase,
         "num_envs": cfg.num_envs,
         "frames": measured,

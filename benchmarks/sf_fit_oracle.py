@@ -58,6 +58,8 @@ SPTM = Path(__file__).resolve().parents[1].parent / "shared" / "maps" / "sptm"
 MAPS = {
     "test1": dict(wad=str(SPTM / "deepmind_small.wad_manymaps_test.wad"), map="map05"),
     "maze": dict(maze_kwargs=dict(rows=5, cols=5, seed=0)),
+    # the SGM-Map's geometry (its re-textured copy differs in textures only, which oracle features ignore)
+    "sgm": dict(wad=str(SPTM / "D3_battle_navigation_split.wad"), map="map01"),
 }
 BINS = ((0, 100), (100, 200), (200, 400), (400, 800), (800, 1600))
 HOP_BINS = ((25, 75), (75, 150), (150, 250))

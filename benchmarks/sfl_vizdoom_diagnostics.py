@@ -392,6 +392,7 @@ def main(argv=None) -> None:
     print(f"{d['map']} ({d['run']}, seed {d['seed']}, {d['env_steps']} env steps, {d['landmarks']} landmarks)")
     print(to_markdown(d))
     if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps(d, indent=2))
 
 

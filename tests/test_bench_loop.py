@@ -72,8 +72,19 @@ def test_vizdoom_cpu_presets_bench_with_the_shipped_frozen_encoder_by_default():
     assert env_fn.keywords["grayscale"] and not env_fn.keywords["random_start"]
     _, make_cpu, _, extra_cpu = make_setup("vizdoom-cpu-random", seed=0, encoder="cpu")
     assert extra_cpu == {} and not isinstance(make_cpu(None), FrozenStackEncoder)
-    assert uses_pretrained("vizdoom-cpu-random", "pretrained") and not uses_pretrained("minigrid-fourroom", "pretrained")
+    assert uses_pretrained("vizdoom-cpu-random", "pretrained")
+    assert not uses_pretrained("minigrid-fourroom", "pretrained")
     assert features({"encoder": "pretrained", "phase": "fixed"}) == "pretrained encoder, fixed"
     assert features({"encoder": "minigrid", "phase": "frozen"}) == "frozen"
     with pytest.raises(ValueError, match="--encoder"):
         make_setup("vizdoom-cpu-fixed", seed=0, encoder="paper")
+
+
+
+def test_result_rows_name_the_encoder_they_ran():
+    from benchmarks.bench_loop import encoder_label
+
+    assert encoder_label("vizdoom-cpu-random", "pretrained") == "pretrained"
+    assert encoder_label("vizdoom-cpu-random", "cpu") == "cpu"
+    assert encoder_label("vizdoom-fixed", "pretrained") == "paper"
+    assert encoder_label("minigrid-multiroom", "cpu") == "minigrid"

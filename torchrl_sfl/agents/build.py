@@ -26,8 +26,8 @@ from torchrl_sfl.objectives.target import HardUpdateWithBuffers
 from torchrl_sfl.policies.frontier import FrontierExplorationPolicy
 from torchrl_sfl.transforms.landmark import LandmarkGraphTransform
 
-__all__ = ["FEATURE_LR", "make_adam", "build_sfl_modules", "build_sfl_losses", "build_sfl_replay", "build_sfl_optimizers",
-           "build_sfl_target_updater"]
+__all__ = ["FEATURE_LR", "make_adam", "build_sfl_modules", "build_sfl_losses", "build_sfl_replay",
+           "build_sfl_optimizers", "build_sfl_target_updater"]
 
 #: learning rate of the feature (time-contrastive) optimiser; pass your own optimiser for another
 FEATURE_LR = 5e-4
@@ -188,8 +188,8 @@ def build_sfl_replay(config: SFLConfig) -> TensorDictReplayBuffer:
 def make_adam(params, *, lr: float) -> torch.optim.Adam:
     """``torch.optim.Adam`` with the fused kernel where every parameter allows it (floating
     point, on the CPU or CUDA), else the default implementation: the same update up to float
-    rounding. On the CPU the fused step of the ViZDoom SF network (2.7M parameters) takes a
-    fraction of the default's time (``docs/benchmarks.md``, "The SF learner step").
+    rounding. With the SGM-Map oracle SF network (2.7M parameters) a whole SF step is 13 %
+    faster on the CPU for the fused Adam alone (``docs/benchmarks.md``, "The SF optimiser step").
 
     Example:
         >>> import torch

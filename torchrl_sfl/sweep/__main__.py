@@ -47,7 +47,8 @@ def build_parser(prog: str = "torchrl-sfl sweep") -> argparse.ArgumentParser:
     p.add_argument("--max-retries", type=int, default=3,
                    help="how often a trial whose worker died runs again, from its checkpoint (default 3)")
     p.add_argument("--dry-run", action="store_true", help="list the cells, their folders and state; run nothing")
-    p.add_argument("--report", action="store_true", help="write the results table and curves from the run folders; run nothing")
+    p.add_argument("--report", action="store_true",
+                   help="write the results table and curves from the run folders; run nothing")
     return p
 
 
