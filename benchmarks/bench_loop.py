@@ -332,7 +332,10 @@ def scaling_exponents(results: list[dict]) -> dict:
         >>> {k: round(v, 6) for k, v in scaling_exponents(rows)["p/learning"].items()}
         {'loop': 1.0, 'policy': 0.0}
     """
-    from benchmarks.bench_localisation import power_law_exponent
+    try:
+        from benchmarks.bench_localisation import power_law_exponent  # imported as a package (tests, python -m)
+    except ModuleNotFoundError:  # run as a script: python benchmarks/bench_loop.py
+        from bench_localisation import power_law_exponent
 
     groups: dict[str, list[dict]] = {}
     for r in results:
