@@ -10,22 +10,25 @@ L = 5,000.
     flock /tmp/heavy.lock python benchmarks/bench_graph_rebuild.py --sizes 500 1000 2500 5000 \\
         --repeats 3 --reference --json outputs/bench_graph_rebuild.json
 
-For each size the script reports the median over ``--repeats`` rebuilds of the whole
-``rebuild`` and of two parts of it, timed inside the same rebuilds: scipy's Dijkstra from
-every target (the same call in both implementations) and the hop tables (the hop counts
-from Dijkstra's predecessor trees). Peak memory is the peak resident set (``VmHWM``) of a
-fresh subprocess per size that builds the graph and rebuilds it once, with its growth over
-the rebuild in brackets. ``--reference`` also times the previous
-implementation (a private copy below: a full ``L x L`` pass per hop of the longest path)
-on the same graphs in the same run, checks that both give the same tables, and reports
-the speed ratio. The last line is the exponent of a power law fitted to rebuild time
-against ``L``.
+``rebuild`` forms the edges and their weights; shortest paths are computed on demand
+(:class:`~torchrl_sfl.landmarks.planning.ShortestPaths`), a column per target the first
+time a plan heads there. For each size the script reports the median over ``--repeats``
+rebuilds of: ``rebuild``; the first planning round after it (8 envs: the landmarks
+reachable from each env's landmark, and the next hop and hop count to a target each);
+their sum, the time from new counts to the first plans; and ``all pairs``, every column
+(what the eager tables cost). Peak memory is the peak resident set (``VmHWM``) of a
+fresh subprocess per size that builds the graph, rebuilds it once and plans one round,
+with its growth in brackets. ``--reference`` also times the previous ``rebuild``, which
+computed the all-pairs tables every time (scipy's Dijkstra from every target, hop counts
+by pointer jumping), on the same graphs in the same run, checks that its tables equal the
+on-demand ones at every pair, and reports the speed ratio. The last lines are the
+exponents of power laws fitted to the time from new counts to the first plans against
+``L``.
 """
 
 from __future__ import annotations
 
 import argparse
-import contextlib
 import datetime
 import json
 import platform
@@ -35,17 +38,12 @@ import subprocess
 import sys
 import time
 from pathlib import Path
-from typing import Callable, Iterator
-from unittest import mock
 
 import numpy as np
 import scipy
 import torch
-from scipy.sparse import csr_matrix
-from scipy.sparse.csgraph import dijkstra
 from scipy.spatial import cKDTree
 
-from torchrl_sfl.landmarks import graph as graph_module
 from torchrl_sfl.landmarks import planning
 from torchrl_sfl.landmarks.graph import LandmarkGraph
 
@@ -77,91 +75,52 @@ def synthetic_graph(size: int, *, seed: int = 0) -> LandmarkGraph:
     return g
 
 
-# ------------------------------------------------------------------ previous implementation
-def _previous_hop_loop(next_hop: np.ndarray, dist: np.ndarray) -> np.ndarray:
-    """The previous implementation's hop counts: one full ``(L, L)`` pass per hop."""
-    L = next_hop.shape[0]
-    reach = np.isfinite(dist)
-    hops = np.where(reach, 0, -1).astype(np.int64)
-    cur = np.where(reach, np.broadcast_to(np.arange(L)[:, None], (L, L)), -1)
-    tgt = np.broadcast_to(np.arange(L)[None, :], (L, L))
-    active = reach & (cur != tgt)
-    for _ in range(L):
-        if not active.any():
-            break
-        cur = np.where(active, next_hop[np.where(active, cur, 0), tgt], cur)
-        hops = hops + active
-        active = active & (cur != tgt)
-    return hops
-
-
-def _previous_shortest_path_tables(weights: torch.Tensor, timers: dict[str, float] | None = None):
-    """``shortest_path_tables`` before the pointer jumping (dense csr conversion, hop loop)."""
-    w = weights.detach().cpu().double().numpy()
-    finite = np.isfinite(w)
-    if (w[finite] < 0).any():
-        raise ValueError("edge weights must be non-negative for Dijkstra")
-    L = w.shape[0]
-    w = np.where(finite, np.maximum(w, 1e-12), 0.0)
-    np.fill_diagonal(w, 0.0)
-    graph_t = csr_matrix(w.T)
-    t0 = time.perf_counter()
-    dist_t, pred_t = dijkstra(graph_t, directed=True, return_predecessors=True)
-    t1 = time.perf_counter()
-    dist = dist_t.T
-    next_hop = pred_t.T.astype(np.int64)
-    next_hop[next_hop < 0] = -1
-    np.fill_diagonal(next_hop, np.arange(L))
-    t2 = time.perf_counter()
-    hops = _previous_hop_loop(next_hop, dist)
-    t3 = time.perf_counter()
-    if timers is not None:
-        timers["dijkstra"] += t1 - t0
-        timers["hops"] += t3 - t2
-    return torch.from_numpy(next_hop), torch.from_numpy(hops), torch.from_numpy(dist).float()
-
-
 # ---------------------------------------------------------------------------- timing
-def _timed(fn: Callable, timers: dict[str, float], key: str) -> Callable:
-    def wrapper(*args, **kwargs):
-        t0 = time.perf_counter()
-        try:
-            return fn(*args, **kwargs)
-        finally:
-            timers[key] += time.perf_counter() - t0
-    return wrapper
+PLAN_ENVS = 8  # a planning round: this many envs plan at once (the presets' 8 envs)
 
 
-@contextlib.contextmanager
-def _implementation(name: str, timers: dict[str, float]) -> Iterator[None]:
-    """Run ``rebuild`` with the current (``"new"``) or previous tables, timing their parts."""
-    if name == "new":
-        with mock.patch.object(planning, "dijkstra", _timed(dijkstra, timers, "dijkstra")), \
-                mock.patch.object(planning, "tree_depths", _timed(planning.tree_depths, timers, "hops")):
-            yield
-    else:
-        def previous(w):
-            nh, hops, _ = _previous_shortest_path_tables(w, timers)
-            return nh, hops
-        with mock.patch.object(graph_module, "next_hop_tables", previous):
-            yield
+def plan_round(g: LandmarkGraph, *, seed: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """What a planning round of :data:`PLAN_ENVS` envs reads from the graph: the landmarks
+    reachable from each env's landmark, and the next hop and hop count from there to a
+    target (random, seeded)."""
+    gen = torch.Generator().manual_seed(seed)
+    source = torch.randint(0, g.capacity, (PLAN_ENVS,), generator=gen)
+    target = torch.randint(0, g.capacity, (PLAN_ENVS,), generator=gen)
+    return g.reachable(source), g.next_hop_at(source, target), g.hops_at(source, target)
 
 
 def time_rebuilds(size: int, name: str, *, repeats: int, seed: int) -> dict:
-    """Median seconds of ``rebuild`` and of its Dijkstra and hop-table parts."""
+    """Median seconds of ``rebuild`` and of what planning then costs.
+
+    ``"new"``: ``rebuild`` (edges and weights; paths are computed on demand), then one
+    planning round (:func:`plan_round`: reachable sets and paths for 8 envs, the cost of the
+    first plans after a rebuild), then every column (``all pairs``, what the eager tables
+    cost). ``"previous"``: ``rebuild`` followed by the all-pairs tables of
+    :func:`~torchrl_sfl.landmarks.planning.next_hop_tables`, which the previous ``rebuild``
+    computed every time.
+    """
     g = synthetic_graph(size, seed=seed)
     runs = []
     for _ in range(repeats):
-        timers = {"dijkstra": 0.0, "hops": 0.0}
-        with _implementation(name, timers):
-            t0 = time.perf_counter()
-            g.rebuild()
-            total = time.perf_counter() - t0
-        runs.append({"rebuild": total, **timers})
+        t0 = time.perf_counter()
+        g.rebuild()
+        t1 = time.perf_counter()
+        if name == "new":
+            plan_round(g, seed=seed)
+            t2 = time.perf_counter()
+            tables = g.paths().tables()
+            t3 = time.perf_counter()
+            runs.append({"rebuild": t1 - t0, "plan": t2 - t1, "all_pairs": t3 - t2, "total": t2 - t0})
+        else:
+            nh, hops = planning.next_hop_tables(g.edge_weight)
+            nh[~g.valid], hops[~g.valid] = -1, -1
+            tables = nh, hops
+            t2 = time.perf_counter()
+            runs.append({"rebuild": t1 - t0, "all_pairs": t2 - t1, "total": t2 - t0})
     med = {k: statistics.median(r[k] for r in runs) for k in runs[0]}
-    reach = g.hops >= 0
-    return {**med, "runs": runs, "edges": int(g.adjacency.sum()), "max_hops": int(g.hops.max()),
-            "reachable_pairs": float(reach.float().mean()), "tables": (g.next_hop.clone(), g.hops.clone())}
+    reach = tables[1] >= 0
+    return {**med, "runs": runs, "edges": int(g.adjacency.sum()), "max_hops": int(tables[1].max()),
+            "reachable_pairs": float(reach.float().mean()), "tables": tables}
 
 
 def peak_rss_mib() -> float:
@@ -189,8 +148,11 @@ def peak_memory(size: int, name: str, *, seed: int, threads: int) -> dict:
 def _memory_probe(size: int, name: str, seed: int) -> None:
     g = synthetic_graph(size, seed=seed)
     before = peak_rss_mib()
-    with _implementation(name, {"dijkstra": 0.0, "hops": 0.0}):
-        g.rebuild()
+    g.rebuild()
+    if name == "new":
+        plan_round(g, seed=seed)
+    else:
+        planning.next_hop_tables(g.edge_weight)
     after = peak_rss_mib()
     print(json.dumps({"peak_rss_mib": after, "growth_mib": after - before}))
 
@@ -206,19 +168,18 @@ def power_law_exponent(sizes: list[int], seconds: list[float]) -> float:
 
 
 def markdown_table(rows: list[dict], reference: bool) -> str:
-    head = ["L", "edges", "max hops", "rebuild", "Dijkstra", "hop tables", "peak memory (growth)"]
+    head = ["L", "edges", "max hops", "rebuild", "first plan round", "rebuild + plan round", "all pairs",
+            "peak memory (growth)"]
     if reference:
-        head += ["previous rebuild", "previous hop loop", "previous peak memory (growth)", "speed-up (rebuild)",
-                 "speed-up (hop tables)"]
+        head += ["previous rebuild (with all-pairs tables)", "previous peak memory (growth)", "speed-up"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
         new = r["new"]
         cells = [f"{r['size']:,}", f"{new['edges']:,}", str(new["max_hops"]), _seconds(new["rebuild"]),
-                 _seconds(new["dijkstra"]), _seconds(new["hops"]), _mem(new)]
+                 _seconds(new["plan"]), _seconds(new["total"]), _seconds(new["all_pairs"]), _mem(new)]
         if reference:
             old = r["previous"]
-            cells += [_seconds(old["rebuild"]), _seconds(old["hops"]), _mem(old),
-                      f"{old['rebuild'] / new['rebuild']:.1f}x", f"{old['hops'] / new['hops']:.0f}x"]
+            cells += [_seconds(old["total"]), _mem(old), f"{old['total'] / new['total']:.0f}x"]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -238,7 +199,8 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=1, help="torch threads (scipy's Dijkstra is single-threaded)")
-    p.add_argument("--reference", action="store_true", help="also time the previous implementation")
+    p.add_argument("--reference", action="store_true",
+                   help="also time the previous rebuild (all-pairs tables every time) and check equal tables")
     p.add_argument("--no-memory", action="store_true", help="skip the peak-memory subprocesses")
     p.add_argument("--json", default=None, help="write the results here")
     p.add_argument("--memory-probe", nargs=2, metavar=("L", "IMPL"), help=argparse.SUPPRESS)
@@ -256,12 +218,12 @@ def main(argv: list[str] | None = None) -> dict:
             if not a.no_memory:
                 r["memory"] = peak_memory(size, name, seed=a.seed, threads=a.threads)
             row[name] = r
-            print(f"L={size} {name}: rebuild {_seconds(r['rebuild'])}, Dijkstra {_seconds(r['dijkstra'])}, "
-                  f"hop tables {_seconds(r['hops'])}, max hops {r['max_hops']}", flush=True)
+            parts = ", ".join(f"{k} {_seconds(r[k])}" for k in ("rebuild", "plan", "all_pairs", "total") if k in r)
+            print(f"L={size} {name}: {parts}, max hops {r['max_hops']}", flush=True)
         if a.reference:
             same = all(torch.equal(x, y) for x, y in zip(row["new"]["tables"], row["previous"]["tables"]))
             if not same:
-                raise AssertionError(f"L={size}: the two implementations give different tables")
+                raise AssertionError(f"L={size}: the on-demand and the all-pairs tables differ")
             row["tables_equal"] = same
         for name in names:
             del row[name]["tables"]
@@ -282,9 +244,9 @@ def main(argv: list[str] | None = None) -> dict:
     if len(sizes) >= 2:
         print()
         for name in names:
-            k = power_law_exponent(sizes, [r[name]["rebuild"] for r in rows])
+            k = power_law_exponent(sizes, [r[name]["total"] for r in rows])
             out[f"exponent_{name}"] = k
-            print(f"{name}: rebuild time ~ L^{k:.2f}")
+            print(f"{name}: time to the first plans after a rebuild ~ L^{k:.2f}")
     if a.json:
         Path(a.json).parent.mkdir(parents=True, exist_ok=True)
         Path(a.json).write_text(json.dumps(out, indent=1))

@@ -148,6 +148,42 @@ def hop_test(env_kwargs: dict, pairs, act_fn, *, n_land: int, seed: int = 0) -> 
     return out
 
 
+def print_tables(args, n_land: int, rows: list[dict], hops: list[dict]) -> None:
+    """Print the SF rows and the hop test as markdown tables."""
+    head = " | ".join(f"{lo}-{hi}" for lo, hi in BINS)
+    print(f"{args.map}, preset {args.preset}, overrides {args.set or 'none'}, {args.steps} random-action steps")
+    print(f"| SF | abs psi | rel err | {head} (median SFS / > 0.9) |")
+    print("|---|---|---|" + "---|" * len(BINS))
+    for r in rows:
+        cells = " | ".join(f"{m:.2f} / {100 * f:.0f}%" for m, f in r["sfs"].values())
+        print(f"| {r['label']} | {r['psi_norm']:.0f} | {r['rel_err']:.2f} | {cells} |")
+    if args.hops:
+        print(f"\nhop test: within {HOP_RADIUS:.0f} units of the target in n_land={n_land} steps "
+              f"({args.hops} pairs per bin of geodesic distance)")
+        print("| policy | " + " | ".join(f"{lo}-{hi}" for lo, hi in HOP_BINS) + " |")
+        print("|---|" + "---|" * len(HOP_BINS))
+        for h in hops:
+            print(f"| {h['policy']} | " + " | ".join(f"{100 * v:.0f}%" for v in h["success"].values()) + " |")
+
+
+def replay_data(path: str, T: int) -> tuple[torch.Tensor, ...]:
+    """The replay stored in a run's checkpoint, as what the updates sample: poses, next poses,
+    actions, exploring flags, and the rows that start a slice of ``T`` consecutive rows of one
+    trajectory (each row's next pose the following row's pose)."""
+    from torchrl_sfl.agents.checkpoint import load_checkpoint
+
+    stored = load_checkpoint(path)["replay"]["_storage"]["_storage"]
+    pose, nxt, act = stored["pose"], stored["next.pose"], stored["action"]
+    explore, traj = stored["exploring"], stored["collector.traj_ids"]
+    link = (traj[1:] == traj[:-1]) & ((nxt[:-1] - pose[1:]).abs().sum(-1) < 1e-3)
+    run = torch.cat([link.float(), torch.zeros(1)])
+    window = torch.nn.functional.conv1d(run[None, None], torch.ones(1, 1, T - 1))[0, 0]
+    starts = torch.nonzero(window[:len(pose) - T] > T - 1.5).squeeze(1)
+    print(f"fitting on the replay of {path}: {len(pose)} rows, {len(starts)} slice starts, "
+          f"{100 * float(explore.float().mean()):.0f}% exploring")
+    return pose, nxt, act, explore, starts
+
+
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--map", default="test1", choices=sorted(MAPS))
@@ -163,6 +199,12 @@ def main(argv=None) -> None:
                    help="RBFs of the geodesic distance around walls (OraclePoseEncoder geometry=)")
     p.add_argument("--hops", type=int, default=0, help="(start, target) pairs per distance bin of the hop test")
     p.add_argument("--save", default=None, help="also save the fitted SF network's state_dict here")
+    p.add_argument("--data", default=None, metavar="CHECKPOINT",
+                   help="fit on the replay stored in a run's checkpoint (an oracle-encoder run on the same map) "
+                        "instead of the random-action data; the held states and hop pairs still come from it")
+    p.add_argument("--load", default=None, metavar="CHECKPOINT",
+                   help="no fitting: hop-test the SF model of a run's checkpoint (an oracle-encoder run of "
+                        "examples/sfl_vizdoom.py on the same map and oracle settings) beside random actions")
     p.add_argument("--json", default=None, help="also write the rows to this JSON file")
     args = p.parse_args(argv)
     torch.manual_seed(0)
@@ -184,6 +226,13 @@ def main(argv=None) -> None:
     T, B = cfg.slice_len, cfg.batch_size // cfg.slice_len
     ok = [(ep[i] == ep[i + T]) and bool((act[i:i + T] >= 0).all()) for i in range(len(ep) - T - 1)]
     starts = torch.as_tensor(np.nonzero(ok)[0])
+    # what the updates sample: (pose, next pose, action, exploring) rows, slices of T
+    fit_pose, fit_next, fit_act = pose, torch.cat([pose[1:], pose[-1:]]), act.clamp_min(0)
+    fit_explore = torch.ones(len(pose), dtype=torch.bool)
+    if args.data:
+        fit_pose, fit_next, fit_act, fit_explore, starts = replay_data(args.data, T)
+    with torch.no_grad():
+        fit_phi, fit_next_phi = enc(fit_pose), enc(fit_next)
     n = len(phi) - HORIZON
     mc = sum(cfg.gamma**k * phi[k:k + n] for k in range(HORIZON))
     held = torch.as_tensor(np.random.default_rng(1).choice(n, 600, replace=False))
@@ -191,6 +240,11 @@ def main(argv=None) -> None:
     rows = [dict(updates=0, label="Monte-Carlo SF", psi_norm=float(mc_held.norm(dim=-1).median()),
                  rel_err=0.0, sfs=locality(mc_held, xy))]
     hops, pairs = [], hop_pairs(geometry, data["pose"], args.hops) if args.hops else []
+    if args.load:
+        from torchrl_sfl.agents.checkpoint import load_checkpoint
+
+        sf_model.load_state_dict(load_checkpoint(args.load)["sf_model"])
+        args.updates = 0
 
     def greedy(pose, goal, gen, eps=0.05):
         with torch.no_grad():
@@ -209,12 +263,21 @@ def main(argv=None) -> None:
         hop_row("random actions", lambda pose, goal, gen: torch.randint(0, len(ACTION_NAMES), (), generator=gen))
     g = torch.Generator().manual_seed(0)
     checkpoints = sorted({c for c in (500, 1500, 4000, 10_000, 20_000) if c < args.updates} | {args.updates})
+    if args.load:
+        sf_model.eval()
+        if pairs:
+            hop_row(f"SF policy of {args.load}", greedy)
+        with torch.no_grad():
+            est = sf_model.sf_net(phi[held]).mean(dim=-2)
+        rows.append(dict(updates=0, label="loaded", psi_norm=float(est.norm(dim=-1).median()),
+                         rel_err=float(((est - mc_held).norm(dim=-1) / mc_held.norm(dim=-1)).median()),
+                         sfs=locality(est, xy)))
     t0 = time.time()
     for u in range(1, args.updates + 1):
         idx = starts[torch.randint(0, len(starts), (B,), generator=g)][:, None] + torch.arange(T)[None]
-        batch = TensorDict({"features": phi[idx], "next_features": phi[idx + 1], "pose": pose[idx],
-                            ("next", "pose"): pose[idx + 1], "action": act[idx],
-                            "exploring": torch.ones(B, T, 1, dtype=torch.bool),
+        batch = TensorDict({"features": fit_phi[idx], "next_features": fit_next_phi[idx], "pose": fit_pose[idx],
+                            ("next", "pose"): fit_next[idx], "action": fit_act[idx],
+                            "exploring": fit_explore[idx].reshape(B, T, 1),
                             ("next", "terminated"): torch.zeros(B, T, 1, dtype=torch.bool)}, [B, T])
         loss = sf_loss(batch)["loss_sf"]
         optim.zero_grad()
@@ -232,20 +295,7 @@ def main(argv=None) -> None:
             rel = ((est - mc_held).norm(dim=-1) / mc_held.norm(dim=-1)).median()
             rows.append(dict(updates=u, label=f"fitted, {u} updates", psi_norm=float(est.norm(dim=-1).median()),
                              rel_err=float(rel), sfs=locality(est, xy), wall_s=time.time() - t0))
-    head = " | ".join(f"{lo}-{hi}" for lo, hi in BINS)
-    print(f"{args.map}, preset {args.preset}, overrides {args.set or 'none'}, {args.steps} random-action steps")
-    print(f"| SF | abs psi | rel err | {head} (median SFS / > 0.9) |")
-    print("|---|---|---|" + "---|" * len(BINS))
-    for r in rows:
-        cells = " | ".join(f"{m:.2f} / {100 * f:.0f}%" for m, f in r["sfs"].values())
-        print(f"| {r['label']} | {r['psi_norm']:.0f} | {r['rel_err']:.2f} | {cells} |")
-    if args.hops:
-        print(f"\nhop test: within {HOP_RADIUS:.0f} units of the target in n_land={cfg.n_land} steps "
-              f"({args.hops} pairs per bin of geodesic distance)")
-        print("| policy | " + " | ".join(f"{lo}-{hi}" for lo, hi in HOP_BINS) + " |")
-        print("|---|" + "---|" * len(HOP_BINS))
-        for h in hops:
-            print(f"| {h['policy']} | " + " | ".join(f"{100 * v:.0f}%" for v in h["success"].values()) + " |")
+    print_tables(args, cfg.n_land, rows, hops)
     if args.save:
         torch.save(sf_model.state_dict(), args.save)
     if args.json:

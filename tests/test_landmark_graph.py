@@ -424,7 +424,8 @@ def test_state_dict_round_trip():
         x.rebuild()
     assert torch.equal(g.next_hop, h.next_hop) and torch.equal(g.order, h.order)
     assert g.add_candidates(_sf_fn) == h.add_candidates(_sf_fn)
-    expected_keys = {"obs", "sf", "valid", "visits", "counts", "failures", "order", "adjacency", "next_hop", "hops"}
+    expected_keys = {"obs", "sf", "valid", "visits", "counts", "failures", "order", "adjacency", "edge_weight",
+                     "tables_version"}
     assert expected_keys <= set(sd.keys())
     # a state dict with other buffers is refused (checkpoints carry a format version instead of shims)
     with pytest.raises(RuntimeError, match="successes"):

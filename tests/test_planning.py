@@ -12,9 +12,9 @@ import torch
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
-from benchmarks.bench_graph_rebuild import _previous_hop_loop
 from torchrl_sfl.landmarks import planning
 from torchrl_sfl.landmarks.planning import (
+    ShortestPaths,
     extract_path,
     next_hop_tables,
     sample_frontier,
@@ -130,6 +130,23 @@ def test_random_graphs_agree_with_networkx(seed):
 
 
 # ------------------------------------------------- tables vs. reference implementations
+def _previous_hop_loop(next_hop: np.ndarray, dist: np.ndarray) -> np.ndarray:
+    """The hop counts of the first implementation: one full ``(L, L)`` pass per hop."""
+    L = next_hop.shape[0]
+    reach = np.isfinite(dist)
+    hops = np.where(reach, 0, -1).astype(np.int64)
+    cur = np.where(reach, np.broadcast_to(np.arange(L)[:, None], (L, L)), -1)
+    tgt = np.broadcast_to(np.arange(L)[None, :], (L, L))
+    active = reach & (cur != tgt)
+    for _ in range(L):
+        if not active.any():
+            break
+        cur = np.where(active, next_hop[np.where(active, cur, 0), tgt], cur)
+        hops = hops + active
+        active = active & (cur != tgt)
+    return hops
+
+
 def _previous_tables(weights: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """The implementation before the pointer jumping, kept as the reference: dense csr
     conversion, Dijkstra from every target, then one full (L, L) pass per hop."""
@@ -299,3 +316,95 @@ def test_sample_frontier_respects_per_row_masks_and_empty_rows():
     assert torch.equal(a, b)
     with pytest.raises(ValueError, match="candidates"):
         sample_frontier(visits, torch.ones(2, 3, dtype=torch.bool))
+
+
+# ---------------------------------------------------------------- on-demand tables
+def _landmark_weights(L: int, density: float, gen: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+    """Random sparse non-negative weights (some zero, some ties) and a validity mask whose
+    invalid slots have no edges, as in a landmark graph."""
+    w = torch.randint(0, 4, (L, L), generator=gen).float() * 0.5
+    w[torch.rand(L, L, generator=gen) > density] = float("inf")
+    valid = torch.rand(L, generator=gen) > 0.2
+    w[~valid], w[:, ~valid] = float("inf"), float("inf")
+    return w, valid
+
+
+@pytest.mark.parametrize("L", [1, 2, 9, 40, 150])
+def test_shortest_paths_on_demand_equal_the_all_pairs_tables(L, monkeypatch):
+    monkeypatch.setattr(planning, "_TARGET_BLOCK", 5)  # several Dijkstra blocks, store growth
+    gen = torch.Generator().manual_seed(L)
+    for density in (0.02, 0.1, 0.5):
+        w, valid = _landmark_weights(L, density, gen)
+        nh, hops = next_hop_tables(w)
+        nh[~valid], hops[~valid] = -1, -1
+        paths = ShortestPaths(w, valid)
+        for _ in range(4):  # queries in several rounds, repeated and new targets
+            s, t = torch.randint(0, L, (2, 13), generator=gen)
+            assert torch.equal(paths.next_hop(s, t), nh[s, t])
+            assert torch.equal(paths.hops(s, t), hops[s, t])
+            src = torch.cat([s[:6], torch.tensor([-1])])
+            reach = paths.reachable(src)
+            assert torch.equal(reach[:6], (hops[s[:6]] >= 0) & valid)
+            assert not reach[6].any()
+        assert paths.num_columns <= L
+        full_nh, full_hops = paths.tables()
+        assert torch.equal(full_nh, nh) and torch.equal(full_hops, hops)
+
+
+def test_shortest_paths_computes_only_the_columns_asked_for():
+    inf = float("inf")
+    w = torch.full((6, 6), inf)
+    for i in range(5):  # a chain 0 -> 1 -> ... -> 5
+        w[i, i + 1] = 1.0
+    paths = ShortestPaths(w)
+    assert paths.num_columns == 0
+    assert paths.next_hop(torch.tensor([[0, 1], [2, 5]]), torch.tensor([[5, 5], [5, 5]])).tolist() == [[1, 2], [3, 5]]
+    assert paths.num_columns == 1
+    assert paths.hops(torch.tensor([0, 5]), torch.tensor([3, 0])).tolist() == [3, -1]
+    assert paths.num_columns == 3
+    assert paths.reachable(torch.tensor([3])).tolist() == [[False, False, False, True, True, True]]
+    assert paths.num_rows == 1
+
+
+def test_graph_paths_follow_rebuilds_adds_and_synced_buffers():
+    from torchrl_sfl.landmarks.graph import LandmarkGraph
+
+    def chain_graph():
+        g = LandmarkGraph(capacity=5, obs_shape=(1,), sf_dim=5, delta_edge=0)
+        g.add(torch.zeros(4, 1, dtype=torch.uint8), torch.eye(5)[:4])
+        for a, b in [(0, 1), (1, 2), (2, 3)]:
+            g.record(landmark=torch.tensor([b]), localized=torch.tensor([True]), transition_from=torch.tensor([a]))
+        return g
+
+    g = chain_graph()
+    assert g.next_hop_at(torch.tensor([0]), torch.tensor([3])).tolist() == [-1]  # no edges before a rebuild
+    g.rebuild()
+    assert g.next_hop_at(torch.tensor([0]), torch.tensor([3])).tolist() == [1]
+    assert g.hops_at(torch.tensor([0]), torch.tensor([3])).tolist() == [3]
+    assert g.reachable(torch.tensor([1]))[0].tolist() == [False, True, True, True, False]
+    version = int(g.tables_version)
+    g.add(torch.zeros(1, 1, dtype=torch.uint8), torch.eye(5)[4:])  # a free slot: nothing cut
+    assert int(g.tables_version) == version + 1
+    assert g.hops_at(torch.tensor([0, 4]), torch.tensor([3, 4])).tolist() == [3, 0]
+    # an actor's copy of the graph gets the learner's buffers (as update_policy_weights_ does)
+    actor = LandmarkGraph(capacity=5, obs_shape=(1,), sf_dim=5, delta_edge=0)
+    assert actor.reachable(torch.tensor([0])).sum() == 0
+    for name, buf in g.named_buffers():
+        actor.get_buffer(name).copy_(buf)
+    assert actor.next_hop_at(torch.tensor([0]), torch.tensor([3])).tolist() == [1]
+    assert torch.equal(actor.next_hop, g.next_hop) and torch.equal(actor.hops, g.hops)
+
+
+def test_graph_loads_checkpoints_that_stored_full_tables():
+    from torchrl_sfl.landmarks.graph import LandmarkGraph
+
+    g = LandmarkGraph(capacity=4, obs_shape=(1,), sf_dim=4, delta_edge=0, symmetric=True)
+    g.add(torch.zeros(3, 1, dtype=torch.uint8), torch.eye(4)[:3])
+    g.record(landmark=torch.tensor([1, 2]), localized=torch.tensor([True, True]), transition_from=torch.tensor([0, 1]))
+    g.rebuild()
+    old = {k: v for k, v in g.state_dict().items() if k not in ("edge_weight", "tables_version")}
+    old["next_hop"], old["hops"] = g.next_hop.clone(), g.hops.clone()  # the former format
+    h = LandmarkGraph(capacity=4, obs_shape=(1,), sf_dim=4, delta_edge=0, symmetric=True)
+    h.load_state_dict(old)
+    assert torch.equal(h.edge_weight, g.edge_weight)
+    assert torch.equal(h.next_hop, g.next_hop) and torch.equal(h.hops, g.hops)

@@ -3,8 +3,11 @@
 Everything lives in fixed-capacity tensors registered as module buffers, so the graph
 checkpoints with ``state_dict`` and ships to collector workers with
 ``update_policy_weights_``. The learner is the single writer (``record``, ``add``,
-``refresh_sf``, ``rebuild``); actors only read ``sf``, ``valid``, ``visits``, ``next_hop``
-and ``hops``.
+``refresh_sf``, ``rebuild``); actors only read ``sf``, ``valid``, ``visits`` and the edge
+weights, and plan with :meth:`LandmarkGraph.next_hop_at`, :meth:`LandmarkGraph.hops_at` and
+:meth:`LandmarkGraph.reachable`: shortest paths computed on demand per target
+(:class:`~torchrl_sfl.landmarks.planning.ShortestPaths`), for the weights of the last
+``rebuild``, in whichever process plans.
 
 The algorithmic steps are small pure functions (``edge_threshold``, ``filter_edges``,
 ``edge_weights``) so that they can be tested exactly on hand-made counts.
@@ -18,7 +21,7 @@ import networkx as nx
 import torch
 from torch import nn
 
-from torchrl_sfl.landmarks.planning import next_hop_tables
+from torchrl_sfl.landmarks.planning import ShortestPaths, next_hop_tables
 from torchrl_sfl.landmarks.sfs import masked_sfs, sfs
 
 __all__ = [
@@ -337,14 +340,18 @@ class LandmarkGraph(nn.Module):
         self.register_buffer("failures", torch.zeros(C, C))
         self.register_buffer("order", torch.zeros(C, dtype=torch.long))
         self.register_buffer("adjacency", torch.zeros(C, C, dtype=torch.bool))
-        self.register_buffer("next_hop", torch.full((C, C), -1, dtype=torch.long))
-        self.register_buffer("hops", torch.full((C, C), -1, dtype=torch.long))
+        # the edge weights the plans use (inf: no edge), and a counter that changes whenever they
+        # or the landmark set change: each process's path cache is valid for one value of it
+        self.register_buffer("edge_weight", torch.full((C, C), float("inf")))
+        self.register_buffer("tables_version", torch.zeros((), dtype=torch.long))
         self.register_buffer("next_order", torch.zeros((), dtype=torch.long))
         # Candidate ring buffer (learner side, checkpointed with the graph).
         K = candidate_capacity
         self.register_buffer("cand_obs", torch.zeros(K, *self.obs_shape, dtype=obs_dtype))
         self.register_buffer("cand_seen", torch.zeros((), dtype=torch.long))
-        self._reset_tables()
+        self._paths: ShortestPaths | None = None
+        self._paths_version = -1
+        self._register_load_state_dict_pre_hook(self._upgrade_state_dict)
 
     # ------------------------------------------------------------------ read side
     @property
@@ -357,20 +364,61 @@ class LandmarkGraph(nn.Module):
         best, idx = s.max(dim=1)
         return s, idx
 
+    def paths(self) -> ShortestPaths:
+        """The shortest paths over the current edge weights, computed on demand and cached
+        until the next :meth:`rebuild` or :meth:`add` (or a load of other buffers)."""
+        version = int(self.tables_version)
+        if self._paths is None or self._paths_version != version:
+            self._paths = ShortestPaths(self.edge_weight, self.valid)
+            self._paths_version = version
+        return self._paths
+
+    def next_hop_at(self, source: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        """The landmark after ``source`` on the shortest path to ``target``, elementwise
+        (``target`` itself if adjacent, ``source`` if equal, -1 if unreachable or unused)."""
+        return self.paths().next_hop(source, target)
+
+    def hops_at(self, source: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        """Edges on the shortest path ``source -> target``, elementwise (-1: unreachable)."""
+        return self.paths().hops(source, target)
+
     def reachable(self, source: torch.Tensor) -> torch.Tensor:
         """``(B, C)`` mask of landmarks reachable from each source landmark (-1: none)."""
-        ok = source >= 0
-        rows = self.hops[source.clamp_min(0)] >= 0
-        return rows & ok.unsqueeze(1) & self.valid.unsqueeze(0)
+        return self.paths().reachable(source)
+
+    @property
+    def next_hop(self) -> torch.Tensor:
+        """The full ``(C, C)`` next-hop table: ``next_hop[s, t]`` as :meth:`next_hop_at`.
+
+        Computes every column (one Dijkstra per landmark slot): for inspection and small
+        graphs; planning reads single entries with :meth:`next_hop_at`.
+        """
+        return self.paths().tables()[0]
+
+    @property
+    def hops(self) -> torch.Tensor:
+        """The full ``(C, C)`` hop-count table (see :attr:`next_hop`)."""
+        return self.paths().tables()[1]
 
     # ----------------------------------------------------------------- write side
-    def _reset_tables(self) -> None:
-        C = self.capacity
-        self.next_hop.fill_(-1)
-        self.hops.fill_(-1)
-        idx = torch.arange(C)
-        self.next_hop[idx, idx] = torch.where(self.valid, idx, torch.full_like(idx, -1))
-        self.hops[idx, idx] = torch.where(self.valid, torch.zeros_like(idx), -torch.ones_like(idx))
+    def _tables_changed(self) -> None:
+        self.tables_version += 1
+
+    def _upgrade_state_dict(self, state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys,
+                            error_msgs) -> None:
+        """Load hook: checkpoints that stored full ``next_hop``/``hops`` tables instead of the
+        edge weights get their weights back from their counts and adjacency."""
+        self._paths = None
+        for key in ("next_hop", "hops"):
+            state_dict.pop(prefix + key, None)
+        if prefix + "edge_weight" not in state_dict and prefix + "counts" in state_dict:
+            counts = state_dict[prefix + "counts"]
+            if self.symmetric:
+                counts = symmetrize(counts)
+            failures = state_dict.get(prefix + "failures", torch.zeros_like(counts))
+            state_dict[prefix + "edge_weight"] = self._edge_weights(counts, state_dict[prefix + "adjacency"],
+                                                                    failures=failures)
+            state_dict.setdefault(prefix + "tables_version", torch.ones((), dtype=torch.long))
 
     def add(self, obs: torch.Tensor, sf: torch.Tensor) -> torch.Tensor:
         """Insert landmarks (no threshold check); a full graph replaces one (see ``replace``).
@@ -403,18 +451,13 @@ class LandmarkGraph(nn.Module):
             self.failures[:, i].zero_()
             self.adjacency[i].zero_()
             self.adjacency[:, i].zero_()
-            self.next_hop[i].fill_(-1)
-            self.next_hop[:, i].fill_(-1)
-            self.hops[i].fill_(-1)
-            self.hops[:, i].fill_(-1)
-            self.next_hop[i, i] = i
-            self.hops[i, i] = 0
-            if getattr(self, "_weights", None) is not None:
-                self._weights[i] = float("inf")
-                self._weights[:, i] = float("inf")
+            self.edge_weight[i] = float("inf")
+            self.edge_weight[:, i] = float("inf")
             self.order[i] = self.next_order
             self.next_order += 1
             slots.append(i)
+        if slots:
+            self._tables_changed()
         return torch.tensor(slots, dtype=torch.long)
 
     def offer_candidates(self, obs: torch.Tensor) -> None:
@@ -559,21 +602,21 @@ class LandmarkGraph(nn.Module):
             min_sfs=self.min_edge_sfs,
         )
         self.adjacency.copy_(adj)
-        self._weights = self._edge_weights(counts, adj)
-        nh, hops = self.planning_tables()
-        self.next_hop.copy_(nh)
-        self.hops.copy_(hops)
+        self.edge_weight.copy_(self._edge_weights(counts, adj))
+        self._tables_changed()
         if removing:
             self.failures.mul_(self.failure_decay)
         else:
             self.failures.sub_(self.failure_decay).clamp_(min=0.0)
 
-    def _edge_weights(self, counts: torch.Tensor, adj: torch.Tensor) -> torch.Tensor:
+    def _edge_weights(self, counts: torch.Tensor, adj: torch.Tensor,
+                      failures: torch.Tensor | None = None) -> torch.Tensor:
         """:func:`edge_weights` under this graph's weight and failure rules."""
+        failures = self.failures if failures is None else failures
         if self.failure_rule == "penalty":
-            return edge_weights(counts, adj, failures=self.failures, failure_penalty=float(self.capacity),
+            return edge_weights(counts, adj, failures=failures, failure_penalty=float(self.capacity),
                                 rule=self.weight_rule, penalty_above=self.max_failures)
-        return edge_weights(counts, adj, failures=self.failures, failure_penalty=self.failure_penalty,
+        return edge_weights(counts, adj, failures=failures, failure_penalty=self.failure_penalty,
                             rule=self.weight_rule)
 
     def planning_tables(self, banned: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
@@ -587,12 +630,10 @@ class LandmarkGraph(nn.Module):
         Returns:
             ``(next_hop, hops)``, both ``(C, C)`` long, ``-1`` where unreachable or unused.
         """
-        w = getattr(self, "_weights", None)
-        if w is None or w.shape != self.adjacency.shape:  # e.g. loaded from a checkpoint
-            counts = symmetrize(self.counts) if self.symmetric else self.counts
-            w = self._edge_weights(counts, self.adjacency)
-        if banned is not None:
-            w = w.masked_fill(banned > 0, float("inf"))
+        if banned is None:
+            nh, hops = self.paths().tables()
+            return nh.clone(), hops.clone()
+        w = self.edge_weight.masked_fill(banned > 0, float("inf"))
         nh, hops = next_hop_tables(w)
         nh[~self.valid] = -1
         hops[~self.valid] = -1

@@ -1,9 +1,15 @@
-"""Planning over the landmark graph: all-pairs next-hop tables and frontier sampling.
+"""Planning over the landmark graph: next-hop tables and frontier sampling.
 
-Shortest paths are computed once per edge rebuild for *all* pairs with scipy's
-Dijkstra, and stored as a next-hop table: ``next_hop[s, t]`` is the landmark to head for
-next when at ``s`` and bound for ``t``. Per-step planning for B environments is then a
-single gather, with no Python loop over environments or path nodes.
+Shortest paths are stored as next-hop and hop-count tables: ``next_hop[s, t]`` is the
+landmark to head for next when at ``s`` and bound for ``t``. Per-step planning for B
+environments is then a single gather, with no Python loop over environments or path nodes.
+
+:func:`shortest_path_tables` computes the tables for *all* pairs (one scipy Dijkstra per
+target). :class:`ShortestPaths` computes them lazily, a column per target the first time a
+plan heads there, and the reachable set per source the first time a plan starts there: a
+policy only ever reads the columns of the targets it plans to (the frontier landmarks of
+an exploration round, the goals' landmarks), so a graph of 5,000 landmarks answers its
+plans after a handful of single-target searches instead of 5,000 of them.
 """
 
 from __future__ import annotations
@@ -13,7 +19,8 @@ import torch
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
-__all__ = ["shortest_path_tables", "next_hop_tables", "tree_depths", "extract_path", "sample_frontier"]
+__all__ = ["shortest_path_tables", "next_hop_tables", "ShortestPaths", "tree_depths", "extract_path",
+           "sample_frontier"]
 
 # Pointer jumping runs over blocks of this many (tree, vertex) pairs: a block's pointers,
 # spans and gathered values (about 30 bytes per pair) stay in the CPU cache. At L = 5,000
@@ -174,6 +181,119 @@ def _tables(weights: torch.Tensor, *, with_dist: bool) -> tuple[torch.Tensor, to
         if dist is not None:
             dist.numpy()[:, cols] = dist_t.T
     return next_hop, hops, dist
+
+
+class ShortestPaths:
+    """Shortest-path tables over fixed edge weights, computed column by column on demand.
+
+    Reads give the values of :func:`next_hop_tables` on the same weights (the same Dijkstra
+    searches, run only for the targets asked for), with rows of the ``invalid`` landmarks set
+    to ``-1``. Computed columns are kept in a compact store (``(L, K)`` for ``K`` targets so
+    far), so memory grows with what was asked, not with ``L^2``.
+
+    Args:
+        weights: ``(L, L)`` non-negative edge weights, ``inf`` where there is no edge.
+        valid: ``(L,)`` bool, the landmark slots in use (``None``: all).
+
+    Example:
+        >>> import torch
+        >>> inf = float("inf")
+        >>> w = torch.tensor([[inf, 1.0, inf], [inf, inf, 1.0], [inf, inf, inf]])
+        >>> paths = ShortestPaths(w)
+        >>> paths.next_hop(torch.tensor([0, 1]), torch.tensor([2, 2])).tolist()
+        [1, 2]
+        >>> paths.hops(torch.tensor([0]), torch.tensor([2])).tolist(), paths.num_columns
+        ([2], 1)
+        >>> paths.reachable(torch.tensor([1, -1])).tolist()
+        [[False, True, True], [False, False, False]]
+    """
+
+    def __init__(self, weights: torch.Tensor, valid: torch.Tensor | None = None) -> None:
+        self._reversed = _reversed_graph(weights)
+        L = self.size = self._reversed.shape[0]
+        self._invalid = None if valid is None else (~valid.detach().cpu().bool()).numpy()
+        self._column = torch.full((L,), -1, dtype=torch.long)  # target -> column of the store
+        self._next_hop = torch.empty((L, 0), dtype=torch.long)
+        self._hops = torch.empty((L, 0), dtype=torch.long)
+        self._row = torch.full((L,), -1, dtype=torch.long)  # source -> row of the reachability store
+        self._reach = torch.empty((0, L), dtype=torch.bool)
+        self._forward: csr_matrix | None = None
+        self._full: tuple[torch.Tensor, torch.Tensor] | None = None
+        self.num_columns = 0
+        self.num_rows = 0
+
+    def _ensure_columns(self, target: torch.Tensor) -> torch.Tensor:
+        """Columns of ``target`` in the store, computing the missing ones in one Dijkstra call."""
+        target = target.reshape(-1)
+        missing = torch.unique(target[self._column[target] < 0])
+        for start in range(0, missing.numel(), _TARGET_BLOCK):
+            self._add_columns(missing[start:start + _TARGET_BLOCK])
+        return self._column[target]
+
+    def _add_columns(self, missing: torch.Tensor) -> None:
+        """Run Dijkstra from the ``missing`` targets on the reversed graph and store their columns."""
+        targets = missing.numpy()
+        _, pred_t = dijkstra(self._reversed, directed=True, indices=targets, return_predecessors=True)
+        hops = tree_depths(pred_t, targets).T.astype(np.int64)
+        successor = np.where(pred_t >= 0, pred_t, -1)
+        successor[np.arange(targets.size), targets] = targets
+        successor = successor.T
+        if self._invalid is not None:
+            successor[self._invalid] = -1
+            hops[self._invalid] = -1
+        n, k = self.num_columns, targets.size
+        if n + k > self._next_hop.shape[1]:  # grow the store by doubling
+            width = min(self.size, max(2 * self._next_hop.shape[1], n + k, 8))
+            grow = torch.empty((self.size, width - n), dtype=torch.long)
+            self._next_hop = torch.cat([self._next_hop[:, :n], grow], dim=1)
+            self._hops = torch.cat([self._hops[:, :n], torch.empty_like(grow)], dim=1)
+        self._next_hop[:, n:n + k] = torch.from_numpy(np.ascontiguousarray(successor))
+        self._hops[:, n:n + k] = torch.from_numpy(np.ascontiguousarray(hops))
+        self._column[missing] = torch.arange(n, n + k)
+        self.num_columns = n + k
+
+    def next_hop(self, source: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        """``next_hop[source, target]`` elementwise (same shapes; -1: no path)."""
+        column = self._ensure_columns(target).reshape(target.shape)
+        return self._next_hop[source, column]
+
+    def hops(self, source: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        """``hops[source, target]`` elementwise (-1: unreachable)."""
+        column = self._ensure_columns(target).reshape(target.shape)
+        return self._hops[source, column]
+
+    def reachable(self, source: torch.Tensor) -> torch.Tensor:
+        """``(B, L)`` bool: the valid landmarks reachable from each ``source`` (``(B,)``; -1: none).
+
+        The same set as ``hops[source] >= 0`` of the full tables, from one breadth-first
+        search per new source (unweighted Dijkstra on the forward graph).
+        """
+        source = source.reshape(-1)
+        ok = source >= 0
+        src = source.clamp_min(0)
+        missing = torch.unique(src[ok & (self._row[src] < 0)])
+        if missing.numel():
+            if self._forward is None:
+                self._forward = self._reversed.T.tocsr()
+            dist = dijkstra(self._forward, directed=True, indices=missing.numpy(), unweighted=True)
+            reach = torch.from_numpy(np.isfinite(dist))
+            if self._invalid is not None:
+                reach[:, torch.from_numpy(self._invalid)] = False
+                reach[torch.from_numpy(self._invalid[missing.numpy()])] = False
+            self._reach = torch.cat([self._reach[:self.num_rows], reach])
+            self._row[missing] = torch.arange(self.num_rows, self.num_rows + missing.numel())
+            self.num_rows += missing.numel()
+        rows = self._reach[self._row[src].clamp_min(0)] if self.num_rows else torch.zeros(
+            (source.numel(), self.size), dtype=torch.bool)
+        return rows & ok.unsqueeze(1)
+
+    def tables(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The full ``(next_hop, hops)`` tables (all ``L`` columns; the cost of
+        :func:`next_hop_tables`, paid once). Read-only views: do not write into them."""
+        if self._full is None:
+            columns = self._ensure_columns(torch.arange(self.size))
+            self._full = self._next_hop[:, columns], self._hops[:, columns]
+        return self._full
 
 
 def extract_path(next_hop: torch.Tensor, source: int, target: int) -> list[int]:

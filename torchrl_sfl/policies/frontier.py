@@ -220,10 +220,11 @@ class FrontierExplorationPolicy(TensorDictModuleBase):
         """Per-env planning tables for the current evaluation episodes (reset at ``init``)."""
         graph = self.graph
         episode = self._episode
-        if episode is None or episode["B"] != batch or not torch.equal(episode["base"], graph.next_hop):
+        version = int(graph.tables_version)
+        if episode is None or episode["B"] != batch or episode["version"] != version:
             capacity = graph.capacity
             episode = self._episode = {
-                "B": batch, "base": graph.next_hop.clone(),
+                "B": batch, "version": version,
                 "banned": torch.zeros(batch, capacity, capacity),  # this episode's failures per edge
                 "next_hop": graph.next_hop.expand(batch, capacity, capacity).clone(),
                 "hops": graph.hops.expand(batch, capacity, capacity).clone(),

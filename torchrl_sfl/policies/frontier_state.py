@@ -75,13 +75,13 @@ class _PlanningTables:
     def next_hop(self, source: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
         """The next landmark on the shortest path from ``source`` to ``target`` (-1: none)."""
         if self.episode is None:
-            return self.graph.next_hop[source, target]
+            return self.graph.next_hop_at(source, target)
         return self.episode["next_hop"][self.rows, source, target]
 
     def hops(self, source: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
         """The number of hops from ``source`` to ``target`` (-1: unreachable)."""
         if self.episode is None:
-            return self.graph.hops[source, target]
+            return self.graph.hops_at(source, target)
         return self.episode["hops"][self.rows, source, target]
 
     def reachable(self, source: torch.Tensor) -> torch.Tensor:
