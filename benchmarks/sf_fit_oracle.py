@@ -166,6 +166,20 @@ def print_tables(args, n_land: int, rows: list[dict], hops: list[dict]) -> None:
             print(f"| {h['policy']} | " + " | ".join(f"{100 * v:.0f}%" for v in h["success"].values()) + " |")
 
 
+def training_rows(args, pose: torch.Tensor, act: torch.Tensor, ep: np.ndarray, T: int) -> tuple[torch.Tensor, ...]:
+    """What the updates sample: poses, next poses, actions, exploring flags and slice starts,
+    from the random-action data (``--aligned``: starts at multiples of ``T`` only) or from a
+    run's replay (``--data``)."""
+    if args.data:
+        return replay_data(args.data, T)
+    ok = [(ep[i] == ep[i + T]) and bool((act[i:i + T] >= 0).all()) for i in range(len(ep) - T - 1)]
+    starts = torch.as_tensor(np.nonzero(ok)[0])
+    if args.aligned:
+        starts = starts[starts % T == 0]
+    return (pose, torch.cat([pose[1:], pose[-1:]]), act.clamp_min(0), torch.ones(len(pose), dtype=torch.bool),
+            starts)
+
+
 def replay_data(path: str, T: int) -> tuple[torch.Tensor, ...]:
     """The replay stored in a run's checkpoint, as what the updates sample: poses, next poses,
     actions, exploring flags, and the rows that start a slice of ``T`` consecutive rows of one
@@ -202,6 +216,12 @@ def main(argv=None) -> None:
     p.add_argument("--data", default=None, metavar="CHECKPOINT",
                    help="fit on the replay stored in a run's checkpoint (an oracle-encoder run on the same map) "
                         "instead of the random-action data; the held states and hop pairs still come from it")
+    p.add_argument("--test-seed", type=int, default=None,
+                   help="take the held states and the hop pairs from a second random-action collection with this "
+                        "seed (poses the fit never saw) instead of the training data")
+    p.add_argument("--aligned", action="store_true",
+                   help="slices of the random-action data start only at multiples of the slice length (the "
+                        "chunks a collector writes per env and batch), not anywhere")
     p.add_argument("--load", default=None, metavar="CHECKPOINT",
                    help="no fitting: hop-test the SF model of a run's checkpoint (an oracle-encoder run of "
                         "examples/sfl_vizdoom.py on the same map and oracle settings) beside random actions")
@@ -224,15 +244,14 @@ def main(argv=None) -> None:
     with torch.no_grad():
         phi = enc(pose)
     T, B = cfg.slice_len, cfg.batch_size // cfg.slice_len
-    ok = [(ep[i] == ep[i + T]) and bool((act[i:i + T] >= 0).all()) for i in range(len(ep) - T - 1)]
-    starts = torch.as_tensor(np.nonzero(ok)[0])
-    # what the updates sample: (pose, next pose, action, exploring) rows, slices of T
-    fit_pose, fit_next, fit_act = pose, torch.cat([pose[1:], pose[-1:]]), act.clamp_min(0)
-    fit_explore = torch.ones(len(pose), dtype=torch.bool)
-    if args.data:
-        fit_pose, fit_next, fit_act, fit_explore, starts = replay_data(args.data, T)
+    fit_pose, fit_next, fit_act, fit_explore, starts = training_rows(args, pose, act, ep, T)
     with torch.no_grad():
         fit_phi, fit_next_phi = enc(fit_pose), enc(fit_next)
+    if args.test_seed is not None:  # evaluate on poses of another collection
+        data, _ = collect(MAPS[args.map], min(args.steps, 25_000), seed=args.test_seed)
+        pose = torch.as_tensor(data["pose"])
+        with torch.no_grad():
+            phi = enc(pose)
     n = len(phi) - HORIZON
     mc = sum(cfg.gamma**k * phi[k:k + n] for k in range(HORIZON))
     held = torch.as_tensor(np.random.default_rng(1).choice(n, 600, replace=False))

@@ -537,16 +537,18 @@ class _FullHead(SuccessorFeatureNetwork):
         return super().__getattribute__(name)
 
 
+@pytest.mark.parametrize("dueling", [False, True])
 @pytest.mark.parametrize("batch_norm", [False, True])
-def test_per_action_head_gives_the_losses_and_gradients_of_the_full_forward(batch_norm):
+def test_per_action_head_gives_the_losses_and_gradients_of_the_full_forward(batch_norm, dueling):
     # the loss reads mean_a psi(s', a) through the averaged head and psi(s, a_t) through the
     # taken action's rows only; both must equal the full (A, d) forward up to rounding,
     # BatchNorm in train mode (online) and eval mode (target) included
     torch.manual_seed(3)
     B, T, A, d = 4, 12, 7, 40
     fast = SuccessorFeatureNetwork(feature_dim=d, num_actions=A, hidden=(32, 16), batch_norm=batch_norm,
-                                   output_scale=10.0)
-    full = _FullHead(feature_dim=d, num_actions=A, hidden=(32, 16), batch_norm=batch_norm, output_scale=10.0)
+                                   output_scale=10.0, dueling=dueling)
+    full = _FullHead(feature_dim=d, num_actions=A, hidden=(32, 16), batch_norm=batch_norm, output_scale=10.0,
+                     dueling=dueling)
     full.load_state_dict(fast.state_dict())
     assert not hasattr(full, "at_actions") and hasattr(fast, "at_actions")
     td = TensorDict({"pixels": torch.zeros(B, T, 1), "action": torch.randint(0, A, (B, T)),
@@ -587,6 +589,21 @@ def test_per_action_head_methods_match_the_forward_and_refuse_bad_input():
         net.at_actions(x, a[:, :4])
     with pytest.raises(ValueError, match=r"0\.\.2"):
         net.at_actions(x, torch.full((2, 5), 3))
+
+
+def test_dueling_head_splits_a_state_part_from_zero_mean_action_parts():
+    torch.manual_seed(0)
+    net = SuccessorFeatureNetwork(feature_dim=6, num_actions=4, hidden=(10,), dueling=True).eval()
+    x = torch.randn(5, 6)
+    psi = net(x)
+    hidden = net.net[:-1](x)
+    torch.testing.assert_close(psi.mean(-2), net.value(hidden))  # the action parts average to zero
+    with torch.no_grad():
+        net.value.weight.add_(1.0)  # the state part moves every action's SF alike
+    shifted = net(x)
+    torch.testing.assert_close(shifted - shifted.mean(-2, keepdim=True), psi - psi.mean(-2, keepdim=True))
+    plain = SuccessorFeatureNetwork(feature_dim=6, num_actions=4, hidden=(10,))
+    assert plain.value is None and "value.weight" in net.state_dict()
 
 
 def test_make_adam_is_fused_and_steps_like_the_default():

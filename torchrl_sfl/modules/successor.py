@@ -29,6 +29,12 @@ class SuccessorFeatureNetwork(nn.Module):
             and is still far off when the run ends. ``output_scale = 1 / (1 - gamma)``
             lets the MLP work at the scale of ``phi``. It changes the parametrisation
             only, not what is learned. Ours (docs/sfl.md); 1.0 is the plain MLP.
+        dueling: ours, off by default. The output is ``psi(s, a) = V(h) + A_a(h) - mean_b A_b(h)``
+            on the last hidden layer ``h``: a state part ``V`` that every sample trains, and
+            action parts ``A_a`` that only carry how the actions differ (Wang et al., 2016,
+            for Q-values). Without it each action's output row is fitted from that action's
+            samples alone, so the part all actions share is fitted ``A`` times, each with its
+            own error, and those errors enter the differences a greedy policy compares.
 
     Example:
         >>> import torch
@@ -45,6 +51,7 @@ class SuccessorFeatureNetwork(nn.Module):
         hidden: Sequence[int] = (512,),
         batch_norm: bool = False,
         output_scale: float = 1.0,
+        dueling: bool = False,
     ) -> None:
         super().__init__()
         if not output_scale > 0:
@@ -66,6 +73,9 @@ class SuccessorFeatureNetwork(nn.Module):
         self.net = nn.Sequential(*layers)
         self.feature_dim = feature_dim
         self.num_actions = num_actions
+        self.dueling = bool(dueling)
+        # the state part V of a dueling head (the action parts are net[-1])
+        self.value = nn.Linear(width, feature_dim) if self.dueling else None
 
     def forward(self, features: torch.Tensor) -> torch.Tensor:
         if features.shape[-1] != self.feature_dim:
@@ -74,7 +84,12 @@ class SuccessorFeatureNetwork(nn.Module):
                 f"got shape {tuple(features.shape)}"
             )
         batch = features.shape[:-1]
-        out = self.net(features.reshape(-1, self.feature_dim))
+        if self.dueling:
+            hidden = self.net[:-1](features.reshape(-1, self.feature_dim))
+            adv = self.net[-1](hidden).view(-1, self.num_actions, self.feature_dim)
+            out = self.value(hidden).unsqueeze(1) + adv - adv.mean(dim=1, keepdim=True)
+        else:
+            out = self.net(features.reshape(-1, self.feature_dim))
         if self.output_scale != 1.0:
             out = out * self.output_scale
         return out.reshape(*batch, self.num_actions, self.feature_dim)
@@ -110,8 +125,11 @@ class SuccessorFeatureNetwork(nn.Module):
         self._check(features, "action_mean")
         batch = features.shape[:-1]
         hidden = self.net[:-1](features.reshape(-1, self.feature_dim))
-        weight, bias = self._head()
-        out = nn.functional.linear(hidden, weight.mean(0), bias.mean(0))
+        if self.dueling:  # the action parts average to zero
+            out = self.value(hidden)
+        else:
+            weight, bias = self._head()
+            out = nn.functional.linear(hidden, weight.mean(0), bias.mean(0))
         if self.output_scale != 1.0:
             out = out * self.output_scale
         return out.reshape(*batch, self.feature_dim)
@@ -154,6 +172,8 @@ class SuccessorFeatureNetwork(nn.Module):
                  for k, h in enumerate(hidden[order].split(counts)) if counts[k]]
         out = torch.empty(hidden.shape[0], self.feature_dim, dtype=hidden.dtype, device=hidden.device)
         out = out.index_copy(0, order, torch.cat(parts)) if parts else out
+        if self.dueling:
+            out = out + self.value(hidden) - nn.functional.linear(hidden, weight.mean(0), bias.mean(0))
         if self.output_scale != 1.0:
             out = out * self.output_scale
         return out.reshape(*batch, self.feature_dim)
