@@ -380,8 +380,9 @@ def main(argv: list[str] | None = None) -> dict:
         "command": " ".join(["python", "benchmarks/bench_localisation.py", *args]),
         "date": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
         "platform": {"python": platform.python_version(), "torch": torch.__version__,
-                     "cpu": platform.processor() or platform.machine(), "threads": a.threads,
-                     "load_average": os.getloadavg()[0]},
+                     "threads": a.threads,
+                     "load_average": os.getloadavg()[0], "cores": os.cpu_count(), "cpu": _cpu_model(),
+                     "git": _git_commit()},
         "dim": a.dim, "envs": a.envs, "window": WINDOW, "rule": a.rule, "device": a.device, "clock": a.clock,
         "rows": [],
     }
@@ -412,7 +413,8 @@ def main(argv: list[str] | None = None) -> dict:
     body = "\n\n".join(tables)
     print()
     print(body)
-    header = (f"Command: `{out['command']}`; {out['date']}; Python {out['platform']['python']}, torch "
+    header = (f"Command: `{out['command']}`; {out['date']}; {out['platform']['cores']}-core CPU "
+              f"({out['platform']['cpu']}), git {out['platform']['git']}; Python {out['platform']['python']}, torch "
               f"{out['platform']['torch']}, {a.threads} torch thread(s), load average "
               f"{out['platform']['load_average']:.1f} at the start. "
               + METHOD.format(envs=a.envs, rule=a.rule, dim=a.dim, device=a.device, clock=a.clock, rounds=a.rounds,
@@ -421,7 +423,10 @@ def main(argv: list[str] | None = None) -> dict:
         Path(a.markdown).parent.mkdir(parents=True, exist_ok=True)
         Path(a.markdown).write_text(header + "\n\n" + body + "\n")
     if a.write:
-        from benchmarks.report import replace_section
+        try:
+            from benchmarks.report import replace_section  # imported as a package (tests, python -m)
+        except ModuleNotFoundError:  # run as a script: python benchmarks/bench_localisation.py
+            from report import replace_section
 
         replace_section(Path(__file__).resolve().parents[1] / "docs" / "benchmarks.md", SECTION,
                         header + "\n\n" + body, title="Benchmarks")
@@ -429,6 +434,28 @@ def main(argv: list[str] | None = None) -> dict:
         Path(a.json).parent.mkdir(parents=True, exist_ok=True)
         Path(a.json).write_text(json.dumps(out, indent=1))
     return out
+
+
+def _cpu_model() -> str:
+    """The CPU's model name from /proc/cpuinfo (the platform's machine name where it is missing)."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.machine()
+
+
+def _git_commit() -> str:
+    """The short commit of the working tree the benchmark ran from ("unknown" outside git)."""
+    import subprocess
+
+    try:
+        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, check=True,
+                              cwd=Path(__file__).resolve().parent).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
 
 
 if __name__ == "__main__":

@@ -148,6 +148,28 @@ def hop_test(env_kwargs: dict, pairs, act_fn, *, n_land: int, seed: int = 0) -> 
     return out
 
 
+def sf_policies(sf_model, enc) -> tuple:
+    """The hop test's epsilon-greedy SF policies: the SFS heading ``argmax_a <psi(s,a)/|psi(s,a)|,
+    psi_hat(target)>`` (landmark mode's) and the Q-value of the target's features ``argmax_a
+    <psi(s,a), phi(target)>``; each maps ``(pose, goal, generator)`` to an action."""
+    def greedy(pose, goal, gen, eps=0.05):
+        with torch.no_grad():
+            psi = torch.nn.functional.normalize(sf_model.sf_net(enc(pose[None]))[0], dim=-1)  # (A, D)
+            w = torch.nn.functional.normalize(sf_model.sf_net(enc(goal[None]))[0].mean(0), dim=-1)
+        if torch.rand((), generator=gen) < eps:
+            return torch.randint(0, len(ACTION_NAMES), (), generator=gen)
+        return (psi @ w).argmax()
+
+    def greedy_phi(pose, goal, gen, eps=0.05):
+        with torch.no_grad():
+            q = sf_model.sf_net(enc(pose[None]))[0] @ enc(goal[None])[0]  # (A,)
+        if torch.rand((), generator=gen) < eps:
+            return torch.randint(0, len(ACTION_NAMES), (), generator=gen)
+        return q.argmax()
+
+    return greedy, greedy_phi
+
+
 def print_tables(args, n_land: int, rows: list[dict], hops: list[dict]) -> None:
     """Print the SF rows and the hop test as markdown tables."""
     head = " | ".join(f"{lo}-{hi}" for lo, hi in BINS)
@@ -219,6 +241,9 @@ def main(argv=None) -> None:
     p.add_argument("--test-seed", type=int, default=None,
                    help="take the held states and the hop pairs from a second random-action collection with this "
                         "seed (poses the fit never saw) instead of the training data")
+    p.add_argument("--phi-heading", action="store_true",
+                   help="also hop-test the policy argmax_a <psi(s,a), phi(target)> (the target's features as the "
+                        "reward vector, the SF's Q-value for reaching it) beside the SFS heading")
     p.add_argument("--aligned", action="store_true",
                    help="slices of the random-action data start only at multiples of the slice length (the "
                         "chunks a collector writes per env and batch), not anywhere")
@@ -265,13 +290,7 @@ def main(argv=None) -> None:
         sf_model.load_state_dict(load_checkpoint(args.load)["sf_model"])
         args.updates = 0
 
-    def greedy(pose, goal, gen, eps=0.05):
-        with torch.no_grad():
-            psi = torch.nn.functional.normalize(sf_model.sf_net(enc(pose[None]))[0], dim=-1)  # (A, D)
-            w = torch.nn.functional.normalize(sf_model.sf_net(enc(goal[None]))[0].mean(0), dim=-1)
-        if torch.rand((), generator=gen) < eps:
-            return torch.randint(0, len(ACTION_NAMES), (), generator=gen)
-        return (psi @ w).argmax()
+    greedy, greedy_phi = sf_policies(sf_model, enc)
 
     def hop_row(name, fn):
         res = hop_test(MAPS[args.map], pairs, fn, n_land=cfg.n_land)
@@ -310,6 +329,8 @@ def main(argv=None) -> None:
                 est = sf_model.sf_net(phi[held]).mean(dim=-2)
             if pairs:
                 hop_row(f"SF policy, {u} updates", greedy)
+                if args.phi_heading:
+                    hop_row(f"SF Q-value of phi(target), {u} updates", greedy_phi)
             sf_model.train()
             rel = ((est - mc_held).norm(dim=-1) / mc_held.norm(dim=-1)).median()
             rows.append(dict(updates=u, label=f"fitted, {u} updates", psi_norm=float(est.norm(dim=-1).median()),
