@@ -393,12 +393,12 @@ class LandmarkGraph(nn.Module):
         Computes every column (one Dijkstra per landmark slot): for inspection and small
         graphs; planning reads single entries with :meth:`next_hop_at`.
         """
-        return self.paths().tables()[0]
+        return self.paths().tables()[0].to(self.edge_weight.device)
 
     @property
     def hops(self) -> torch.Tensor:
         """The full ``(C, C)`` hop-count table (see :attr:`next_hop`)."""
-        return self.paths().tables()[1]
+        return self.paths().tables()[1].to(self.edge_weight.device)
 
     # ----------------------------------------------------------------- write side
     def _tables_changed(self) -> None:

@@ -253,14 +253,14 @@ class ShortestPaths:
         self.num_columns = n + k
 
     def next_hop(self, source: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-        """``next_hop[source, target]`` elementwise (same shapes; -1: no path)."""
-        column = self._ensure_columns(target).reshape(target.shape)
-        return self._next_hop[source, column]
+        """``next_hop[source, target]`` elementwise (same shapes, on ``source``'s device; -1: no path)."""
+        column = self._ensure_columns(target.cpu()).reshape(target.shape)
+        return self._next_hop[source.cpu(), column].to(source.device)
 
     def hops(self, source: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
         """``hops[source, target]`` elementwise (-1: unreachable)."""
-        column = self._ensure_columns(target).reshape(target.shape)
-        return self._hops[source, column]
+        column = self._ensure_columns(target.cpu()).reshape(target.shape)
+        return self._hops[source.cpu(), column].to(source.device)
 
     def reachable(self, source: torch.Tensor) -> torch.Tensor:
         """``(B, L)`` bool: the valid landmarks reachable from each ``source`` (``(B,)``; -1: none).
@@ -268,7 +268,8 @@ class ShortestPaths:
         The same set as ``hops[source] >= 0`` of the full tables, from one breadth-first
         search per new source (unweighted Dijkstra on the forward graph).
         """
-        source = source.reshape(-1)
+        device = source.device
+        source = source.reshape(-1).cpu()
         ok = source >= 0
         src = source.clamp_min(0)
         missing = torch.unique(src[ok & (self._row[src] < 0)])
@@ -285,7 +286,7 @@ class ShortestPaths:
             self.num_rows += missing.numel()
         rows = self._reach[self._row[src].clamp_min(0)] if self.num_rows else torch.zeros(
             (source.numel(), self.size), dtype=torch.bool)
-        return rows & ok.unsqueeze(1)
+        return (rows & ok.unsqueeze(1)).to(device)
 
     def tables(self) -> tuple[torch.Tensor, torch.Tensor]:
         """The full ``(next_hop, hops)`` tables (all ``L`` columns; the cost of
