@@ -25,6 +25,10 @@ from torchrl.envs.utils import ExplorationType, RandomPolicy, set_exploration_ty
 __all__ = ["Task", "EvalResult", "EvalTable", "Evaluator", "aggregate", "mean_se", "format_mean_se",
            "episode_seed", "random_action_sequences"]
 
+#: ``pack="auto"`` with random actions packs the rest only if a packed step measured below this
+#: fraction of a single-episode step.
+_PACK_MARGIN = 0.8
+
 
 @dataclass(frozen=True)
 class Task:
@@ -412,8 +416,9 @@ class Evaluator:
     runs alone or packed, beside whichever others. Packing amortises a policy's forward pass
     over the batch but costs the batched env's per-step bookkeeping, so for random actions it
     does not always pay: with ``pack="auto"`` and an unbatched ``single_env`` the evaluator
-    times the first packed batch and as many single episodes, and runs the rest the cheaper
-    way (per episode step); other policies are packed. The timing cannot change the results
+    times the first packed batch and as many single episodes, and runs the rest packed only
+    if a packed step cost under 0.8 of a single-episode step, one at a time otherwise; other
+    policies are packed. The timing cannot change the results
     of random actions, nor of a deterministic policy.
 
     Args:
@@ -625,7 +630,9 @@ class Evaluator:
             t0 = time.perf_counter()
             single_steps = sum(self._run_single(e, policy, seed, callback, results) for e in alone)
             single = (time.perf_counter() - t0) / max(single_steps, 1) if alone else None
-            mode = "single" if single is not None and single < packed else "packed"
+            # packed only when clearly cheaper: one batch's timing is noisy, and a wrong "packed"
+            # costs the whole evaluation while random actions gain little from batching
+            mode = "packed" if single is None or packed < _PACK_MARGIN * single else "single"
             left = any(e not in results for e in episodes)
             self.last_schedule.update(packed_s_per_step=packed, single_s_per_step=single, chosen=mode if left else None)
         todo = [e for e in episodes if e not in results]
