@@ -97,7 +97,7 @@ def build_sfl_modules(
         raise ValueError(f"SFLConfig.sf_output_scale={scale!r}: use a positive number or 'horizon'")
     sf_net = SuccessorFeatureNetwork(
         feature_dim=config.feature_dim, num_actions=num_actions, hidden=config.sf_hidden,
-        batch_norm=config.sf_batch_norm, output_scale=scale, dueling=config.sf_dueling,
+        batch_norm=config.sf_batch_norm, output_scale=scale,
     )
     sf_model = SuccessorFeatureModel(encoder, sf_net, center=config.sf_center)
     graph = LandmarkGraph(

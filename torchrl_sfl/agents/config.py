@@ -90,8 +90,6 @@ class SFLConfig:
     sf_hidden: tuple[int, ...] = described((512,), "hidden layer widths of the SF network psi(s, a) on top of the "
                                            "features (empty: linear)")
     sf_batch_norm: bool = described(False, "BatchNorm after each hidden layer of the SF network")
-    sf_dueling: bool = described(False, "ours: a dueling SF head, psi(s, a) = V(s) + A(s, a) - mean_b A(s, b) "
-                                 "(SuccessorFeatureNetwork dueling=)")
     lr: float = described(5e-4, "Adam learning rate of the SF network")
     batch_size: int = described(128, "transitions per gradient step (batch_size / slice_len replay slices)")
     n_steps: int = described(1, "bootstrap steps of the SF TD target (1: one-step TD)")
@@ -215,7 +213,6 @@ SFL_RULES: dict[str, Rule] = {
     "sf_hidden": Rule((INTS,), lambda v: all(h >= 1 for h in v),
                       "a tuple of layer widths >= 1 (empty: no hidden layer), e.g. --set 'sf_hidden=(512, 256)'"),
     "sf_batch_norm": _FLAG,
-    "sf_dueling": _FLAG,
     "lr": Rule((FLOAT,), lambda v: v > 0, "a learning rate > 0, e.g. 5e-4"),
     "batch_size": Rule((INT,), lambda v: v >= 1, "a positive multiple of slice_len={c.slice_len}"),
     "n_steps": Rule((INT,), lambda v: v >= 1, "a number of bootstrap steps >= 1 (1: one-step TD)"),
