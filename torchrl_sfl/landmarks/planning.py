@@ -225,7 +225,9 @@ class ShortestPaths:
     def _ensure_columns(self, target: torch.Tensor) -> torch.Tensor:
         """Columns of ``target`` in the store, computing the missing ones in one Dijkstra call."""
         target = target.reshape(-1)
-        missing = torch.unique(target[self._column[target] < 0])
+        missing = target[self._column[target] < 0]
+        if missing.numel():  # the common case, every column already there, skips the unique
+            missing = torch.unique(missing)
         for start in range(0, missing.numel(), _TARGET_BLOCK):
             self._add_columns(missing[start:start + _TARGET_BLOCK])
         return self._column[target]

@@ -71,22 +71,24 @@ class _PlanningTables:
         self.graph = graph
         self.episode = episode
         self.rows = torch.arange(batch)
+        # the graph's on-demand paths, looked up once per step rather than per read
+        self.paths = graph.paths() if episode is None else None
 
     def next_hop(self, source: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
         """The next landmark on the shortest path from ``source`` to ``target`` (-1: none)."""
         if self.episode is None:
-            return self.graph.next_hop_at(source, target)
+            return self.paths.next_hop(source, target)
         return self.episode["next_hop"][self.rows, source, target]
 
     def hops(self, source: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
         """The number of hops from ``source`` to ``target`` (-1: unreachable)."""
         if self.episode is None:
-            return self.graph.hops_at(source, target)
+            return self.paths.hops(source, target)
         return self.episode["hops"][self.rows, source, target]
 
     def reachable(self, source: torch.Tensor) -> torch.Tensor:
         """``(B, C)`` bool: the landmarks reachable from each env's ``source`` (-1: none)."""
         if self.episode is None:
-            return self.graph.reachable(source)
+            return self.paths.reachable(source)
         reach = self.episode["hops"][self.rows, source.clamp_min(0)] >= 0
         return reach & (source >= 0).unsqueeze(1) & self.graph.valid.unsqueeze(0)
