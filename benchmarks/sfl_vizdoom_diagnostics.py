@@ -41,6 +41,7 @@ import shlex
 from collections import defaultdict
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from torchrl_sfl.policies.frontier import LANDMARK
@@ -83,7 +84,77 @@ def run_args(run_dir: Path) -> list[str]:
     return [a for a in argv if a != "--fresh"]
 
 
-def diagnose(run_dir: Path, seed: int) -> dict:
+#: SFLConfig fields ``--set`` may change: they act in evaluation only, so the run's checkpoint is
+#: evaluated as trained (localisation window and threshold, hop budget, exploration rate, ...).
+EVAL_FIELDS = ("window", "delta_local", "eps_eval", "eval_n_land", "eval_replan", "eval_goal_steps",
+               "eval_goal_link", "eval_avoid_loops")
+
+
+class OracleSteering:
+    """A ceiling for the SF policy: the evaluation policy, whose navigation actions (landmark and
+    goal mode) are replaced by a step down the geodesic distance field of the waypoint's true
+    position (the goal's in goal mode). Of forward, backward and the two strafes it takes the
+    move whose end point, ``step`` units along its direction, lies closest to the waypoint by
+    geodesic distance (a uniform random action with probability ``eps``); everything else (the
+    localisation, the plan, when a hop counts as reached or failed, the modes) is the policy's.
+    Privileged information: it only splits the SF policy's steering from the rest of the machinery.
+    """
+
+    #: ``ACTION_NAMES`` indices of the moves and their direction relative to the heading (degrees)
+    MOVES = ((1, 0.0), (2, 180.0), (3, 90.0), (4, -90.0))
+
+    def __init__(self, policy, geometry, lm_xy: torch.Tensor, *, eps: float, step: float = 24.0,
+                 seed: int = 0):
+        from torchrl_sfl.policies.frontier import GOAL
+
+        self.policy, self.geometry, self.lm_xy, self.eps, self.step = policy, geometry, lm_xy, eps, step
+        self.goal_mode = GOAL
+        self.gen = torch.Generator().manual_seed(seed)
+        self.fields: dict[tuple[int, int], object] = {}
+        self.goal: torch.Tensor | None = None
+
+    def field(self, xy: torch.Tensor):
+        key = (int(round(float(xy[0]) / 16.0)), int(round(float(xy[1]) / 16.0)))  # one field per 16-unit cell
+        if key not in self.fields:
+            self.fields[key] = self.geometry.distance_field(xy.tolist(), resolution=16.0)
+        return self.fields[key]
+
+    def __call__(self, td):
+        td = self.policy(td)
+        mode, waypoint = td.get("sfl_mode").reshape(-1), td.get("sfl_waypoint").reshape(-1)
+        pose = td.get("pose").reshape(-1, 3)
+        if "goal_pose" in td.keys():  # a reset step: the task's goal, kept per env for the episode
+            fresh = td.get("is_init").reshape(-1)
+            new = td.get("goal_pose").reshape(-1, 3)
+            self.goal = new.clone() if self.goal is None or self.goal.shape != new.shape else torch.where(
+                fresh[:, None], new, self.goal)
+        goal = self.goal
+        action = td.get("action").clone()
+        flat = action.reshape(-1)
+        for i in range(len(flat)):
+            if mode[i] == LANDMARK and waypoint[i] >= 0:
+                target = self.lm_xy[waypoint[i]]
+            elif mode[i] == self.goal_mode:
+                target = goal[i, :2]
+            else:
+                continue
+            if not torch.isfinite(target).all():
+                continue
+            if torch.rand((), generator=self.gen) < self.eps:
+                flat[i] = torch.randint(0, 7, (), generator=self.gen)
+                continue
+            angle = torch.deg2rad(pose[i, 2] + torch.tensor([m[1] for m in self.MOVES]))
+            unit = torch.stack([angle.cos(), angle.sin()], -1)
+            for step in (self.step, self.step / 2):  # against a wall the longer moves may all end in it
+                d = self.geometry.lookup(self.field(target), (pose[i, :2] + step * unit).numpy(), resolution=16.0)
+                if np.isfinite(d).any():
+                    flat[i] = self.MOVES[int(d.argmin())][0]
+                    break
+        td.set("action", action)
+        return td
+
+
+def diagnose(run_dir: Path, seed: int, eval_overrides: dict | None = None, oracle_steering: bool = False) -> dict:
     from torchrl_sfl.envs.vizdoom import ViZDoomGoalEnv
     from torchrl_sfl.envs.vizdoom_protocol import vizdoom_protocol
     from torchrl_sfl.evaluation import Evaluator
@@ -91,6 +162,7 @@ def diagnose(run_dir: Path, seed: int) -> dict:
     from torchrl_sfl.policies.frontier import GOAL
 
     args = parse_run_args(run_args(run_dir))
+    args.overrides = {**args.overrides, **(eval_overrides or {})}
     start = None if args.start is None else tuple(float(v) for v in args.start.split(","))
     from torchrl_sfl.recipes.sfl_vizdoom import encoder_weights
 
@@ -176,6 +248,7 @@ def diagnose(run_dir: Path, seed: int) -> dict:
             r["near_goal_lm"].append(near)
             r["success"].append(bool(rollout.get(("next", "success")).reshape(mask.shape)[i][mask[i]].any()))
             r["goal_mode"].append(float((mode[i][mask[i]] == GOAL).float().mean()))
+            r["failure"].append(failure_kind(r["success"][-1], r["goal_link"][-1], r["path"][-1], near))
             r["hop"].extend(trace_hops(pose[i], mode[i], hop_from[i], waypoint[i], failed[i], int(mask[i].sum()),
                                       lm_xy, geodesic, g.sf))
 
@@ -183,6 +256,9 @@ def diagnose(run_dir: Path, seed: int) -> dict:
                                      num_envs=args.eval_envs, frame_stack=4 if k is not None else 1)
     ev = Evaluator(eval_env, tasks, episodes_per_task=1, pack_tasks=args.eval_envs > 1,
                    start_key=ViZDoomGoalEnv.start_key, goal_key=ViZDoomGoalEnv.goal_key)
+    if oracle_steering:
+        cfg = trainer.config
+        eval_policy = OracleSteering(eval_policy, geometry, lm_xy, eps=cfg.eps_eval, seed=seed)
     ev.run(eval_policy, seed=seed, callback=record)
     eval_env.close()
 
@@ -205,6 +281,7 @@ def diagnose(run_dir: Path, seed: int) -> dict:
             "goal_mode_frac": sum(r["goal_mode"]) / len(r["goal_mode"]),
             "path_found": sum(r["path"]) / len(r["path"]),
             "hop_success": sum(r["hops_reached"]) / max(sum(r["hops_reached"]) + sum(r["hops_failed"]), 1),
+            "failures": {kind: sum(f == kind for f in r["failure"]) / len(r["failure"]) for kind in FAILURE_KINDS},
         }
     out["sfs_by_distance"] = sfs_by_distance(g, lm_xy)
     out["hops_by_distance"] = hops_by_distance([h for r in rows.values() for h in r["hop"]])
@@ -213,6 +290,24 @@ def diagnose(run_dir: Path, seed: int) -> dict:
 
 
 BINS = (0, 100, 200, 400, 800, 1600, float("inf"))
+
+#: Where a failed evaluation episode failed, in the order they are tested (:func:`failure_kind`).
+FAILURE_KINDS = ("goal link", "no path", "path", "final approach")
+
+
+def failure_kind(success: bool, goal_link_err: float, path: bool, near_goal_landmark: bool) -> str | None:
+    """Where an episode failed (``None``: it succeeded): ``"goal link"``, the goal joined a
+    landmark more than :data:`R` units from it (or none); ``"no path"``, the first plan found no
+    path from the start's landmark to the goal's; ``"path"``, the agent never came within ``R``
+    units of the goal's landmark (hops failed along the path); ``"final approach"``, it came
+    there and still did not reach the goal."""
+    if success:
+        return None
+    if not goal_link_err <= R:  # NaN: no landmark
+        return "goal link"
+    if not path:
+        return "no path"
+    return "final approach" if near_goal_landmark else "path"
 
 
 def trace_hops(pose, mode, hop_from, waypoint, failed, n: int, lm_xy: torch.Tensor, geodesic,
@@ -332,6 +427,11 @@ def to_markdown(d: dict) -> str:
     for level, v in d["levels"].items():
         lines.append(f"| {level} | {100 * v['path_found']:.0f}% | {100 * v['hop_success']:.0f}% | "
                      f"{100 * v['near_goal_landmark']:.0f}% | {100 * v['success']:.0f}% |")
+    if all("failures" in v for v in d["levels"].values()):
+        lines += ["", "| level | failed: goal link over 96 | no path | path (never near the goal landmark) "
+                  "| final approach |", "|---|---|---|---|---|"]
+        for level, v in d["levels"].items():
+            lines.append(f"| {level} | " + " | ".join(f"{100 * v['failures'][k]:.0f}%" for k in FAILURE_KINDS) + " |")
     lines += ["", "| landmark pairs' distance | pairs | median SFS | SFS > 0.9 |", "|---|---|---|---|"]
     for b in d.get("sfs_by_distance", []):
         lines.append(f"| {b['from']:.0f}-{b['to']:.0f} | {b['pairs']} | {b['sfs_median']:.2f} | "
@@ -381,14 +481,25 @@ def main(argv=None) -> None:
     p.add_argument("--json", default=None, help="also write the figures to this JSON file")
     p.add_argument("--combine", nargs="+", default=None, metavar="JSON",
                    help="only print one table over these --json outputs")
+    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                   help=f"evaluate with this SFLConfig field changed (one of {', '.join(EVAL_FIELDS)}); repeatable")
+    p.add_argument("--oracle-steering", action="store_true",
+                   help="a ceiling: steer each hop down the true geodesic distance field (OracleSteering)")
     args = p.parse_args(argv)
+    from torchrl_sfl.agents.config import parse_overrides
+
+    eval_overrides = parse_overrides(args.set)
+    bad = sorted(set(eval_overrides) - set(EVAL_FIELDS))
+    if bad:
+        p.error(f"--set {', '.join(bad)}: only evaluation fields can change here ({', '.join(EVAL_FIELDS)})")
     if args.combine:
         print(combined_markdown(args.combine))
         return
     if args.run_dir is None:
         p.error("give a run folder (or --combine JSON ...)")
     torch.set_num_threads(1)
-    d = diagnose(Path(args.run_dir), args.seed)
+    d = diagnose(Path(args.run_dir), args.seed, eval_overrides, oracle_steering=args.oracle_steering)
+    d["eval_overrides"], d["oracle_steering"] = eval_overrides, args.oracle_steering
     print(f"{d['map']} ({d['run']}, seed {d['seed']}, {d['env_steps']} env steps, {d['landmarks']} landmarks)")
     print(to_markdown(d))
     if args.json:

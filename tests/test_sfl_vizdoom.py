@@ -740,3 +740,65 @@ def test_diagnostics_trace_hops_splits_an_episode_into_hops():
     # cut off before the failure step: the second hop is undecided
     assert [h["outcome"] for h in diag.trace_hops(pose, mode, hop_from, waypoint, failed, 5, lm_xy, euclid)] == [
         "reached", "other"]
+
+
+def test_diagnostics_set_changes_evaluation_fields_only(capsys):
+    import benchmarks.sfl_vizdoom_diagnostics as diag
+
+    # a field that changes training (the run's checkpoint would not be the run) is refused by name
+    with pytest.raises(SystemExit):
+        diag.main(["runs/none", "--set", "lr=0.1"])
+    err = capsys.readouterr().err
+    assert "--set lr" in err and "eval_n_land" in err
+    from torchrl_sfl.agents.config import SFLConfig
+
+    assert set(diag.EVAL_FIELDS) <= set(SFLConfig.__dataclass_fields__)
+
+
+def test_diagnostics_failure_kind_in_order():
+    import benchmarks.sfl_vizdoom_diagnostics as diag
+
+    assert diag.failure_kind(True, float("nan"), False, False) is None
+    assert diag.failure_kind(False, float("nan"), True, True) == "goal link"  # no landmark for the goal
+    assert diag.failure_kind(False, 120.0, True, True) == "goal link"
+    assert diag.failure_kind(False, 30.0, False, True) == "no path"
+    assert diag.failure_kind(False, 30.0, True, False) == "path"
+    assert diag.failure_kind(False, 30.0, True, True) == "final approach"
+
+
+def test_diagnostics_oracle_steering_moves_down_the_geodesic_field():
+    import numpy as np
+    import torch
+    from tensordict import TensorDict
+
+    import benchmarks.sfl_vizdoom_diagnostics as diag
+    from torchrl_sfl.envs.geometry import MapGeometry
+    from torchrl_sfl.policies.frontier import EXPLORE, GOAL, LANDMARK
+
+    # a 512 x 256 room split by a wall from (256, 0) to (256, 160): the way east is through the gap at the top
+    walls = np.array([[[0, 0], [0, 256]], [[0, 256], [512, 256]], [[512, 256], [512, 0]], [[512, 0], [0, 0]]], float)
+    geo = MapGeometry(np.concatenate([walls, [[[256, 0], [256, 160]]]]), one_sided=np.array([True] * 4 + [False]))
+    lm_xy = torch.tensor([[400.0, 64.0], [64.0, 100.0]])
+    mode = torch.tensor([LANDMARK, LANDMARK, GOAL, EXPLORE, LANDMARK])
+    waypoint = torch.tensor([0, 0, -1, -1, 1])
+
+    def policy(td):
+        return td.update({"action": torch.zeros(5, 1, dtype=torch.long), "sfl_mode": mode, "sfl_waypoint": waypoint})
+
+    steer = diag.OracleSteering(policy, geo, lm_xy, eps=0.0)
+    pose = torch.tensor([[100.0, 200.0, 0.0],    # heading east, waypoint east through the gap: forward
+                         [100.0, 200.0, 90.0],   # heading north: east is to its right
+                         [100.0, 150.0, 0.0],    # goal mode: the goal is south, to its right
+                         [100.0, 150.0, 0.0],    # exploring: the policy's own action
+                         [100.0, 100.0, 180.0],  # heading west, waypoint 36 units west: forward
+                         ])
+    # the straight line east from (100, 100) meets the wall: heading east, the first move is not forward
+    assert diag.OracleSteering(policy, geo, lm_xy, eps=0.0)(TensorDict(
+        {"pose": torch.tensor([[200.0, 64.0, 0.0]]).expand(5, 3).clone(), "goal_pose": torch.zeros(5, 3),
+         "is_init": torch.ones(5, 1, dtype=torch.bool)}, [5]))["action"][0].item() != 1
+    goal = torch.tensor([[100.0, 40.0, 0.0]]).expand(5, 3)
+    td = TensorDict({"pose": pose, "goal_pose": goal, "is_init": torch.ones(5, 1, dtype=torch.bool)}, [5])
+    assert steer(td)["action"].reshape(-1).tolist() == [1, 4, 4, 0, 1]
+    # later steps keep the episode's goal (the env writes it at reset only)
+    td = TensorDict({"pose": pose}, [5])
+    assert steer(td)["action"].reshape(-1).tolist() == [1, 4, 4, 0, 1]
