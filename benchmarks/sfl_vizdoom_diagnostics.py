@@ -97,6 +97,7 @@ class OracleSteering:
     move whose end point, ``step`` units along its direction, lies closest to the waypoint by
     geodesic distance (a uniform random action with probability ``eps``); everything else (the
     localisation, the plan, when a hop counts as reached or failed, the modes) is the policy's.
+    ``goal_mode=False`` steers the hops only (goal mode keeps the SF policy's actions).
     Privileged information: it only splits the SF policy's steering from the rest of the machinery.
     """
 
@@ -104,11 +105,11 @@ class OracleSteering:
     MOVES = ((1, 0.0), (2, 180.0), (3, 90.0), (4, -90.0))
 
     def __init__(self, policy, geometry, lm_xy: torch.Tensor, *, eps: float, step: float = 24.0,
-                 seed: int = 0):
+                 seed: int = 0, goal_mode: bool = True):
         from torchrl_sfl.policies.frontier import GOAL
 
         self.policy, self.geometry, self.lm_xy, self.eps, self.step = policy, geometry, lm_xy, eps, step
-        self.goal_mode = GOAL
+        self.goal_mode = GOAL if goal_mode else None  # None: goal mode keeps the policy's actions
         self.gen = torch.Generator().manual_seed(seed)
         self.fields: dict[tuple[int, int], object] = {}
         self.goal: torch.Tensor | None = None
@@ -154,7 +155,7 @@ class OracleSteering:
         return td
 
 
-def diagnose(run_dir: Path, seed: int, eval_overrides: dict | None = None, oracle_steering: bool = False) -> dict:
+def diagnose(run_dir: Path, seed: int, eval_overrides: dict | None = None, oracle_steering: str | None = None) -> dict:
     from torchrl_sfl.envs.vizdoom import ViZDoomGoalEnv
     from torchrl_sfl.envs.vizdoom_protocol import vizdoom_protocol
     from torchrl_sfl.evaluation import Evaluator
@@ -258,7 +259,8 @@ def diagnose(run_dir: Path, seed: int, eval_overrides: dict | None = None, oracl
                    start_key=ViZDoomGoalEnv.start_key, goal_key=ViZDoomGoalEnv.goal_key)
     if oracle_steering:
         cfg = trainer.config
-        eval_policy = OracleSteering(eval_policy, geometry, lm_xy, eps=cfg.eps_eval, seed=seed)
+        eval_policy = OracleSteering(eval_policy, geometry, lm_xy, eps=cfg.eps_eval, seed=seed,
+                                     goal_mode=oracle_steering == "all")
     ev.run(eval_policy, seed=seed, callback=record)
     eval_env.close()
 
@@ -483,8 +485,9 @@ def main(argv=None) -> None:
                    help="only print one table over these --json outputs")
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                    help=f"evaluate with this SFLConfig field changed (one of {', '.join(EVAL_FIELDS)}); repeatable")
-    p.add_argument("--oracle-steering", action="store_true",
-                   help="a ceiling: steer each hop down the true geodesic distance field (OracleSteering)")
+    p.add_argument("--oracle-steering", choices=("hops", "all"), default=None,
+                   help="a ceiling: steer each hop ('hops'), and goal mode too ('all'), down the true geodesic "
+                        "distance field (OracleSteering)")
     args = p.parse_args(argv)
     from torchrl_sfl.agents.config import parse_overrides
 

@@ -802,3 +802,7 @@ def test_diagnostics_oracle_steering_moves_down_the_geodesic_field():
     # later steps keep the episode's goal (the env writes it at reset only)
     td = TensorDict({"pose": pose}, [5])
     assert steer(td)["action"].reshape(-1).tolist() == [1, 4, 4, 0, 1]
+    # hops only: goal mode keeps the policy's action
+    hops_only = diag.OracleSteering(policy, geo, lm_xy, eps=0.0, goal_mode=False)
+    td = TensorDict({"pose": pose, "goal_pose": goal, "is_init": torch.ones(5, 1, dtype=torch.bool)}, [5])
+    assert hops_only(td)["action"].reshape(-1).tolist() == [1, 4, 0, 0, 1]
