@@ -86,7 +86,9 @@ def run_args(run_dir: Path) -> list[str]:
 
 #: SFLConfig fields ``--set`` may change: they act in evaluation only, so the run's checkpoint is
 #: evaluated as trained (localisation window and threshold, hop budget, exploration rate, ...).
-EVAL_FIELDS = ("window", "delta_local", "eps_eval", "eval_n_land", "eval_replan", "eval_goal_steps",
+#: ``rules`` also sets the learner's graph rules, but nothing rebuilds the graph in an evaluation:
+#: there it changes the traversal and the window median only.
+EVAL_FIELDS = ("rules", "window", "delta_local", "eps_eval", "eval_n_land", "eval_replan", "eval_goal_steps",
                "eval_goal_link", "eval_avoid_loops")
 
 
