@@ -158,7 +158,7 @@ class OracleSteering:
 
 
 def diagnose(run_dir: Path, seed: int, eval_overrides: dict | None = None, oracle_steering: str | None = None) -> dict:
-    from torchrl_sfl.envs.vizdoom import ViZDoomGoalEnv
+    from torchrl_sfl.envs.vizdoom import ACTION_NAMES, ViZDoomGoalEnv
     from torchrl_sfl.envs.vizdoom_protocol import vizdoom_protocol
     from torchrl_sfl.evaluation import Evaluator
     from torchrl_sfl.evaluation.pose_diagnostics import build_vizdoom_agent, make_vizdoom_eval_env
@@ -205,6 +205,7 @@ def diagnose(run_dir: Path, seed: int, eval_overrides: dict | None = None, oracl
         return by_feat, by_frame
 
     fields: dict[int, object] = {}
+    nav = {name: torch.zeros(len(ACTION_NAMES), dtype=torch.long) for name in ("landmark", "goal")}
 
     def geodesic(slot: int, xy: torch.Tensor) -> float:
         """Geodesic distance from landmark ``slot``'s true position to ``xy`` (16-unit grid)."""
@@ -224,6 +225,10 @@ def diagnose(run_dir: Path, seed: int, eval_overrides: dict | None = None, oracl
         by_feat, by_frame = feature_links(rollout)
         hop_from = rollout.get("sfl_hop_from")
         failed = rollout.get("failed_edge")[..., 0] >= 0
+        act = rollout.get("action").reshape(mask.shape)
+        for m, name in ((LANDMARK, "landmark"), (GOAL, "goal")):
+            taken = act[mask & (mode.reshape(mask.shape) == m)]
+            nav[name] += torch.bincount(taken, minlength=len(ACTION_NAMES))[:len(ACTION_NAMES)]
         new_hop = torch.zeros_like(failed)
         new_hop[:, 1:] = (hop_from[:, 1:] != hop_from[:, :-1]) & (hop_from[:, 1:] >= 0)
         waypoint = rollout.get("sfl_waypoint")
@@ -290,6 +295,7 @@ def diagnose(run_dir: Path, seed: int, eval_overrides: dict | None = None, oracl
     out["sfs_by_distance"] = sfs_by_distance(g, lm_xy)
     out["hops_by_distance"] = hops_by_distance([h for r in rows.values() for h in r["hop"]])
     out["hops_by_sfs"] = hops_by_sfs([h for r in rows.values() for h in r["hop"]])
+    out["actions"] = {name: dict(zip(ACTION_NAMES, (c / max(int(c.sum()), 1)).tolist())) for name, c in nav.items()}
     return out
 
 
@@ -436,6 +442,11 @@ def to_markdown(d: dict) -> str:
                   "| final approach |", "|---|---|---|---|---|"]
         for level, v in d["levels"].items():
             lines.append(f"| {level} | " + " | ".join(f"{100 * v['failures'][k]:.0f}%" for k in FAILURE_KINDS) + " |")
+    if "actions" in d:
+        names = list(next(iter(d["actions"].values())))
+        lines += ["", "| actions taken in | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
+        for mode_name, share in d["actions"].items():
+            lines.append(f"| {mode_name} mode | " + " | ".join(f"{100 * share[a]:.0f}%" for a in names) + " |")
     lines += ["", "| landmark pairs' distance | pairs | median SFS | SFS > 0.9 |", "|---|---|---|---|"]
     for b in d.get("sfs_by_distance", []):
         lines.append(f"| {b['from']:.0f}-{b['to']:.0f} | {b['pairs']} | {b['sfs_median']:.2f} | "
