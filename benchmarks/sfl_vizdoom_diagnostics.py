@@ -108,8 +108,10 @@ class OracleSteering:
 
     def __init__(self, policy, geometry, lm_xy: torch.Tensor, *, eps: float, step: float = 24.0,
                  seed: int = 0, goal_mode: bool = True):
+        from torchrl_sfl.envs.vizdoom import ACTION_NAMES
         from torchrl_sfl.policies.frontier import GOAL
 
+        self.num_actions = len(ACTION_NAMES)
         self.policy, self.geometry, self.lm_xy, self.eps, self.step = policy, geometry, lm_xy, eps, step
         self.goal_mode = GOAL if goal_mode else None  # None: goal mode keeps the policy's actions
         self.gen = torch.Generator().manual_seed(seed)
@@ -144,7 +146,7 @@ class OracleSteering:
             if not torch.isfinite(target).all():
                 continue
             if torch.rand((), generator=self.gen) < self.eps:
-                flat[i] = torch.randint(0, 7, (), generator=self.gen)
+                flat[i] = torch.randint(0, self.num_actions, (), generator=self.gen)
                 continue
             angle = torch.deg2rad(pose[i, 2] + torch.tensor([m[1] for m in self.MOVES]))
             unit = torch.stack([angle.cos(), angle.sin()], -1)
