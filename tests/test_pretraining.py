@@ -28,7 +28,10 @@ from torchrl_sfl.pretraining.pairs import (
     EpisodeIndex,
     contrastive_batch,
     negative_pairs,
+    heading_difference,
     pair_labels,
+    pose_contrastive_batch,
+    pose_pair_labels,
     positive_pairs,
     run_bounds,
     sample_pairs,
@@ -154,6 +157,67 @@ def test_contrastive_batch_refuses_too_few_mazes_or_too_short_episodes():
         contrastive_batch(idx, 3, 4, np.random.default_rng(0))  # the 60-frame maze cannot hold 4 segments
     a, b = contrastive_batch(idx, 3, 1, np.random.default_rng(0))
     assert len(a) == 3
+
+
+def _walk_poses(lengths, seed=0, step=25.0):
+    """Random walks on a 400 x 400 square (revisits included), one per episode, headings in degrees."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for n in lengths:
+        xy = np.clip(200 + np.cumsum(rng.normal(0, step, size=(n, 2)), axis=0), 0, 400)
+        out.append(np.c_[xy, rng.uniform(0, 360, n)])
+    return np.concatenate(out).astype(np.float32)
+
+
+def test_heading_difference_wraps_around():
+    assert heading_difference(np.array([359.0, 0.0, 90.0]), np.array([1.0, 180.0, 270.0])).tolist() == [2, 180, 180]
+
+
+def test_pose_pair_labels_by_hand():
+    idx, _ = _index([3, 2], mazes=[0, 0])
+    pose = np.array([[0, 0, 0], [30, 0, 20], [97, 0, 0], [0, 0, 0], [500, 0, 0]], np.float32)
+    a, b = np.array([0, 0, 0, 0, 0, 3]), np.array([1, 2, 0, 3, 4, 4])
+    # within 32 / 30 deg: 1; more than 96 apart: 0; itself, or another episode of the same maze: -1
+    assert pose_pair_labels(idx, pose, a, b).tolist() == [1, 0, -1, -1, -1, 0]
+    pose[1, 2] = 40.0  # 40 degrees: no longer a positive, not far: neither
+    assert pose_pair_labels(idx, pose, a[:1], b[:1]).tolist() == [-1]
+
+
+@pytest.mark.parametrize("per_group", [1, 3])
+def test_pose_contrastive_batch_holds_positives_whose_cross_pairs_are_all_negatives(per_group):
+    lengths = [300, 300, 300, 300, 300, 300]
+    idx, _ = _index(lengths, mazes=[0, 0, 1, 1, 2, 2])
+    pose = _walk_poses(lengths)
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        a, b = pose_contrastive_batch(idx, pose, 3, per_group, rng)
+        assert len(a) == 3 * per_group
+        assert (pose_pair_labels(idx, pose, a, b) == 1).all()
+        frames, n = np.r_[a, b], len(a)
+        labels = pose_pair_labels(idx, pose, np.repeat(frames, 2 * n), np.tile(frames, 2 * n)).reshape(2 * n, 2 * n)
+        partner = np.r_[np.arange(n, 2 * n), np.arange(n)]
+        off = ~np.eye(2 * n, dtype=bool)
+        off[np.arange(2 * n), partner] = False
+        assert (labels[off] == 0).all()  # every other frame of the batch is a valid negative
+        assert (idx.start[a] == idx.start[b]).all()  # partners from the anchor's own episode
+
+
+def test_pose_contrastive_batch_draws_revisits_and_fills_from_larger_mazes():
+    lengths = [400, 400]
+    idx, _ = _index(lengths, mazes=[0, 1])
+    pose = _walk_poses(lengths, seed=1)
+    pose[:400, :2] = pose[0, :2]  # maze 0: one spot, room for a single anchor
+    rng = np.random.default_rng(0)
+    gaps = []
+    for _ in range(30):
+        a, b = pose_contrastive_batch(idx, pose, 2, 2, rng)
+        assert (idx.group_start[a] == 0).sum() == 1  # the small maze gives one anchor, the other three
+        gaps.append(np.abs(a - b))
+    assert (np.concatenate(gaps) >= 25).any()  # partners SPTM would call unreachable (revisits)
+    with pytest.raises(ValueError, match="supply only"):
+        pose_contrastive_batch(idx, pose, 2, 50, rng)
+    with pytest.raises(ValueError, match="pose must be"):
+        pose_contrastive_batch(idx, pose[:10], 2, 2, rng)
 
 
 def test_info_nce_loss_scores_the_partner_and_falls_when_partners_align():
@@ -463,6 +527,24 @@ def test_tiny_infonce_pretraining_raises_held_out_embedding_auc_and_leaves_the_h
     assert res.history[-1]["train_accuracy"] > 0.5  # partners found among the 15 other frames of a batch
     with pytest.raises(ValueError, match="contrastive_mazes"):
         PretrainConfig.preset("cpu", objective="infonce", contrastive_mazes=5, batch_size=64)
+
+
+def test_tiny_pose_infonce_pretraining_raises_held_out_embedding_auc(tmp_path, monkeypatch):
+    pytest.importorskip("vizdoom")
+    from torchrl_sfl.pretraining.train import pretrain
+
+    monkeypatch.chdir(tmp_path)
+    config = PretrainConfig.preset(
+        "cpu", mazes=2, val_mazes=1, episodes_per_maze=1, episode_steps=150, maze_rows=(3, 3), maze_cols=(3, 3),
+        texture_variants=1, steps=150, batch_size=4, objective="infonce", positives="pose", contrastive_mazes=2,
+        negative_radius=64.0, lr=1e-3, val_pairs=1024, eval_interval=0, seed=0, device="cpu", threads=1,
+    )
+    res = pretrain(config, progress=False)
+    # held-out SPTM pairs of an unseen maze (the measure stays temporal); measured 0.73 -> 0.88, deterministic
+    assert res.val_auc >= res.val_auc_init + 0.03, (res.val_auc_init, res.val_auc)
+    assert res.config["positives"] == "pose"
+    with pytest.raises(ValueError, match="positives"):
+        PretrainConfig.preset("cpu", positives="pose")  # the classifier objective has no pose pairs
 
 
 def test_pretrained_weights_give_the_trained_branch_as_a_fixed_sfl_encoder(tiny_run):

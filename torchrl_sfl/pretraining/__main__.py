@@ -40,6 +40,10 @@ _FLAGS = {
     "--objective": ("objective", str),
     "--contrastive-mazes": ("contrastive_mazes", int),
     "--temperature": ("temperature", float),
+    "--positives": ("positives", str),
+    "--pose-radius": ("pose_radius", float),
+    "--pose-heading": ("pose_heading", float),
+    "--negative-radius": ("negative_radius", float),
 }
 
 

@@ -48,6 +48,9 @@ __all__ = [
     "sample_pairs",
     "pair_labels",
     "contrastive_batch",
+    "heading_difference",
+    "pose_pair_labels",
+    "pose_contrastive_batch",
 ]
 
 #: SPTM's positive pairs: 1 to 5 agent steps apart (inclusive) in the same episode.
@@ -366,3 +369,150 @@ def contrastive_batch(
     gap = rng.integers(lo, hi + 1, size=len(a))
     sign = np.where(rng.random(len(a)) < 0.5, -1, 1)
     return a, a + sign * gap
+
+
+def heading_difference(h1, h2) -> np.ndarray:
+    """Absolute difference of headings in degrees, in ``[0, 180]``.
+
+    Example:
+        >>> heading_difference(np.array([350.0, 10.0]), np.array([10.0, 200.0])).tolist()
+        [20.0, 170.0]
+    """
+    return np.abs((np.asarray(h1, np.float64) - np.asarray(h2, np.float64) + 180.0) % 360.0 - 180.0)
+
+
+def pose_pair_labels(
+    index: EpisodeIndex,
+    pose: np.ndarray,
+    a: np.ndarray,
+    b: np.ndarray,
+    *,
+    positive_radius: float = 32.0,
+    positive_heading: float = 30.0,
+    negative_radius: float = 96.0,
+) -> np.ndarray:
+    """Pose rules for a pair: 1 positive, 0 negative, -1 neither (the reference of
+    :func:`pose_contrastive_batch`).
+
+    Positive: two distinct frames of one episode within ``positive_radius`` map units of each
+    other (straight line) and ``positive_heading`` degrees of heading, however far apart in
+    time (a revisit counts). Negative: one episode and more than ``negative_radius`` units
+    apart (straight line, so at least as far by any path), or different mazes. Neither:
+    anything else, including every pair from two episodes of the same maze (the same places
+    under another texture variant).
+
+    Example:
+        >>> idx = EpisodeIndex.from_arrays(np.zeros(3, int), np.arange(3))
+        >>> pose = np.array([[0.0, 0, 0], [10, 0, 20], [200, 0, 0]], np.float32)
+        >>> pose_pair_labels(idx, pose, np.array([0, 0, 0, 1]), np.array([1, 2, 0, 0])).tolist()
+        [1, 0, -1, 1]
+    """
+    a, b = np.asarray(a, np.int64), np.asarray(b, np.int64)
+    pose = np.asarray(pose, np.float64)
+    same_ep = index.start[a] == index.start[b]
+    other_maze = index.has_groups & (index.group_start[a] != index.group_start[b])
+    dist = np.linalg.norm(pose[a, :2] - pose[b, :2], axis=-1)
+    dh = heading_difference(pose[a, 2], pose[b, 2])
+    out = np.full(a.shape, -1, np.int64)
+    out[same_ep & (a != b) & (dist <= positive_radius) & (dh <= positive_heading)] = 1
+    out[(same_ep & (dist > negative_radius)) | other_maze] = 0
+    return out
+
+
+def pose_contrastive_batch(
+    index: EpisodeIndex,
+    pose: np.ndarray,
+    groups: int,
+    per_group: int,
+    rng: np.random.Generator,
+    *,
+    positive_radius: float = 32.0,
+    positive_heading: float = 30.0,
+    negative_radius: float = 96.0,
+) -> tuple[np.ndarray, np.ndarray]:
+    """``groups * per_group`` pose-positive pairs ``(a, b)`` whose cross pairs are all
+    negatives by :func:`pose_pair_labels`: the batch of the ``positives="pose"`` InfoNCE.
+
+    SPTM's temporal rule calls two frames 25 or more steps apart unreachable even when the
+    random walk has come back to the same place (on the generated mazes about one such
+    "negative" in six lies within 96 map units), and it never shows the network a place seen
+    again later. Pretraining mazes are ours, so their frames' true poses can define the pairs
+    instead: a partner is any other frame of the anchor's episode within ``positive_radius``
+    units and ``positive_heading`` degrees, drawn uniformly; the anchors of one episode are
+    drawn one by one in a random order, each kept only if it lies more than
+    ``negative_radius + 2 * positive_radius`` units from every anchor kept so far, so every
+    anchor and partner lies more than ``negative_radius`` units from every other pair's.
+    Mazes are visited in a random order, one random episode of each, taking up to
+    ``per_group`` anchors from each until the batch is full; when small mazes give fewer, the
+    others give more.
+
+    Returns:
+        ``(a, b)``, each ``(groups * per_group,)`` int64.
+
+    Raises:
+        ValueError: the poses do not match the index, or the mazes cannot supply the batch.
+
+    Example:
+        >>> idx = EpisodeIndex.from_arrays(np.repeat([0, 1], 50), np.tile(np.arange(50), 2),
+        ...                                maze_ids=np.repeat([0, 1], 50))
+        >>> xy = np.tile(np.c_[np.arange(50) * 10.0, np.zeros(50), np.zeros(50)], (2, 1))
+        >>> a, b = pose_contrastive_batch(idx, xy, 2, 2, np.random.default_rng(0))
+        >>> cross = pose_pair_labels(idx, xy, np.repeat(np.r_[a, b], 8), np.tile(np.r_[a, b], 8))
+        >>> a.shape, bool((pose_pair_labels(idx, xy, a, b) == 1).all()), int((cross == 1).sum())
+        ((4,), True, 8)
+    """
+    groups, per_group = int(groups), int(per_group)
+    if groups < 1 or per_group < 1:
+        raise ValueError(f"groups={groups} and per_group={per_group} must be >= 1")
+    pose = np.asarray(pose, np.float64)
+    if pose.shape != (index.n, 3):
+        raise ValueError(f"pose must be (frames, 3) = ({index.n}, 3) [x, y, angle]; got {pose.shape}")
+    if not (positive_radius > 0 and 0 < positive_heading <= 180 and negative_radius > 0):
+        raise ValueError(
+            f"positive_radius={positive_radius} and negative_radius={negative_radius} must be > 0 and "
+            f"positive_heading={positive_heading} in (0, 180] degrees"
+        )
+    need = groups * per_group
+    sep = negative_radius + 2.0 * positive_radius
+    ep_start = np.unique(index.start)
+    ep_maze = index.group_start[ep_start]
+    states = []  # per maze, in a random order: [episode start, episode end, scan order, next, kept]
+    for maze in rng.permutation(np.unique(ep_maze)):
+        eps = ep_start[ep_maze == maze]
+        s = int(eps[rng.integers(0, len(eps))])
+        e = int(index.end[s])
+        states.append([s, e, rng.permutation(e - s), 0, []])
+    a_out: list[int] = []
+    b_out: list[int] = []
+    quota = per_group
+    while True:  # each maze up to `quota` anchors; raise the quota while mazes still have frames
+        scanned = False
+        for st in states:
+            s, e, order, _, kept = st
+            xy, hd = pose[s:e, :2], pose[s:e, 2]
+            while len(kept) < quota and st[3] < len(order) and len(a_out) < need:
+                c = int(order[st[3]])
+                st[3] += 1
+                scanned = True
+                if kept and (np.linalg.norm(xy[kept] - xy[c], axis=-1) <= sep).any():
+                    continue
+                ok = (np.linalg.norm(xy - xy[c], axis=-1) <= positive_radius) & (
+                    heading_difference(hd, hd[c]) <= positive_heading
+                )
+                ok[c] = False
+                partners = np.flatnonzero(ok)
+                if len(partners) == 0:
+                    continue
+                kept.append(c)
+                a_out.append(s + c)
+                b_out.append(s + int(partners[rng.integers(0, len(partners))]))
+            if len(a_out) == need:
+                return np.asarray(a_out, np.int64), np.asarray(b_out, np.int64)
+        if not scanned:
+            break
+        quota += per_group
+    raise ValueError(
+        f"the mazes supply only {len(a_out)} of the {need} anchors a pose batch needs ({groups} x {per_group}), "
+        f"each more than {sep:.0f} units from the others of its episode: use fewer anchors per maze "
+        "(more contrastive_mazes), more mazes, or a smaller negative_radius"
+    )

@@ -46,7 +46,13 @@ import torch.nn.functional as F
 
 from torchrl_sfl.agents._validation import FLOAT, INT, INTS, NONE, STR, CrossRule, Rule, validate
 from torchrl_sfl.pretraining.data import PRETRAIN_SEED_BASE, FrameDataset, collect_frames, pretraining_seeds
-from torchrl_sfl.pretraining.pairs import SPTM_NEGATIVE_GAP, SPTM_POSITIVE_GAP, contrastive_batch, sample_pairs
+from torchrl_sfl.pretraining.pairs import (
+    SPTM_NEGATIVE_GAP,
+    SPTM_POSITIVE_GAP,
+    contrastive_batch,
+    pose_contrastive_batch,
+    sample_pairs,
+)
 from torchrl_sfl.pretraining.siamese import SIAMESE_PRESETS, SiameseReachability, resolve_device
 
 __all__ = [
@@ -60,6 +66,7 @@ __all__ = [
     "info_nce_loss",
     "standardised_embedding",
     "OBJECTIVES",
+    "POSITIVES",
     "recalibrate_batchnorm",
 ]
 
@@ -85,7 +92,12 @@ class PretrainConfig:
 
     Objective: ``"classifier"`` or ``"infonce"`` (module docstring); for ``"infonce"`` each
     batch holds ``batch_size`` anchors from ``contrastive_mazes`` mazes and their partners, and
-    ``temperature`` scales the cosines.
+    ``temperature`` scales the cosines. ``positives`` picks the InfoNCE pairs: ``"time"``
+    (SPTM's gaps, :func:`~torchrl_sfl.pretraining.pairs.contrastive_batch`) or ``"pose"`` (ours:
+    partners within ``pose_radius`` units and ``pose_heading`` degrees anywhere in the episode,
+    in-batch negatives more than ``negative_radius`` units away,
+    :func:`~torchrl_sfl.pretraining.pairs.pose_contrastive_batch`); the held-out measures keep
+    SPTM's temporal pairs either way.
 
     Training: ``steps`` Adam steps of ``batch_size`` pairs at learning rate ``lr``;
     ``val_pairs`` held-out pairs, evaluated every ``eval_interval`` steps (0: only before and
@@ -116,6 +128,10 @@ class PretrainConfig:
     objective: str = "classifier"
     contrastive_mazes: int = 8
     temperature: float = 0.1
+    positives: str = "time"
+    pose_radius: float = 32.0
+    pose_heading: float = 30.0
+    negative_radius: float = 96.0
     # --- training
     steps: int = 20_000
     batch_size: int = 64
@@ -149,6 +165,8 @@ class PretrainConfig:
 
 #: The pretraining objectives (module docstring).
 OBJECTIVES = ("classifier", "infonce")
+#: How InfoNCE pairs are drawn: SPTM's time gaps, or the frames' true poses (PretrainConfig).
+POSITIVES = ("time", "pose")
 
 
 def _range(v) -> bool:
@@ -177,6 +195,10 @@ PRETRAIN_RULES: dict[str, Rule] = {
     "objective": Rule((STR,), lambda v: v in OBJECTIVES, f"one of {OBJECTIVES}"),
     "contrastive_mazes": Rule((INT,), lambda v: v >= 1, "a number of mazes per InfoNCE batch >= 1"),
     "temperature": Rule((FLOAT,), lambda v: v > 0, "a softmax temperature > 0, e.g. 0.1"),
+    "positives": Rule((STR,), lambda v: v in POSITIVES, f"one of {POSITIVES}"),
+    "pose_radius": Rule((FLOAT,), lambda v: v > 0, "map units > 0, e.g. 32"),
+    "pose_heading": Rule((FLOAT,), lambda v: 0 < v <= 180, "degrees in (0, 180], e.g. 30"),
+    "negative_radius": Rule((FLOAT,), lambda v: v > 0, "map units > 0, e.g. 96 (the place-recognition radius)"),
     "steps": Rule((INT,), lambda v: v >= 0, "a number of training steps >= 0"),
     "batch_size": Rule((INT,), lambda v: v >= 2, "a number of pairs >= 2 per batch (BatchNorm); SPTM 64"),
     "lr": Rule((FLOAT,), lambda v: v > 0, "a learning rate > 0; SPTM 1e-4"),
@@ -195,6 +217,11 @@ PRETRAIN_CROSS_RULES: tuple[CrossRule, ...] = (
         or (c.contrastive_mazes <= c.mazes and c.batch_size % c.contrastive_mazes == 0),
         "<= mazes={c.mazes} and a divisor of batch_size={c.batch_size} (each InfoNCE batch takes "
         "batch_size / contrastive_mazes anchors from each of contrastive_mazes distinct mazes)",
+    ),
+    CrossRule(
+        "positives",
+        lambda c: c.positives == "time" or c.objective == "infonce",
+        "'time' with objective={c.objective!r} (pose pairs are drawn for the InfoNCE objective only)",
     ),
     CrossRule("negative_gap", lambda c: c.negative_gap > c.positive_gap[1], "> positive_gap[1]={c.positive_gap[1]}"),
     CrossRule(
@@ -454,6 +481,11 @@ def _pretrain(config: PretrainConfig, *, out, progress: bool) -> PretrainResult:
     infonce = config.objective == "infonce"
     per_maze = config.batch_size // config.contrastive_mazes
     gaps = dict(positive_gap=config.positive_gap, negative_gap=config.negative_gap)
+    radii = dict(
+        positive_radius=config.pose_radius,
+        positive_heading=config.pose_heading,
+        negative_radius=config.negative_radius,
+    )
     acc0, auc0 = evaluate()
     history = [dict(step=0, loss=float("nan"), train_accuracy=float("nan"), val_accuracy=acc0, val_auc=auc0,
                     elapsed_s=0.0)]
@@ -463,7 +495,10 @@ def _pretrain(config: PretrainConfig, *, out, progress: bool) -> PretrainResult:
     bar = tqdm(total=config.steps, desc="pretrain", unit="step", disable=not progress)
     for step in range(1, config.steps + 1):
         if infonce:
-            a, b = contrastive_batch(train_index, config.contrastive_mazes, per_maze, rng, **gaps)
+            if config.positives == "pose":
+                a, b = pose_contrastive_batch(train_index, train.pose, config.contrastive_mazes, per_maze, rng, **radii)
+            else:
+                a, b = contrastive_batch(train_index, config.contrastive_mazes, per_maze, rng, **gaps)
         else:
             a, b, y = sample_pairs(
                 train_index, config.batch_size, rng, other_maze_fraction=config.other_maze_negatives, **pair_kw
