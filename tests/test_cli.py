@@ -277,6 +277,10 @@ def test_a_tiny_minigrid_run_end_to_end_and_eval_again(tmp_path):
     assert {n: (scalars / n).read_text() for n in names} == log_before
     record = json.loads((out / "run.json").read_text())
     assert record["evaluate_only"] is True and record["previous"][0]["evaluate_only"] is False
+    # nothing is lost: the training run's result.json and config.json are kept under history/
+    kept = {p.name.split("-")[0]: json.loads(p.read_text()) for p in (out / "history").iterdir()}
+    assert kept["result"] == result and "eval_set" not in kept["result"]
+    assert kept["config"] == config and json.loads((out / "config.json").read_text())["eps_eval"] == 0.0
 
 
 # ----------------------------------------------------------------------- forwarding

@@ -57,7 +57,7 @@ from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.objectives import HardUpdate
 from tqdm import tqdm
 
-from torchrl_sfl.agents.checkpoint import (atomic_write_text, check_resume, delete_checkpoint, load_checkpoint,
+from torchrl_sfl.agents.checkpoint import (check_resume, delete_checkpoint, load_checkpoint,
                                            read_checkpoint_meta, save_checkpoint, trim_csv_log)
 from torchrl_sfl.agents.config import format_overrides
 from torchrl_sfl.agents.finite import check_finite
@@ -72,7 +72,7 @@ from torchrl_sfl.recipes.options import (add_config_options, command_parser, con
                                          given_options, normalize_argv, override_items, set_overrides)
 from torchrl_sfl.recipes.progress import EvalProgress
 from torchrl_sfl.recipes.run_folder import (add_run_flags, close_logger, delete_logs, make_logger, parse_loggers,
-                                            quiet_torchrl, write_run_metadata)
+                                            quiet_torchrl, write_keeping_previous, write_run_metadata)
 from torchrl_sfl.transforms.her import ExactGoalReward, HERTransform
 
 PROG = "python examples/mss_minigrid.py"
@@ -262,7 +262,7 @@ def evaluate_and_report(make_env, policy, planner, logger, args, name, run: dict
     record = {"layout": name, "seed": args.seed, "success": result.success_rate, "env_steps": run["steps"],
               "updates": run["updates"], "train_wall_s": run["train_s"], "landmarks": planner.n,
               "preset": preset_of(args), "overrides": overrides_of(args)}
-    atomic_write_text(json.dumps(record, indent=2), checkpoint_path(args).parent / "result.json")
+    write_keeping_previous(json.dumps(record, indent=2), checkpoint_path(args).parent / "result.json")
     return record
 
 

@@ -80,6 +80,42 @@ def _jsonable(config: Any) -> dict:
     return json.loads(json.dumps(dataclasses.asdict(config), default=str))
 
 
+def write_keeping_previous(text: str, path: str | os.PathLike) -> Path | None:
+    """Write ``text`` to ``path`` atomically; an earlier file there with other content is kept
+    first as ``history/<stem>-<its UTC write time><suffix>`` beside it (a re-evaluation under
+    other settings must not erase the training run's ``result.json`` or ``config.json``).
+
+    Returns:
+        The kept copy, or ``None`` when there was nothing to keep.
+
+    Example:
+        >>> import tempfile
+        >>> d = Path(tempfile.mkdtemp())
+        >>> write_keeping_previous("a", d / "result.json") is None
+        True
+        >>> kept = write_keeping_previous("b", d / "result.json")
+        >>> kept.parent.name, kept.read_text(), (d / "result.json").read_text()
+        ('history', 'a', 'b')
+    """
+    path = Path(path)
+    kept = None
+    try:
+        old = path.read_text() if path.exists() else None
+    except OSError:
+        old = None
+    if old is not None and old != text:
+        stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime(path.stat().st_mtime))
+        history = path.parent / "history"
+        history.mkdir(parents=True, exist_ok=True)
+        kept = history / f"{path.stem}-{stamp}{path.suffix}"
+        n = 1
+        while kept.exists():
+            kept, n = history / f"{path.stem}-{stamp}-{n}{path.suffix}", n + 1
+        atomic_write_text(old, kept)
+    atomic_write_text(text, path)
+    return kept
+
+
 def write_run_metadata(out: str | os.PathLike, config: Any, *, command: Sequence[str],
                        extra: dict | None = None) -> None:
     """Write ``<out>/config.json`` (the resolved config's fields) and ``<out>/run.json`` (the
@@ -91,7 +127,7 @@ def write_run_metadata(out: str | os.PathLike, config: Any, *, command: Sequence
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(json.dumps(_jsonable(config), indent=2) + "\n", out / "config.json")
+    write_keeping_previous(json.dumps(_jsonable(config), indent=2) + "\n", out / "config.json")
     git = git_commit()
     record = {
         "command": shlex.join(list(command)),

@@ -66,7 +66,7 @@ from torchrl_sfl.recipes.options import (add_config_options, command_parser, con
                                          given_options, normalize_argv, override_items, set_overrides)
 from torchrl_sfl.recipes.progress import EvalProgress
 from torchrl_sfl.recipes.run_folder import (add_run_flags, close_logger, delete_logs, make_logger, parse_loggers,
-                                            quiet_torchrl, write_run_metadata)
+                                            quiet_torchrl, write_keeping_previous, write_run_metadata)
 
 PROG = "python examples/sfl_minigrid.py"
 
@@ -341,7 +341,7 @@ def write_result(args, config, res, trainer, graph, history, train_time, frames_
                       reevaluated_utc=time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
                       eval_set=overrides_of(args))
     out.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(json.dumps(result, indent=2), out / "result.json")  # a killed run leaves no half file
+    write_keeping_previous(json.dumps(result, indent=2), out / "result.json")  # a killed run leaves no half file
     return result
 
 

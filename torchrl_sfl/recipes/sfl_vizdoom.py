@@ -71,7 +71,7 @@ from pathlib import Path
 
 import torch
 
-from torchrl_sfl.agents import (SFLConfig, SignalStop, TrainingInterrupted, atomic_write_text, check_resume,
+from torchrl_sfl.agents import (SFLConfig, SignalStop, TrainingInterrupted, check_resume,
                                 delete_checkpoint, exit_interrupted, format_overrides, read_checkpoint_meta)
 from torchrl_sfl.agents.config import PRESETS, SFL_FIELD_GROUPS, SFL_RULES
 from torchrl_sfl.envs.vizdoom import ViZDoomGoalEnv
@@ -86,7 +86,8 @@ from torchrl_sfl.recipes.options import (add_config_options, command_parser, con
                                          given_options, normalize_argv, override_items)
 from torchrl_sfl.recipes.progress import EvalProgress
 from torchrl_sfl.recipes.run_folder import (add_run_flags, close_logger, delete_logs, log_config, make_logger,
-                                            parse_loggers, quiet_torchrl, write_run_metadata)
+                                            parse_loggers, quiet_torchrl, write_keeping_previous,
+                                            write_run_metadata)
 
 PROG = "python examples/sfl_vizdoom.py"
 
@@ -471,7 +472,7 @@ def train_and_evaluate(args, seed, trainer, eval_policy, env_kwargs, tasks, enco
         "edges": graph.adjacency.nonzero().tolist(),
     }
     out.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(json.dumps(result, indent=2), out / "result.json")  # a killed run leaves no half file
+    write_keeping_previous(json.dumps(result, indent=2), out / "result.json")  # a killed run leaves no half file
     print(json.dumps({k: v for k, v in result.items() if k not in ("last", "graph")}))
     return {"result": result, "eval": res, "random_eval": random_res}
 
