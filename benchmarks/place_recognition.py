@@ -193,6 +193,10 @@ def provenance(argv: list[str]) -> dict:
     }
 
 
+def _pct(v: float) -> str:
+    return "–" if v != v else f"{100 * v:.0f} %"  # NaN: a record from before the column
+
+
 def _mean(vals: list[float]) -> float:
     return sum(vals) / len(vals)
 
@@ -205,7 +209,7 @@ def aggregate(results: list[dict]) -> dict:
             groups.setdefault((r["map"], row["extractor"], row["similarity"]), []).append(
                 {**row, "coverage": r["coverage"]}
             )
-    keys = ("within", "median_error", "spearman", "bound_within", "chance_within", "coverage")
+    keys = ("within", "median_error", "spearman", "bound_within", "bound_seen_within", "chance_within", "coverage")
     return {
         k: {
             **{f: _mean([g.get(f, float("nan")) for g in rows]) for f in keys},
@@ -265,9 +269,14 @@ def render(record: dict, *, detail: bool = True) -> str:
     wrec = cfg.get("weights_record")
     if wrec and "pretrained" in extractors:
         objective = wrec.get("objective") or "classifier"
-        flags = f"--preset {wrec['preset']} --steps {wrec['steps']}"
-        if objective != "classifier":
-            flags += f" --objective {objective} --lr {wrec['lr']:g}"
+        if wrec.get("config"):
+            from torchrl_sfl.pretraining.__main__ import command_flags
+
+            flags = command_flags(wrec["config"])
+        else:  # a record of an older run
+            flags = f"--preset {wrec['preset']} --steps {wrec['steps']}"
+            if objective != "classifier":
+                flags += f" --objective {objective} --lr {wrec['lr']:g}"
         if objective == "classifier":
             score = (f"held-out pair accuracy {wrec['val_accuracy_init']:.3f} at random init, "
                      f"{wrec['val_accuracy']:.3f} trained")
@@ -291,11 +300,14 @@ def render(record: dict, *, detail: bool = True) -> str:
         f"{radius} units, the median error of the retrieved view (map units), the Spearman correlation of "
         "similarity against geodesic distance over all query-memory pairs (negative: similar views are near; "
         f"-1 is a perfect order), the best any features could do (a memory view within {radius} units exists), "
+        f"the same with a memory view that also faced within 45 degrees of the query (`seen`: its place seen "
+        "from about the same side), "
         "chance (a uniformly random memory view lies within the radius) and the memory's coverage (free area "
         f"within {cfg['reach']:.0f} units of a memory position).",
         "",
-        f"| map | extractor | similarity | within {radius} | median error | Spearman | bound | chance | coverage |",
-        "|---|---|---|---|---|---|---|---|---|",
+        f"| map | extractor | similarity | within {radius} | median error | Spearman | bound | seen | chance | "
+        "coverage |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for m in maps:
         for e in extractors:
@@ -305,7 +317,8 @@ def render(record: dict, *, detail: bool = True) -> str:
                     continue
                 lines.append(
                     f"| {MAPS[m][0]} | {label(e)} | {s} | {100 * a['within']:.1f} % | {a['median_error']:.0f} | "
-                    f"{a['spearman']:+.2f} | {100 * a['bound_within']:.0f} % | {100 * a['chance_within']:.1f} % | "
+                    f"{a['spearman']:+.2f} | {100 * a['bound_within']:.0f} % | {_pct(a['bound_seen_within'])} | "
+                    f"{100 * a['chance_within']:.1f} % | "
                     f"{100 * a['coverage']:.0f} % |"
                 )
     return "\n".join(lines)
@@ -411,6 +424,7 @@ def main(argv: list[str] | None = None) -> dict:
                 "lr": pcfg.get("lr"),
                 "val_auc": metrics.get("val_auc"),
                 "val_auc_init": metrics.get("val_auc_init"),
+                "config": pcfg,
             }
         record = {"config": config, "provenance": provenance(argv), "results": results}
         if args.json:

@@ -94,6 +94,15 @@ def test_bound_counts_queries_with_a_memory_view_in_radius():
     assert s["chance_within"] == pytest.approx(1 / 10)  # 1 of 5 views near the first query, none near the second
 
 
+def test_seen_bound_also_needs_a_memory_view_facing_about_the_same_way():
+    mem = torch.tensor([[0.0, 0.0, 350.0], [300.0, 0.0, 90.0]])
+    q = torch.tensor([[0.0, 40.0, 30.0], [0.0, 40.0, 180.0], [300.0, 40.0, 135.0], [300.0, 40.0, 136.0]])
+    s = place_recognition_scores(torch.eye(4, 2), torch.eye(2), q, mem)
+    # every query has a view within 96; facing within 45 degrees (across 0/360 too): the first and third
+    assert s["bound_within"] == 1.0 and s["bound_seen_within"] == 0.5
+    assert np.isnan(place_recognition_scores(torch.eye(4, 2), torch.eye(2), q[:, :2], mem[:, :2])["bound_seen_within"])
+
+
 def test_similarity_is_one_matmul_of_standardised_features():
     g = torch.Generator().manual_seed(1)
     q = torch.randn(4, 6, generator=g, dtype=torch.float64) * 5 + 3
@@ -290,7 +299,8 @@ def test_benchmark_renders_a_record_with_its_provenance(tmp_path):
     from benchmarks import place_recognition as bench
 
     row = dict(
-        within=0.5, median_error=120.0, spearman=-0.25, bound_within=1.0, chance_within=0.05, distance="geodesic"
+        within=0.5, median_error=120.0, spearman=-0.25, bound_within=1.0, bound_seen_within=0.8, chance_within=0.05,
+        distance="geodesic",
     )
     results = [
         {
@@ -338,7 +348,7 @@ def test_benchmark_renders_a_record_with_its_provenance(tmp_path):
         "2026-12-22",
         "`abc1234`",
         "| Test-1 (deepmind_small MAP05) | oracle pose (privileged) | dot | "
-        "55.0 % | 120 | -0.25 | 100 % | 5.0 % | 30 % |",
+        "55.0 % | 120 | -0.25 | 100 % | 80 % | 5.0 % | 30 % |",
     ):
         assert needle in body
 

@@ -628,3 +628,19 @@ def test_sfl_trains_on_the_pretrained_features(tiny_run, tmp_path, monkeypatch):
     assert trainer.config.feature_dim == 256 and trainer.graph.num_landmarks >= 1
     for k, v in trainer.sf_model.encoder.state_dict().items():  # frozen: nothing moved, BatchNorm included
         assert torch.equal(v, before[k]), k
+
+
+def test_command_flags_name_every_field_that_differs_from_the_preset():
+    from dataclasses import asdict
+
+    from torchrl_sfl.pretraining.__main__ import command_flags, parse_args
+
+    cfg = asdict(PretrainConfig.preset("cpu", steps=500, objective="infonce", positives="pose", lr=3e-4,
+                                       maze_rows=(3, 5), threads=1))
+    flags = command_flags(cfg)
+    assert flags == "--preset cpu --steps 500 --lr 0.0003 --objective infonce --positives pose --maze-rows 3,5"
+    _, again = parse_args([*flags.split(), "--out", "x"])
+    def drop(d):
+        return {k: v for k, v in d.items() if k != "threads"}
+
+    assert drop(asdict(again)) == drop(cfg)

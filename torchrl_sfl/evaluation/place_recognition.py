@@ -65,6 +65,7 @@ __all__ = [
     "place_recognition_scores",
     "sample_queries",
     "scores_from_similarity",
+    "seen_heading_bound",
     "similarity_matrix",
     "to_frame_format",
 ]
@@ -526,6 +527,30 @@ def scores_from_similarity(sim, distances, radius: float = 96.0, *, max_pairs: i
     }
 
 
+def seen_heading_bound(query_pose, memory_pose, distances, radius: float = 96.0, window: float = 45.0) -> float:
+    """Fraction of queries with a memory view within ``radius`` *and* within ``window`` degrees
+    of the query's heading: the views whose place the memory saw from about the same side.
+
+    ``bound_within`` asks only for a nearby memory view; one facing the other way shows other
+    walls, and a single frame cannot be matched to it by what it shows. With the default 45
+    degrees (half the env's 90-degree field of view) the two views share at least half of
+    the field. NaN when either side has no headings (``(N, 2)`` positions).
+
+    Example:
+        >>> import torch
+        >>> q = torch.tensor([[0.0, 0.0, 0.0], [0.0, 0.0, 180.0]])
+        >>> m = torch.tensor([[10.0, 0.0, 350.0]])
+        >>> seen_heading_bound(q, m, torch.tensor([[10.0], [10.0]]))
+        0.5
+    """
+    qp, mp = torch.as_tensor(query_pose, dtype=torch.float64), torch.as_tensor(memory_pose, dtype=torch.float64)
+    if qp.ndim != 2 or mp.ndim != 2 or qp.shape[1] < 3 or mp.shape[1] < 3:
+        return float("nan")
+    dh = torch.remainder(qp[:, None, 2] - mp[None, :, 2] + 180.0, 360.0) - 180.0
+    d = torch.as_tensor(distances, dtype=torch.float64)
+    return float(((d <= radius) & (dh.abs() <= window)).any(1).double().mean())
+
+
 def place_recognition_scores(
     query_feats,
     memory_feats,
@@ -538,6 +563,7 @@ def place_recognition_scores(
     distances=None,
     resolution: float = 8.0,
     player_radius: float = 16.0,
+    seen_heading: float = 45.0,
 ) -> dict:
     """How well features retrieve, for each query view, a memory view of the same place.
 
@@ -554,9 +580,11 @@ def place_recognition_scores(
         distances: precomputed ``(Q, M)`` distances (e.g. one :func:`pairwise_distances` for
             several extractors); then ``geometry`` only names the metric reported.
         resolution, player_radius: the free-space grid of geodesic distances.
+        seen_heading: the heading window of ``bound_seen_within`` (degrees either side).
 
     Returns:
-        :func:`scores_from_similarity`'s entries plus ``distance`` (``"geodesic"`` or
+        :func:`scores_from_similarity`'s entries, ``bound_seen_within``
+        (:func:`seen_heading_bound`, NaN without headings), ``distance`` (``"geodesic"`` or
         ``"euclidean"``), ``similarity``, ``n_queries``, ``n_memory`` and ``radius``.
 
     Raises:
@@ -584,6 +612,7 @@ def place_recognition_scores(
             f"distances {tuple(torch.as_tensor(distances).shape)} must be (queries, memory) = {(len(q), len(m))}"
         )
     out = scores_from_similarity(similarity_matrix(q, m, similarity), distances, radius)
+    out["bound_seen_within"] = seen_heading_bound(query_pos, memory_pos, distances, radius, seen_heading)
     out.update(
         distance="euclidean" if geometry is None else "geodesic",
         similarity=similarity,

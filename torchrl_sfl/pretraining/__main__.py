@@ -14,6 +14,7 @@ evaluation map); docs/pretraining.md.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 
@@ -45,6 +46,27 @@ _FLAGS = {
     "--pose-heading": ("pose_heading", float),
     "--negative-radius": ("negative_radius", float),
 }
+
+
+def command_flags(config: dict) -> str:
+    """The flags of this command that make ``config`` (a weights record's config): ``--preset``
+    and every field that differs from that preset, e.g. ``--preset cpu --steps 10000``.
+
+    Example:
+        >>> from dataclasses import asdict
+        >>> command_flags(asdict(PretrainConfig.preset("cpu", steps=500, objective="infonce")))
+        '--preset cpu --steps 500 --objective infonce'
+    """
+    preset = config.get("net", "cpu")
+    base = dataclasses.asdict(PretrainConfig.preset(preset))
+    parts = [f"--preset {preset}"]
+    for flag, (name, _) in _FLAGS.items():
+        if name in config and name not in ("device", "threads") and config[name] != base[name]:
+            parts.append(f"{flag} {config[name]:g}" if isinstance(config[name], float) else f"{flag} {config[name]}")
+    for name in ("maze_rows", "maze_cols"):
+        if name in config and tuple(config[name]) != tuple(base[name]):
+            parts.append(f"--{name.replace('_', '-')} {','.join(map(str, config[name]))}")
+    return " ".join(parts)
 
 
 def parse_args(argv=None, *, prog: str = "python -m torchrl_sfl.pretraining") -> tuple[argparse.Namespace,
