@@ -644,3 +644,23 @@ def test_command_flags_name_every_field_that_differs_from_the_preset():
         return {k: v for k, v in d.items() if k != "threads"}
 
     assert drop(asdict(again)) == drop(cfg)
+
+
+def test_the_freedoom2_texture_pool_draws_walls_and_flats_from_the_whole_iwad():
+    pytest.importorskip("vizdoom")
+    from torchrl_sfl.envs.mazes import DEFAULT_TEXTURES, generate_maze
+    from torchrl_sfl.envs.wad import freedoom2_flats, freedoom2_textures
+    from torchrl_sfl.pretraining.data import maze_arguments, maze_kwargs_for_seed, pool_textures
+
+    walls, floors, ceilings = pool_textures("freedoom2")
+    assert set(walls) <= freedoom2_textures() and len(walls) > 10 * len(DEFAULT_TEXTURES)
+    assert not any(t.startswith("MID") or "SKY" in t for t in walls)  # no see-through or sky walls
+    assert set(floors) <= freedoom2_flats() and not any("SKY" in f for f in floors) and floors == ceilings
+    kw = maze_kwargs_for_seed(1000, texture_pool="freedoom2")
+    assert kw["texture_pool"] == "freedoom2" and "textures" not in kw  # the record names the pool
+    maze = generate_maze(**maze_arguments(kw))
+    used = {t for variant in maze.textures for t in variant.values()}
+    assert used <= set(walls) and not used <= set(DEFAULT_TEXTURES)
+    assert maze_kwargs_for_seed(1000) == maze_arguments(maze_kwargs_for_seed(1000))  # the default is unchanged
+    with pytest.raises(ValueError, match="texture_pool"):
+        PretrainConfig.preset("cpu", texture_pool="doom3")

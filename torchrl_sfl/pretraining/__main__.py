@@ -22,6 +22,7 @@ from torchrl_sfl.pretraining.train import PRETRAIN_PRESETS, PretrainConfig, pret
 
 #: command-line flags that set a PretrainConfig field directly: flag -> (field, type)
 _FLAGS = {
+    "--net": ("net", str),
     "--steps": ("steps", int),
     "--mazes": ("mazes", int),
     "--val-mazes": ("val_mazes", int),
@@ -35,6 +36,7 @@ _FLAGS = {
     "--device": ("device", str),
     "--threads": ("threads", int),
     "--texture-variants": ("texture_variants", int),
+    "--texture-pool": ("texture_pool", str),
     "--other-maze-negatives": ("other_maze_negatives", float),
     "--first-seed": ("first_seed", int),
     "--held-out": ("held_out", str),
@@ -57,7 +59,8 @@ def command_flags(config: dict) -> str:
         >>> command_flags(asdict(PretrainConfig.preset("cpu", steps=500, objective="infonce")))
         '--preset cpu --steps 500 --objective infonce'
     """
-    preset = config.get("net", "cpu")
+    net = config.get("net", "cpu")
+    preset = next((k for k, v in PRETRAIN_PRESETS.items() if v.get("net") == net), "cpu")
     base = dataclasses.asdict(PretrainConfig.preset(preset))
     parts = [f"--preset {preset}"]
     for flag, (name, _) in _FLAGS.items():

@@ -45,6 +45,9 @@ __all__ = [
     "EVALUATION_WADS",
     "FLOOR_FLATS",
     "CEILING_FLATS",
+    "TEXTURE_POOLS",
+    "pool_textures",
+    "maze_arguments",
     "FrameDataset",
     "check_pretraining_source",
     "pretraining_seeds",
@@ -173,6 +176,35 @@ def pretraining_seeds(n: int, *, start: int = PRETRAIN_SEED_BASE) -> list[int]:
     return list(range(start, start + n))
 
 
+#: Wall-texture pools of the pretraining mazes: ``"default"`` the maze generator's 32
+#: (:data:`~torchrl_sfl.envs.mazes.DEFAULT_TEXTURES`); ``"freedoom2"`` every wall texture of
+#: the IWAD bundled with vizdoom except the see-through (``MID*``) and sky (``*SKY*``) ones,
+#: with floors and ceilings from all its flats but the sky. A Doom map draws its textures from
+#: its IWAD: SPTM's test maps use 65-67 distinct names, about 90 % of their wall sides in
+#: textures outside the default 32.
+TEXTURE_POOLS: tuple[str, ...] = ("default", "freedoom2")
+
+
+def pool_textures(name: str) -> tuple[tuple[str, ...] | None, tuple[str, ...], tuple[str, ...]]:
+    """``(wall textures or None for the generator's default, floor flats, ceiling flats)``
+    of a pool of :data:`TEXTURE_POOLS`.
+
+    Example:
+        >>> walls, floors, ceilings = pool_textures("default")
+        >>> walls is None, floors == FLOOR_FLATS
+        (True, True)
+    """
+    if name == "default":
+        return None, FLOOR_FLATS, CEILING_FLATS
+    if name == "freedoom2":
+        from torchrl_sfl.envs.wad import freedoom2_flats, freedoom2_textures
+
+        walls = tuple(sorted(t for t in freedoom2_textures() if not t.startswith("MID") and "SKY" not in t))
+        flats = tuple(sorted(f for f in freedoom2_flats() if "SKY" not in f))
+        return walls, flats, flats
+    raise ValueError(f"unknown texture pool {name!r}; choose one of {TEXTURE_POOLS}")
+
+
 def maze_kwargs_for_seed(
     seed: int,
     *,
@@ -181,6 +213,7 @@ def maze_kwargs_for_seed(
     cell_sizes: Sequence[float] = (96.0, 128.0, 160.0, 192.0),
     loops: Sequence[float] = (0.0, 0.5),
     texture_variants: int = 4,
+    texture_pool: str = "default",
 ) -> dict:
     """The :func:`~torchrl_sfl.envs.mazes.generate_maze` arguments of pretraining maze ``seed``.
 
@@ -188,8 +221,10 @@ def maze_kwargs_for_seed(
     size from ``cell_sizes``, a loop fraction uniform in ``loops`` (wider cells and loops give
     open areas, as the evaluation maps have), floor and ceiling flats from
     :data:`FLOOR_FLATS` / :data:`CEILING_FLATS`, one landmark decoration per 3-8 cells, and
-    ``texture_variants`` wall-texture variants (the maps ``MAP01..``); the generator's own
-    texture pool (:data:`~torchrl_sfl.envs.mazes.DEFAULT_TEXTURES`) gives the wall textures.
+    ``texture_variants`` wall-texture variants (the maps ``MAP01..``); the wall textures come
+    from the generator's own pool (:data:`~torchrl_sfl.envs.mazes.DEFAULT_TEXTURES`) or, with
+    ``texture_pool="freedoom2"``, from the whole IWAD (:func:`pool_textures`; the result then
+    names the pool, and :func:`maze_arguments` gives what ``generate_maze`` takes).
 
     Raises:
         ValueError: a seed below :data:`PRETRAIN_SEED_BASE`, or empty/inverted ranges.
@@ -203,8 +238,10 @@ def maze_kwargs_for_seed(
             f"bad maze ranges rows={tuple(rows)} cols={tuple(cols)} loops={tuple(loops)} "
             f"cell_sizes={tuple(cell_sizes)}: need 2 <= lo <= hi, 0 <= loops lo <= hi <= 1"
         )
+    _, floors, ceilings = pool_textures(texture_pool)
     rng = np.random.default_rng(np.random.SeedSequence([seed, 7]))
     r, c = int(rng.integers(r_lo, r_hi + 1)), int(rng.integers(c_lo, c_hi + 1))
+    extra = {} if texture_pool == "default" else {"texture_pool": texture_pool}
     return dict(
         rows=r,
         cols=c,
@@ -214,9 +251,26 @@ def maze_kwargs_for_seed(
         texture_variants=int(texture_variants),
         objects=True,
         n_objects=max(1, (r * c) // int(rng.integers(3, 9))),
-        floor_texture=FLOOR_FLATS[int(rng.integers(len(FLOOR_FLATS)))],
-        ceiling_texture=CEILING_FLATS[int(rng.integers(len(CEILING_FLATS)))],
+        floor_texture=floors[int(rng.integers(len(floors)))],
+        ceiling_texture=ceilings[int(rng.integers(len(ceilings)))],
+        **extra,
     )
+
+
+def maze_arguments(kwargs: dict) -> dict:
+    """The :func:`~torchrl_sfl.envs.mazes.generate_maze` arguments of a
+    :func:`maze_kwargs_for_seed` result: a named ``texture_pool`` becomes its ``textures``.
+
+    Example:
+        >>> kw = maze_kwargs_for_seed(1000)
+        >>> maze_arguments(kw) == kw
+        True
+    """
+    kwargs = dict(kwargs)
+    walls, _, _ = pool_textures(kwargs.pop("texture_pool", "default"))
+    if walls is not None:
+        kwargs["textures"] = walls
+    return kwargs
 
 
 @dataclass
@@ -331,7 +385,7 @@ def collect_frames(
         for e in range(first_episode, first_episode + episodes_per_maze):
             rng = np.random.default_rng(np.random.SeedSequence([int(seed), maze_seed, e]))
             env = ViZDoomGoalEnv(
-                maze_kwargs=kw,
+                maze_kwargs=maze_arguments(kw),
                 map=f"MAP{e % kw['texture_variants'] + 1:02d}",
                 remove_objects=False,
                 random_start=True,

@@ -14,6 +14,8 @@ by that top ``BatchNorm1d``. :class:`SiameseReachability` adds the head. Sizes a
 
 * ``"cpu"``: grayscale 80x60 frames (the CPU encoder preset's), the 16-32-32 conv trunk, a
   64-d embedding, a 4 x 256 head: trainable on a 2-core CPU within an hour.
+* ``"cpu-rgb"``: the same network on RGB 80x60 frames (colour is a cue to place on SPTM's
+  maps; only the first conv layer grows).
 * ``"paper"``: RGB 160x120, ResNet-18, 512-d, a 4 x 512 head: SPTM's sizes, for a GPU.
 
 Example:
@@ -39,6 +41,14 @@ __all__ = ["SIAMESE_PRESETS", "FrameEmbedding", "SiameseReachability", "resolve_
 SIAMESE_PRESETS: dict[str, dict] = {
     "cpu": dict(
         frame_channels=1,
+        frame_size=(60, 80),
+        arch="conv",
+        embedding_dim=64,
+        channels=(16, 32, 32),
+        head_hidden=(256, 256, 256, 256),
+    ),
+    "cpu-rgb": dict(
+        frame_channels=3,
         frame_size=(60, 80),
         arch="conv",
         embedding_dim=64,

@@ -45,7 +45,13 @@ import torch
 import torch.nn.functional as F
 
 from torchrl_sfl.agents._validation import FLOAT, INT, INTS, NONE, STR, CrossRule, Rule, validate
-from torchrl_sfl.pretraining.data import PRETRAIN_SEED_BASE, FrameDataset, collect_frames, pretraining_seeds
+from torchrl_sfl.pretraining.data import (
+    PRETRAIN_SEED_BASE,
+    TEXTURE_POOLS,
+    FrameDataset,
+    collect_frames,
+    pretraining_seeds,
+)
 from torchrl_sfl.pretraining.pairs import (
     SPTM_NEGATIVE_GAP,
     SPTM_POSITIVE_GAP,
@@ -80,7 +86,8 @@ class PretrainConfig:
     Data: ``mazes`` training mazes with seeds ``first_seed, first_seed + 1, ...`` (all >= 1000,
     disjoint from every maze seed the benchmarks evaluate on), ``episodes_per_maze`` episodes
     of ``episode_steps`` random actions each, maze sizes drawn from ``maze_rows`` x
-    ``maze_cols`` (inclusive), each maze with ``texture_variants`` wall-texture variants.
+    ``maze_cols`` (inclusive), each maze with ``texture_variants`` wall-texture variants drawn
+    from ``texture_pool`` (:data:`~torchrl_sfl.pretraining.data.TEXTURE_POOLS`).
     Held-out pairs come from ``val_mazes`` further mazes right after the training ones
     (``held_out="mazes"``: unseen layouts and textures, what matters for new maps), or from
     one further episode of each training maze (``held_out="episodes"``: unseen frames of
@@ -118,6 +125,7 @@ class PretrainConfig:
     maze_rows: tuple[int, int] = (3, 8)
     maze_cols: tuple[int, int] = (3, 8)
     texture_variants: int = 4
+    texture_pool: str = "default"
     first_seed: int = PRETRAIN_SEED_BASE
     # --- pairs (SPTM)
     positive_gap: tuple[int, int] = SPTM_POSITIVE_GAP
@@ -183,6 +191,7 @@ PRETRAIN_RULES: dict[str, Rule] = {
     "maze_rows": Rule((INTS,), _range, "(lo, hi) cells with 2 <= lo <= hi <= 64"),
     "maze_cols": Rule((INTS,), _range, "(lo, hi) cells with 2 <= lo <= hi <= 64"),
     "texture_variants": Rule((INT,), lambda v: 1 <= v <= 99, "a number of texture variants in [1, 99]"),
+    "texture_pool": Rule((STR,), lambda v: v in TEXTURE_POOLS, f"one of {TEXTURE_POOLS} (data.pool_textures)"),
     "first_seed": Rule(
         (INT,),
         lambda v: v >= PRETRAIN_SEED_BASE,
@@ -413,7 +422,12 @@ def _collect(
             episode_steps=config.episode_steps,
             frame_channels=kw["frame_channels"],
             frame_size=kw["frame_size"],
-            maze_ranges=dict(rows=config.maze_rows, cols=config.maze_cols, texture_variants=config.texture_variants),
+            maze_ranges=dict(
+                rows=config.maze_rows,
+                cols=config.maze_cols,
+                texture_variants=config.texture_variants,
+                texture_pool=config.texture_pool,
+            ),
             seed=config.seed,
             first_episode=first_episode,
             progress=bar,
