@@ -288,7 +288,9 @@ def test_maze_arguments_are_a_function_of_the_seed():
 
 
 # ------------------------------------------------------------------------------ shapes
-@pytest.mark.parametrize("preset,frame,dim", [("cpu", (1, 60, 80), 64), ("paper", (3, 120, 160), 512)])
+@pytest.mark.parametrize(
+    "preset,frame,dim", [("cpu", (1, 60, 80), 64), ("cpu-rgb", (3, 60, 80), 64), ("paper", (3, 120, 160), 512)]
+)
 def test_siamese_and_frozen_stack_encoder_shapes(preset, frame, dim):
     torch.manual_seed(0)
     net = SiameseReachability.preset(preset, device="cpu")
@@ -299,7 +301,7 @@ def test_siamese_and_frozen_stack_encoder_shapes(preset, frame, dim):
     obs = torch.randint(0, 256, (1, 4 * frame[0], *frame[1:]), dtype=torch.uint8)
     assert enc.obs_shape == (4 * frame[0], *frame[1:]) and enc.feature_dim == 4 * dim
     assert enc(obs).shape == (1, 4 * dim)
-    if preset == "cpu":  # an unbatched observation (ResNet-18 on CPU is slow: once is enough for "paper")
+    if preset != "paper":  # an unbatched observation (ResNet-18 on CPU is slow: once is enough for "paper")
         assert enc(obs[0]).shape == (4 * dim,)
     with pytest.raises(ValueError, match="expects observations"):
         enc(torch.zeros(1, 2 * frame[0], *frame[1:]))
