@@ -92,7 +92,9 @@ def make_extractor(
         if checkpoint is None:
             raise SystemExit("--extractors online needs --checkpoint PATH (an SFL run's seed<k>/checkpoint.pt)")
         return encoder_extractor(encoder_from_checkpoint(checkpoint), device=device)
-    if name == "pretrained":
+    if name == "pretrained" or name.startswith("pretrained#"):
+        if isinstance(weights, (list, tuple)):
+            weights = weights[int(name.partition("#")[2] or 1) - 1]
         if weights is None:
             raise SystemExit(
                 "--extractors pretrained needs --weights PATH (python -m torchrl_sfl.pretraining writes it)"
@@ -177,6 +179,27 @@ def run_map(key: str, seed: int, args) -> dict:
     }
 
 
+def weights_record(path: str) -> dict:
+    """What a pretrained row is: the weights file's own record (sizes, command, held-out scores)."""
+    from torchrl_sfl.pretraining.weights import read_record
+
+    rec = read_record(path)
+    pcfg, metrics = rec.get("config") or {}, rec.get("metrics") or {}
+    return {
+        "preset": pcfg.get("net"),
+        "mazes": pcfg.get("mazes"),
+        "steps": pcfg.get("steps"),
+        "sha256": rec.get("weights_sha256"),
+        "val_accuracy": metrics.get("val_accuracy"),
+        "val_accuracy_init": metrics.get("val_accuracy_init"),
+        "objective": pcfg.get("objective", "classifier"),
+        "lr": pcfg.get("lr"),
+        "val_auc": metrics.get("val_auc"),
+        "val_auc_init": metrics.get("val_auc_init"),
+        "config": pcfg,
+    }
+
+
 def _git(*a: str) -> str:
     r = subprocess.run(["git", "-C", str(ROOT), *a], capture_output=True, text=True)
     return r.stdout.strip()
@@ -220,6 +243,28 @@ def aggregate(results: list[dict]) -> dict:
     }
 
 
+def _weights_line(title: str, path: str, wrec: dict) -> str:
+    objective = wrec.get("objective") or "classifier"
+    if wrec.get("config"):
+        from torchrl_sfl.pretraining.__main__ import command_flags
+
+        flags = command_flags(wrec["config"])
+    else:  # a record of an older run
+        flags = f"--preset {wrec['preset']} --steps {wrec['steps']}"
+        if objective != "classifier":
+            flags += f" --objective {objective} --lr {wrec['lr']:g}"
+    if objective == "classifier":
+        score = (f"held-out pair accuracy {wrec['val_accuracy_init']:.3f} at random init, "
+                 f"{wrec['val_accuracy']:.3f} trained")
+    else:
+        score = f"held-out cosine ROC AUC {wrec['val_auc_init']:.3f} at random init, {wrec['val_auc']:.3f} trained"
+    return (
+        f"{title}: `{path}` (`python -m torchrl_sfl.pretraining {flags}`: "
+        f"{wrec['mazes']} generated mazes, objective `{objective}`; {score}; "
+        f"weights SHA-256 `{str(wrec['sha256'])[:12]}`)."
+    )
+
+
 def render(record: dict, *, detail: bool = True) -> str:
     """The markdown section of a run record (``--json`` output): the summary table, and with
     ``detail`` the per-map, per-similarity table below it."""
@@ -235,6 +280,8 @@ def render(record: dict, *, detail: bool = True) -> str:
     radius = int(cfg["radius"])
 
     def label(e: str) -> str:
+        if e.startswith("pretrained#"):
+            return f"pretrained encoder #{e.partition('#')[2]} (frozen, generated mazes)"
         return LABELS.get(e, e) + (f" `{cfg['checkpoint']}`" if e == "online" else "")
 
     head = " | ".join(MAPS[m][0] for m in maps)
@@ -266,29 +313,12 @@ def render(record: dict, *, detail: bool = True) -> str:
             got = [agg.get((m, e, s)) for s in sims]
             cells.append(" / ".join("–" if a is None else f"{100 * a['within']:.1f}" for a in got) + " %")
         lines.append(f"| {label(e)} | " + " | ".join(cells) + " |")
+    if cfg.get("weights_records"):
+        for i, (path, wrec) in enumerate(zip(cfg["weights"], cfg["weights_records"])):
+            lines += ["", _weights_line(f"Pretrained encoder #{i + 1}", path, wrec)]
     wrec = cfg.get("weights_record")
     if wrec and "pretrained" in extractors:
-        objective = wrec.get("objective") or "classifier"
-        if wrec.get("config"):
-            from torchrl_sfl.pretraining.__main__ import command_flags
-
-            flags = command_flags(wrec["config"])
-        else:  # a record of an older run
-            flags = f"--preset {wrec['preset']} --steps {wrec['steps']}"
-            if objective != "classifier":
-                flags += f" --objective {objective} --lr {wrec['lr']:g}"
-        if objective == "classifier":
-            score = (f"held-out pair accuracy {wrec['val_accuracy_init']:.3f} at random init, "
-                     f"{wrec['val_accuracy']:.3f} trained")
-        else:
-            score = (f"held-out cosine ROC AUC {wrec['val_auc_init']:.3f} at random init, "
-                     f"{wrec['val_auc']:.3f} trained")
-        lines += [
-            "",
-            f"Pretrained encoder: `{cfg['weights']}` (`python -m torchrl_sfl.pretraining {flags}`: "
-            f"{wrec['mazes']} generated mazes, objective `{objective}`; {score}; "
-            f"weights SHA-256 `{str(wrec['sha256'])[:12]}`).",
-        ]
+        lines += ["", _weights_line("Pretrained encoder", cfg["weights"], wrec)]
     if not detail:
         lines += ["", "Per-map errors, rank correlations, bounds, chance and coverage: docs/place_recognition.md."]
         return "\n".join(lines)
@@ -324,6 +354,26 @@ def render(record: dict, *, detail: bool = True) -> str:
     return "\n".join(lines)
 
 
+def _check_args(p: argparse.ArgumentParser, args) -> None:
+    """Refuse bad flags by name; one row per weights file."""
+    for name in args.extractors:
+        if name not in EXTRACTORS and ":" not in name:
+            p.error(f"unknown extractor {name!r}; choose from {list(EXTRACTORS)} or give module:function")
+    if "online" in args.extractors and args.checkpoint is None:
+        p.error("--extractors online needs --checkpoint PATH")
+    if "pretrained" in args.extractors and args.weights is None:
+        p.error(
+            "--extractors pretrained needs --weights PATH (python -m torchrl_sfl.pretraining writes encoder.pt)"
+        )
+    if args.weights is not None and len(args.weights) > 1 and "pretrained" in args.extractors:
+        at = args.extractors.index("pretrained")
+        args.extractors[at : at + 1] = [f"pretrained#{i + 1}" for i in range(len(args.weights))]
+    elif args.weights is not None:
+        args.weights = args.weights[0]  # one file: the 'pretrained' row, as before
+    if args.memory_steps < 1 or args.queries < 1 or args.seeds < 1 or args.episodes < 1:
+        p.error("--memory-steps, --queries, --seeds and --episodes must be >= 1")
+
+
 def main(argv: list[str] | None = None) -> dict:
     argv = sys.argv[1:] if argv is None else list(argv)
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -350,7 +400,13 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--extractors", nargs="+", default=["oracle", "random-init", "pixels"])
     p.add_argument("--similarities", nargs="+", default=["dot", "cosine"], choices=["dot", "cosine", "centred"])
     p.add_argument("--checkpoint", default=None, help="SFL checkpoint whose online encoder is the 'online' row")
-    p.add_argument("--weights", default=None, help="pretrained encoder weights (encoder.pt) of the 'pretrained' row")
+    p.add_argument(
+        "--weights",
+        nargs="+",
+        default=None,
+        help="pretrained encoder weights (encoder.pt) of the 'pretrained' row; several files: one row each "
+        "('pretrained#1', 'pretrained#2', ...)",
+    )
     p.add_argument("--device", default="cpu", help="torch device of the encoder extractors (e.g. cuda)")
     p.add_argument("--radius", type=float, default=96.0, help="success radius (map units)")
     p.add_argument(
@@ -371,17 +427,7 @@ def main(argv: list[str] | None = None) -> dict:
     if args.from_json:
         record = json.loads(Path(args.from_json).read_text())
     else:
-        for name in args.extractors:
-            if name not in EXTRACTORS and ":" not in name:
-                p.error(f"unknown extractor {name!r}; choose from {list(EXTRACTORS)} or give module:function")
-        if "online" in args.extractors and args.checkpoint is None:
-            p.error("--extractors online needs --checkpoint PATH")
-        if "pretrained" in args.extractors and args.weights is None:
-            p.error(
-                "--extractors pretrained needs --weights PATH (python -m torchrl_sfl.pretraining writes encoder.pt)"
-            )
-        if args.memory_steps < 1 or args.queries < 1 or args.seeds < 1 or args.episodes < 1:
-            p.error("--memory-steps, --queries, --seeds and --episodes must be >= 1")
+        _check_args(p, args)
         if args.checkpoint is not None:
             args.checkpoint = str(Path(args.checkpoint).expanduser())
         results = []  # each env runs its engine in a private temp dir (nothing lands in the cwd)
@@ -408,24 +454,13 @@ def main(argv: list[str] | None = None) -> dict:
             )
         }
         config["seed_list"] = list(range(args.seeds))
-        if args.weights is not None:  # what the pretrained row is: the weights file's own record
-            from torchrl_sfl.pretraining.weights import read_record
-
-            rec = read_record(args.weights)
-            pcfg, metrics = rec.get("config") or {}, rec.get("metrics") or {}
-            config["weights_record"] = {
-                "preset": pcfg.get("net"),
-                "mazes": pcfg.get("mazes"),
-                "steps": pcfg.get("steps"),
-                "sha256": rec.get("weights_sha256"),
-                "val_accuracy": metrics.get("val_accuracy"),
-                "val_accuracy_init": metrics.get("val_accuracy_init"),
-                "objective": pcfg.get("objective", "classifier"),
-                "lr": pcfg.get("lr"),
-                "val_auc": metrics.get("val_auc"),
-                "val_auc_init": metrics.get("val_auc_init"),
-                "config": pcfg,
-            }
+        if args.weights is not None:  # what the pretrained rows are: the weights files' own records
+            files = args.weights if isinstance(args.weights, list) else [args.weights]
+            records = [weights_record(f) for f in files]
+            if isinstance(args.weights, list):
+                config["weights_records"] = records
+            else:
+                config["weights_record"] = records[0]
         record = {"config": config, "provenance": provenance(argv), "results": results}
         if args.json:
             from torchrl_sfl.agents.checkpoint import atomic_write_text

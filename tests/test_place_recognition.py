@@ -373,3 +373,34 @@ def test_pretrained_extractor_embeds_views_in_any_frame_format(tmp_path):
 
     gray = to_frame_format(rgb, frame_stack=4, channels=1, size=(60, 80))
     torch.testing.assert_close(extract(gray), f)
+
+
+def test_benchmark_renders_one_row_per_weights_file(tmp_path):
+    import json
+    from dataclasses import asdict
+
+    from benchmarks import place_recognition as bench
+    from torchrl_sfl.pretraining.train import PretrainConfig
+
+    row = dict(within=0.5, median_error=90.0, spearman=-0.2, bound_within=1.0, bound_seen_within=0.85,
+               chance_within=0.05, distance="geodesic")
+    rows = [{"extractor": f"pretrained#{i}", "similarity": "dot", **row, "within": w} for i, w in ((1, 0.4), (2, 0.7))]
+    wrec = [dict(preset="cpu", mazes=64, steps=10000, sha256=h, objective="infonce", lr=3e-4, val_auc=0.94,
+                 val_auc_init=0.79, val_accuracy=0.5, val_accuracy_init=0.5,
+                 config=asdict(PretrainConfig.preset("cpu", steps=10000, objective="infonce", texture_pool=pool)))
+            for h, pool in (("a" * 64, "default"), ("b" * 64, "freedoom2"))]
+    record = {
+        "config": dict(maps=["maze"], memory_steps=2000, episodes=1, queries=200, extractors=["pretrained"],
+                       similarities=["dot"], checkpoint=None, radius=96.0, reach=48.0, seed_list=[0],
+                       weights=["w1.pt", "w2.pt"], weights_records=wrec),
+        "provenance": dict(command="python benchmarks/place_recognition.py", commit="abc1234", date="2026-12-22",
+                           machine="2-core CPU"),
+        "results": [{"map": "maze", "seed": 0, "coverage": 0.3, "rows": rows}],
+    }
+    path = tmp_path / "record.json"
+    path.write_text(json.dumps(record))
+    body = bench.render(bench.main(["--from-json", str(path)]))
+    assert "| pretrained encoder #1 (frozen, generated mazes) | 40.0 % |" in body
+    assert "| pretrained encoder #2 (frozen, generated mazes) | 70.0 % |" in body
+    assert "Pretrained encoder #2: `w2.pt` (`python -m torchrl_sfl.pretraining --preset cpu --steps 10000 " in body
+    assert "--texture-pool freedoom2" in body and "`bbbbbbbbbbbb`" in body
