@@ -666,3 +666,19 @@ def test_the_freedoom2_texture_pool_draws_walls_and_flats_from_the_whole_iwad():
     assert maze_kwargs_for_seed(1000) == maze_arguments(maze_kwargs_for_seed(1000))  # the default is unchanged
     with pytest.raises(ValueError, match="texture_pool"):
         PretrainConfig.preset("cpu", texture_pool="doom3")
+
+
+def test_texture_coverage_of_the_evaluation_maps():
+    pytest.importorskip("vizdoom")
+    from benchmarks.texture_coverage import texture_coverage
+
+    sgm, test1 = SPTM / "D3_battle_navigation_split.wad", SPTM / "deepmind_small.wad_manymaps_test.wad"
+    if not (sgm.is_file() and test1.is_file()):
+        pytest.skip("the SPTM maps are not in ../shared/maps/sptm")
+    r = texture_coverage(sgm, "MAP01")
+    assert r["textures"] == {"STONE2": 852} and r["in_pool"] == {"default": 1.0, "freedoom2": 1.0}
+    r = texture_coverage(test1, "MAP05")
+    assert len(r["textures"]) == 65 and r["slots"] == 288
+    assert r["in_pool"]["freedoom2"] == 1.0 and r["in_pool"]["default"] < 0.1
+    with pytest.raises(FileNotFoundError, match="shared/maps/sptm"):
+        texture_coverage(SPTM / "nope.wad", "MAP01")
