@@ -258,6 +258,10 @@ def _weights_line(title: str, path: str, wrec: dict) -> str:
                  f"{wrec['val_accuracy']:.3f} trained")
     else:
         score = f"held-out cosine ROC AUC {wrec['val_auc_init']:.3f} at random init, {wrec['val_auc']:.3f} trained"
+    from torchrl_sfl.pretraining.weights import SHIPPED_LABEL, weights_label
+
+    if weights_label(path) == SHIPPED_LABEL:
+        title += " (shipped, the ViZDoom CPU presets' default)"
     return (
         f"{title}: `{path}` (`python -m torchrl_sfl.pretraining {flags}`: "
         f"{wrec['mazes']} generated mazes, objective `{objective}`; {score}; "
