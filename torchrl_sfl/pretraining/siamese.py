@@ -47,14 +47,6 @@ SIAMESE_PRESETS: dict[str, dict] = {
         channels=(16, 32, 32),
         head_hidden=(256, 256, 256, 256),
     ),
-    "cpu-rgb": dict(
-        frame_channels=3,
-        frame_size=(60, 80),
-        arch="conv",
-        embedding_dim=64,
-        channels=(16, 32, 32),
-        head_hidden=(256, 256, 256, 256),
-    ),
     "paper": dict(
         frame_channels=3,
         frame_size=(120, 160),
@@ -64,6 +56,7 @@ SIAMESE_PRESETS: dict[str, dict] = {
         head_hidden=(512, 512, 512, 512),
     ),
 }
+SIAMESE_PRESETS["cpu-rgb"] = {**SIAMESE_PRESETS["cpu"], "frame_channels": 3}  # the cpu network on RGB frames
 
 
 def resolve_device(device: str | torch.device | None) -> torch.device:
