@@ -530,7 +530,8 @@ def summarise(args, runs: list[dict], name: str, preset: str, encoder_preset: st
         "runs": [r["result"] for r in runs],
     }
     Path(args.out).mkdir(parents=True, exist_ok=True)
-    (Path(args.out) / "summary.json").write_text(json.dumps(summary, indent=2, default=float))
+    # atomic, and a summary of other seeds or settings (another --seed, an eval) is kept in history/
+    write_keeping_previous(json.dumps(summary, indent=2, default=float), Path(args.out) / "summary.json")
     return summary
 
 
