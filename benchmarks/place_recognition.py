@@ -244,10 +244,12 @@ def aggregate(results: list[dict]) -> dict:
 
 
 def _weights_line(title: str, path: str, wrec: dict) -> str:
+    """One pretrained row's footnote: the file, the command that made it, its held-out score."""
+    from torchrl_sfl.pretraining.__main__ import command_flags
+    from torchrl_sfl.pretraining.weights import SHIPPED_LABEL, weights_label
+
     objective = wrec.get("objective") or "classifier"
     if wrec.get("config"):
-        from torchrl_sfl.pretraining.__main__ import command_flags
-
         flags = command_flags(wrec["config"])
     else:  # a record of an older run
         flags = f"--preset {wrec['preset']} --steps {wrec['steps']}"
@@ -258,8 +260,6 @@ def _weights_line(title: str, path: str, wrec: dict) -> str:
                  f"{wrec['val_accuracy']:.3f} trained")
     else:
         score = f"held-out cosine ROC AUC {wrec['val_auc_init']:.3f} at random init, {wrec['val_auc']:.3f} trained"
-    from torchrl_sfl.pretraining.weights import SHIPPED_LABEL, weights_label
-
     if weights_label(path) == SHIPPED_LABEL:
         title += " (shipped, the ViZDoom CPU presets' default)"
     return (

@@ -180,8 +180,8 @@ def pretraining_seeds(n: int, *, start: int = PRETRAIN_SEED_BASE) -> list[int]:
 #: (:data:`~torchrl_sfl.envs.mazes.DEFAULT_TEXTURES`); ``"freedoom2"`` every wall texture of
 #: the IWAD bundled with vizdoom except the see-through (``MID*``) and sky (``*SKY*``) ones,
 #: with floors and ceilings from all its flats but the sky. A Doom map draws its textures from
-#: its IWAD: SPTM's test maps use 65-67 distinct names, about 90 % of their wall sides in
-#: textures outside the default 32.
+#: its IWAD: SPTM's test maps use 65-68 distinct names, 6-9 % of their texture slots in the
+#: default 32 (``benchmarks/texture_coverage.py``).
 TEXTURE_POOLS: tuple[str, ...] = ("default", "freedoom2")
 
 
